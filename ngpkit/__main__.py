@@ -1,0 +1,5 @@
+import sys
+
+from ngpkit.cli import main
+
+sys.exit(main())

@@ -1,0 +1,52 @@
+"""The `ngp` command line: a thin layer over the Python API.
+
+Each module in `ngpkit.commands` adds its subcommands through `register(subparsers)` and sets
+`func` on its parser; user-facing errors (NgpError) print as one line and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+import ngpkit
+from ngpkit.errors import NgpError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ngp",
+        description="Neural graphics primitives: NeRF, Instant-NGP, image and SDF fitting, mesh export.",
+    )
+    parser.add_argument("--version", action="version", version=f"ngpkit {ngpkit.__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    import ngpkit.commands as commands
+
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"ngpkit.commands.{info.name}")
+        if hasattr(module, "register"):
+            module.register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 1
+    try:
+        result = args.func(args)
+    except NgpError as exc:
+        print(f"ngp: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ngp: interrupted", file=sys.stderr)
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
