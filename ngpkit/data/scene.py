@@ -107,25 +107,37 @@ class Cameras:
 
 @dataclass
 class Normalization:
-    """How the dataset's world coordinates were mapped into the scene frame: x' = x * scale + offset.
+    """How the dataset's world coordinates were mapped into the scene frame:
+    x' = scale * rotation @ x + offset (camera axes rotate with the world).
 
-    Stored in every run so that eval and render on another copy of the scene line up.
+    Stored in every run so that eval and render on another copy of the scene line up. The
+    rotation is the identity except for readers that recentre the scene (LLFF, for NDC).
     """
 
     scale: float = 1.0
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotation: tuple[tuple[float, float, float], ...] = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
     def apply_to_c2w(self, c2w: torch.Tensor) -> torch.Tensor:
         out = c2w.clone()
+        rot = torch.tensor(self.rotation, dtype=out.dtype)
+        out[..., :3, :4] = rot @ c2w[..., :3, :4]
         out[..., :3, 3] = out[..., :3, 3] * self.scale + torch.tensor(self.offset, dtype=out.dtype)
         return out
 
     def to_dict(self) -> dict:
-        return {"scale": float(self.scale), "offset": [float(v) for v in self.offset]}
+        return {
+            "scale": float(self.scale),
+            "offset": [float(v) for v in self.offset],
+            "rotation": [[float(v) for v in row] for row in self.rotation],
+        }
 
     @staticmethod
     def from_dict(d: dict) -> "Normalization":
-        return Normalization(scale=float(d["scale"]), offset=tuple(float(v) for v in d["offset"]))
+        norm = Normalization(scale=float(d["scale"]), offset=tuple(float(v) for v in d["offset"]))
+        if "rotation" in d:
+            norm.rotation = tuple(tuple(float(v) for v in row) for row in d["rotation"])
+        return norm
 
 
 @dataclass

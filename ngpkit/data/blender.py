@@ -1,0 +1,108 @@
+"""Blender / nerf_synthetic scenes: transforms_{train,val,test}.json with camera_angle_x.
+
+Each split file holds `camera_angle_x` (horizontal field of view, radians) and `frames` with a
+`file_path` (relative to the json, usually without extension: "./train/r_0") and a 4x4
+`transform_matrix` that is already camera-to-world in OpenGL axes. Focal length
+f = 0.5 W / tan(0.5 camera_angle_x), principal point at the image centre. The scenes are RGBA
+renders on a transparent background, composited over white, with near 2, far 6 and the object
+inside [-1.5, 1.5]^3 (the lego convention of the NeRF paper).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ngpkit.data.images import IMAGE_EXTENSIONS, resolve_image
+from ngpkit.data.scene import Scene
+from ngpkit.data.views import SPLIT_ORDER, ViewSpec, get_number, load_views, parse_pose, read_json, splits_from_views
+from ngpkit.errors import DatasetError
+
+NEAR, FAR = 2.0, 6.0
+AABB = np.array([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]], dtype=np.float32)
+
+
+def split_files(root: Path) -> dict[str, Path]:
+    """The transforms_{split}.json files present in `root`, train/val/test first."""
+    found = {s: root / f"transforms_{s}.json" for s in SPLIT_ORDER if (root / f"transforms_{s}.json").is_file()}
+    for p in sorted(root.glob("transforms_*.json")):
+        split = p.stem[len("transforms_") :]
+        if split and split not in found:
+            found[split] = p
+    return found
+
+
+def frames_of(data: dict, source: Path) -> list:
+    frames = data.get("frames")
+    if frames is None:
+        raise DatasetError(f"{source}: missing key 'frames'")
+    if not isinstance(frames, list):
+        raise DatasetError(f"{source}: 'frames' must be a list, got {type(frames).__name__}")
+    return frames
+
+
+def frame_path(frame, source: Path, index: int) -> str:
+    if not isinstance(frame, dict):
+        raise DatasetError(f"{source}: frame {index}: expected an object, got {type(frame).__name__}")
+    rel = frame.get("file_path")
+    if rel is None:
+        raise DatasetError(f"{source}: frame {index}: missing key 'file_path'")
+    if not isinstance(rel, str) or not rel:
+        raise DatasetError(f"{source}: frame {index}: 'file_path' must be a non-empty string, got {rel!r}")
+    return rel
+
+
+def frame_pose(frame: dict, source: Path, index: int) -> np.ndarray:
+    if "transform_matrix" not in frame:
+        raise DatasetError(f"{source}: frame {index}: missing key 'transform_matrix'")
+    return parse_pose(frame["transform_matrix"], source, f"frame {index}")
+
+
+def view_name(split: str, rel: str) -> str:
+    """"train/r_0" for "./train/r_0" or "./train/r_0.png"."""
+    p = Path(rel)
+    return f"{split}/{p.stem if p.suffix.lower() in IMAGE_EXTENSIONS else p.name}"
+
+
+def load_blender(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
+    """Read every transforms_{split}.json in `root` into one Scene (see the module docstring)."""
+    files = split_files(root)
+    if not files:
+        raise DatasetError(f"{root}: no transforms_{{train,val,test}}.json")
+    views: list[ViewSpec] = []
+    angles: dict[str, float] = {}
+    for split, source in files.items():
+        data = read_json(source)
+        angle = get_number(data, "camera_angle_x", source)
+        angles[split] = angle
+        for i, frame in enumerate(frames_of(data, source)):
+            rel = frame_path(frame, source, i)
+            views.append(
+                ViewSpec(
+                    name=view_name(split, rel),
+                    source=source,
+                    where=f"frame {i}",
+                    rel=rel,
+                    path=resolve_image(source.parent, rel),
+                    c2w=frame_pose(frame, source, i),
+                    split=split,
+                    angle_x=angle,
+                    size_group=str(source),
+                )
+            )
+    views, images, cameras = load_views(views, downscale, strict, str(root))
+    n = len(views)
+    return Scene(
+        format="blender",
+        root=root,
+        names=[v.name for v in views],
+        images=images,
+        cameras=cameras,
+        splits=splits_from_views(views),
+        aabb=AABB.copy(),
+        near=np.full(n, NEAR, dtype=np.float32),
+        far=np.full(n, FAR, dtype=np.float32),
+        white_background=True,
+        meta={"camera_angle_x": angles, "downscale": downscale},
+    )

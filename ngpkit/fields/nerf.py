@@ -1,0 +1,131 @@
+"""The paper-faithful NeRF MLP (Mildenhall et al. 2020, Fig. 7 of the supplement).
+
+Trunk: ``depth`` fully connected ReLU layers of ``width`` on gamma(x); after the layers listed in
+``skips`` (0-based, default (4,) = the fifth layer) the encoded input is concatenated to the
+activation, so the next layer takes ``width + dim(gamma(x))`` inputs. With view directions:
+sigma = act(Linear(width -> 1)) after the trunk, a 256-d feature (Linear, no activation) is
+concatenated with gamma(d) and passed through one ReLU layer of width/2 (128) to RGB (sigmoid).
+Without view directions (the "no VD" ablation) one Linear(width -> 4) gives RGB and sigma
+from the trunk directly and the directions are ignored.
+
+Density activation: ReLU as in the paper and its code (``sigma_activation="relu"``);
+``"softplus"`` is offered because a ReLU can die at initialisation on some scenes.
+Initialisation follows the official TensorFlow code (Keras Dense default): Glorot-uniform
+weights, zero biases. Points are used as given (the task normalises them); directions are
+normalised to unit length here, as the original code does before encoding them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ngpkit.encodings.frequency import FrequencyEncoding
+
+
+def _linear(n_in: int, n_out: int) -> nn.Linear:
+    layer = nn.Linear(n_in, n_out)
+    nn.init.xavier_uniform_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+class NeRFField(nn.Module):
+    """points (N, 3), dirs (N, 3) -> (sigma (N,), rgb (N, 3))."""
+
+    def __init__(
+        self,
+        pos_freqs: int = 10,
+        dir_freqs: int = 4,
+        depth: int = 8,
+        width: int = 256,
+        skips: Sequence[int] = (4,),
+        use_viewdirs: bool = True,
+        pos_include_input: bool = True,
+        dir_include_input: bool = True,
+        sigma_activation: str = "relu",
+        encoding_scale: float = math.pi,
+    ) -> None:
+        super().__init__()
+        if depth < 1 or width < 2:
+            raise ValueError(f"NeRFField: need depth >= 1 and width >= 2, got depth={depth}, width={width}")
+        skips = tuple(int(s) for s in skips)
+        if any(s < 0 or s >= depth - 1 for s in skips):
+            raise ValueError(f"NeRFField: skip indices must lie in [0, depth - 2] = [0, {depth - 2}], got {skips}")
+        if sigma_activation not in ("relu", "softplus"):
+            raise ValueError(f"NeRFField: sigma_activation must be 'relu' or 'softplus', got {sigma_activation!r}")
+        self.depth, self.width, self.skips = depth, width, skips
+        self.use_viewdirs = use_viewdirs
+        self.sigma_activation = sigma_activation
+
+        self.pos_encoding = FrequencyEncoding(3, pos_freqs, include_input=pos_include_input, scale=encoding_scale)
+        n_pos = self.pos_encoding.output_dim
+        layers = [_linear(n_pos, width)]
+        for i in range(1, depth):
+            layers.append(_linear(width + (n_pos if (i - 1) in skips else 0), width))
+        self.trunk = nn.ModuleList(layers)
+
+        if use_viewdirs:
+            self.dir_encoding = FrequencyEncoding(3, dir_freqs, include_input=dir_include_input, scale=encoding_scale)
+            self.sigma_head = _linear(width, 1)
+            self.feature = _linear(width, width)
+            self.view_layer = _linear(width + self.dir_encoding.output_dim, width // 2)
+            self.rgb_head = _linear(width // 2, 3)
+        else:
+            self.dir_encoding = None
+            self.output_head = _linear(width, 4)  # rgb (3) then sigma (1), as the original code
+
+    def trunk_features(self, points: torch.Tensor) -> torch.Tensor:
+        """gamma(x) through the ReLU trunk (with the skip concatenations) -> (N, width)."""
+        enc = self.pos_encoding(points)
+        h = enc
+        for i, layer in enumerate(self.trunk):
+            h = F.relu(layer(h))
+            if i in self.skips:
+                h = torch.cat([enc, h], dim=-1)
+        return h
+
+    def _activate_sigma(self, raw: torch.Tensor) -> torch.Tensor:
+        return F.relu(raw) if self.sigma_activation == "relu" else F.softplus(raw)
+
+    def forward(
+        self,
+        points: torch.Tensor,
+        dirs: torch.Tensor | None = None,
+        sigma_noise_std: float = 0.0,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Density and colour at ``points``.
+
+        ``sigma_noise_std`` adds N(0, std^2) noise to the raw density before the activation, the
+        regulariser the original code uses during training on real (LLFF) scenes.
+        """
+        if points.shape[-1] != 3:
+            raise ValueError(f"NeRFField: points must be (..., 3), got {tuple(points.shape)}")
+        h = self.trunk_features(points)
+        if self.use_viewdirs:
+            if dirs is None:
+                raise ValueError("NeRFField: this field uses view directions; pass dirs (..., 3)")
+            if dirs.shape != points.shape:
+                raise ValueError(f"NeRFField: dirs shape {tuple(dirs.shape)} != points shape {tuple(points.shape)}")
+            raw_sigma = self.sigma_head(h)[..., 0]
+            unit = dirs / torch.linalg.vector_norm(dirs, dim=-1, keepdim=True).clamp_min(1e-12)
+            hv = torch.cat([self.feature(h), self.dir_encoding(unit)], dim=-1)
+            rgb = torch.sigmoid(self.rgb_head(F.relu(self.view_layer(hv))))
+        else:
+            out = self.output_head(h)
+            rgb, raw_sigma = torch.sigmoid(out[..., :3]), out[..., 3]
+        if sigma_noise_std > 0.0:
+            noise = torch.randn(raw_sigma.shape, generator=generator, device=raw_sigma.device, dtype=raw_sigma.dtype)
+            raw_sigma = raw_sigma + sigma_noise_std * noise
+        return self._activate_sigma(raw_sigma), rgb
+
+    def density(self, points: torch.Tensor) -> torch.Tensor:
+        """Density only (for meshing / occupancy); skips the colour branch."""
+        h = self.trunk_features(points)
+        raw = self.sigma_head(h)[..., 0] if self.use_viewdirs else self.output_head(h)[..., 3]
+        return self._activate_sigma(raw)

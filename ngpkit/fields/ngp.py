@@ -1,0 +1,99 @@
+"""The Instant-NGP radiance field (Müller et al. 2022, §5.4 / DESIGN.md §2).
+
+Points in the unit cube [0, 1]^3 -> position encoding (hash grid by default) -> density MLP
+(one hidden layer of 64, 16 outputs; the first is log-density, activated with a truncated exp)
+-> [16 geometry features, 16 spherical-harmonics values of the direction] -> colour MLP (two hidden
+layers of 64) -> RGB (sigmoid). MLPs have no biases, as tiny-cuda-nn's. Fields see points only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from ngpkit.encodings.frequency import FrequencyEncoding
+from ngpkit.encodings.hashgrid import HashGridEncoding
+from ngpkit.encodings.sh import sh_encode
+from ngpkit.ops.mlp import fused_mlp
+
+
+class TruncExp(torch.autograd.Function):
+    """exp(x) whose gradient is clamped at exp(15), as instant-ngp, so one bad step cannot explode."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x)
+        return torch.exp(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (x,) = ctx.saved_tensors
+        return grad * torch.exp(x.clamp(max=15.0))
+
+
+def trunc_exp(x: torch.Tensor) -> torch.Tensor:
+    return TruncExp.apply(x)
+
+
+class MLP(nn.Module):
+    """A bias-free MLP with ReLU hidden layers, evaluated by the fused op where it is available."""
+
+    def __init__(self, in_dim: int, hidden: int, n_hidden: int, out_dim: int, output_activation: str = "none"):
+        super().__init__()
+        dims = [in_dim] + [hidden] * n_hidden + [out_dim]
+        self.weights = nn.ParameterList()
+        for a, b in zip(dims[:-1], dims[1:]):
+            w = torch.empty(b, a)
+            nn.init.kaiming_uniform_(w, a=math.sqrt(5))  # nn.Linear's default init
+            self.weights.append(nn.Parameter(w))
+        self.output_activation = output_activation
+        self.precision = "fp32"
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return fused_mlp(x, list(self.weights), hidden_activation="relu",
+                         output_activation=self.output_activation, precision=self.precision)
+
+
+def make_position_encoding(kind: str, n_levels: int, n_features: int, log2_T: int, n_min: int, n_max: int,
+                           freq_bands: int) -> nn.Module:
+    if kind in ("hash", "dense"):
+        return HashGridEncoding(dim=3, n_levels=n_levels, n_features=n_features, log2_T=log2_T,
+                                n_min=n_min, n_max=n_max, kind=kind)
+    if kind == "frequency":
+        return FrequencyEncoding(3, freq_bands, include_input=True)
+    raise ValueError(f"unknown position encoding '{kind}' (hash, dense, frequency)")
+
+
+class NgpField(nn.Module):
+    """density(x) and (density, rgb)(x, d) for points x in [0, 1]^3 and unit directions d."""
+
+    def __init__(self, encoding: str = "hash", n_levels: int = 16, n_features: int = 2, log2_T: int = 19,
+                 n_min: int = 16, n_max: int = 2048, hidden: int = 64, density_layers: int = 1,
+                 color_layers: int = 2, geo_features: int = 16, freq_bands: int = 12):
+        super().__init__()
+        self.encoding = make_position_encoding(encoding, n_levels, n_features, log2_T, n_min, n_max, freq_bands)
+        self.frequency = encoding == "frequency"
+        self.density_mlp = MLP(self.encoding.output_dim, hidden, density_layers, geo_features)
+        self.color_mlp = MLP(geo_features + 16, hidden, color_layers, 3, output_activation="sigmoid")
+
+    def set_precision(self, precision: str) -> None:
+        self.density_mlp.precision = precision
+        self.color_mlp.precision = precision
+
+    def _encode(self, x: torch.Tensor) -> torch.Tensor:
+        # The frequency encoding expects coordinates in [-1, 1].
+        return self.encoding(x * 2.0 - 1.0) if self.frequency else self.encoding(x)
+
+    def geometry(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.density_mlp(self._encode(x))
+        return trunc_exp(h[:, 0].float()), h
+
+    def density(self, x: torch.Tensor) -> torch.Tensor:
+        return self.geometry(x)[0]
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        sigma, h = self.geometry(x)
+        rgb = self.color_mlp(torch.cat([h, sh_encode(d).to(h.dtype)], dim=-1))
+        return sigma, rgb.float()

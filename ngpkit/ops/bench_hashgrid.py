@@ -1,0 +1,131 @@
+"""Side-by-side timing of the hash encoding: PyTorch reference vs native kernel, same inputs.
+
+Run it under the shared benchmark lock (`flock /tmp/ngp-bench.lock python -m ngpkit.ops.bench_hashgrid`);
+the numbers are medians of `repeats` runs after one warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import time
+from typing import Callable
+
+import torch
+
+from ngpkit.ops.hashgrid import HashGridMeta, _HashEncodeNative, hash_encode_torch
+from ngpkit.ops.native import load
+
+
+def sample_points(n_points: int, dim: int, pattern: str, generator: torch.Generator) -> torch.Tensor:
+    """'random': uniform in [0,1]^d. 'rays': samples ordered along rays through the unit cube,
+    n_points / 256 rays of 256 samples each, the spatially coherent pattern a NeRF batch has."""
+    if pattern == "random":
+        return torch.rand(n_points, dim, generator=generator)
+    if pattern != "rays":
+        raise ValueError(f"pattern must be 'random' or 'rays', got '{pattern}'")
+    per_ray = 256
+    n_rays = math.ceil(n_points / per_ray)
+    centre = torch.full((dim,), 0.5)
+    origin_dir = torch.nn.functional.normalize(torch.randn(n_rays, dim, generator=generator), dim=1)
+    origins = centre + 0.5 * math.sqrt(dim) * origin_dir
+    targets = centre + 0.35 * (torch.rand(n_rays, dim, generator=generator) * 2 - 1)
+    t = torch.linspace(0, 1, per_ray)
+    points = origins[:, None, :] + (targets - origins)[:, None, :] * (2 * t)[None, :, None]
+    return points.reshape(-1, dim)[:n_points].clamp(0, 1).contiguous()
+
+
+def _median_ms(fn: Callable[[], object], repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(times)
+
+
+def _time_impl(encode: Callable, x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta, repeats: int) -> dict:
+    grad_out = torch.randn(x.shape[0], meta.output_dim, generator=torch.Generator().manual_seed(1))
+    forward_ms = _median_ms(lambda: encode(x, table, meta), repeats)
+
+    def backward() -> None:
+        out = encode(x, table, meta)
+        torch.autograd.grad(out, table, grad_out)
+
+    total_ms = _median_ms(backward, repeats)
+    return {"forward_ms": forward_ms, "backward_ms": max(total_ms - forward_ms, 0.0), "total_ms": total_ms}
+
+
+def bench_hashgrid(
+    n_points: int = 2**18,
+    dim: int = 3,
+    n_levels: int = 16,
+    n_features: int = 2,
+    log2_T: int = 19,
+    n_min: int = 16,
+    n_max: int = 2048,
+    pattern: str = "random",
+    repeats: int = 5,
+    include_reference: bool = True,
+    seed: int = 0,
+) -> dict:
+    """Median forward / backward (table gradient) milliseconds and samples per second, native and
+    reference, with the native speed-up; the native entry is absent where the kernel did not build."""
+    generator = torch.Generator().manual_seed(seed)
+    meta = HashGridMeta.create(dim, n_levels, n_features, log2_T, n_min, n_max)
+    x = sample_points(n_points, dim, pattern, generator)
+    table = (torch.rand(meta.total_entries, n_features, generator=generator) * 2e-4 - 1e-4).requires_grad_()
+    result: dict = {
+        "n_points": n_points,
+        "dim": dim,
+        "n_levels": n_levels,
+        "n_features": n_features,
+        "log2_T": log2_T,
+        "pattern": pattern,
+        "threads": torch.get_num_threads(),
+        "repeats": repeats,
+    }
+    impls: dict[str, Callable] = {}
+    if load("hashgrid") is not None:
+        impls["native"] = _HashEncodeNative.apply
+    if include_reference:
+        impls["reference"] = hash_encode_torch
+    for name, encode in impls.items():
+        timing = _time_impl(encode, x, table, meta, repeats)
+        timing["samples_per_s"] = n_points / (timing["total_ms"] * 1e-3)
+        result[name] = timing
+    if "native" in result and "reference" in result:
+        for key in ("forward_ms", "backward_ms", "total_ms"):
+            result[f"speedup_{key[:-3]}"] = result["reference"][key] / max(result["native"][key], 1e-9)
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="time the hash encoding, reference vs native")
+    parser.add_argument("--n-points", type=int, default=2**18)
+    parser.add_argument("--dim", type=int, default=3)
+    parser.add_argument("--log2-T", type=int, default=19)
+    parser.add_argument("--features", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--pattern", choices=["random", "rays", "both"], default="both")
+    parser.add_argument("--no-reference", action="store_true")
+    args = parser.parse_args()
+    patterns = ["random", "rays"] if args.pattern == "both" else [args.pattern]
+    for pattern in patterns:
+        result = bench_hashgrid(
+            n_points=args.n_points,
+            dim=args.dim,
+            n_features=args.features,
+            log2_T=args.log2_T,
+            pattern=pattern,
+            repeats=args.repeats,
+            include_reference=not args.no_reference,
+        )
+        print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,352 @@
+// Multiresolution hash encoding (Instant-NGP), CPU kernels. Same math and conventions as
+// ngpkit/ops/hashgrid.py (the reference): x clamped to [0,1], pos = x * N_l,
+// cell = min(floor(pos), N_l - 1), corner c has bit i = (c >> i) & 1, weights multiplied in axis order.
+//
+// Points are processed in blocks of kBlock: a vectorisable pass computes the 2^d corner rows and
+// weights of a block for one level, then a second pass gathers (forward) or scatters (backward).
+// The table backward gives each thread whole levels, so no two threads write the same rows and
+// no atomics are needed; each level's gradient slice is zeroed by its owner right before use.
+#include <torch/extension.h>
+
+#include <omp.h>
+
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+namespace {
+
+constexpr int kBlock = 64;
+constexpr uint32_t kPrime1 = 2654435761u;
+constexpr uint32_t kPrime2 = 805459861u;
+
+struct Level {
+  int64_t offset;    // first table row of the level
+  uint32_t cells;    // N_l (vertices 0..N_l)
+  uint32_t stride1;  // N_l + 1
+  uint32_t stride2;  // (N_l + 1)^2
+  uint32_t mask;     // T - 1
+  bool dense;
+};
+
+std::vector<Level> make_levels(const std::vector<int64_t>& res, const std::vector<int64_t>& offsets,
+                               const std::vector<int64_t>& dense, int64_t log2_T) {
+  TORCH_CHECK(res.size() == dense.size() && offsets.size() == res.size() + 1, "hashgrid: inconsistent level metadata");
+  std::vector<Level> levels(res.size());
+  for (size_t l = 0; l < res.size(); ++l) {
+    TORCH_CHECK(res[l] >= 1, "hashgrid: resolution must be >= 1");
+    Level& lv = levels[l];
+    lv.offset = offsets[l];
+    lv.cells = static_cast<uint32_t>(res[l]);
+    lv.stride1 = lv.cells + 1;
+    lv.stride2 = lv.stride1 * lv.stride1;
+    lv.mask = static_cast<uint32_t>((int64_t(1) << log2_T) - 1);
+    lv.dense = dense[l] != 0;
+  }
+  return levels;
+}
+
+template <typename T, int D>
+struct Block {
+  static constexpr int C = 1 << D;
+  uint32_t row[C][kBlock];  // row within the level
+  T w[C][kBlock];           // d-linear weight
+  T frac[D][kBlock];        // fractional position (for d/dx)
+  T scale_mask[D][kBlock];  // N_l where 0 <= x <= 1, else 0 (d pos / d x)
+};
+
+// Corner rows and weights of points n0..n0+count-1 at one level.
+template <typename T, int D, bool kWantDx>
+inline void corners(const T* __restrict x, int64_t n0, int count, const Level& lv, Block<T, D>& b) {
+  constexpr int C = 1 << D;
+  const T scale = static_cast<T>(lv.cells);
+  const int32_t max_cell = static_cast<int32_t>(lv.cells) - 1;
+  const bool dense = lv.dense;
+  const uint32_t s1 = lv.stride1, s2 = lv.stride2, mask = lv.mask;
+#pragma omp simd
+  for (int j = 0; j < count; ++j) {
+    int32_t ci[D];
+    T f[D];
+    for (int i = 0; i < D; ++i) {
+      const T raw = x[(n0 + j) * D + i];
+      T v = raw > T(0) ? raw : T(0);  // NaN -> 0
+      v = v < T(1) ? v : T(1);
+      const T p = v * scale;
+      int32_t k = static_cast<int32_t>(p);  // p >= 0: truncation is floor
+      k = k < max_cell ? k : max_cell;
+      ci[i] = k;
+      f[i] = p - static_cast<T>(k);
+      b.frac[i][j] = f[i];
+      if (kWantDx) b.scale_mask[i][j] = (raw >= T(0) && raw <= T(1)) ? scale : T(0);
+    }
+    const uint32_t u0 = static_cast<uint32_t>(ci[0]), u1 = static_cast<uint32_t>(ci[1]);
+    if (dense) {
+      uint32_t base = u0 + s1 * u1;
+      if constexpr (D == 3) base += s2 * static_cast<uint32_t>(ci[2]);
+      for (int c = 0; c < C; ++c) {
+        uint32_t r = base + (c & 1) + ((c >> 1) & 1) * s1;
+        if constexpr (D == 3) r += ((c >> 2) & 1) * s2;
+        b.row[c][j] = r;
+      }
+    } else {
+      const uint32_t hx[2] = {u0, u0 + 1u};
+      const uint32_t hy0 = u1 * kPrime1;
+      const uint32_t hy[2] = {hy0, hy0 + kPrime1};
+      if constexpr (D == 3) {
+        const uint32_t hz0 = static_cast<uint32_t>(ci[2]) * kPrime2;
+        const uint32_t hz[2] = {hz0, hz0 + kPrime2};
+        for (int c = 0; c < C; ++c) b.row[c][j] = (hx[c & 1] ^ hy[(c >> 1) & 1] ^ hz[(c >> 2) & 1]) & mask;
+      } else {
+        for (int c = 0; c < C; ++c) b.row[c][j] = (hx[c & 1] ^ hy[(c >> 1) & 1]) & mask;
+      }
+    }
+    for (int c = 0; c < C; ++c) {
+      T w = (c & 1) ? f[0] : T(1) - f[0];
+      for (int i = 1; i < D; ++i) w = w * (((c >> i) & 1) ? f[i] : T(1) - f[i]);
+      b.w[c][j] = w;
+    }
+  }
+}
+
+// FC > 0: compile-time feature count; FC == 0: runtime count F.
+template <typename T, int D, int FC>
+void forward_impl(const T* x, const T* table, T* out, int64_t n, int F_rt, const std::vector<Level>& levels,
+                  int threads) {
+  constexpr int C = 1 << D;
+  const int F = FC > 0 ? FC : F_rt;
+  const int L = static_cast<int>(levels.size());
+  const int64_t LF = int64_t(L) * F;
+  const int64_t n_blocks = (n + kBlock - 1) / kBlock;
+#pragma omp parallel num_threads(threads)
+  {
+    Block<T, D> b;
+#pragma omp for schedule(static)
+    for (int64_t blk = 0; blk < n_blocks; ++blk) {
+      const int64_t n0 = blk * kBlock;
+      const int count = static_cast<int>(std::min<int64_t>(kBlock, n - n0));
+      for (int l = 0; l < L; ++l) {
+        const Level& lv = levels[l];
+        corners<T, D, false>(x, n0, count, lv, b);
+        const T* __restrict tab = table + lv.offset * F;
+        for (int j = 0; j < count; ++j) {
+          T* __restrict o = out + (n0 + j) * LF + int64_t(l) * F;
+          if constexpr (FC > 0) {
+            T acc[FC > 0 ? FC : 1] = {};
+            for (int c = 0; c < C; ++c) {
+              const T* t = tab + int64_t(b.row[c][j]) * FC;
+              const T w = b.w[c][j];
+              for (int f = 0; f < FC; ++f) acc[f] += w * t[f];
+            }
+            for (int f = 0; f < FC; ++f) o[f] = acc[f];
+          } else {
+            for (int f = 0; f < F; ++f) o[f] = T(0);
+            for (int c = 0; c < C; ++c) {
+              const T* t = tab + int64_t(b.row[c][j]) * F;
+              const T w = b.w[c][j];
+              for (int f = 0; f < F; ++f) o[f] += w * t[f];
+            }
+          }
+        }
+      }
+    }
+  }
+}
+
+// Levels ordered by expected cost (hashed and large first) so dynamic scheduling balances threads.
+std::vector<int> level_order(const std::vector<Level>& levels) {
+  std::vector<int> order(levels.size());
+  for (size_t l = 0; l < levels.size(); ++l) order[l] = static_cast<int>(l);
+  std::stable_sort(order.begin(), order.end(), [&](int a, int b) {
+    if (levels[a].dense != levels[b].dense) return !levels[a].dense;
+    return levels[a].cells > levels[b].cells;
+  });
+  return order;
+}
+
+template <typename T, int D, int FC>
+void backward_table_impl(const T* grad_out, const T* x, T* grad, int64_t n, int F_rt,
+                         const std::vector<Level>& levels, int64_t total_rows, int threads) {
+  constexpr int C = 1 << D;
+  const int F = FC > 0 ? FC : F_rt;
+  const int L = static_cast<int>(levels.size());
+  const int64_t LF = int64_t(L) * F;
+  const std::vector<int> order = level_order(levels);
+#pragma omp parallel num_threads(threads)
+  {
+    Block<T, D> b;
+#pragma omp for schedule(dynamic, 1)
+    for (int li = 0; li < L; ++li) {
+      const int l = order[li];
+      const Level& lv = levels[l];
+      const int64_t end = (l + 1 < L) ? levels[l + 1].offset : total_rows;
+      T* __restrict g_tab = grad + lv.offset * F;
+      std::memset(g_tab, 0, sizeof(T) * (end - lv.offset) * F);
+      for (int64_t n0 = 0; n0 < n; n0 += kBlock) {
+        const int count = static_cast<int>(std::min<int64_t>(kBlock, n - n0));
+        corners<T, D, false>(x, n0, count, lv, b);
+        for (int j = 0; j < count; ++j) {
+          const T* __restrict g = grad_out + (n0 + j) * LF + int64_t(l) * F;
+          if constexpr (FC > 0) {
+            T gv[FC];
+            for (int f = 0; f < FC; ++f) gv[f] = g[f];
+            for (int c = 0; c < C; ++c) {
+              T* t = g_tab + int64_t(b.row[c][j]) * FC;
+              const T w = b.w[c][j];
+              for (int f = 0; f < FC; ++f) t[f] += w * gv[f];
+            }
+          } else {
+            for (int c = 0; c < C; ++c) {
+              T* t = g_tab + int64_t(b.row[c][j]) * F;
+              const T w = b.w[c][j];
+              for (int f = 0; f < F; ++f) t[f] += w * g[f];
+            }
+          }
+        }
+      }
+    }
+  }
+}
+
+// d loss / d x_i = sum_l N_l [0 <= x_i <= 1] sum_c (d w_c / d frac_i) <g_l, t_c>.
+template <typename T, int D, int FC>
+void backward_x_impl(const T* grad_out, const T* x, const T* table, T* grad_x, int64_t n, int F_rt,
+                     const std::vector<Level>& levels, int threads) {
+  constexpr int C = 1 << D;
+  const int F = FC > 0 ? FC : F_rt;
+  const int L = static_cast<int>(levels.size());
+  const int64_t LF = int64_t(L) * F;
+  const int64_t n_blocks = (n + kBlock - 1) / kBlock;
+#pragma omp parallel num_threads(threads)
+  {
+    Block<T, D> b;
+    T acc[D][kBlock];
+#pragma omp for schedule(static)
+    for (int64_t blk = 0; blk < n_blocks; ++blk) {
+      const int64_t n0 = blk * kBlock;
+      const int count = static_cast<int>(std::min<int64_t>(kBlock, n - n0));
+      for (int i = 0; i < D; ++i)
+        for (int j = 0; j < count; ++j) acc[i][j] = T(0);
+      for (int l = 0; l < L; ++l) {
+        const Level& lv = levels[l];
+        corners<T, D, true>(x, n0, count, lv, b);
+        const T* __restrict tab = table + lv.offset * F;
+        for (int j = 0; j < count; ++j) {
+          const T* __restrict g = grad_out + (n0 + j) * LF + int64_t(l) * F;
+          T d[D] = {};
+          for (int c = 0; c < C; ++c) {
+            const T* t = tab + int64_t(b.row[c][j]) * F;
+            T dot = T(0);
+            for (int f = 0; f < F; ++f) dot += g[f] * t[f];
+            for (int i = 0; i < D; ++i) {
+              T dw = ((c >> i) & 1) ? T(1) : T(-1);
+              for (int k = 0; k < D; ++k) {
+                if (k == i) continue;
+                dw *= ((c >> k) & 1) ? b.frac[k][j] : T(1) - b.frac[k][j];
+              }
+              d[i] += dw * dot;
+            }
+          }
+          for (int i = 0; i < D; ++i) acc[i][j] += d[i] * b.scale_mask[i][j];
+        }
+      }
+      for (int j = 0; j < count; ++j)
+        for (int i = 0; i < D; ++i) grad_x[(n0 + j) * D + i] = acc[i][j];
+    }
+  }
+}
+
+// Runs CODE with constexpr D (dim) and FC (feature count, 0 = runtime) bound to the runtime values.
+#define HG_CASE_F(DV, FV, ...)   \
+  {                              \
+    constexpr int D = DV;        \
+    constexpr int FC = FV;       \
+    __VA_ARGS__;                 \
+  }
+#define HG_DISPATCH_F(DV, F, ...)                    \
+  switch (F) {                                       \
+    case 1: HG_CASE_F(DV, 1, __VA_ARGS__) break;     \
+    case 2: HG_CASE_F(DV, 2, __VA_ARGS__) break;     \
+    case 4: HG_CASE_F(DV, 4, __VA_ARGS__) break;     \
+    case 8: HG_CASE_F(DV, 8, __VA_ARGS__) break;     \
+    default: HG_CASE_F(DV, 0, __VA_ARGS__) break;    \
+  }
+#define HG_DISPATCH(DIM, F, ...)                                   \
+  if ((DIM) == 2) {                                                \
+    HG_DISPATCH_F(2, F, __VA_ARGS__)                               \
+  } else if ((DIM) == 3) {                                         \
+    HG_DISPATCH_F(3, F, __VA_ARGS__)                               \
+  } else {                                                         \
+    TORCH_CHECK(false, "hashgrid: dim must be 2 or 3, got ", DIM); \
+  }
+
+void check_inputs(const torch::Tensor& x, const torch::Tensor& table, const std::vector<int64_t>& offsets) {
+  TORCH_CHECK(x.device().is_cpu() && table.device().is_cpu(), "hashgrid: CPU tensors expected");
+  TORCH_CHECK(x.dim() == 2 && (x.size(1) == 2 || x.size(1) == 3), "hashgrid: x must be (N, 2|3)");
+  TORCH_CHECK(table.dim() == 2, "hashgrid: table must be (E, F)");
+  TORCH_CHECK(x.is_contiguous() && table.is_contiguous(), "hashgrid: contiguous tensors expected");
+  TORCH_CHECK(x.scalar_type() == table.scalar_type(), "hashgrid: x and table must share a dtype");
+  TORCH_CHECK(!offsets.empty() && table.size(0) == offsets.back(), "hashgrid: table rows != level offsets total");
+}
+
+torch::Tensor forward(const torch::Tensor& x, const torch::Tensor& table, const std::vector<int64_t>& res,
+                      const std::vector<int64_t>& offsets, const std::vector<int64_t>& dense, int64_t log2_T,
+                      int64_t threads) {
+  check_inputs(x, table, offsets);
+  const auto levels = make_levels(res, offsets, dense, log2_T);
+  const int64_t n = x.size(0), F = table.size(1);
+  auto out = torch::empty({n, int64_t(levels.size()) * F}, table.options());
+  AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "hashgrid_forward", [&] {
+    HG_DISPATCH(x.size(1), F,
+      forward_impl<scalar_t, D, FC>(x.data_ptr<scalar_t>(), table.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), n,
+                                    static_cast<int>(F), levels, static_cast<int>(threads)));
+  });
+  return out;
+}
+
+torch::Tensor backward_table(const torch::Tensor& grad_out, const torch::Tensor& x, const torch::Tensor& table,
+                             const std::vector<int64_t>& res, const std::vector<int64_t>& offsets,
+                             const std::vector<int64_t>& dense, int64_t log2_T, int64_t threads) {
+  check_inputs(x, table, offsets);
+  const auto levels = make_levels(res, offsets, dense, log2_T);
+  const int64_t n = x.size(0), F = table.size(1);
+  TORCH_CHECK(grad_out.is_contiguous() && grad_out.scalar_type() == table.scalar_type() && grad_out.dim() == 2 &&
+                  grad_out.size(0) == n && grad_out.size(1) == int64_t(levels.size()) * F,
+              "hashgrid: grad_out must be a contiguous (N, L*F) tensor of the table dtype");
+  auto grad = torch::empty_like(table);  // every row is zeroed by the thread that owns its level
+  AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "hashgrid_backward_table", [&] {
+    HG_DISPATCH(x.size(1), F,
+      backward_table_impl<scalar_t, D, FC>(grad_out.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(),
+                                           grad.data_ptr<scalar_t>(), n, static_cast<int>(F), levels,
+                                           table.size(0), static_cast<int>(threads)));
+  });
+  return grad;
+}
+
+torch::Tensor backward_x(const torch::Tensor& grad_out, const torch::Tensor& x, const torch::Tensor& table,
+                         const std::vector<int64_t>& res, const std::vector<int64_t>& offsets,
+                         const std::vector<int64_t>& dense, int64_t log2_T, int64_t threads) {
+  check_inputs(x, table, offsets);
+  const auto levels = make_levels(res, offsets, dense, log2_T);
+  const int64_t n = x.size(0), F = table.size(1);
+  TORCH_CHECK(grad_out.is_contiguous() && grad_out.scalar_type() == table.scalar_type() && grad_out.dim() == 2 &&
+                  grad_out.size(0) == n && grad_out.size(1) == int64_t(levels.size()) * F,
+              "hashgrid: grad_out must be a contiguous (N, L*F) tensor of the table dtype");
+  auto grad_x = torch::empty_like(x);
+  AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "hashgrid_backward_x", [&] {
+    HG_DISPATCH(x.size(1), F,
+      backward_x_impl<scalar_t, D, FC>(grad_out.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(),
+                                       table.data_ptr<scalar_t>(), grad_x.data_ptr<scalar_t>(), n,
+                                       static_cast<int>(F), levels, static_cast<int>(threads)));
+  });
+  return grad_x;
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.doc() = "Multiresolution hash encoding: forward gather, table and point gradients (CPU, OpenMP)";
+  m.def("forward", &forward, "encode points: (N, d), (E, F) -> (N, L*F)");
+  m.def("backward_table", &backward_table, "gradient of the table: (N, L*F) -> (E, F)");
+  m.def("backward_x", &backward_x, "gradient of the points: (N, L*F) -> (N, d)");
+}

@@ -1,0 +1,68 @@
+"""Volume rendering over dense (R, S) samples, the quadrature of NeRF eq. 3 with the numerics of
+the original code:
+
+    delta_i = t_{i+1} - t_i  (the last one is ``far_delta``, 1e10 = "to infinity"), times |d|
+    alpha_i = 1 - exp(-sigma_i delta_i)
+    T_i     = prod_{j<i} (1 - alpha_j + 1e-10)       (exclusive cumulative product)
+    w_i     = T_i alpha_i,   C = sum_i w_i c_i,   depth = sum_i w_i t_i,   opacity = sum_i w_i
+
+and a background colour b composited as C + (1 - opacity) b (white for Blender scenes).
+``depth`` is the expected termination depth without renormalisation (as in the original code);
+divide by ``opacity`` for the depth of the visible surface.
+"""
+
+from __future__ import annotations
+
+import torch
+
+TRANSMITTANCE_EPS = 1e-10
+
+
+def sample_deltas(t: torch.Tensor, dirs_norm: torch.Tensor | None = None, far_delta: float = 1e10) -> torch.Tensor:
+    """Interval lengths (R, S): t_{i+1} - t_i, ``far_delta`` for the last sample, scaled by |d|."""
+    deltas = torch.cat([t[:, 1:] - t[:, :-1], torch.full_like(t[:, :1], far_delta)], dim=-1)
+    if dirs_norm is not None:
+        deltas = deltas * dirs_norm[:, None]
+    return deltas
+
+
+def render_weights(
+    sigma: torch.Tensor, t: torch.Tensor, dirs_norm: torch.Tensor | None = None, far_delta: float = 1e10
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(weights, transmittance, alpha), each (R, S), from densities and sample depths."""
+    if sigma.ndim != 2 or t.shape != sigma.shape:
+        raise ValueError(f"render_weights: sigma and t must both be (R, S), got {tuple(sigma.shape)}, {tuple(t.shape)}")
+    if dirs_norm is not None and dirs_norm.shape != sigma.shape[:1]:
+        raise ValueError(f"render_weights: dirs_norm must be (R,) = ({sigma.shape[0]},), got {tuple(dirs_norm.shape)}")
+    alpha = 1.0 - torch.exp(-sigma * sample_deltas(t, dirs_norm, far_delta))
+    keep = 1.0 - alpha + TRANSMITTANCE_EPS
+    transmittance = torch.cumprod(torch.cat([torch.ones_like(keep[:, :1]), keep[:, :-1]], dim=-1), dim=-1)
+    return alpha * transmittance, transmittance, alpha
+
+
+def composite(
+    sigma: torch.Tensor,
+    rgb: torch.Tensor,
+    t: torch.Tensor,
+    dirs_norm: torch.Tensor | None = None,
+    far_delta: float = 1e10,
+    white_background: bool = False,
+    background: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """Composite samples along each ray -> dict(rgb (R, 3), depth (R,), opacity (R,), weights (R, S)).
+
+    ``dirs_norm`` (R,) is |d| when ray directions are not unit length (t is then in units of d).
+    The background is ``background`` ((3,) or (R, 3)) if given, else white if
+    ``white_background``, else black (nothing added).
+    """
+    if rgb.shape != (*sigma.shape, 3):
+        raise ValueError(f"composite: rgb must be (R, S, 3) = {(*sigma.shape, 3)}, got {tuple(rgb.shape)}")
+    weights, _, _ = render_weights(sigma, t, dirs_norm, far_delta)
+    color = torch.sum(weights[..., None] * rgb, dim=-2)
+    opacity = weights.sum(dim=-1)
+    depth = torch.sum(weights * t, dim=-1)
+    if background is not None:
+        color = color + (1.0 - opacity)[:, None] * background.to(color)
+    elif white_background:
+        color = color + (1.0 - opacity)[:, None]
+    return {"rgb": color, "depth": depth, "opacity": opacity, "weights": weights}

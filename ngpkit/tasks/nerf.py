@@ -1,0 +1,177 @@
+"""NeRF as in Mildenhall et al. (2020): frequency encoding, 8x256 MLP, coarse + fine
+hierarchical sampling, coarse + fine MSE, Adam with exponential decay 5e-4 -> 5e-5.
+
+Points are fed to the encoding in the scene's normalised frame: Blender-like scenes divided by
+the AABB's half-extent (so the object lies in [-1, 1]^3, as the paper's γ assumes), forward-facing
+scenes in NDC (already in [-1, 1]).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ngpkit.cameras import generate_rays, ndc_rays
+from ngpkit.data.pixels import PixelSampler
+from ngpkit.data.scene import Scene
+from ngpkit.fields.nerf import NeRFField
+from ngpkit.render.dense import composite
+from ngpkit.samplers.pdf import hierarchical_samples
+from ngpkit.samplers.stratified import stratified_samples
+from ngpkit.tasks.radiance import RadianceTask, RenderOutput
+from ngpkit.train import StepOutput
+
+
+@dataclass
+class NerfConfig:
+    """The paper's configuration; presets and ablation flags change individual fields."""
+
+    pos_freqs: int = 10  # L for x (0 = no positional encoding)
+    dir_freqs: int = 4  # L for d
+    depth: int = 8
+    width: int = 256
+    skip_layer: int = 4  # input re-concatenated before the 5th layer
+    use_viewdirs: bool = True
+    n_coarse: int = 64
+    n_fine: int = 128  # 0 = no hierarchical sampling
+    rays: int = 4096
+    lr: float = 5e-4
+    lr_final: float = 5e-5
+    decay_steps: int | None = None  # None: decay over the run's budget (steps or minutes)
+    perturb: bool = True
+    train_views: int | None = None  # the "fewer images" ablation (25 / 50)
+    bf16: bool = False  # bf16 autocast for the MLP (CPU AMX); fp32 when False
+    val_views: int = 3
+    tags: list[str] = field(default_factory=list)
+
+
+PRESETS: dict[str, dict] = {
+    # The paper's full configuration, sized for a GPU.
+    "paper": {},
+    # A laptop-sized network and sampling budget (see README).
+    "cpu-small": {"depth": 4, "width": 128, "skip_layer": 2, "n_coarse": 32, "n_fine": 64, "rays": 1024,
+                  "lr": 2e-3, "lr_final": 1e-4, "bf16": True, "pos_freqs": 8},
+}
+
+ABLATIONS: dict[str, dict] = {
+    "no-pe": {"pos_freqs": 0, "dir_freqs": 0},
+    "no-viewdirs": {"use_viewdirs": False},
+    "no-hierarchical": {"n_coarse": 256, "n_fine": 0},
+    "L5": {"pos_freqs": 5},
+    "L15": {"pos_freqs": 15},
+    "25-images": {"train_views": 25},
+    "50-images": {"train_views": 50},
+}
+
+
+def limit_train_views(scene: Scene, count: int | None) -> Scene:
+    """Keep `count` evenly spaced training views (the paper's 25 / 50 image ablations)."""
+    if not count:
+        return scene
+    import dataclasses
+
+    train = scene.splits["train"]
+    keep = train[np.linspace(0, len(train) - 1, min(count, len(train))).round().astype(np.int64)]
+    splits = dict(scene.splits)
+    splits["train"] = np.unique(keep)
+    return dataclasses.replace(scene, splits=splits)
+
+
+class NerfTask(RadianceTask):
+    def __init__(self, scene: Scene, config: NerfConfig, device: torch.device):
+        scene = limit_train_views(scene, config.train_views)
+        super().__init__(scene, device, val_views=config.val_views, normalize_dirs=False)
+        self.config = config
+        self.ndc = scene.forward_facing
+        center = (scene.aabb[0] + scene.aabb[1]) / 2.0
+        half = float(np.max(scene.aabb[1] - scene.aabb[0]) / 2.0)
+        self.center = torch.tensor(center, dtype=torch.float32, device=device)
+        self.inv_half = 1.0 / half
+        kwargs = dict(pos_freqs=config.pos_freqs, dir_freqs=config.dir_freqs, depth=config.depth,
+                      width=config.width, skip=(config.skip_layer,), use_viewdirs=config.use_viewdirs)
+        self.coarse = NeRFField(**kwargs).to(device)
+        self.fine = NeRFField(**kwargs).to(device) if config.n_fine > 0 else None
+        self.sampler = PixelSampler(scene, "train", device=device)
+        if self.ndc:
+            first = int(scene.splits["train"][0])
+            self.ndc_hw = (int(scene.cameras.height[first]), int(scene.cameras.width[first]))
+            self.ndc_focal = float(scene.cameras.fx[first])
+
+    # --- protocol -------------------------------------------------------------------------
+    def param_groups(self) -> list[dict]:
+        params = list(self.coarse.parameters()) + (list(self.fine.parameters()) if self.fine else [])
+        return [{"params": params, "lr_scale": 1.0}]
+
+    def lr_factor(self, step: int, progress: float) -> float:
+        """Exponential decay from lr to lr_final over the run (the Trainer's base lr is cfg.lr)."""
+        cfg = self.config
+        fraction = min(step / cfg.decay_steps, 1.0) if cfg.decay_steps else progress
+        return (cfg.lr_final / cfg.lr) ** fraction
+
+    def after_step(self, step: int, generator: torch.Generator) -> None:
+        return None
+
+    def state_dict(self) -> dict:
+        return {"coarse": self.coarse.state_dict(), "fine": self.fine.state_dict() if self.fine else None}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.coarse.load_state_dict(state["coarse"])
+        if self.fine is not None:
+            self.fine.load_state_dict(state["fine"])
+
+    # --- rendering ------------------------------------------------------------------------
+    def _field(self, net: NeRFField, points: torch.Tensor, viewdirs: torch.Tensor):
+        shape = points.shape[:-1]
+        pts = points.reshape(-1, 3)
+        if not self.ndc:
+            pts = (pts - self.center) * self.inv_half
+        d = viewdirs[:, None, :].expand(*shape, 3).reshape(-1, 3)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.bf16 and pts.device.type == "cpu"):
+            sigma, rgb = net(pts, d)
+        return sigma.float().reshape(shape), rgb.float().reshape(*shape, 3)
+
+    def _render(self, origins, dirs, near, far, train: bool, generator: torch.Generator | None) -> dict:
+        cfg = self.config
+        viewdirs = dirs / dirs.norm(dim=-1, keepdim=True)
+        if self.ndc:
+            origins, dirs = ndc_rays(origins, dirs, self.ndc_hw[0], self.ndc_hw[1], self.ndc_focal, near=1.0)
+            near, far = torch.zeros_like(near), torch.ones_like(far)
+        white = self.scene.white_background
+        t_c = stratified_samples(near, far, cfg.n_coarse, perturb=train and cfg.perturb, generator=generator)
+        pts = origins[:, None, :] + dirs[:, None, :] * t_c[..., None]
+        sigma, rgb = self._field(self.coarse, pts, viewdirs)
+        dnorm = dirs.norm(dim=-1)
+        coarse = composite(sigma, rgb, t_c, dnorm, white_background=white)
+        if self.fine is None:
+            return {"coarse": coarse, "final": coarse}
+        t_all = hierarchical_samples(t_c, coarse["weights"].detach(), cfg.n_fine,
+                                     deterministic=not (train and cfg.perturb), generator=generator)
+        pts = origins[:, None, :] + dirs[:, None, :] * t_all[..., None]
+        sigma, rgb = self._field(self.fine, pts, viewdirs)
+        fine = composite(sigma, rgb, t_all, dnorm, white_background=white)
+        return {"coarse": coarse, "final": fine}
+
+    def render_rays(self, origins, dirs, near, far, view: int) -> RenderOutput:
+        out = self._render(origins, dirs, near, far, train=False, generator=None)["final"]
+        return RenderOutput(rgb=out["rgb"], depth=out["depth"], opacity=out["opacity"])
+
+    def train_step(self, step: int, generator: torch.Generator) -> StepOutput:
+        batch = self.sampler.sample(self.config.rays, generator)
+        origins, dirs = generate_rays(self.scene.cameras, batch.view, batch.px, batch.py, normalize=False)
+        origins, dirs = origins.to(self.device), dirs.to(self.device)
+        near = torch.as_tensor(self.scene.near, dtype=torch.float32)[batch.view].to(self.device)
+        far = torch.as_tensor(self.scene.far, dtype=torch.float32)[batch.view].to(self.device)
+        target = batch.rgba[:, :3]
+        if self.scene.white_background:
+            target = target * batch.rgba[:, 3:4] + (1.0 - batch.rgba[:, 3:4])
+        out = self._render(origins, dirs, near, far, train=True, generator=generator)
+        loss = torch.mean((out["final"]["rgb"] - target) ** 2)
+        mse_fine = loss.detach()
+        if self.fine is not None:
+            loss = loss + torch.mean((out["coarse"]["rgb"] - target) ** 2)
+        n_samples = self.config.rays * (self.config.n_coarse + self.config.n_fine)
+        return StepOutput(loss=loss, log={"psnr": float(-10.0 * math.log10(max(float(mse_fine), 1e-10)))},
+                          rays=self.config.rays, samples=n_samples)
