@@ -33,10 +33,10 @@ def fov_from_focal(width: float, focal: float) -> float:
     return 2.0 * math.atan(0.5 * float(width) / float(focal))
 
 
-def _view_index(view, like: torch.Tensor, cameras: Cameras) -> torch.Tensor:
-    """View indices as an int64 tensor on the cameras' device, broadcast to `like`'s shape."""
-    view_t = torch.as_tensor(view, dtype=torch.int64, device=cameras.c2w.device)
-    return view_t.expand(like.shape) if view_t.shape != like.shape else view_t
+def _view_index(view, cameras: Cameras) -> torch.Tensor:
+    """View indices as an int64 tensor on the cameras' device: 0-dim for a single view (its
+    parameters then broadcast over all rays instead of being copied per ray), else per ray."""
+    return torch.as_tensor(view, dtype=torch.int64, device=cameras.c2w.device)
 
 
 def _gather(values: torch.Tensor, view: torch.Tensor, device, dtype) -> torch.Tensor:
@@ -118,7 +118,7 @@ def pixel_directions_camera(cameras: Cameras, view, px: torch.Tensor, py: torch.
     dtype = px.dtype if px.dtype.is_floating_point else torch.float32
     px, py = px.to(dtype), py.to(dtype)
     device = px.device
-    view = _view_index(view, px, cameras)
+    view = _view_index(view, cameras)
     fx = _gather(cameras.fx, view, device, dtype)
     fy = _gather(cameras.fy, view, device, dtype)
     cx = _gather(cameras.cx, view, device, dtype)
@@ -160,9 +160,9 @@ def generate_rays(
     camera centres) and directions [R, 3] = R_c2w @ d_cam, unit length when `normalize` (else
     the camera-space z component is -1, so the ray parameter is z-depth)."""
     d_cam = pixel_directions_camera(cameras, view, px, py)
-    view = _view_index(view, px, cameras)
+    view = _view_index(view, cameras)
     c2w = _gather(cameras.c2w, view, d_cam.device, d_cam.dtype)
-    dirs = torch.einsum("...ij,...j->...i", c2w[..., :3, :3], d_cam)
+    dirs = (c2w[..., :3, :3] @ d_cam[..., None])[..., 0]
     if normalize:
         dirs = dirs / torch.linalg.norm(dirs, dim=-1, keepdim=True)
     origins = c2w[..., :3, 3].expand_as(dirs).contiguous()
@@ -187,13 +187,13 @@ def project_points(cameras: Cameras, view, points_world: torch.Tensor) -> tuple[
     The inverse of `generate_rays` for points in front of the camera."""
     dtype = points_world.dtype
     device = points_world.device
-    view = _view_index(view, points_world[..., 0], cameras)
+    view = _view_index(view, cameras)
     centre = _gather(cameras.c2w[:, :3, 3], view, device, dtype)
     # The exact inverse rather than R^T: stored float32 rotations are orthonormal only to ~1e-7,
     # and this keeps projection the inverse of generate_rays to round-off.
     w2c_rot = torch.linalg.inv(cameras.c2w[:, :3, :3].double())
     w2c_rot = _gather(w2c_rot, view, device, dtype)
-    p_cam = torch.einsum("...ij,...j->...i", w2c_rot, points_world - centre)
+    p_cam = (w2c_rot @ (points_world - centre)[..., None])[..., 0]
     a, b, depth = p_cam[..., 0], -p_cam[..., 1], -p_cam[..., 2]  # OpenCV axes
     x, y = a / depth, b / depth
     fx = _gather(cameras.fx, view, device, dtype)

@@ -6,7 +6,8 @@ averaged. The window is applied as a 'valid' convolution (no padding), as in the
 used by the NeRF / mip-NeRF evaluations; this equals scikit-image's
 ``structural_similarity(gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
 data_range=1)``, which filters with reflected borders but then crops 5 pixels from every side
-before averaging. Everything is computed in float64. LPIPS lives in ngpkit.lpips.
+before averaging. Computed in float64 on the CPU (scipy's separable filter: several times faster
+than a float64 torch convolution here). LPIPS lives in ngpkit.lpips.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import math
 
 import numpy as np
 import torch
-import torch.nn.functional as F
+from scipy.ndimage import correlate1d
 
 ArrayLike = np.ndarray | torch.Tensor
 
@@ -54,6 +55,13 @@ def gaussian_window(size: int = 11, sigma: float = 1.5, dtype: torch.dtype = tor
     return w / w.sum()
 
 
+def _valid_blur(x: np.ndarray, taps: np.ndarray, axis: int) -> np.ndarray:
+    """Correlate along ``axis`` with ``taps`` and keep only the outputs whose window fits ('valid')."""
+    r = len(taps) // 2
+    out = correlate1d(x, taps, axis=axis, mode="nearest")
+    return out.take(np.arange(r, x.shape[axis] - r), axis=axis)
+
+
 def ssim(
     pred: ArrayLike,
     gt: ArrayLike,
@@ -64,32 +72,23 @@ def ssim(
     data_range: float = 1.0,
 ) -> float:
     """Mean SSIM of two (H, W) or (H, W, C) images (channel mean of the per-channel means)."""
-    p, g = _as_f64(pred, "ssim pred"), _as_f64(gt, "ssim gt")
-    g = g.to(p.device)
-    _check_pair(p, g, "ssim")
+    p, g = _as_f64(pred, "ssim pred").cpu().numpy(), _as_f64(gt, "ssim gt").cpu().numpy()
+    if p.shape != g.shape:
+        raise ValueError(f"ssim: pred shape {p.shape} != gt shape {g.shape}")
     if p.ndim == 2:
         p, g = p[..., None], g[..., None]
     if p.ndim != 3:
-        raise ValueError(f"ssim: expected (H, W) or (H, W, C) images, got shape {tuple(p.shape)}")
-    h, w, c = p.shape
-    if h < window or w < window:
-        raise ValueError(f"ssim: image {h}x{w} is smaller than the {window}x{window} window")
+        raise ValueError(f"ssim: expected (H, W) or (H, W, C) images, got shape {p.shape}")
+    h, w, _ = p.shape
+    if window % 2 != 1 or h < window or w < window:
+        raise ValueError(f"ssim: image {h}x{w} is smaller than the {window}x{window} window (window must be odd)")
 
-    taps = gaussian_window(window, sigma).to(p.device)
-    kx = taps.view(1, 1, 1, window).expand(c, 1, 1, window)
-    ky = taps.view(1, 1, window, 1).expand(c, 1, window, 1)
-
-    def blur(x: torch.Tensor) -> torch.Tensor:  # (1, C, H, W) -> valid separable filter
-        return F.conv2d(F.conv2d(x, kx, groups=c), ky, groups=c)
-
-    x = p.permute(2, 0, 1)[None]
-    y = g.permute(2, 0, 1)[None]
-    mu_x, mu_y = blur(x), blur(y)
-    var_x = blur(x * x) - mu_x**2
-    var_y = blur(y * y) - mu_y**2
-    cov = blur(x * y) - mu_x * mu_y
+    taps = gaussian_window(window, sigma).numpy()
+    stack = np.stack([p, g, p * p, g * g, p * g])  # (5, H, W, C): one separable filter for all moments
+    mu_x, mu_y, e_xx, e_yy, e_xy = _valid_blur(_valid_blur(stack, taps, 1), taps, 2)
+    var_x, var_y, cov = e_xx - mu_x**2, e_yy - mu_y**2, e_xy - mu_x * mu_y
     c1, c2 = (k1 * data_range) ** 2, (k2 * data_range) ** 2
     num = (2.0 * mu_x * mu_y + c1) * (2.0 * cov + c2)
     den = (mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2)
-    ssim_map = num / den  # (1, C, H - window + 1, W - window + 1)
-    return float(ssim_map.mean(dim=(0, 2, 3)).mean())
+    ssim_map = num / den  # (H - window + 1, W - window + 1, C)
+    return float(ssim_map.mean(axis=(0, 1)).mean())

@@ -9,8 +9,10 @@ clocks are logged.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import random
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,8 +92,13 @@ def _set_rng_state(generator: torch.Generator, state: dict) -> None:
 class Trainer:
     """Runs a Task in a run directory; `fit()` trains until a limit, `resume()` restores state first."""
 
-    def __init__(self, task: Task, config: TrainConfig, run_dir: Path, extra_state: dict | None = None):
+    def __init__(self, task: Task, config: TrainConfig, run_dir: Path, extra_state: dict | None = None,
+                 step_lock: threading.Lock | None = None):
+        """`step_lock` (any lock: a context manager), when given, is held during each step and its
+        validation / checkpoint, so another thread (the live viewer) can render from the task
+        between steps without races."""
         self.task = task
+        self.step_lock = step_lock
         self.config = config
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -197,38 +204,39 @@ class Trainer:
         window_rays, window_seconds = 0, 0.0
         try:
             while not self._limit_reached():
-                t0 = time.perf_counter()
-                lr = self._set_lr()
-                out = self.task.train_step(self.step, self.generator)
-                self.optimizer.zero_grad(set_to_none=True)
-                out.loss.backward()
-                self.optimizer.step()
-                self.step += 1
-                self.task.after_step(self.step, self.generator)
-                dt = time.perf_counter() - t0
-                self.train_seconds += dt
-                window_rays += out.rays
-                window_seconds += dt
-                if self.step % cfg.log_every == 0 or self.step == 1:
-                    rays_per_s = window_rays / max(window_seconds, 1e-9)
-                    record = {"kind": "train", "step": self.step, "train_seconds": round(self.train_seconds, 3),
-                              "loss": float(out.loss.detach()), "lr": lr, "rays_per_s": rays_per_s,
-                              "samples": out.samples, **out.log}
-                    self._log(record)
+                with self.step_lock or contextlib.nullcontext():
+                    t0 = time.perf_counter()
+                    lr = self._set_lr()
+                    out = self.task.train_step(self.step, self.generator)
+                    self.optimizer.zero_grad(set_to_none=True)
+                    out.loss.backward()
+                    self.optimizer.step()
+                    self.step += 1
+                    self.task.after_step(self.step, self.generator)
+                    dt = time.perf_counter() - t0
+                    self.train_seconds += dt
+                    window_rays += out.rays
+                    window_seconds += dt
+                    if self.step % cfg.log_every == 0 or self.step == 1:
+                        rays_per_s = window_rays / max(window_seconds, 1e-9)
+                        record = {"kind": "train", "step": self.step, "train_seconds": round(self.train_seconds, 3),
+                                  "loss": float(out.loss.detach()), "lr": lr, "rays_per_s": rays_per_s,
+                                  "samples": out.samples, **out.log}
+                        self._log(record)
+                        if bar is not None:
+                            shown = {"loss": f"{record['loss']:.4f}", "rays/s": f"{rays_per_s:,.0f}"}
+                            shown.update({k: f"{v:.2f}" for k, v in out.log.items() if k == "psnr"})
+                            bar.set_postfix(shown, refresh=False)
+                        window_rays, window_seconds = 0, 0.0
                     if bar is not None:
-                        shown = {"loss": f"{record['loss']:.4f}", "rays/s": f"{rays_per_s:,.0f}"}
-                        shown.update({k: f"{v:.2f}" for k, v in out.log.items() if k == "psnr"})
-                        bar.set_postfix(shown, refresh=False)
-                    window_rays, window_seconds = 0, 0.0
-                if bar is not None:
-                    bar.update(1)
-                due_steps = cfg.val_every and self.step % cfg.val_every == 0
-                due_time = cfg.val_minutes and self.train_seconds - last_val_time >= cfg.val_minutes * 60.0
-                if (due_steps or due_time) and not self._limit_reached():
-                    self.validate()
-                    last_val_time = self.train_seconds
-                if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
-                    self.save()
+                        bar.update(1)
+                    due_steps = cfg.val_every and self.step % cfg.val_every == 0
+                    due_time = cfg.val_minutes and self.train_seconds - last_val_time >= cfg.val_minutes * 60.0
+                    if (due_steps or due_time) and not self._limit_reached():
+                        self.validate()
+                        last_val_time = self.train_seconds
+                    if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+                        self.save()
         except KeyboardInterrupt:
             interrupted = True
         finally:
@@ -238,7 +246,8 @@ class Trainer:
         if interrupted:
             print(f"interrupted at step {self.step}; checkpoint saved to {self.run_dir / CHECKPOINT}")
             return {}
-        final = self.validate()
+        with self.step_lock or contextlib.nullcontext():
+            final = self.validate()
         summary = {"step": self.step, "train_seconds": self.train_seconds, **final}
         write_json(self.run_dir / "metrics.json", {"final": summary, "history": self.history})
         if self._writer is not None:

@@ -127,6 +127,14 @@ def test_mixed_models_in_one_batch() -> None:
     along = (rel * dirs).sum(-1, keepdim=True)
     off_ray = torch.linalg.norm(rel - along * dirs, dim=-1) / depth
     assert float(off_ray.max()) < 1e-5
+    # one view given as an int (parameters broadcast) equals the same view given per ray
+    for v in range(len(cameras)):
+        sel = view == v
+        o_int, d_int = generate_rays(cameras, v, px[sel], py[sel])
+        torch.testing.assert_close(o_int, origins[sel])
+        torch.testing.assert_close(d_int, dirs[sel])
+        qx, qy, qd = project_points(cameras, v, points[sel])
+        torch.testing.assert_close(torch.stack([qx, qy, qd]), torch.stack([px[sel], py[sel], depth[sel]]))
 
 
 def test_pixel_centre_convention() -> None:

@@ -1,4 +1,5 @@
-"""`ngp render`: render a split's views of a trained run (RGB, depth and opacity images)."""
+"""`ngp render`: render a split's views of a trained run (RGB, depth and opacity images), or a
+camera path (orbit, spiral, spline through training views, JSON file) to MP4 / PNG frames."""
 
 from __future__ import annotations
 
@@ -10,18 +11,33 @@ from tqdm import tqdm
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("render", help="render views of a trained run",
-                              description="Render RGB, depth (colour-mapped) and opacity images for a split.")
+    p = subparsers.add_parser("render", help="render views or a camera-path video of a trained run",
+                              description="Render RGB, depth (colour-mapped) and opacity images for a split, or "
+                                          "with --path a camera path to MP4 (H.264) or PNG frames.")
     p.add_argument("run", type=Path, help="run directory")
-    p.add_argument("--split", default="test", help="split whose cameras to render")
+    p.add_argument("--split", default="test", help="split whose cameras to render (without --path)")
     p.add_argument("--data", type=Path, help="another copy of the same scene")
-    p.add_argument("--every", type=int, default=1, help="render every K-th view")
-    p.add_argument("--out", type=Path, help="output folder (default RUN/render_<split>)")
+    p.add_argument("--every", type=int, default=1, help="render every K-th view (without --path)")
+    p.add_argument("--out", type=Path, help="output folder (default RUN/render_<split>); with --path a .mp4 file "
+                                            "or a folder for PNG frames (default RUN/render_<path>.mp4)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    g = p.add_argument_group("camera paths")
+    g.add_argument("--path", help="orbit | spiral (forward-facing scenes) | interp | file")
+    g.add_argument("--camera-path", type=Path, help="camera-path JSON for --path file (format: README)")
+    g.add_argument("--frames", type=int, help="number of frames (default 120; file: as the file's keyframes)")
+    g.add_argument("--width", type=int, help="frame width (with --height)")
+    g.add_argument("--height", type=int, help="frame height (with --width)")
+    g.add_argument("--res", type=int, help="longer side of the frame, keeping the training aspect")
+    g.add_argument("--fps", type=float, help="frames per second (default 30 or the file's)")
+    g.add_argument("--outputs", default="rgb", help="comma-separated: rgb,depth,opacity (default rgb)")
+    g.add_argument("--views", help="--path interp: training views to pass through, e.g. 0,3,5")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.path is not None:
+        return run_path(args)
     from ngpkit.imsave import save_depth_png, save_png
     from ngpkit.run import open_run
 
@@ -35,4 +51,47 @@ def run(args: argparse.Namespace) -> int:
         save_depth_png(out_dir / f"{stem}_depth.png", out["depth"], out["opacity"])
         save_png(out_dir / f"{stem}_opacity.png", out["opacity"])
     print(f"rendered {len(indices)} views to {out_dir}")
+    return 0
+
+
+def parse_views(text: str | None) -> list[int] | None:
+    from ngpkit.errors import NgpError
+
+    if text is None:
+        return None
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise NgpError(f"--views expects comma-separated integers, got '{text}'") from None
+
+
+def run_path(args: argparse.Namespace) -> int:
+    import time
+
+    from ngpkit.errors import NgpError
+    from ngpkit.export.camera_path import PATH_KINDS, make_path, path_bounds, save_camera_path
+    from ngpkit.export.video import parse_outputs, render_path
+    from ngpkit.run import open_run
+
+    if args.path not in PATH_KINDS:  # before loading anything
+        raise NgpError(f"unknown camera path '{args.path}' (choose from {', '.join(PATH_KINDS)})")
+    outputs = parse_outputs(args.outputs)
+    views = parse_views(args.views)
+    out = args.out or args.run / f"render_{args.path}.mp4"
+    video = Path(out).suffix.lower() == ".mp4"
+    _, task, scene = open_run(args.run, args.data, args.device)
+    cameras, fps = make_path(args.path, scene, args.frames, args.width, args.height, args.res, views,
+                             args.camera_path, args.fps, even=video)
+    near, far = path_bounds(scene, cameras)
+    w, h = int(cameras.width[0]), int(cameras.height[0])
+    print(f"rendering {len(cameras)} frames of {w}x{h} ({args.path}) to {out}")
+    start = time.perf_counter()
+    written = render_path(task, cameras, near, far, Path(out), outputs, fps, progress=not args.no_progress)
+    seconds = time.perf_counter() - start
+    cams_file = (Path(out).with_suffix(".cameras.json") if video else Path(out) / "cameras.json")
+    save_camera_path(cams_file, cameras, scene, fps)
+    for name, path in written.items():
+        print(f"{name}: {path}")
+    print(f"camera path: {cams_file} (re-render with --path file --camera-path {cams_file})")
+    print(f"{len(cameras)} frames in {seconds:.1f} s ({seconds / len(cameras):.2f} s/frame)")
     return 0

@@ -36,6 +36,9 @@ def register(subparsers) -> None:
     p.add_argument("--val-every", type=int, help="validate every N steps")
     p.add_argument("--val-minutes", type=float, help="also validate every M training minutes")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from ngpkit.commands.view import add_server_args
+
+    add_server_args(p, with_flag=True)
     p.set_defaults(func=run)
 
 
@@ -121,13 +124,28 @@ def run(args: argparse.Namespace) -> int:
         write_run_config(run_dir, info)
     scene = apply_normalization(load_dataset(info.data, info.downscale, args.strict), info.normalization)
     task = info.method.build(scene, info.model_config, device)
-    trainer = Trainer(task, info.train_config, run_dir)
+    from ngpkit.viewer.server import FairLock
+
+    lock = FairLock() if args.view else None  # the viewer renders between steps
+    trainer = Trainer(task, info.train_config, run_dir, step_lock=lock)
     if args.resume is not None:
         trainer.resume()
         write_run_config(run_dir, info)
+    server = None
+    if args.view:
+        from ngpkit.commands.view import start_viewer
+
+        server = start_viewer(task, scene, args.host, args.port, lock, Path(run_dir).resolve().name, info.method.name)
     print(f"run: {run_dir}  method: {info.method.name}  views: {len(scene.splits['train'])} train")
     summary = trainer.fit()
     if summary:
         shown = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items())
         print(f"done: {shown}")
+        from ngpkit.report import write_report
+
+        print(f"report: {write_report(run_dir)}")
+    if server is not None:
+        from ngpkit.commands.view import wait_until_interrupted
+
+        wait_until_interrupted(server)
     return 0

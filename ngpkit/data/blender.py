@@ -5,7 +5,9 @@ Each split file holds `camera_angle_x` (horizontal field of view, radians) and `
 `transform_matrix` that is already camera-to-world in OpenGL axes. Focal length
 f = 0.5 W / tan(0.5 camera_angle_x), principal point at the image centre. The scenes are RGBA
 renders on a transparent background, composited over white, with near 2, far 6 and the object
-inside [-1.5, 1.5]^3 (the lego convention of the NeRF paper).
+inside [-1.5, 1.5]^3 (the lego convention of the NeRF paper). A frame may name a ground-truth
+depth map in `depth_path` (.npy, float32 H x W, 0 where the ray misses; its json's `depth_type`
+says what it measures, kept in meta["depth_type"]); depths load when every view has one.
 """
 
 from __future__ import annotations
@@ -16,7 +18,16 @@ import numpy as np
 
 from ngpkit.data.images import IMAGE_EXTENSIONS, resolve_image
 from ngpkit.data.scene import Scene
-from ngpkit.data.views import SPLIT_ORDER, ViewSpec, get_number, load_views, parse_pose, read_json, splits_from_views
+from ngpkit.data.views import (
+    SPLIT_ORDER,
+    ViewSpec,
+    get_number,
+    load_depths,
+    load_views,
+    parse_pose,
+    read_json,
+    splits_from_views,
+)
 from ngpkit.errors import DatasetError
 
 NEAR, FAR = 2.0, 6.0
@@ -65,6 +76,17 @@ def view_name(split: str, rel: str) -> str:
     return f"{split}/{p.stem if p.suffix.lower() in IMAGE_EXTENSIONS else p.name}"
 
 
+def _depth_path(frame: dict, source: Path, index: int) -> Path | None:
+    """The frame's `depth_path` (a .npy depth map relative to the json), if it has one."""
+    rel = frame.get("depth_path")
+    if rel is None:
+        return None
+    path = source.parent / rel if isinstance(rel, str) else None
+    if path is None or path.suffix != ".npy" or not path.is_file():
+        raise DatasetError(f"{source}: frame {index}: depth_path {rel!r} is not an existing .npy file")
+    return path
+
+
 def load_blender(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
     """Read every transforms_{split}.json in `root` into one Scene (see the module docstring)."""
     files = split_files(root)
@@ -72,10 +94,13 @@ def load_blender(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
         raise DatasetError(f"{root}: no transforms_{{train,val,test}}.json")
     views: list[ViewSpec] = []
     angles: dict[str, float] = {}
+    depth_types: dict[str, str] = {}
     for split, source in files.items():
         data = read_json(source)
         angle = get_number(data, "camera_angle_x", source)
         angles[split] = angle
+        if "depth_type" in data:
+            depth_types[split] = str(data["depth_type"])
         for i, frame in enumerate(frames_of(data, source)):
             rel = frame_path(frame, source, i)
             views.append(
@@ -89,9 +114,11 @@ def load_blender(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
                     split=split,
                     angle_x=angle,
                     size_group=str(source),
+                    depth_path=_depth_path(frame, source, i),
                 )
             )
     views, images, cameras = load_views(views, downscale, strict, str(root))
+    depths = load_depths(views, images, downscale)
     n = len(views)
     return Scene(
         format="blender",
@@ -104,5 +131,6 @@ def load_blender(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
         near=np.full(n, NEAR, dtype=np.float32),
         far=np.full(n, FAR, dtype=np.float32),
         white_background=True,
-        meta={"camera_angle_x": angles, "downscale": downscale},
+        depths=depths,
+        meta={"camera_angle_x": angles, "downscale": downscale, **({"depth_type": depth_types} if depth_types else {})},
     )

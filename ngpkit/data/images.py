@@ -76,7 +76,7 @@ def read_image(path: Path) -> np.ndarray:
                     img = img.convert("RGB")
                 elif img.mode == "LA" or img.mode == "PA":
                     img = img.convert("RGBA")
-                arr = np.asarray(img)
+                arr = np.array(img)  # a writable copy (np.asarray of a PIL image is read-only)
     except (OSError, ValueError, SyntaxError) as exc:
         raise DatasetError(f"{path}: cannot read image: {exc}") from None
     arr = _to_uint8(arr)
@@ -96,34 +96,45 @@ def downscale(img: np.ndarray, factor: int) -> np.ndarray:
 
     Rows and columns beyond a multiple of `factor` (right and bottom edge) are dropped, so pixel
     centres map exactly: output pixel i covers input pixels [factor*i, factor*i + factor), and the
-    intrinsics scale by 1/factor (cx and cy included). RGBA is averaged with premultiplied alpha,
-    so that compositing the result over any background equals averaging the composited input
-    (no dark fringes from the colour of transparent pixels).
+    intrinsics scale by 1/factor (cx and cy included). RGBA sums are exact integers, rounded half
+    up, averaged with premultiplied alpha, so that compositing the result over any background
+    equals averaging the composited input (no dark fringes from the colour of transparent pixels).
     """
     if factor == 1:
         return img
     if factor < 1:
         raise ValueError(f"downscale factor must be >= 1, got {factor}")
     h, w, c = img.shape
-    oh, ow = h // factor, w // factor
-    if oh == 0 or ow == 0:
+    if h < factor or w < factor:
         raise DatasetError(f"image of {w}x{h} is too small for downscale {factor}")
-    box = img[: oh * factor, : ow * factor].astype(np.float32).reshape(oh, factor, ow, factor, c)
+    n = factor * factor
     if c == 4:
-        alpha = box[..., 3:4]
-        premult = (box[..., :3] * alpha).sum(axis=(1, 3))
-        alpha_sum = alpha.sum(axis=(1, 3))
-        plain = box[..., :3].mean(axis=(1, 3))
-        rgb = np.where(alpha_sum > 0, premult / np.maximum(alpha_sum, 1e-12), plain)
-        out = np.concatenate([rgb, alpha_sum / (factor * factor)], axis=-1)
-    else:
-        out = box.mean(axis=(1, 3))
-    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+        alpha = img[..., 3:4]
+        premult = _box_sum(img[..., :3] * alpha.astype(np.uint16), factor)  # 255 * 255 fits uint16
+        alpha_sum = _box_sum(alpha, factor)
+        plain = (_box_sum(img[..., :3], factor) + n // 2) // n
+        rgb = np.where(alpha_sum > 0, (premult + alpha_sum // 2) // np.maximum(alpha_sum, 1), plain)
+        return np.concatenate([rgb, (alpha_sum + n // 2) // n], axis=-1).astype(np.uint8)
+    # RGB: PIL's box reduction in C (about 10x faster; its rounding may differ by one level).
+    box = (0, 0, (w // factor) * factor, (h // factor) * factor)
+    return np.array(Image.fromarray(img).reduce(factor, box=box))
+
+
+def _box_sum(x: np.ndarray, k: int) -> np.ndarray:
+    """uint32 sums over k x k boxes (strided adds: much faster than a reshaped reduction)."""
+    h, w = x.shape[0] // k, x.shape[1] // k
+    out = np.zeros((h, w) + x.shape[2:], dtype=np.uint32)
+    for i in range(k):
+        for j in range(k):
+            out += x[i : h * k : k, j : w * k : k]
+    return out
 
 
 def _load_one(path: Path, factor: int) -> tuple[np.ndarray, tuple[int, int]]:
     img = read_image(path)
     size = (int(img.shape[1]), int(img.shape[0]))
+    if size[0] < factor or size[1] < factor:
+        raise DatasetError(f"{path}: image of {size[0]}x{size[1]} is too small for downscale {factor}")
     return downscale(img, factor), size
 
 
@@ -154,3 +165,28 @@ def check_same_size(sizes: list[tuple[int, int]], labels: list[str], what: str) 
                 f"but {label} is {size[0]}x{size[1]}"
             )
     return first
+
+
+def image_folders(root: Path) -> dict[int, Path]:
+    """Downscale factor -> folder for the LLFF / COLMAP layout: images/ (1), images_2/, images_4/, ..."""
+    found = {}
+    if (root / "images").is_dir():
+        found[1] = root / "images"
+    for p in root.glob("images_*"):
+        suffix = p.name[len("images_") :]
+        if p.is_dir() and suffix.isdigit() and int(suffix) >= 1:
+            found[int(suffix)] = p
+    return dict(sorted(found.items()))
+
+
+def choose_image_folder(root: Path, downscale: int) -> tuple[Path, int, int]:
+    """The folder to read for `downscale`: images_F with the largest F that divides it
+    (images/ counts as F = 1). Returns (folder, F, remaining factor downscale // F)."""
+    folders = image_folders(root)
+    usable = [f for f in folders if downscale % f == 0]
+    if not usable:
+        have = ", ".join(p.name for p in folders.values()) or "none"
+        hint = f"; use a downscale that is a multiple of {' or '.join(str(f) for f in folders)}" if folders else ""
+        raise DatasetError(f"{root}: no image folder for downscale {downscale} (have: {have}){hint}")
+    f = max(usable)
+    return folders[f], f, downscale // f

@@ -125,6 +125,24 @@ class Normalization:
         out[..., :3, 3] = out[..., :3, 3] * self.scale + torch.tensor(self.offset, dtype=out.dtype)
         return out
 
+    def matrix(self) -> torch.Tensor:
+        """(4, 4) float64 affine map of points: [scale * rotation | offset]."""
+        m = torch.eye(4, dtype=torch.float64)
+        m[:3, :3] = torch.tensor(self.rotation, dtype=torch.float64) * self.scale
+        m[:3, 3] = torch.tensor(self.offset, dtype=torch.float64)
+        return m
+
+    def then(self, other: "Normalization") -> "Normalization":
+        """The normalization that applies `self` first, then `other`."""
+        r1 = torch.tensor(self.rotation, dtype=torch.float64)
+        r2 = torch.tensor(other.rotation, dtype=torch.float64)
+        offset = other.scale * (r2 @ torch.tensor(self.offset, dtype=torch.float64)) + torch.tensor(other.offset, dtype=torch.float64)
+        return Normalization(
+            scale=float(self.scale * other.scale),
+            offset=tuple(float(v) for v in offset),
+            rotation=tuple(tuple(float(v) for v in row) for row in (r2 @ r1).tolist()),
+        )
+
     def to_dict(self) -> dict:
         return {
             "scale": float(self.scale),

@@ -51,6 +51,8 @@ class ViewSpec:
     model: int = PINHOLE
     dist: np.ndarray = field(default_factory=lambda: np.zeros(6))
     size_group: str | None = None  # views with the same group must share one image size
+    ref: Any = None  # the reader's own record for this view
+    depth_path: Path | None = None  # optional ground-truth depth (.npy, float32 H x W)
 
 
 # ----------------------------------------------------------------------------- file parsing
@@ -212,6 +214,42 @@ def load_views(
         dist=np.stack([np.asarray(v.dist, dtype=np.float64) for v in views]),
     )
     return views, images, cameras
+
+
+def load_depths(views: list[ViewSpec], images: list[np.ndarray], downscale: int) -> list[np.ndarray] | None:
+    """Ground-truth depth maps (.npy, H x W, 0 = no surface) when every view has one, else None
+    (with a warning when only some have one); downscaled like the images (see downscale_depth)."""
+    with_depth = [v for v in views if v.depth_path is not None]
+    if not with_depth:
+        return None
+    if len(with_depth) != len(views):
+        warnings.warn(f"{views[0].source}: only {len(with_depth)} of {len(views)} views have a depth map; ignoring depths", stacklevel=3)
+        return None
+    depths = []
+    for v, img in zip(views, images):
+        try:
+            depth = np.load(v.depth_path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise DatasetError(f"{v.source}: {v.where}: cannot read depth_path {v.depth_path}: {exc}") from None
+        if depth.ndim == 3 and depth.shape[2] == 1:
+            depth = depth[..., 0]
+        depth = downscale_depth(np.asarray(depth, dtype=np.float32), downscale)
+        if depth.shape != img.shape[:2]:
+            raise DatasetError(f"{v.source}: {v.where}: depth {v.depth_path} has shape {depth.shape}, image {img.shape[:2]}")
+        depths.append(depth)
+    return depths
+
+
+def downscale_depth(depth: np.ndarray, factor: int) -> np.ndarray:
+    """Mean of the valid (> 0) depths in each factor x factor box, 0 where none is valid."""
+    if factor == 1:
+        return depth
+    h, w = depth.shape[0] // factor, depth.shape[1] // factor
+    box = depth[: h * factor, : w * factor].reshape(h, factor, w, factor)
+    valid = box > 0
+    count = valid.sum(axis=(1, 3))
+    total = np.where(valid, box, 0.0).sum(axis=(1, 3))
+    return np.where(count > 0, total / np.maximum(count, 1), 0.0).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- splits and bounds

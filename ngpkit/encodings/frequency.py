@@ -35,8 +35,9 @@ class FrequencyEncoding(nn.Module):
         self.n_freqs = n_freqs
         self.include_input = include_input
         self.scale = float(scale)
-        # 2^k * scale, k = 0..L-1 (a buffer so that it follows .to(device) but is not trained)
-        self.register_buffer("freqs", (2.0 ** torch.arange(n_freqs, dtype=torch.float32)) * self.scale, persistent=False)
+        # 2^k, k = 0..L-1: exact in any float dtype; the scale is applied as a Python float so that
+        # float64 inputs get a float64 pi (a buffer follows .to(device) and is not trained)
+        self.register_buffer("octaves", 2.0 ** torch.arange(n_freqs, dtype=torch.float32), persistent=False)
 
     @property
     def output_dim(self) -> int:
@@ -49,7 +50,7 @@ class FrequencyEncoding(nn.Module):
         parts = [x] if self.include_input else []
         if self.n_freqs > 0:
             # (..., L, in_dim): row k is 2^k s x
-            scaled = x[..., None, :] * self.freqs.to(x.dtype)[:, None]
+            scaled = (x[..., None, :] * self.scale) * self.octaves.to(x.dtype)[:, None]
             # interleave per frequency: (..., L, 2, in_dim) -> (..., L * 2 * in_dim)
             sc = torch.stack([torch.sin(scaled), torch.cos(scaled)], dim=-2)
             parts.append(sc.reshape(*x.shape[:-1], 2 * self.n_freqs * self.in_dim))

@@ -1,8 +1,9 @@
 """The paper-faithful NeRF MLP (Mildenhall et al. 2020, Fig. 7 of the supplement).
 
 Trunk: ``depth`` fully connected ReLU layers of ``width`` on gamma(x); after the layers listed in
-``skips`` (0-based, default (4,) = the fifth layer) the encoded input is concatenated to the
-activation, so the next layer takes ``width + dim(gamma(x))`` inputs. With view directions:
+``skip`` (0-based, default (4,): the fifth layer's activation, as the paper says and as
+``skips=[4]`` in the original code) the encoded input is concatenated to the activation, so the
+next layer (the sixth by default) takes ``width + dim(gamma(x))`` inputs. With view directions:
 sigma = act(Linear(width -> 1)) after the trunk, a 256-d feature (Linear, no activation) is
 concatenated with gamma(d) and passed through one ReLU layer of width/2 (128) to RGB (sigmoid).
 Without view directions (the "no VD" ablation) one Linear(width -> 4) gives RGB and sigma
@@ -43,7 +44,7 @@ class NeRFField(nn.Module):
         dir_freqs: int = 4,
         depth: int = 8,
         width: int = 256,
-        skips: Sequence[int] = (4,),
+        skip: Sequence[int] = (4,),
         use_viewdirs: bool = True,
         pos_include_input: bool = True,
         dir_include_input: bool = True,
@@ -53,12 +54,12 @@ class NeRFField(nn.Module):
         super().__init__()
         if depth < 1 or width < 2:
             raise ValueError(f"NeRFField: need depth >= 1 and width >= 2, got depth={depth}, width={width}")
-        skips = tuple(int(s) for s in skips)
-        if any(s < 0 or s >= depth - 1 for s in skips):
-            raise ValueError(f"NeRFField: skip indices must lie in [0, depth - 2] = [0, {depth - 2}], got {skips}")
+        skip = tuple(int(s) for s in skip)
+        if any(s < 0 or s >= depth - 1 for s in skip):
+            raise ValueError(f"NeRFField: skip indices must lie in [0, depth - 2] = [0, {depth - 2}], got {skip}")
         if sigma_activation not in ("relu", "softplus"):
             raise ValueError(f"NeRFField: sigma_activation must be 'relu' or 'softplus', got {sigma_activation!r}")
-        self.depth, self.width, self.skips = depth, width, skips
+        self.depth, self.width, self.skip = depth, width, skip
         self.use_viewdirs = use_viewdirs
         self.sigma_activation = sigma_activation
 
@@ -66,7 +67,7 @@ class NeRFField(nn.Module):
         n_pos = self.pos_encoding.output_dim
         layers = [_linear(n_pos, width)]
         for i in range(1, depth):
-            layers.append(_linear(width + (n_pos if (i - 1) in skips else 0), width))
+            layers.append(_linear(width + (n_pos if (i - 1) in skip else 0), width))
         self.trunk = nn.ModuleList(layers)
 
         if use_viewdirs:
@@ -85,7 +86,7 @@ class NeRFField(nn.Module):
         h = enc
         for i, layer in enumerate(self.trunk):
             h = F.relu(layer(h))
-            if i in self.skips:
+            if i in self.skip:
                 h = torch.cat([enc, h], dim=-1)
         return h
 

@@ -20,20 +20,18 @@ from ngpkit.ops.native import load
 
 
 def sample_points(n_points: int, dim: int, pattern: str, generator: torch.Generator) -> torch.Tensor:
-    """'random': uniform in [0,1]^d. 'rays': samples ordered along rays through the unit cube,
-    n_points / 256 rays of 256 samples each, the spatially coherent pattern a NeRF batch has."""
+    """'random': uniform in [0,1]^d. 'rays': runs of 256 consecutive samples along random rays with
+    the Instant-NGP marching step sqrt(3)/1024, the spatially coherent pattern of a NeRF batch."""
     if pattern == "random":
         return torch.rand(n_points, dim, generator=generator)
     if pattern != "rays":
         raise ValueError(f"pattern must be 'random' or 'rays', got '{pattern}'")
     per_ray = 256
     n_rays = math.ceil(n_points / per_ray)
-    centre = torch.full((dim,), 0.5)
-    origin_dir = torch.nn.functional.normalize(torch.randn(n_rays, dim, generator=generator), dim=1)
-    origins = centre + 0.5 * math.sqrt(dim) * origin_dir
-    targets = centre + 0.35 * (torch.rand(n_rays, dim, generator=generator) * 2 - 1)
-    t = torch.linspace(0, 1, per_ray)
-    points = origins[:, None, :] + (targets - origins)[:, None, :] * (2 * t)[None, :, None]
+    origins = 0.1 + 0.8 * torch.rand(n_rays, dim, generator=generator)
+    dirs = torch.nn.functional.normalize(torch.randn(n_rays, dim, generator=generator), dim=1)
+    t = torch.arange(per_ray, dtype=torch.float32) * (math.sqrt(3) / 1024)
+    points = origins[:, None, :] + dirs[:, None, :] * t[None, :, None]
     return points.reshape(-1, dim)[:n_points].clamp(0, 1).contiguous()
 
 

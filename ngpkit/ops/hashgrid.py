@@ -5,7 +5,8 @@ Convention (the same in the PyTorch reference and the native kernel):
 * Level l has N_l = floor(N_min * b^l) cells per axis, b = exp((ln N_max - ln N_min) / (L - 1)),
   and vertices 0..N_l, i.e. a resolution of N_l + 1 vertices per axis.
 * A point x in [0, 1]^d is clamped to [0, 1] (points outside the unit cube take the value of the
-  nearest border point; their gradient with respect to x is zero), then pos = x * N_l,
+  nearest border point; the gradient with respect to x is zero strictly outside and one-sided at
+  x = 0 and x = 1), then pos = x * N_l,
   cell = min(floor(pos), N_l - 1), frac = pos - cell, so x = k / N_l lies exactly on a vertex and
   x = 1 uses the last cell with frac = 1.
 * A level whose dense grid (N_l + 1)^d fits into T = 2^log2_T entries is indexed densely,
@@ -121,6 +122,15 @@ def _check(x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta) -> None:
         raise NgpError(f"hash_encode: table must be floating point, got {table.dtype}")
 
 
+def clamp_unit(x: torch.Tensor) -> torch.Tensor:
+    """Clamp to [0, 1]; the gradient is 1 on the closed interval (one-sided at its ends), 0 outside.
+
+    torch.clamp's gradient convention at the ends has changed between versions; this one is explicit
+    and the native kernel uses the same.
+    """
+    return torch.where((x >= 0) & (x <= 1), x, x.detach().clamp(0, 1))
+
+
 def _corner_bits(dim: int, device: torch.device) -> torch.Tensor:
     """(2^d, d) int64: bit i of corner c."""
     c = torch.arange(2**dim, device=device)
@@ -160,7 +170,7 @@ def level_corners_torch(x: torch.Tensor, meta: HashGridMeta, level: int) -> tupl
 
 def hash_indices_torch(x: torch.Tensor, meta: HashGridMeta) -> tuple[torch.Tensor, torch.Tensor]:
     """All levels: table rows (N, L, 2^d) int64 and weights (N, L, 2^d), for points x (N, d)."""
-    x = x.clamp(0, 1)
+    x = clamp_unit(x)
     pairs = [level_corners_torch(x, meta, level) for level in range(meta.n_levels)]
     return torch.stack([p[0] for p in pairs], 1), torch.stack([p[1] for p in pairs], 1)
 
@@ -168,7 +178,7 @@ def hash_indices_torch(x: torch.Tensor, meta: HashGridMeta) -> tuple[torch.Tenso
 def hash_encode_torch(x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta) -> torch.Tensor:
     """Pure-PyTorch reference: (N, d) points -> (N, L*F) features, autograd through the gathers."""
     _check(x, table, meta)
-    x = x.to(table.dtype).clamp(0, 1)
+    x = clamp_unit(x.to(table.dtype))
     outs = []
     for level in range(meta.n_levels):
         index, weight = level_corners_torch(x, meta, level)

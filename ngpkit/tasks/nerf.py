@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ngpkit.cameras import generate_rays, ndc_rays
+from ngpkit.cameras import ndc_rays
 from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Scene
 from ngpkit.fields.nerf import NeRFField
@@ -33,7 +33,7 @@ class NerfConfig:
     dir_freqs: int = 4  # L for d
     depth: int = 8
     width: int = 256
-    skip_layer: int = 4  # input re-concatenated before the 5th layer
+    skip_layer: int = 4  # input joined to the 5th layer's activation (the original code's skips=[4])
     use_viewdirs: bool = True
     n_coarse: int = 64
     n_fine: int = 128  # 0 = no hierarchical sampling
@@ -94,7 +94,7 @@ class NerfTask(RadianceTask):
                       width=config.width, skip=(config.skip_layer,), use_viewdirs=config.use_viewdirs)
         self.coarse = NeRFField(**kwargs).to(device)
         self.fine = NeRFField(**kwargs).to(device) if config.n_fine > 0 else None
-        self.sampler = PixelSampler(scene, "train", device=device)
+        self.sampler = PixelSampler(scene, "train", device="cpu", normalize=False)
         if self.ndc:
             first = int(scene.splits["train"][0])
             self.ndc_hw = (int(scene.cameras.height[first]), int(scene.cameras.width[first]))
@@ -160,10 +160,8 @@ class NerfTask(RadianceTask):
 
     def train_step(self, step: int, generator: torch.Generator) -> StepOutput:
         batch = self.sampler.sample(self.config.rays, generator)
-        origins, dirs = generate_rays(self.scene.cameras, batch.view, batch.px, batch.py, normalize=False)
-        origins, dirs = origins.to(self.device), dirs.to(self.device)
-        near = torch.as_tensor(self.scene.near, dtype=torch.float32)[batch.view].to(self.device)
-        far = torch.as_tensor(self.scene.far, dtype=torch.float32)[batch.view].to(self.device)
+        batch = batch.to(self.device)
+        origins, dirs, near, far = batch.origins, batch.directions, batch.near, batch.far
         target = batch.rgba[:, :3]
         if self.scene.white_background:
             target = target * batch.rgba[:, 3:4] + (1.0 - batch.rgba[:, 3:4])

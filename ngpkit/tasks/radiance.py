@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from ngpkit.cameras import generate_rays
-from ngpkit.data.scene import Scene
+from ngpkit.data.scene import Cameras, Scene
 from ngpkit.imsave import save_depth_png, save_png
 from ngpkit.metrics import psnr, ssim
 
@@ -59,18 +59,17 @@ class RadianceTask:
         raise NotImplementedError("subclasses render rays")
 
     @torch.no_grad()
-    def render_view(self, scene: Scene, index: int) -> dict[str, np.ndarray]:
-        """Render view `index` of `scene` in chunks; returns rgb (H,W,3), depth and opacity (H,W)."""
-        cams = scene.cameras
-        width, height = int(cams.width[index]), int(cams.height[index])
+    def render_camera(self, cameras: Cameras, index: int, near: float, far: float) -> dict[str, np.ndarray]:
+        """Render camera `index` of `cameras` (in the method's frame) in chunks of rays, so memory stays
+        bounded for any image size; returns rgb (H,W,3), depth and opacity (H,W) as numpy."""
+        width, height = int(cameras.width[index]), int(cameras.height[index])
         px, py = image_pixels(width, height)
         rgb, depth, opacity = [], [], []
         for start in range(0, px.numel(), self.chunk):
             sl = slice(start, start + self.chunk)
-            view = torch.full_like(px[sl], index, dtype=torch.long)
-            o, d = generate_rays(cams, view, px[sl], py[sl], normalize=self.normalize_dirs)
-            n = torch.full((o.shape[0],), float(scene.near[index]))
-            f = torch.full((o.shape[0],), float(scene.far[index]))
+            o, d = generate_rays(cameras, index, px[sl], py[sl], normalize=self.normalize_dirs)
+            n = torch.full((o.shape[0],), float(near))
+            f = torch.full((o.shape[0],), float(far))
             out = self.render_rays(o.to(self.device), d.to(self.device), n.to(self.device), f.to(self.device), index)
             rgb.append(out.rgb.float().cpu())
             depth.append(out.depth.float().cpu())
@@ -80,6 +79,10 @@ class RadianceTask:
             "depth": torch.cat(depth).reshape(height, width).numpy(),
             "opacity": torch.cat(opacity).reshape(height, width).numpy(),
         }
+
+    def render_view(self, scene: Scene, index: int) -> dict[str, np.ndarray]:
+        """Render view `index` of `scene` with its own camera and bounds."""
+        return self.render_camera(scene.cameras, index, float(scene.near[index]), float(scene.far[index]))
 
     def validate(self, step: int, out_dir: Path | None) -> dict[str, float]:
         values = []

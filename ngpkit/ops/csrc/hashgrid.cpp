@@ -18,6 +18,7 @@
 namespace {
 
 constexpr int kBlock = 64;
+int g_variant = 0;
 constexpr uint32_t kPrime1 = 2654435761u;
 constexpr uint32_t kPrime2 = 805459861u;
 
@@ -56,57 +57,84 @@ struct Block {
   T scale_mask[D][kBlock];  // N_l where 0 <= x <= 1, else 0 (d pos / d x)
 };
 
-// Corner rows and weights of points n0..n0+count-1 at one level.
-template <typename T, int D, bool kWantDx>
-inline void corners(const T* __restrict x, int64_t n0, int count, const Level& lv, Block<T, D>& b) {
+// Corner rows and weights of points n0..n0+count-1 at one level. Straight-line code (no branch on
+// the level kind inside the loop) so that the compiler vectorises it across points.
+template <typename T, int D, bool kHash, bool kWantDx>
+inline void corners_kind(const T* __restrict x, int count, const Level& lv, Block<T, D>& __restrict b) {
   constexpr int C = 1 << D;
   const T scale = static_cast<T>(lv.cells);
   const int32_t max_cell = static_cast<int32_t>(lv.cells) - 1;
-  const bool dense = lv.dense;
   const uint32_t s1 = lv.stride1, s2 = lv.stride2, mask = lv.mask;
 #pragma omp simd
   for (int j = 0; j < count; ++j) {
-    int32_t ci[D];
+    uint32_t ci[D];
     T f[D];
+#pragma GCC unroll 3
     for (int i = 0; i < D; ++i) {
-      const T raw = x[(n0 + j) * D + i];
+      const T raw = x[j * D + i];
       T v = raw > T(0) ? raw : T(0);  // NaN -> 0
       v = v < T(1) ? v : T(1);
       const T p = v * scale;
       int32_t k = static_cast<int32_t>(p);  // p >= 0: truncation is floor
       k = k < max_cell ? k : max_cell;
-      ci[i] = k;
+      ci[i] = static_cast<uint32_t>(k);
       f[i] = p - static_cast<T>(k);
-      b.frac[i][j] = f[i];
-      if (kWantDx) b.scale_mask[i][j] = (raw >= T(0) && raw <= T(1)) ? scale : T(0);
+      if constexpr (kWantDx) {
+        b.frac[i][j] = f[i];
+        b.scale_mask[i][j] = ((raw >= T(0)) & (raw <= T(1))) ? scale : T(0);
+      }
     }
-    const uint32_t u0 = static_cast<uint32_t>(ci[0]), u1 = static_cast<uint32_t>(ci[1]);
-    if (dense) {
-      uint32_t base = u0 + s1 * u1;
-      if constexpr (D == 3) base += s2 * static_cast<uint32_t>(ci[2]);
-      for (int c = 0; c < C; ++c) {
-        uint32_t r = base + (c & 1) + ((c >> 1) & 1) * s1;
-        if constexpr (D == 3) r += ((c >> 2) & 1) * s2;
-        b.row[c][j] = r;
+    uint32_t part[D][2];
+    if constexpr (kHash) {
+      part[0][0] = ci[0];
+      part[0][1] = ci[0] + 1u;
+      part[1][0] = ci[1] * kPrime1;
+      part[1][1] = part[1][0] + kPrime1;
+      if constexpr (D == 3) {
+        part[2][0] = ci[2] * kPrime2;
+        part[2][1] = part[2][0] + kPrime2;
       }
     } else {
-      const uint32_t hx[2] = {u0, u0 + 1u};
-      const uint32_t hy0 = u1 * kPrime1;
-      const uint32_t hy[2] = {hy0, hy0 + kPrime1};
+      part[0][0] = ci[0];
+      part[0][1] = ci[0] + 1u;
+      part[1][0] = ci[1] * s1;
+      part[1][1] = part[1][0] + s1;
       if constexpr (D == 3) {
-        const uint32_t hz0 = static_cast<uint32_t>(ci[2]) * kPrime2;
-        const uint32_t hz[2] = {hz0, hz0 + kPrime2};
-        for (int c = 0; c < C; ++c) b.row[c][j] = (hx[c & 1] ^ hy[(c >> 1) & 1] ^ hz[(c >> 2) & 1]) & mask;
-      } else {
-        for (int c = 0; c < C; ++c) b.row[c][j] = (hx[c & 1] ^ hy[(c >> 1) & 1]) & mask;
+        part[2][0] = ci[2] * s2;
+        part[2][1] = part[2][0] + s2;
       }
     }
+    T wa[D][2];
+#pragma GCC unroll 3
+    for (int i = 0; i < D; ++i) {
+      wa[i][0] = T(1) - f[i];
+      wa[i][1] = f[i];
+    }
+#pragma GCC unroll 8
     for (int c = 0; c < C; ++c) {
-      T w = (c & 1) ? f[0] : T(1) - f[0];
-      for (int i = 1; i < D; ++i) w = w * (((c >> i) & 1) ? f[i] : T(1) - f[i]);
+      uint32_t r;
+      T w = wa[0][c & 1] * wa[1][(c >> 1) & 1];
+      if constexpr (kHash) {
+        r = part[0][c & 1] ^ part[1][(c >> 1) & 1];
+        if constexpr (D == 3) r ^= part[2][(c >> 2) & 1];
+        r &= mask;
+      } else {
+        r = part[0][c & 1] + part[1][(c >> 1) & 1];
+        if constexpr (D == 3) r += part[2][(c >> 2) & 1];
+      }
+      if constexpr (D == 3) w = w * wa[2][(c >> 2) & 1];
+      b.row[c][j] = r;
       b.w[c][j] = w;
     }
   }
+}
+
+template <typename T, int D, bool kWantDx>
+inline void corners(const T* __restrict x, int64_t n0, int count, const Level& lv, Block<T, D>& b) {
+  if (lv.dense)
+    corners_kind<T, D, false, kWantDx>(x + n0 * D, count, lv, b);
+  else
+    corners_kind<T, D, true, kWantDx>(x + n0 * D, count, lv, b);
 }
 
 // FC > 0: compile-time feature count; FC == 0: runtime count F.
@@ -129,6 +157,9 @@ void forward_impl(const T* x, const T* table, T* out, int64_t n, int F_rt, const
         const Level& lv = levels[l];
         corners<T, D, false>(x, n0, count, lv, b);
         const T* __restrict tab = table + lv.offset * F;
+        if ((g_variant & 1) && !lv.dense)
+          for (int c = 0; c < C; ++c)
+            for (int j = 0; j < count; ++j) __builtin_prefetch(tab + int64_t(b.row[c][j]) * F, 0, 3);
         for (int j = 0; j < count; ++j) {
           T* __restrict o = out + (n0 + j) * LF + int64_t(l) * F;
           if constexpr (FC > 0) {
@@ -185,6 +216,9 @@ void backward_table_impl(const T* grad_out, const T* x, T* grad, int64_t n, int 
       for (int64_t n0 = 0; n0 < n; n0 += kBlock) {
         const int count = static_cast<int>(std::min<int64_t>(kBlock, n - n0));
         corners<T, D, false>(x, n0, count, lv, b);
+        if ((g_variant & 2) && !lv.dense)
+          for (int c = 0; c < C; ++c)
+            for (int j = 0; j < count; ++j) __builtin_prefetch(g_tab + int64_t(b.row[c][j]) * F, 1, 3);
         for (int j = 0; j < count; ++j) {
           const T* __restrict g = grad_out + (n0 + j) * LF + int64_t(l) * F;
           if constexpr (FC > 0) {
@@ -346,6 +380,7 @@ torch::Tensor backward_x(const torch::Tensor& grad_out, const torch::Tensor& x, 
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "Multiresolution hash encoding: forward gather, table and point gradients (CPU, OpenMP)";
+  m.def("set_variant", [](int v) { g_variant = v; });
   m.def("forward", &forward, "encode points: (N, d), (E, F) -> (N, L*F)");
   m.def("backward_table", &backward_table, "gradient of the table: (N, L*F) -> (E, F)");
   m.def("backward_x", &backward_x, "gradient of the points: (N, L*F) -> (N, d)");

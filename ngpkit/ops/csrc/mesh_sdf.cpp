@@ -2,7 +2,7 @@
 // winding number (Barill et al. 2018, first-order dipole far field), OpenMP over query points.
 //
 // Layout (all float32 / int32, contiguous, triangles in BVH order after `bvh_build`):
-//   tri      (F, 9)   v0 v1 v2
+//   tri      (F, 12)  v0 v1 v2 and the unit face normal (input to bvh_build: (F, 9))
 //   nodes_f  (M, 6)   box min, box max
 //   nodes_i  (M, 3)   first triangle, triangle count (0 = inner node), right child (left = node + 1)
 //   dipole   (M, 7)   area-weighted centre, summed area vector, radius around the centre
@@ -31,7 +31,8 @@ inline float dot(V3 a, V3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 inline V3 cross(V3 a, V3 b) { return {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x}; }
 inline float norm(V3 a) { return std::sqrt(dot(a, a)); }
 
-constexpr int kStack = 128;
+constexpr int kStack = 128;   // > kSahDepth + log2(2^31) + 2
+constexpr int kSahDepth = 64;
 constexpr double kInv4Pi = 0.07957747154594767;
 
 // Closest point on triangle abc to p (Ericson, Real-Time Collision Detection, 5.1.5).
@@ -78,12 +79,79 @@ inline float box_dist2(V3 p, const float* b) {
 struct Builder {
   const float* tri;
   std::vector<float> cen;  // centroids (F, 3)
+  std::vector<float> tlo, thi;  // triangle boxes (F, 3)
   std::vector<int32_t> idx;
   std::vector<float> nf;    // (M, 6)
   std::vector<int32_t> ni;  // (M, 3)
   int leaf;
 
-  int build(int start, int end) {
+  // Binned surface-area-heuristic split of idx[start, end) (Wald 2007); falls back to the median
+  // along the longest centroid axis when every centroid falls in one bin or the tree gets deep
+  // (median splits bound the depth, and so the traversal stack, by log2 of the triangle count).
+  int sah_split(int start, int end, const float* clo, const float* chi, bool median_only) {
+    constexpr int kBins = 16;
+    int best_axis = -1, best_bin = 0;
+    double best_cost = INFINITY;
+    for (int axis = 0; axis < 3 && !median_only; ++axis) {
+      const float extent = chi[axis] - clo[axis];
+      if (!(extent > 0.f)) continue;
+      int count[kBins] = {0};
+      float blo[kBins][3], bhi[kBins][3];
+      for (int k = 0; k < kBins; ++k)
+        for (int j = 0; j < 3; ++j) { blo[k][j] = INFINITY; bhi[k][j] = -INFINITY; }
+      const float scale = kBins / extent;
+      for (int i = start; i < end; ++i) {
+        const int t = idx[i];
+        const int k = std::min(kBins - 1, static_cast<int>((cen[3 * t + axis] - clo[axis]) * scale));
+        ++count[k];
+        for (int j = 0; j < 3; ++j) {
+          blo[k][j] = std::min(blo[k][j], tlo[3 * t + j]);
+          bhi[k][j] = std::max(bhi[k][j], thi[3 * t + j]);
+        }
+      }
+      // Sweep from the right, then from the left: cost = area_L * n_L + area_R * n_R.
+      double right_area[kBins];
+      int right_count[kBins];
+      float lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
+      int n = 0;
+      for (int k = kBins - 1; k > 0; --k) {
+        n += count[k];
+        for (int j = 0; j < 3; ++j) { lo[j] = std::min(lo[j], blo[k][j]); hi[j] = std::max(hi[j], bhi[k][j]); }
+        right_area[k] = n ? half_area(lo, hi) : 0.0;
+        right_count[k] = n;
+      }
+      for (int j = 0; j < 3; ++j) { lo[j] = INFINITY; hi[j] = -INFINITY; }
+      n = 0;
+      for (int k = 0; k < kBins - 1; ++k) {
+        n += count[k];
+        for (int j = 0; j < 3; ++j) { lo[j] = std::min(lo[j], blo[k][j]); hi[j] = std::max(hi[j], bhi[k][j]); }
+        if (n == 0 || right_count[k + 1] == 0) continue;
+        const double cost = half_area(lo, hi) * n + right_area[k + 1] * right_count[k + 1];
+        if (cost < best_cost) { best_cost = cost; best_axis = axis; best_bin = k; }
+      }
+    }
+    if (best_axis < 0) {
+      int axis = 0;
+      for (int k = 1; k < 3; ++k)
+        if (chi[k] - clo[k] > chi[axis] - clo[axis]) axis = k;
+      const int mid = (start + end) / 2;
+      std::nth_element(idx.begin() + start, idx.begin() + mid, idx.begin() + end,
+                       [&](int32_t a, int32_t b) { return cen[3 * a + axis] < cen[3 * b + axis]; });
+      return mid;
+    }
+    const float scale = kBins / (chi[best_axis] - clo[best_axis]);
+    auto it = std::partition(idx.begin() + start, idx.begin() + end, [&](int32_t t) {
+      return std::min(kBins - 1, static_cast<int>((cen[3 * t + best_axis] - clo[best_axis]) * scale)) <= best_bin;
+    });
+    return static_cast<int>(it - idx.begin());
+  }
+
+  static double half_area(const float* lo, const float* hi) {
+    const double x = hi[0] - lo[0], y = hi[1] - lo[1], z = hi[2] - lo[2];
+    return x * y + y * z + z * x;
+  }
+
+  int build(int start, int end, int depth) {
     int node = static_cast<int>(ni.size() / 3);
     float lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
     float clo[3] = {INFINITY, INFINITY, INFINITY}, chi[3] = {-INFINITY, -INFINITY, -INFINITY};
@@ -102,15 +170,10 @@ struct Builder {
     nf.insert(nf.end(), {lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]});
     ni.insert(ni.end(), {start, end - start, -1});
     if (end - start <= leaf) return node;
-    int axis = 0;
-    for (int k = 1; k < 3; ++k)
-      if (chi[k] - clo[k] > chi[axis] - clo[axis]) axis = k;
-    int mid = (start + end) / 2;
-    std::nth_element(idx.begin() + start, idx.begin() + mid, idx.begin() + end,
-                     [&](int32_t a, int32_t b) { return cen[3 * a + axis] < cen[3 * b + axis]; });
+    const int mid = sah_split(start, end, clo, chi, depth >= kSahDepth);
     ni[3 * node + 1] = 0;
-    build(start, mid);  // left child is node + 1
-    int right = build(mid, end);
+    build(start, mid, depth + 1);  // left child is node + 1
+    int right = build(mid, end, depth + 1);
     ni[3 * node + 2] = right;
     return node;
   }
@@ -131,9 +194,16 @@ std::vector<torch::Tensor> bvh_build(torch::Tensor tri_in, int64_t leaf_size) {
   b.cen.resize(3 * static_cast<size_t>(F));
   for (int t = 0; t < F; ++t)
     for (int k = 0; k < 3; ++k) b.cen[3 * t + k] = (b.tri[9 * t + k] + b.tri[9 * t + 3 + k] + b.tri[9 * t + 6 + k]) / 3.f;
+  b.tlo.resize(3 * static_cast<size_t>(F));
+  b.thi.resize(3 * static_cast<size_t>(F));
+  for (int t = 0; t < F; ++t)
+    for (int k = 0; k < 3; ++k) {
+      b.tlo[3 * t + k] = std::min({b.tri[9 * t + k], b.tri[9 * t + 3 + k], b.tri[9 * t + 6 + k]});
+      b.thi[3 * t + k] = std::max({b.tri[9 * t + k], b.tri[9 * t + 3 + k], b.tri[9 * t + 6 + k]});
+    }
   b.idx.resize(F);
   std::iota(b.idx.begin(), b.idx.end(), 0);
-  b.build(0, F);
+  b.build(0, F, 0);
   const int M = static_cast<int>(b.ni.size() / 3);
 
   auto perm = torch::empty({F}, torch::kInt64);
@@ -201,15 +271,21 @@ struct Mesh {
 inline float closest(const Mesh& m, V3 p, int& best_tri, int& best_region, V3& best_c) {
   float best = std::numeric_limits<float>::infinity();
   int stack[kStack];
+  float stack_d2[kStack];
   int sp = 0;
-  stack[sp++] = 0;
+  stack[sp] = 0;
+  stack_d2[sp++] = 0.f;
   while (sp > 0) {
-    const int n = stack[--sp];
-    if (box_dist2(p, m.nf + 6 * n) >= best) continue;
+    --sp;
+    if (stack_d2[sp] >= best) continue;
+    const int n = stack[sp];
     const int32_t* node = m.ni + 3 * n;
     if (node[1] > 0) {
       for (int t = node[0]; t < node[0] + node[1]; ++t) {
-        const float* v = m.tri + 9 * static_cast<int64_t>(t);
+        const float* v = m.tri + 12 * static_cast<int64_t>(t);
+        // The distance to the supporting plane bounds the distance to the triangle from below.
+        const float plane = dot(p - ld(v), ld(v + 9));
+        if (plane * plane >= best) continue;
         int region;
         V3 c = closest_on_triangle(p, ld(v), ld(v + 3), ld(v + 6), region);
         V3 d = p - c;
@@ -225,13 +301,11 @@ inline float closest(const Mesh& m, V3 p, int& best_tri, int& best_region, V3& b
     }
     const int l = n + 1, r = node[2];
     const float dl = box_dist2(p, m.nf + 6 * l), dr = box_dist2(p, m.nf + 6 * r);
-    if (dl < dr) {
-      if (dr < best) stack[sp++] = r;
-      if (dl < best) stack[sp++] = l;
-    } else {
-      if (dl < best) stack[sp++] = l;
-      if (dr < best) stack[sp++] = r;
-    }
+    const bool left_first = dl < dr;
+    const int near = left_first ? l : r, far = left_first ? r : l;
+    const float dnear = left_first ? dl : dr, dfar = left_first ? dr : dl;
+    if (dfar < best) { stack[sp] = far; stack_d2[sp++] = dfar; }
+    if (dnear < best) { stack[sp] = near; stack_d2[sp++] = dnear; }
   }
   return best;
 }
@@ -253,7 +327,7 @@ inline double winding(const Mesh& m, V3 p, float beta) {
     const int32_t* node = m.ni + 3 * n;
     if (node[1] > 0) {
       for (int t = node[0]; t < node[0] + node[1]; ++t) {
-        const float* v = m.tri + 9 * static_cast<int64_t>(t);
+        const float* v = m.tri + 12 * static_cast<int64_t>(t);
         w += solid_angle(p, ld(v), ld(v + 3), ld(v + 6));
       }
       continue;
@@ -280,6 +354,7 @@ std::vector<torch::Tensor> mesh_sdf_query(torch::Tensor points, torch::Tensor tr
   TORCH_CHECK(open.scalar_type() == torch::kUInt8 && nodes_i.scalar_type() == torch::kInt32,
               "mesh_sdf_query: dtypes");
   TORCH_CHECK(mode >= 0 && mode <= 3, "mesh_sdf_query: mode must be 0..3");
+  TORCH_CHECK(tri.dim() == 2 && tri.size(1) == 12 && tri.scalar_type() == torch::kFloat32, "tri must be float32 (F, 12)");
   const int64_t N = points.size(0);
   auto sdf = torch::empty({N}, torch::kFloat32);
   auto face = torch::empty({N}, torch::kInt64);
@@ -316,6 +391,7 @@ torch::Tensor mesh_winding_number(torch::Tensor points, torch::Tensor tri, torch
   TORCH_CHECK(points.dim() == 2 && points.size(1) == 3 && points.scalar_type() == torch::kFloat32 &&
                   points.is_contiguous(),
               "mesh_winding_number: points must be contiguous float32 (N, 3)");
+  TORCH_CHECK(tri.dim() == 2 && tri.size(1) == 12 && tri.is_contiguous(), "tri must be contiguous float32 (F, 12)");
   const int64_t N = points.size(0);
   auto out = torch::empty({N}, torch::kFloat32);
   Mesh m{tri.data_ptr<float>(), nullptr, nodes_i.data_ptr<int32_t>(), dipole.data_ptr<float>(), nullptr, nullptr};

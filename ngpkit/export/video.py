@@ -1,0 +1,169 @@
+"""Render a camera path of a trained radiance field to H.264 MP4 files or PNG frames.
+
+Outputs are RGB, depth (colour-mapped with the same map and transparency rule as
+`imsave.colorize_depth`, but with ONE depth range for the whole path, taken from the first
+frame, so colours do not flicker from frame to frame) and opacity (grey). MP4s are written by
+imageio-ffmpeg (libx264, yuv420p, even frame sizes: an odd size is padded by one replicated
+row/column) into a temporary file that is renamed into place when the last frame is in.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from ngpkit.data.scene import Cameras
+from ngpkit.errors import NgpError
+from ngpkit.imsave import save_png, to_uint8
+
+OUTPUTS = ("rgb", "depth", "opacity")
+
+
+class Renderer(Protocol):
+    def render_camera(self, cameras: Cameras, index: int, near: float, far: float) -> dict[str, np.ndarray]: ...
+
+
+def parse_outputs(text: str) -> list[str]:
+    """'rgb,depth' -> ['rgb', 'depth'] (each of OUTPUTS, no repeats)."""
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    if not names:
+        raise NgpError(f"--outputs: give one or more of {', '.join(OUTPUTS)}")
+    for name in names:
+        if name not in OUTPUTS:
+            raise NgpError(f"--outputs: unknown output '{name}' (choose from {', '.join(OUTPUTS)})")
+    return list(dict.fromkeys(names))
+
+
+class DepthColors:
+    """Depth -> colour with a range fixed by the first frame (1st-99th percentile of its opaque
+    pixels), so every frame of a path uses the same colours for the same depth."""
+
+    def __init__(self, cmap: str = "turbo"):
+        import matplotlib
+
+        self.cmap = matplotlib.colormaps[cmap]
+        self.range: tuple[float, float] | None = None
+
+    def __call__(self, depth: np.ndarray, opacity: np.ndarray) -> np.ndarray:
+        if self.range is None:
+            valid = np.isfinite(depth) & (opacity > 0.5)
+            lo, hi = np.percentile(depth[valid], [1, 99]) if valid.any() else (0.0, 1.0)
+            self.range = (float(lo), float(max(hi, lo + 1e-8)))
+        lo, hi = self.range
+        rgb = self.cmap(np.clip((np.nan_to_num(depth) - lo) / (hi - lo), 0.0, 1.0))[..., :3]
+        a = np.clip(opacity, 0.0, 1.0)[..., None]
+        return (rgb * a + (1.0 - a)).astype(np.float32)
+
+
+def frame_images(out: dict[str, np.ndarray], outputs: list[str], depth_colors: DepthColors) -> dict[str, np.ndarray]:
+    """Float RGB images in [0, 1] (H, W, 3) for the requested outputs of one render."""
+    images = {}
+    for name in outputs:
+        if name == "rgb":
+            images[name] = out["rgb"]
+        elif name == "depth":
+            images[name] = depth_colors(out["depth"], out["opacity"])
+        else:
+            images[name] = np.repeat(np.clip(out["opacity"], 0, 1)[..., None], 3, axis=-1)
+    return images
+
+
+class Mp4Writer:
+    """Frames (H, W, 3) float in [0, 1] or uint8 -> H.264 MP4, atomically (temp file + rename)."""
+
+    def __init__(self, path: Path, fps: float, quality: float = 8.0):
+        self.path = Path(path)
+        self.fps = float(fps)
+        self.quality = quality
+        self.frames = 0
+        self._gen = None
+        self._size: tuple[int, int] | None = None
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.stem}.", suffix=".tmp.mp4")
+        os.close(fd)
+        self._tmp = Path(tmp)
+
+    def write(self, frame: np.ndarray) -> None:
+        import imageio_ffmpeg
+
+        img = frame if frame.dtype == np.uint8 else to_uint8(frame)
+        if img.ndim == 2:
+            img = np.repeat(img[..., None], 3, axis=-1)
+        img = np.ascontiguousarray(img[..., :3])
+        h, w = img.shape[:2]
+        if h % 2 or w % 2:  # yuv420p halves the chroma resolution: sizes must be even
+            img = np.pad(img, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+            h, w = img.shape[:2]
+        if self._gen is None:
+            self._size = (w, h)
+            self._gen = imageio_ffmpeg.write_frames(
+                str(self._tmp), (w, h), fps=self.fps, codec="libx264", pix_fmt_out="yuv420p",
+                quality=self.quality, macro_block_size=1, ffmpeg_log_level="error",
+                output_params=["-movflags", "+faststart"])
+            self._gen.send(None)
+        elif (w, h) != self._size:
+            raise NgpError(f"{self.path}: frame {self.frames} is {w}x{h}, earlier frames {self._size[0]}x{self._size[1]}")
+        self._gen.send(img)
+        self.frames += 1
+
+    def close(self) -> Path:
+        """Finish the file and move it into place."""
+        if self._gen is None:
+            self._tmp.unlink(missing_ok=True)
+            raise NgpError(f"{self.path}: no frames to write")
+        self._gen.close()
+        self._gen = None
+        os.replace(self._tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        if self._gen is not None:
+            try:
+                self._gen.close()
+            except Exception:  # the partial file is being discarded anyway
+                pass
+            self._gen = None
+        self._tmp.unlink(missing_ok=True)
+
+
+def output_paths(out: Path, outputs: list[str]) -> dict[str, Path]:
+    """Where each output goes: for 'X.mp4', rgb -> X.mp4 and others -> X_<name>.mp4; for a folder,
+    PNG frames in <folder>/<name>/."""
+    out = Path(out)
+    if out.suffix.lower() == ".mp4":
+        return {name: out if name == "rgb" else out.with_name(f"{out.stem}_{name}.mp4") for name in outputs}
+    if out.suffix:
+        raise NgpError(f"--out {out}: give a .mp4 file or a folder for PNG frames")
+    return {name: out / name for name in outputs}
+
+
+def render_path(task: Renderer, cameras: Cameras, near: np.ndarray, far: np.ndarray, out: Path,
+                outputs: list[str], fps: float, progress: bool = True) -> dict[str, Path]:
+    """Render every camera of `cameras` and write each output as an MP4 (out ends in .mp4) or as
+    PNG frames (out is a folder). Returns the path written per output."""
+    from tqdm import tqdm
+
+    targets = output_paths(out, outputs)
+    video = Path(out).suffix.lower() == ".mp4"
+    writers = {name: Mp4Writer(p, fps) for name, p in targets.items()} if video else {}
+    depth_colors = DepthColors()
+    try:
+        for k in tqdm(range(len(cameras)), desc="render", unit="frame", disable=not progress, dynamic_ncols=True):
+            rendered = task.render_camera(cameras, k, float(near[k]), float(far[k]))
+            images = frame_images(rendered, outputs, depth_colors)
+            for name, img in images.items():
+                if video:
+                    writers[name].write(img)
+                else:
+                    save_png(targets[name] / f"frame_{k:05d}.png", img)
+        for w in writers.values():
+            w.close()
+    except BaseException:
+        for w in writers.values():
+            w.abort()
+        raise
+    return targets

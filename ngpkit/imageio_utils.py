@@ -1,0 +1,203 @@
+"""Reading and writing single images for image fitting, in their compact storage type.
+
+8-bit PNG / JPEG / BMP / TIFF / WebP stay uint8 (sRGB-encoded values); 16-bit PNGs and OpenEXR
+files (half or float channels, read with the `openexr` package) are stored as float16, so a
+large image never gets a float32 copy: only batches are converted to float. EXR values are
+linear radiance and are kept as they are (they may exceed 1); `to_display` tone maps them for
+PNG output (clip to [0, 1], then the sRGB transfer curve). Unreadable or corrupt files raise
+DatasetError naming the file.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ngpkit.errors import DatasetError
+from ngpkit.runio import atomic_write_bytes
+
+EXR_SUFFIXES = (".exr",)
+PIL_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+@dataclass
+class StoredImage:
+    """pixels (H, W, C) uint8 or float16, C in {1, 2, 3, 4} (grey, grey+alpha, RGB, RGBA)."""
+
+    pixels: np.ndarray
+    path: Path
+    linear: bool  # True: linear radiance (EXR); False: display-encoded values (8/16-bit formats)
+
+    @property
+    def height(self) -> int:
+        return int(self.pixels.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.pixels.shape[1])
+
+    @property
+    def channels(self) -> int:
+        return int(self.pixels.shape[2])
+
+    @property
+    def has_alpha(self) -> bool:
+        return self.channels in (2, 4)
+
+    @property
+    def scale(self) -> float:
+        """Factor that maps stored values to floats (1/255 for uint8)."""
+        return 1.0 / 255.0 if self.pixels.dtype == np.uint8 else 1.0
+
+    def rgb(self) -> np.ndarray:
+        """(H, W, 3) view or copy of the colour channels in the storage dtype (grey is repeated)."""
+        if self.channels >= 3:
+            return self.pixels[..., :3]
+        return np.repeat(self.pixels[..., :1], 3, axis=2)
+
+
+def read_image(path: str | Path) -> StoredImage:
+    """Read PNG / JPEG / ... (PIL) or OpenEXR into compact storage; DatasetError on any failure."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: image file not found")
+    suffix = path.suffix.lower()
+    if suffix in EXR_SUFFIXES:
+        return StoredImage(_read_exr(path), path, linear=True)
+    if suffix in PIL_SUFFIXES:
+        return StoredImage(_read_pil(path), path, linear=False)
+    raise DatasetError(f"{path}: unsupported image format '{path.suffix}' (use .exr or {', '.join(PIL_SUFFIXES)})")
+
+
+def _read_pil(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    limit = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None  # gigapixel inputs are the point here, not a decompression bomb
+    try:
+        with Image.open(path) as im:
+            im.load()
+            mode = im.mode
+            if mode in ("I;16", "I;16B", "I;16L", "I"):
+                arr = np.asarray(im)
+                peak = 65535.0 if mode.startswith("I;16") or arr.max() > 255 else 255.0
+                out = (arr.astype(np.float32) / peak).astype(np.float16)[..., None]
+                return out
+            if mode == "F":
+                return np.asarray(im, dtype=np.float32).astype(np.float16)[..., None]
+            if mode not in ("L", "LA", "RGB", "RGBA"):
+                im = im.convert("RGBA" if ("A" in mode or "transparency" in im.info) else "RGB")
+            arr = np.asarray(im, dtype=np.uint8)
+    except (OSError, ValueError, SyntaxError) as exc:
+        raise DatasetError(f"{path}: unreadable image ({type(exc).__name__}: {exc})") from exc
+    finally:
+        Image.MAX_IMAGE_PIXELS = limit
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    if arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise DatasetError(f"{path}: empty image")
+    return np.ascontiguousarray(arr)
+
+
+_EXR_ORDER = (("R", "G", "B", "A"), ("R", "G", "B"), ("Y", "A"), ("Y",))
+
+
+def _read_exr(path: Path) -> np.ndarray:
+    import OpenEXR
+
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            channels = f.channels()
+            names = set(channels)
+            order = next((o for o in _EXR_ORDER if set(o) <= names), None)
+            if order is None:
+                raise DatasetError(f"{path}: EXR channels {sorted(names)} hold no R,G,B or Y layer")
+            h, w = channels[order[0]].pixels.shape[:2]
+            out = np.empty((h, w, len(order)), dtype=np.float16)
+            for k, name in enumerate(order):
+                px = channels[name].pixels
+                if px.shape[:2] != (h, w):
+                    raise DatasetError(f"{path}: EXR channel '{name}' is subsampled ({px.shape} vs {(h, w)})")
+                out[..., k] = px  # converts half / float / uint channel by channel
+    except DatasetError:
+        raise
+    except Exception as exc:  # the binding raises RuntimeError / OSError for corrupt files
+        raise DatasetError(f"{path}: unreadable EXR ({type(exc).__name__}: {exc})") from exc
+    if h == 0 or w == 0:
+        raise DatasetError(f"{path}: empty image")
+    if not np.isfinite(out).all():
+        raise DatasetError(f"{path}: EXR holds non-finite values (inf/NaN, or beyond the half-float range)")
+    return out
+
+
+# --- output ------------------------------------------------------------------------------
+
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """The sRGB transfer curve (IEC 61966-2-1) on values in [0, 1]."""
+    x = np.clip(linear, 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+
+
+def to_display(rgb: np.ndarray, linear: bool) -> np.ndarray:
+    """uint8 image for PNG output: clip to [0, 1], sRGB-encode linear data, round."""
+    x = srgb_encode(rgb) if linear else np.clip(rgb, 0.0, 1.0)
+    return (x * 255.0 + 0.5).astype(np.uint8)
+
+
+def write_png(path: str | Path, image: np.ndarray) -> Path:
+    """Write a uint8 (H, W), (H, W, 3) or (H, W, 4) array as PNG, atomically."""
+    from PIL import Image
+
+    path = Path(path)
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image)).save(buf, format="PNG")
+    atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+def write_exr(path: str | Path, rgb: np.ndarray, half: bool = True) -> Path:
+    """Write an (H, W, 3|4) float array as an OpenEXR file (half or float channels), atomically."""
+    import os
+    import tempfile
+
+    import OpenEXR
+
+    path = Path(path)
+    names = "RGBA"[: rgb.shape[2]]
+    dtype = np.float16 if half else np.float32
+    channels = {n: np.ascontiguousarray(rgb[..., k].astype(dtype)) for k, n in enumerate(names)}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".exr")
+    os.close(fd)
+    try:
+        with OpenEXR.File(header, channels) as f:
+            f.write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_image(path: str | Path, rgb: np.ndarray, linear: bool) -> Path:
+    """Write RGB by suffix: .exr keeps float values; .png/.jpg take uint8 as is or tone map floats."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix in EXR_SUFFIXES:
+        return write_exr(path, rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else rgb)
+    display = rgb if rgb.dtype == np.uint8 else to_display(rgb, linear)
+    if suffix == ".png":
+        return write_png(path, display)
+    if suffix in (".jpg", ".jpeg"):
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(np.ascontiguousarray(display)).save(buf, format="JPEG", quality=95)
+        atomic_write_bytes(path, buf.getvalue())
+        return path
+    raise DatasetError(f"{path}: unsupported output format '{path.suffix}' (use .png, .jpg or .exr)")

@@ -1,0 +1,157 @@
+"""Volume-rendering compositing over packed samples (no padding).
+
+Samples of a ray are contiguous and ordered along the ray; `ray_indices[S]` (int64, sorted) names each
+sample's ray, `packed_info[R, 2] = (start, count)` is the same layout per ray. With x_i = sigma_i delta_i:
+
+    T_i = exp(-sum_{j<i} x_j),  alpha_i = 1 - exp(-x_i),  w_i = T_i alpha_i [T_i >= threshold]
+    rgb = sum_i w_i c_i,  opacity = sum_i w_i,  depth = sum_i w_i t_i
+
+The threshold implements Instant-NGP's early ray termination (a sample whose transmittance has already
+fallen below 1e-4 contributes nothing); threshold 0 gives the plain quadrature. Gradients flow to sigmas
+and rgbs (deltas and t_mids are treated as constants by both implementations). The native backward is one
+reverse pass per ray:
+
+    dL/dsigma_k = delta_k ((m_k T_k - w_k) g_k - sum_{i>k} w_i g_i),   dL/dc_k = w_k dL/drgb,
+    g_i = dL/dw_i + <dL/drgb, c_i> + dL/dopacity + dL/ddepth t_i,
+
+because dw_k/dsigma_k = delta_k m_k T_k (1 - alpha_k) = delta_k (m_k T_k - w_k) and dw_i/dsigma_k = -delta_k w_i
+for i > k. The reference gets the same numbers from autograd through a segmented cumsum.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from ngpkit.errors import NgpError
+from ngpkit.ops.backend import use_native
+
+
+class Composited(NamedTuple):
+    """Per-ray outputs of compositing; `weights` is per sample (for losses such as distortion)."""
+
+    rgb: torch.Tensor  # (R, 3)
+    opacity: torch.Tensor  # (R,)
+    depth: torch.Tensor  # (R,)
+    weights: torch.Tensor  # (S,)
+
+
+def packed_info_from_indices(ray_indices: torch.Tensor, n_rays: int) -> torch.Tensor:
+    """(start, count) per ray, int64 [R, 2], from sorted per-sample ray indices."""
+    counts = torch.bincount(ray_indices, minlength=n_rays)
+    if counts.numel() > n_rays:
+        raise NgpError(f"composite: ray_indices reach {counts.numel() - 1} but n_rays is {n_rays}")
+    starts = torch.cumsum(counts, 0) - counts
+    return torch.stack([starts, counts], dim=1)
+
+
+def _check(sigmas, rgbs, deltas, t_mids, ray_indices, n_rays) -> None:
+    s = sigmas.shape[0] if sigmas.dim() == 1 else -1
+    if s < 0 or rgbs.shape != (s, 3) or deltas.shape != (s,) or t_mids.shape != (s,) or ray_indices.shape != (s,):
+        raise NgpError(
+            "composite: expected sigmas [S], rgbs [S,3], deltas [S], t_mids [S], ray_indices [S]; got "
+            f"{tuple(sigmas.shape)}, {tuple(rgbs.shape)}, {tuple(deltas.shape)}, {tuple(t_mids.shape)}, "
+            f"{tuple(ray_indices.shape)}"
+        )
+    if ray_indices.dtype != torch.int64:
+        raise NgpError(f"composite: ray_indices must be int64, got {ray_indices.dtype}")
+    if n_rays < 0:
+        raise NgpError(f"composite: n_rays must be >= 0, got {n_rays}")
+    if s > 1 and bool((ray_indices[1:] < ray_indices[:-1]).any()):
+        raise NgpError("composite: ray_indices must be sorted (samples of a ray contiguous)")
+
+
+def composite_torch(
+    sigmas: torch.Tensor,
+    rgbs: torch.Tensor,
+    deltas: torch.Tensor,
+    t_mids: torch.Tensor,
+    ray_indices: torch.Tensor,
+    n_rays: int,
+    transmittance_threshold: float = 1e-4,
+) -> Composited:
+    """Pure-PyTorch reference: exclusive optical depth per ray = global cumsum minus the ray's start value."""
+    deltas, t_mids = deltas.detach(), t_mids.detach()
+    x = sigmas * deltas
+    if x.numel() == 0:
+        zero = sigmas.sum() * 0  # keeps the graph connected for empty batches
+        return Composited(
+            rgbs.new_zeros(n_rays, 3) + zero, sigmas.new_zeros(n_rays) + zero, sigmas.new_zeros(n_rays) + zero, x
+        )
+    info = packed_info_from_indices(ray_indices, n_rays)
+    acc = torch.cumsum(x.double(), 0)  # float64 so that subtracting the ray's offset loses nothing
+    excl = torch.cat([acc.new_zeros(1), acc[:-1]])
+    first = info[:, 0][ray_indices]
+    tau = (excl - excl[first]).to(x.dtype)
+    trans = torch.exp(-tau)
+    alpha = -torch.expm1(-x)
+    keep = (trans >= transmittance_threshold).to(x.dtype).detach()
+    w = trans * alpha * keep
+    rgb = rgbs.new_zeros(n_rays, 3).index_add(0, ray_indices, w[:, None] * rgbs)
+    opacity = x.new_zeros(n_rays).index_add(0, ray_indices, w)
+    depth = x.new_zeros(n_rays).index_add(0, ray_indices, w * t_mids)
+    return Composited(rgb, opacity, depth, w)
+
+
+class _CompositeNative(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, sigmas, rgbs, deltas, t_mids, packed_info, threshold):
+        from ngpkit.ops.native import load
+
+        ext = load("composite")
+        rgb, opacity, depth, w, trans = ext.forward(sigmas, rgbs, deltas, t_mids, packed_info, float(threshold))
+        ctx.save_for_backward(rgbs, deltas, t_mids, packed_info, w, trans)
+        ctx.threshold = float(threshold)
+        return rgb, opacity, depth, w
+
+    @staticmethod
+    def backward(ctx, g_rgb, g_op, g_depth, g_w):
+        from ngpkit.ops.native import load
+
+        rgbs, deltas, t_mids, packed_info, w, trans = ctx.saved_tensors
+        n_rays = packed_info.shape[0]
+        g_rgb = rgbs.new_zeros(n_rays, 3) if g_rgb is None else g_rgb.contiguous()
+        g_op = w.new_zeros(n_rays) if g_op is None else g_op.contiguous()
+        g_depth = w.new_zeros(n_rays) if g_depth is None else g_depth.contiguous()
+        g_w = w.new_zeros(0) if g_w is None else g_w.contiguous()
+        d_sig, d_rgb = load("composite").backward(
+            g_rgb, g_op, g_depth, g_w, rgbs, deltas, t_mids, packed_info, w, trans, ctx.threshold
+        )
+        return d_sig, d_rgb, None, None, None, None
+
+
+def composite(
+    sigmas: torch.Tensor,
+    rgbs: torch.Tensor,
+    deltas: torch.Tensor,
+    t_mids: torch.Tensor,
+    ray_indices: torch.Tensor,
+    n_rays: int,
+    *,
+    packed_info: torch.Tensor | None = None,
+    transmittance_threshold: float = 1e-4,
+) -> Composited:
+    """Composite packed samples into per-ray colour, opacity and depth (see the module docstring).
+
+    `packed_info` may be passed when the sampler already has it (it must match `ray_indices`);
+    otherwise it is built here. Densities must be >= 0.
+    """
+    if packed_info is None:
+        _check(sigmas, rgbs, deltas, t_mids, ray_indices, n_rays)
+    if not use_native("composite", sigmas, rgbs, deltas, t_mids, ray_indices):
+        return composite_torch(sigmas, rgbs, deltas, t_mids, ray_indices, n_rays, transmittance_threshold)
+    if packed_info is None:
+        packed_info = packed_info_from_indices(ray_indices, n_rays)
+    elif packed_info.shape != (n_rays, 2) or packed_info.dtype != torch.int64:
+        raise NgpError(f"composite: packed_info must be int64 [{n_rays}, 2], got {packed_info.dtype} {tuple(packed_info.shape)}")
+    dtype = sigmas.dtype
+    out = _CompositeNative.apply(
+        sigmas.contiguous(),
+        rgbs.to(dtype).contiguous(),
+        deltas.detach().to(dtype).contiguous(),
+        t_mids.detach().to(dtype).contiguous(),
+        packed_info.contiguous(),
+        transmittance_threshold,
+    )
+    return Composited(*out)

@@ -1,0 +1,780 @@
+// Fully fused bias-free MLP for the CPU: forward and backward over blocks of rows kept in cache.
+//
+// y = act_out(W_{L-1} act_hid(... act_hid(W_0 x))), W_l of shape (w[l+1], w[l]).
+// The batch is cut into blocks of rows; every layer of a block runs while its activations sit in
+// L1/L2, with the packed weights resident. The backward pass recomputes a block's hidden activations
+// (cheaper than writing and re-reading them through memory), then walks the layers back:
+//   dW_l += dZ_{l+1}^T A_l  (thread-private, summed after the parallel loop; no atomics)
+//   dA_l  = dZ_{l+1} W_l,  dZ_l = dA_l * act_hid'(A_l)
+// Two engines:
+//   fp32: a register-blocked GEMM micro-kernel (AVX-512 FMA, or a portable loop) on fp32 buffers.
+//         With bf16 emulation it rounds every matmul operand to bf16, as the AMX engine does.
+//   AMX (bf16 precision, where the CPU and OS allow tiles): bf16 operands, fp32 accumulation.
+//         Rows are sample-major; dW needs dZ transposed (16x16 fp32 shuffles) and the activations in
+//         the sample-pair (VNNI) layout, both written by the epilogues of the previous step.
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+#include <omp.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstdlib>
+#include <cstring>
+#include <vector>
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
+#if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__) && defined(__AVX512BW__) && \
+    defined(__AVX512VL__) && defined(__linux__)
+#define NGP_AMX 1
+#include <sys/syscall.h>
+#include <unistd.h>
+#endif
+
+namespace {
+
+enum Act { kNone = 0, kRelu = 1, kSigmoid = 2, kExp = 3 };
+constexpr int kBlockF32 = 128;  // rows per block, fp32 engine
+constexpr int kBlockAmx = 128;  // rows per block, AMX engine (multiple of 32)
+
+inline int rup(int v, int m) { return (v + m - 1) / m * m; }
+
+// Zero-initialised 64-byte aligned storage.
+template <class T>
+struct Arena {
+  T* p = nullptr;
+  explicit Arena(size_t n) {
+    size_t bytes = std::max<size_t>(64, (n * sizeof(T) + 63) / 64 * 64);
+    p = static_cast<T*>(std::aligned_alloc(64, bytes));
+    TORCH_CHECK(p != nullptr, "fused_mlp: out of memory");
+    std::memset(p, 0, bytes);
+  }
+  ~Arena() { std::free(p); }
+  Arena(const Arena&) = delete;
+  Arena& operator=(const Arena&) = delete;
+};
+
+inline float round_bf16(float f) {
+  uint32_t u;
+  std::memcpy(&u, &f, 4);
+  if ((u & 0x7fffffffu) > 0x7f800000u) return f;  // NaN stays NaN
+  u += 0x7fffu + ((u >> 16) & 1u);
+  u &= 0xffff0000u;
+  std::memcpy(&f, &u, 4);
+  return f;
+}
+
+inline float act_scalar(float z, int a) {
+  switch (a) {
+    case kRelu: return z > 0.f ? z : 0.f;
+    case kSigmoid: return 1.f / (1.f + std::exp(-z));
+    case kExp: return std::exp(z);
+    default: return z;
+  }
+}
+
+// d act / d z expressed through the activation's output y.
+inline float dact_scalar(float y, int a) {
+  switch (a) {
+    case kRelu: return y > 0.f ? 1.f : 0.f;
+    case kSigmoid: return y * (1.f - y);
+    case kExp: return y;
+    default: return 1.f;
+  }
+}
+
+struct Geometry {
+  int L = 0;
+  std::vector<int> w;    // widths w[0..L]
+  std::vector<int> p16;  // widths rounded up to 16
+};
+
+Geometry check(const torch::Tensor& x, const std::vector<torch::Tensor>& ws, int64_t hid, int64_t out) {
+  TORCH_CHECK(x.dim() == 2 && x.scalar_type() == torch::kFloat32 && x.is_contiguous() && x.device().is_cpu(),
+              "fused_mlp: x must be a contiguous float32 CPU tensor (N, in)");
+  TORCH_CHECK(!ws.empty(), "fused_mlp: need at least one weight");
+  TORCH_CHECK(hid == kNone || hid == kRelu, "fused_mlp: bad hidden activation code");
+  TORCH_CHECK(out >= kNone && out <= kExp, "fused_mlp: bad output activation code");
+  Geometry g;
+  g.L = static_cast<int>(ws.size());
+  g.w.push_back(static_cast<int>(x.size(1)));
+  for (size_t l = 0; l < ws.size(); ++l) {
+    const auto& W = ws[l];
+    TORCH_CHECK(W.dim() == 2 && W.scalar_type() == torch::kFloat32 && W.is_contiguous() && W.device().is_cpu(),
+                "fused_mlp: weights[", l, "] must be a contiguous float32 CPU matrix");
+    TORCH_CHECK(W.size(1) == g.w.back(), "fused_mlp: weights[", l, "] has ", W.size(1), " inputs, expected ",
+                g.w.back());
+    TORCH_CHECK(W.size(0) >= 1, "fused_mlp: weights[", l, "] has no outputs");
+    if (l + 1 < ws.size())
+      TORCH_CHECK(W.size(0) % 16 == 0, "fused_mlp: hidden width ", W.size(0), " is not a multiple of 16");
+    g.w.push_back(static_cast<int>(W.size(0)));
+  }
+  TORCH_CHECK(g.w[0] >= 1, "fused_mlp: x has no columns");
+  for (int v : g.w) g.p16.push_back(rup(v, 16));
+  return g;
+}
+
+// ---------------------------------------------------------------------------------------------
+// fp32 engine: C[M, N] (+)= A(m, k) B[k, N], A read as scalars through strides, N a multiple of 16.
+
+#if defined(__AVX512F__)
+template <int MR, int NV, bool ACC>
+inline void ukernel(int K, const float* __restrict A, long ars, long acs, const float* __restrict B, long ldb,
+                    float* __restrict C, long ldc) {
+  __m512 c[MR][NV];
+#pragma GCC unroll 16
+  for (int r = 0; r < MR; ++r)
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) c[r][v] = ACC ? _mm512_loadu_ps(C + r * ldc + 16 * v) : _mm512_setzero_ps();
+  for (int k = 0; k < K; ++k) {
+    __m512 b[NV];
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) b[v] = _mm512_loadu_ps(B + k * ldb + 16 * v);
+#pragma GCC unroll 16
+    for (int r = 0; r < MR; ++r) {
+      const __m512 a = _mm512_set1_ps(A[r * ars + k * acs]);
+#pragma GCC unroll 4
+      for (int v = 0; v < NV; ++v) c[r][v] = _mm512_fmadd_ps(a, b[v], c[r][v]);
+    }
+  }
+#pragma GCC unroll 16
+  for (int r = 0; r < MR; ++r)
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) _mm512_storeu_ps(C + r * ldc + 16 * v, c[r][v]);
+}
+
+template <int NV, bool ACC, int R>
+inline void tail(int rem, int K, const float* A, long ars, long acs, const float* B, long ldb, float* C, long ldc) {
+  if constexpr (R > 0) {
+    if (rem == R)
+      ukernel<R, NV, ACC>(K, A, ars, acs, B, ldb, C, ldc);
+    else
+      tail<NV, ACC, R - 1>(rem, K, A, ars, acs, B, ldb, C, ldc);
+  }
+}
+
+template <int NV, bool ACC>
+void gemm_cols(int M, int K, const float* A, long ars, long acs, const float* B, long ldb, float* C, long ldc) {
+  constexpr int MR = NV == 4 ? 6 : NV == 3 ? 8 : 12;
+  int m = 0;
+  for (; m + MR <= M; m += MR) ukernel<MR, NV, ACC>(K, A + m * ars, ars, acs, B, ldb, C + m * ldc, ldc);
+  if (m < M) tail<NV, ACC, MR - 1>(M - m, K, A + m * ars, ars, acs, B, ldb, C + m * ldc, ldc);
+}
+
+template <bool ACC>
+void gemm(int M, int N, int K, const float* A, long ars, long acs, const float* B, long ldb, float* C, long ldc) {
+  for (int n = 0; n < N; n += 64) {
+    const int nv = std::min(4, (N - n) / 16);
+    switch (nv) {
+      case 4: gemm_cols<4, ACC>(M, K, A, ars, acs, B + n, ldb, C + n, ldc); break;
+      case 3: gemm_cols<3, ACC>(M, K, A, ars, acs, B + n, ldb, C + n, ldc); break;
+      case 2: gemm_cols<2, ACC>(M, K, A, ars, acs, B + n, ldb, C + n, ldc); break;
+      default: gemm_cols<1, ACC>(M, K, A, ars, acs, B + n, ldb, C + n, ldc); break;
+    }
+  }
+}
+#else
+template <bool ACC>
+void gemm(int M, int N, int K, const float* A, long ars, long acs, const float* B, long ldb, float* C, long ldc) {
+  for (int m = 0; m < M; ++m) {
+    float* __restrict c = C + m * ldc;
+    if (!ACC)
+      for (int n = 0; n < N; ++n) c[n] = 0.f;
+    for (int k = 0; k < K; ++k) {
+      const float a = A[m * ars + k * acs];
+      const float* __restrict b = B + k * ldb;
+      for (int n = 0; n < N; ++n) c[n] += a * b[n];
+    }
+  }
+}
+#endif
+
+struct NetF32 {
+  Geometry g;
+  int hid = kRelu, out = kNone;
+  bool emu = false;                      // bf16 emulation: round every matmul operand
+  std::vector<std::vector<float>> wt;    // wt[l]: (w[l], p16[l+1])   forward operand, W^T
+  std::vector<std::vector<float>> wp;    // wp[l]: (w[l+1], p16[l])   backward operand, W padded
+  std::vector<size_t> dw_off;            // offsets of the private dW_l: (w[l+1], p16[l])
+  size_t dw_size = 0;
+};
+
+NetF32 pack_f32(const Geometry& g, const std::vector<torch::Tensor>& ws, int hid, int out, bool emu) {
+  NetF32 n;
+  n.g = g;
+  n.hid = hid;
+  n.out = out;
+  n.emu = emu;
+  for (int l = 0; l < g.L; ++l) {
+    const float* W = ws[l].data_ptr<float>();
+    const int in = g.w[l], o = g.w[l + 1], pi = g.p16[l], po = g.p16[l + 1];
+    std::vector<float> t(static_cast<size_t>(in) * po, 0.f), p(static_cast<size_t>(o) * pi, 0.f);
+    for (int r = 0; r < o; ++r)
+      for (int c = 0; c < in; ++c) {
+        const float v = emu ? round_bf16(W[r * in + c]) : W[r * in + c];
+        t[static_cast<size_t>(c) * po + r] = v;
+        p[static_cast<size_t>(r) * pi + c] = v;
+      }
+    n.wt.push_back(std::move(t));
+    n.wp.push_back(std::move(p));
+    n.dw_off.push_back(n.dw_size);
+    n.dw_size += static_cast<size_t>(o) * pi;
+  }
+  return n;
+}
+
+// Per-thread block buffers of the fp32 engine.
+struct WorkF32 {
+  Arena<float> mem;
+  float* xb;                  // (B, p16[0])
+  std::vector<float*> h;      // h[l], l = 0..L-2: hidden activations (B, w[l+1])
+  float* ob;                  // (B, p16[L])
+  float* dz[2];               // (B, max p16)
+  float* dw;                  // private dW, NetF32::dw_size
+  static size_t size(const NetF32& n) {
+    const int B = kBlockF32, mx = *std::max_element(n.g.p16.begin(), n.g.p16.end());
+    size_t s = static_cast<size_t>(B) * (n.g.p16[0] + n.g.p16[n.g.L] + 2 * mx) + n.dw_size;
+    for (int l = 1; l < n.g.L; ++l) s += static_cast<size_t>(B) * n.g.w[l];
+    return s + 64;
+  }
+  explicit WorkF32(const NetF32& n) : mem(size(n)) {
+    const int B = kBlockF32, mx = *std::max_element(n.g.p16.begin(), n.g.p16.end());
+    float* p = mem.p;
+    xb = p, p += B * n.g.p16[0];
+    for (int l = 1; l < n.g.L; ++l) h.push_back(p), p += B * n.g.w[l];
+    ob = p, p += B * n.g.p16[n.g.L];
+    dz[0] = p, p += B * mx;
+    dz[1] = p, p += B * mx;
+    dw = p;
+  }
+};
+
+// Forward of one block of `rows` rows starting at x. Writes y (rows, w[L]) unless hidden_only.
+void f32_forward_block(const NetF32& n, WorkF32& wk, const float* x, int rows, float* y, bool hidden_only) {
+  const Geometry& g = n.g;
+  const int w0 = g.w[0], p0 = g.p16[0];
+  for (int r = 0; r < rows; ++r) {
+    float* d = wk.xb + r * p0;
+    const float* s = x + static_cast<long>(r) * w0;
+    for (int c = 0; c < w0; ++c) d[c] = n.emu ? round_bf16(s[c]) : s[c];
+    for (int c = w0; c < p0; ++c) d[c] = 0.f;
+  }
+  const float* a = wk.xb;
+  int lda = p0;
+  const int layers = hidden_only ? g.L - 1 : g.L;
+  for (int l = 0; l < layers; ++l) {
+    const bool last = l == g.L - 1;
+    float* c = last ? wk.ob : wk.h[l];
+    const int N = g.p16[l + 1];
+    gemm<false>(rows, N, g.w[l], a, lda, 1, n.wt[l].data(), N, c, N);
+    if (!last) {
+      const long cnt = static_cast<long>(rows) * N;
+      if (n.hid == kRelu)
+        for (long i = 0; i < cnt; ++i) c[i] = c[i] > 0.f ? c[i] : 0.f;
+      if (n.emu)
+        for (long i = 0; i < cnt; ++i) c[i] = round_bf16(c[i]);
+    }
+    a = c;
+    lda = N;
+  }
+  if (hidden_only) return;
+  const int wl = g.w[g.L], pl = g.p16[g.L];
+  for (int r = 0; r < rows; ++r)
+    for (int o = 0; o < wl; ++o) y[static_cast<long>(r) * wl + o] = act_scalar(wk.ob[r * pl + o], n.out);
+}
+
+void f32_backward_block(const NetF32& n, WorkF32& wk, const float* x, const float* y, const float* dy, int rows,
+                        float* dx) {
+  const Geometry& g = n.g;
+  f32_forward_block(n, wk, x, rows, nullptr, true);
+  const int wl = g.w[g.L], pl = g.p16[g.L];
+  float* dz = wk.dz[0];
+  int ldz = pl;
+  for (int r = 0; r < rows; ++r)
+    for (int o = 0; o < pl; ++o) {
+      float v = 0.f;
+      if (o < wl) v = dy[static_cast<long>(r) * wl + o] * dact_scalar(y[static_cast<long>(r) * wl + o], n.out);
+      dz[r * pl + o] = n.emu ? round_bf16(v) : v;
+    }
+  for (int l = g.L - 1; l >= 0; --l) {
+    const float* ap = l == 0 ? wk.xb : wk.h[l - 1];
+    const int pin = g.p16[l];
+    gemm<true>(g.w[l + 1], pin, rows, dz, 1, ldz, ap, pin, wk.dw + n.dw_off[l], pin);
+    if (l == 0 && dx == nullptr) break;
+    float* dn = dz == wk.dz[0] ? wk.dz[1] : wk.dz[0];
+    gemm<false>(rows, pin, g.w[l + 1], dz, ldz, 1, n.wp[l].data(), pin, dn, pin);
+    if (l > 0) {
+      const long cnt = static_cast<long>(rows) * pin;
+      if (n.hid == kRelu)
+        for (long i = 0; i < cnt; ++i) dn[i] = ap[i] > 0.f ? dn[i] : 0.f;
+      if (n.emu)
+        for (long i = 0; i < cnt; ++i) dn[i] = round_bf16(dn[i]);
+    } else {
+      const int w0 = g.w[0];
+      for (int r = 0; r < rows; ++r)
+        for (int c = 0; c < w0; ++c) dx[static_cast<long>(r) * w0 + c] = dn[r * pin + c];
+    }
+    dz = dn;
+    ldz = pin;
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// AMX engine (bf16 operands, fp32 accumulation).
+#if defined(NGP_AMX)
+using bf16_t = uint16_t;
+
+bool amx_permitted() {
+  static const bool ok = [] {
+    constexpr long kReqPerm = 0x1023, kXtiledata = 18;  // ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA
+    return syscall(SYS_arch_prctl, kReqPerm, kXtiledata) == 0;
+  }();
+  return ok;
+}
+
+struct TileConfig {
+  uint8_t palette = 1, start_row = 0, reserved[14] = {};
+  uint16_t colsb[16] = {};
+  uint8_t rows[16] = {};
+};
+
+void amx_begin() {
+  TileConfig cfg;
+  for (int i = 0; i < 8; ++i) cfg.colsb[i] = 64, cfg.rows[i] = 16;
+  _tile_loadconfig(&cfg);
+}
+
+inline bf16_t to_bf16(float f) {
+  const float r = round_bf16(f);
+  uint32_t u;
+  std::memcpy(&u, &r, 4);
+  return static_cast<bf16_t>(u >> 16);
+}
+
+// C tiles (ng <= 4 column chunks of 16, fp32) (+)= sum over nk steps of A(16 x 32 bf16) B(VNNI 16 x 16 pairs).
+// Strides in bytes; k/j steps in elements.
+inline void amx_mm(int ng, int nk, const bf16_t* A, int as, long ak, const bf16_t* B, int bs, long bk, long bj,
+                   float* C, int cs, bool load_c) {
+  if (load_c) {
+    _tile_loadd(0, C, cs);
+    if (ng > 1) _tile_loadd(1, C + 16, cs);
+    if (ng > 2) _tile_loadd(2, C + 32, cs);
+    if (ng > 3) _tile_loadd(3, C + 48, cs);
+  } else {
+    _tile_zero(0);
+    if (ng > 1) _tile_zero(1);
+    if (ng > 2) _tile_zero(2);
+    if (ng > 3) _tile_zero(3);
+  }
+  for (int k = 0; k < nk; ++k) {
+    _tile_loadd(4, A + k * ak, as);
+    const bf16_t* b = B + k * bk;
+    _tile_loadd(5, b, bs);
+    _tile_dpbf16ps(0, 4, 5);
+    if (ng > 1) {
+      _tile_loadd(6, b + bj, bs);
+      _tile_dpbf16ps(1, 4, 6);
+    }
+    if (ng > 2) {
+      _tile_loadd(7, b + 2 * bj, bs);
+      _tile_dpbf16ps(2, 4, 7);
+    }
+    if (ng > 3) {
+      _tile_loadd(5, b + 3 * bj, bs);
+      _tile_dpbf16ps(3, 4, 5);
+    }
+  }
+  _tile_stored(0, C, cs);
+  if (ng > 1) _tile_stored(1, C + 16, cs);
+  if (ng > 2) _tile_stored(2, C + 32, cs);
+  if (ng > 3) _tile_stored(3, C + 48, cs);
+}
+
+inline __m512 exp512(__m512 x) {
+  const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
+                                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145751953125f), x);
+  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428606765330187045e-06f), r);
+  __m512 p = _mm512_set1_ps(1.f / 5040.f);
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f / 720.f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f / 120.f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f / 24.f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f / 6.f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f));
+  return _mm512_scalef_ps(p, n);
+}
+
+inline __m512 act512(__m512 z, int a) {
+  switch (a) {
+    case kRelu: return _mm512_max_ps(z, _mm512_setzero_ps());
+    case kSigmoid:
+      return _mm512_div_ps(_mm512_set1_ps(1.f), _mm512_add_ps(_mm512_set1_ps(1.f), exp512(_mm512_sub_ps(_mm512_setzero_ps(), z))));
+    case kExp: return exp512(z);
+    default: return z;
+  }
+}
+
+inline __m512 dact512(__m512 y, int a) {
+  switch (a) {
+    case kRelu: return _mm512_maskz_mov_ps(_mm512_cmp_ps_mask(y, _mm512_setzero_ps(), _CMP_GT_OQ), _mm512_set1_ps(1.f));
+    case kSigmoid: return _mm512_mul_ps(y, _mm512_sub_ps(_mm512_set1_ps(1.f), y));
+    case kExp: return y;
+    default: return _mm512_set1_ps(1.f);
+  }
+}
+
+// In-place transpose of a 16x16 fp32 block held in 16 registers.
+inline void transpose16(__m512 v[16]) {
+  __m512 t[16];
+  for (int i = 0; i < 8; ++i) {
+    t[2 * i] = _mm512_unpacklo_ps(v[2 * i], v[2 * i + 1]);
+    t[2 * i + 1] = _mm512_unpackhi_ps(v[2 * i], v[2 * i + 1]);
+  }
+  for (int i = 0; i < 4; ++i) {
+    const __m512d a = _mm512_castps_pd(t[4 * i]), b = _mm512_castps_pd(t[4 * i + 1]);
+    const __m512d c = _mm512_castps_pd(t[4 * i + 2]), d = _mm512_castps_pd(t[4 * i + 3]);
+    v[4 * i + 0] = _mm512_castpd_ps(_mm512_unpacklo_pd(a, c));
+    v[4 * i + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(a, c));
+    v[4 * i + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(b, d));
+    v[4 * i + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(b, d));
+  }
+  // v[4g + j] lane L now holds input rows 4g..4g+3 of column 4L + j: transpose the 128-bit lanes.
+  for (int j = 0; j < 4; ++j) {
+    const __m512 s0 = _mm512_shuffle_f32x4(v[j], v[4 + j], 0x44), s1 = _mm512_shuffle_f32x4(v[j], v[4 + j], 0xEE);
+    const __m512 s2 = _mm512_shuffle_f32x4(v[8 + j], v[12 + j], 0x44);
+    const __m512 s3 = _mm512_shuffle_f32x4(v[8 + j], v[12 + j], 0xEE);
+    t[j] = _mm512_shuffle_f32x4(s0, s2, 0x88);
+    t[4 + j] = _mm512_shuffle_f32x4(s0, s2, 0xDD);
+    t[8 + j] = _mm512_shuffle_f32x4(s1, s3, 0x88);
+    t[12 + j] = _mm512_shuffle_f32x4(s1, s3, 0xDD);
+  }
+  for (int i = 0; i < 16; ++i) v[i] = t[i];
+}
+
+inline __m512i pack2(__m512 lo, __m512 hi) { return (__m512i)_mm512_cvtne2ps_pbh(hi, lo); }
+inline __m256i pack1(__m512 v) { return (__m256i)_mm512_cvtneps_pbh(v); }
+
+// Two bf16 rows (16 values each) -> their sample-pair interleave (VNNI over rows).
+inline __m512i interleave_rows(__m512i packed) {
+  alignas(64) static const int16_t idx[32] = {0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23,
+                                              8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31};
+  return _mm512_permutexvar_epi16(_mm512_load_si512(idx), packed);
+}
+
+struct NetAmx {
+  Geometry g;
+  int hid = kRelu, out = kNone;
+  std::vector<int> q;                        // widths rounded up to 32 (K of every product)
+  std::vector<std::vector<bf16_t>> bf, bb;   // VNNI packs: bf[l] (q[l]/2, p16[l+1], 2), bb[l] (q[l+1]/2, p16[l], 2)
+  std::vector<size_t> dw_off;                // private dW_l: (p16[l+1], p16[l]) fp32
+  size_t dw_size = 0;
+  int smax = 0;                              // scratch row length (floats)
+};
+
+NetAmx pack_amx(const Geometry& g, const std::vector<torch::Tensor>& ws, int hid, int out) {
+  NetAmx n;
+  n.g = g;
+  n.hid = hid;
+  n.out = out;
+  for (int v : g.w) n.q.push_back(rup(v, 32));
+  for (int l = 0; l < g.L; ++l) {
+    const float* W = ws[l].data_ptr<float>();
+    const int in = g.w[l], o = g.w[l + 1], pi = g.p16[l], po = g.p16[l + 1];
+    std::vector<bf16_t> f(static_cast<size_t>(n.q[l]) * po, 0), b(static_cast<size_t>(n.q[l + 1]) * pi, 0);
+    for (int r = 0; r < o; ++r)
+      for (int c = 0; c < in; ++c) {
+        const bf16_t v = to_bf16(W[r * in + c]);
+        f[(static_cast<size_t>(c / 2) * po + r) * 2 + (c & 1)] = v;
+        b[(static_cast<size_t>(r / 2) * pi + c) * 2 + (r & 1)] = v;
+      }
+    n.bf.push_back(std::move(f));
+    n.bb.push_back(std::move(b));
+    n.dw_off.push_back(n.dw_size);
+    n.dw_size += static_cast<size_t>(po) * pi;
+  }
+  n.smax = *std::max_element(g.p16.begin(), g.p16.end());
+  return n;
+}
+
+struct WorkAmx {
+  Arena<uint8_t> mem;
+  std::vector<bf16_t*> act, actv, dz, dzt;  // act/actv: l = 0..L-1; dz/dzt: l = 1..L (index l)
+  float* scratch;                           // (16, smax)
+  float* dw;
+  static constexpr int B = kBlockAmx;
+  static size_t size(const NetAmx& n) {
+    size_t s = 16 * n.smax * 4 + n.dw_size * 4 + 64 * 8;
+    for (int l = 0; l <= n.g.L; ++l) s += static_cast<size_t>(B) * (2 * n.q[l] + 2 * n.g.p16[l]) * 2 + 128;
+    return s;
+  }
+  explicit WorkAmx(const NetAmx& n) : mem(size(n)) {
+    uint8_t* p = mem.p;
+    auto take = [&p](size_t bytes) {
+      uint8_t* r = p;
+      p += (bytes + 63) / 64 * 64;
+      return r;
+    };
+    scratch = reinterpret_cast<float*>(take(16 * n.smax * 4));
+    dw = reinterpret_cast<float*>(take(n.dw_size * 4));
+    act.assign(n.g.L + 1, nullptr), actv.assign(n.g.L + 1, nullptr), dz.assign(n.g.L + 1, nullptr),
+        dzt.assign(n.g.L + 1, nullptr);
+    for (int l = 0; l <= n.g.L; ++l) {
+      act[l] = reinterpret_cast<bf16_t*>(take(static_cast<size_t>(B) * n.q[l] * 2));
+      actv[l] = reinterpret_cast<bf16_t*>(take(static_cast<size_t>(B) * n.g.p16[l] * 2));
+      dz[l] = reinterpret_cast<bf16_t*>(take(static_cast<size_t>(B) * n.q[l] * 2));
+      dzt[l] = reinterpret_cast<bf16_t*>(take(static_cast<size_t>(B) * n.g.p16[l] * 2));
+    }
+  }
+};
+
+// x rows [0, rows_pad) of the block -> act[0] (and actv[0]); rows >= rows are zero.
+void amx_load_input(const NetAmx& n, WorkAmx& wk, const float* x, int rows, int rows_pad, bool vnni) {
+  const int w0 = n.g.w[0], q0 = n.q[0], p0 = n.g.p16[0];
+  for (int r = 0; r < rows_pad; r += 2) {
+    // the next block's rows (usually this thread's next work): hide the memory latency of streaming x
+    for (int o = 0; o < 2 * w0; o += 16)
+      _mm_prefetch(reinterpret_cast<const char*>(x + static_cast<long>(WorkAmx::B + r) * w0 + o), _MM_HINT_T0);
+    for (int c = 0; c < p0; c += 16) {
+      const __mmask16 cm = static_cast<__mmask16>(w0 - c >= 16 ? 0xffff : (1u << (w0 - c)) - 1);
+      const __m512 v0 = _mm512_maskz_loadu_ps(r < rows ? cm : 0, x + static_cast<long>(std::min(r, rows - 1)) * w0 + c);
+      const __m512 v1 =
+          _mm512_maskz_loadu_ps(r + 1 < rows ? cm : 0, x + static_cast<long>(std::min(r + 1, rows - 1)) * w0 + c);
+      const __m512i pk = pack2(v0, v1);
+      _mm256_storeu_si256(reinterpret_cast<__m256i*>(wk.act[0] + r * q0 + c), _mm512_castsi512_si256(pk));
+      _mm256_storeu_si256(reinterpret_cast<__m256i*>(wk.act[0] + (r + 1) * q0 + c), _mm512_extracti64x4_epi64(pk, 1));
+      if (vnni) _mm512_storeu_si512(wk.actv[0] + (r / 2) * p0 * 2 + c * 2, interleave_rows(pk));
+    }
+  }
+}
+
+// Layer l forward over the block: act[l] -> act[l+1] (+ actv[l+1]) for hidden layers, -> y for the last.
+void amx_forward_layer(const NetAmx& n, WorkAmx& wk, int l, int rows, int rows_pad, float* y, bool vnni) {
+  const Geometry& g = n.g;
+  const bool last = l == g.L - 1;
+  const int no = g.p16[l + 1], nk = n.q[l] / 32, ss = n.smax;
+  for (int r0 = 0; r0 < rows_pad; r0 += 16) {
+    for (int c0 = 0; c0 < no; c0 += 64)
+      amx_mm(std::min(4, (no - c0) / 16), nk, wk.act[l] + r0 * n.q[l], n.q[l] * 2, 32, n.bf[l].data() + c0 * 2, no * 4,
+             16L * no * 2, 32, wk.scratch + c0, ss * 4, false);
+    if (last) {
+      const int wl = g.w[g.L];
+      for (int r = 0; r < 16 && r0 + r < rows; ++r)
+        for (int c = 0; c < no; c += 16) {
+          const __mmask16 cm = static_cast<__mmask16>(wl - c >= 16 ? 0xffff : (1u << (wl - c)) - 1);
+          _mm512_mask_storeu_ps(y + static_cast<long>(r0 + r) * wl + c, cm,
+                                act512(_mm512_loadu_ps(wk.scratch + r * ss + c), n.out));
+        }
+      continue;
+    }
+    bf16_t* a = wk.act[l + 1];
+    const int qa = n.q[l + 1];
+    for (int r = 0; r < 16; r += 2)
+      for (int c = 0; c < no; c += 16) {
+        __m512 v0 = _mm512_loadu_ps(wk.scratch + r * ss + c), v1 = _mm512_loadu_ps(wk.scratch + (r + 1) * ss + c);
+        if (n.hid == kRelu) v0 = act512(v0, kRelu), v1 = act512(v1, kRelu);
+        const __m512i pk = pack2(v0, v1);
+        _mm256_storeu_si256(reinterpret_cast<__m256i*>(a + (r0 + r) * qa + c), _mm512_castsi512_si256(pk));
+        _mm256_storeu_si256(reinterpret_cast<__m256i*>(a + (r0 + r + 1) * qa + c), _mm512_extracti64x4_epi64(pk, 1));
+        if (vnni) _mm512_storeu_si512(wk.actv[l + 1] + ((r0 + r) / 2) * no * 2 + c * 2, interleave_rows(pk));
+      }
+  }
+}
+
+// Sixteen fp32 rows of dZ_l (columns c..c+15) -> dz[l] rows r0.. and dzt[l] rows c.., columns r0...
+inline void amx_store_dz(const NetAmx& n, WorkAmx& wk, int l, int r0, int c, __m512 v[16]) {
+  const int ql = n.q[l];
+  for (int r = 0; r < 16; r += 2) {
+    const __m512i pk = pack2(v[r], v[r + 1]);
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(wk.dz[l] + (r0 + r) * ql + c), _mm512_castsi512_si256(pk));
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(wk.dz[l] + (r0 + r + 1) * ql + c), _mm512_extracti64x4_epi64(pk, 1));
+  }
+  transpose16(v);
+  for (int j = 0; j < 16; ++j)
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(wk.dzt[l] + (c + j) * WorkAmx::B + r0), pack1(v[j]));
+}
+
+void amx_forward_block(const NetAmx& n, WorkAmx& wk, const float* x, int rows, float* y) {
+  const int rows_pad = rup(rows, 32);
+  amx_load_input(n, wk, x, rows, rows_pad, false);
+  for (int l = 0; l < n.g.L; ++l) amx_forward_layer(n, wk, l, rows, rows_pad, y, false);
+}
+
+void amx_backward_block(const NetAmx& n, WorkAmx& wk, const float* x, const float* y, const float* dy, int rows,
+                        float* dx) {
+  const Geometry& g = n.g;
+  const int L = g.L, B = WorkAmx::B, rows_pad = rup(rows, 32), ss = n.smax;
+  amx_load_input(n, wk, x, rows, rows_pad, true);
+  for (int l = 0; l + 1 < L; ++l) amx_forward_layer(n, wk, l, rows, rows_pad, nullptr, true);
+  // dZ_L = dy * act_out'(y), zero outside the valid rows and columns.
+  const int wl = g.w[L];
+  for (int r0 = 0; r0 < rows_pad; r0 += 16)
+    for (int c = 0; c < g.p16[L]; c += 16) {
+      const __mmask16 cm = static_cast<__mmask16>(wl - c >= 16 ? 0xffff : (1u << (wl - c)) - 1);
+      __m512 v[16];
+      for (int r = 0; r < 16; ++r) {
+        const bool ok = r0 + r < rows;
+        const long off = static_cast<long>(ok ? r0 + r : 0) * wl + c;
+        const __m512 yv = _mm512_maskz_loadu_ps(ok ? cm : 0, y + off);
+        v[r] = _mm512_mul_ps(_mm512_maskz_loadu_ps(ok ? cm : 0, dy + off), dact512(yv, n.out));
+      }
+      amx_store_dz(n, wk, L, r0, c, v);
+    }
+  for (int l = L - 1; l >= 0; --l) {
+    const int pi = g.p16[l], po = g.p16[l + 1];
+    float* dw = wk.dw + n.dw_off[l];
+    for (int o0 = 0; o0 < po; o0 += 16)
+      for (int c0 = 0; c0 < pi; c0 += 64)
+        amx_mm(std::min(4, (pi - c0) / 16), rows_pad / 32, wk.dzt[l + 1] + o0 * B, B * 2, 32, wk.actv[l] + c0 * 2,
+               pi * 4, 16L * pi * 2, 32, dw + o0 * pi + c0, pi * 4, true);
+    if (l == 0 && dx == nullptr) break;
+    const int qo = n.q[l + 1];
+    for (int r0 = 0; r0 < rows_pad; r0 += 16) {
+      for (int c0 = 0; c0 < pi; c0 += 64)
+        amx_mm(std::min(4, (pi - c0) / 16), qo / 32, wk.dz[l + 1] + r0 * qo, qo * 2, 32, n.bb[l].data() + c0 * 2,
+               pi * 4, 16L * pi * 2, 32, wk.scratch + c0, ss * 4, false);
+      if (l == 0) {
+        const int w0 = g.w[0];
+        for (int r = 0; r < 16 && r0 + r < rows; ++r)
+          for (int c = 0; c < pi; c += 16) {
+            const __mmask16 cm = static_cast<__mmask16>(w0 - c >= 16 ? 0xffff : (1u << (w0 - c)) - 1);
+            _mm512_mask_storeu_ps(dx + static_cast<long>(r0 + r) * w0 + c, cm, _mm512_loadu_ps(wk.scratch + r * ss + c));
+          }
+        continue;
+      }
+      const int ql = n.q[l];
+      for (int c = 0; c < pi; c += 16) {
+        __m512 v[16];
+        for (int r = 0; r < 16; ++r) {
+          v[r] = _mm512_loadu_ps(wk.scratch + r * ss + c);
+          if (n.hid == kRelu) {
+            const __m256i a = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(wk.act[l] + (r0 + r) * ql + c));
+            v[r] = _mm512_maskz_mov_ps(_mm256_cmpgt_epi16_mask(a, _mm256_setzero_si256()), v[r]);
+          }
+        }
+        amx_store_dz(n, wk, l, r0, c, v);
+      }
+    }
+  }
+}
+#endif  // NGP_AMX
+
+bool g_amx_enabled = true;  // tests turn it off to exercise the fp32 engine's bf16 emulation
+
+void set_amx_enabled(bool on) { g_amx_enabled = on; }
+
+bool amx_ok() {
+#if defined(NGP_AMX)
+  return g_amx_enabled && amx_permitted();
+#else
+  return false;
+#endif
+}
+
+// Runs body(work, block_begin_row, rows) over all blocks on at::get_num_threads() OpenMP threads, and
+// sums the threads' private dW into dws (when dw_size > 0).
+template <class Work, class Net, class Body>
+void run_blocks(const Net& n, int64_t N, int block, bool amx, std::vector<torch::Tensor>* dws, Body body) {
+  const int64_t nblocks = (N + block - 1) / block;
+  const int nt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nblocks)));
+  std::vector<std::vector<float>> priv(dws ? nt : 0);
+#pragma omp parallel num_threads(nt)
+  {
+    Work wk(n);
+#if defined(NGP_AMX)
+    if (amx) amx_begin();
+#endif
+#pragma omp for schedule(dynamic, 4)
+    for (int64_t b = 0; b < nblocks; ++b) {
+      const int64_t r0 = b * block;
+      body(wk, r0, static_cast<int>(std::min<int64_t>(block, N - r0)));
+    }
+#if defined(NGP_AMX)
+    if (amx) _tile_release();
+#endif
+    if (dws) priv[omp_get_thread_num()].assign(wk.dw, wk.dw + n.dw_size);
+  }
+  (void)amx;
+  if (!dws) return;
+  const Geometry& g = n.g;
+  for (int l = 0; l < g.L; ++l) {
+    const int o = g.w[l + 1], in = g.w[l], ld = g.p16[l];
+    float* d = (*dws)[l].data_ptr<float>();
+    for (int r = 0; r < o; ++r)
+      for (int c = 0; c < in; ++c) {
+        float s = 0.f;
+        for (int t = 0; t < nt; ++t) s += priv[t][n.dw_off[l] + static_cast<size_t>(r) * ld + c];
+        d[r * in + c] = s;
+      }
+  }
+}
+
+torch::Tensor forward(const torch::Tensor& x, const std::vector<torch::Tensor>& ws, int64_t hid, int64_t out,
+                      bool bf16) {
+  const Geometry g = check(x, ws, hid, out);
+  const int64_t N = x.size(0);
+  auto y = torch::empty({N, g.w[g.L]}, x.options());
+  if (N == 0) return y;
+  const float* xp = x.data_ptr<float>();
+  float* yp = y.data_ptr<float>();
+#if defined(NGP_AMX)
+  if (bf16 && amx_ok()) {
+    const NetAmx n = pack_amx(g, ws, static_cast<int>(hid), static_cast<int>(out));
+    run_blocks<WorkAmx>(n, N, kBlockAmx, true, nullptr, [&](WorkAmx& wk, int64_t r0, int rows) {
+      amx_forward_block(n, wk, xp + r0 * g.w[0], rows, yp + r0 * g.w[g.L]);
+    });
+    return y;
+  }
+#endif
+  const NetF32 n = pack_f32(g, ws, static_cast<int>(hid), static_cast<int>(out), bf16);
+  run_blocks<WorkF32>(n, N, kBlockF32, false, nullptr, [&](WorkF32& wk, int64_t r0, int rows) {
+    f32_forward_block(n, wk, xp + r0 * g.w[0], rows, yp + r0 * g.w[g.L], false);
+  });
+  return y;
+}
+
+std::tuple<torch::Tensor, std::vector<torch::Tensor>> backward(const torch::Tensor& x,
+                                                               const std::vector<torch::Tensor>& ws,
+                                                               const torch::Tensor& y, const torch::Tensor& dy,
+                                                               int64_t hid, int64_t out, bool bf16, bool need_dx) {
+  const Geometry g = check(x, ws, hid, out);
+  const int64_t N = x.size(0);
+  for (const auto* t : {&y, &dy})
+    TORCH_CHECK(t->dim() == 2 && t->size(0) == N && t->size(1) == g.w[g.L] && t->scalar_type() == torch::kFloat32 &&
+                    t->is_contiguous(),
+                "fused_mlp: y and dy must be contiguous float32 (N, out)");
+  std::vector<torch::Tensor> dws;
+  for (const auto& W : ws) dws.push_back(torch::zeros_like(W));
+  auto dx = need_dx ? torch::empty_like(x) : torch::Tensor();
+  if (N == 0) return {need_dx ? dx : torch::zeros_like(x), dws};
+  const float *xp = x.data_ptr<float>(), *yp = y.data_ptr<float>(), *dyp = dy.data_ptr<float>();
+  float* dxp = need_dx ? dx.data_ptr<float>() : nullptr;
+  const int wi = g.w[0], wo = g.w[g.L];
+#if defined(NGP_AMX)
+  if (bf16 && amx_ok()) {
+    const NetAmx n = pack_amx(g, ws, static_cast<int>(hid), static_cast<int>(out));
+    run_blocks<WorkAmx>(n, N, kBlockAmx, true, &dws, [&](WorkAmx& wk, int64_t r0, int rows) {
+      amx_backward_block(n, wk, xp + r0 * wi, yp + r0 * wo, dyp + r0 * wo, rows, dxp ? dxp + r0 * wi : nullptr);
+    });
+    return {need_dx ? dx : torch::Tensor(), dws};
+  }
+#endif
+  const NetF32 n = pack_f32(g, ws, static_cast<int>(hid), static_cast<int>(out), bf16);
+  run_blocks<WorkF32>(n, N, kBlockF32, false, &dws, [&](WorkF32& wk, int64_t r0, int rows) {
+    f32_backward_block(n, wk, xp + r0 * wi, yp + r0 * wo, dyp + r0 * wo, rows, dxp ? dxp + r0 * wi : nullptr);
+  });
+  return {need_dx ? dx : torch::Tensor(), dws};
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.doc() = "ngpkit fused tiny MLP (fp32 AVX-512 / portable, bf16 AMX)";
+  m.def("forward", &forward, "y = MLP(x); (x, weights, hidden_act, output_act, bf16)");
+  m.def("backward", &backward, "(dx, dWs) from (x, weights, y, dy, hidden_act, output_act, bf16, need_dx)");
+  m.def("amx_available", &amx_ok, "whether bf16 runs on AMX tiles on this machine");
+  m.def("set_amx_enabled", &set_amx_enabled, "allow (default) or forbid the AMX engine (for tests)");
+}

@@ -1,0 +1,178 @@
+"""Fully fused tiny MLP (the tiny-cuda-nn idea on the CPU): y = act_out(W_L ... relu(W_1 relu(W_0 x))).
+
+No biases, as in tiny-cuda-nn. ``weights[k]`` has shape (out_k, in_k) like ``nn.Linear.weight``.
+
+Why fused: the Instant-NGP MLPs are tiny (32 -> 64 -> 16, 32 -> 64 -> 64 -> 3) but run on 2^18 samples,
+so plain torch spends its time streaming 64 MB activation tensors through memory, not on FLOPs.
+The native kernel (csrc/mlp.cpp) walks the batch in blocks of rows whose activations stay in the
+L1/L2 cache, with the packed weights resident; the backward pass recomputes the hidden activations of
+each block instead of storing them, and accumulates dW per thread (no atomics), reduced at the end.
+
+Precision:
+- ``"fp32"``: fp32 everywhere (AVX-512 FMA, or a portable loop elsewhere).
+- ``"bf16"``: the operands of every matmul (inputs, weights, hidden activations, and the gradients
+  flowing back into each layer) are rounded to bfloat16, products are accumulated in fp32, and
+  outputs, dx and dW are fp32. On CPUs with AMX this runs on the tile unit; elsewhere the fp32 kernel
+  applies the same roundings, so the math is identical on every machine. The reference applies the
+  same roundings too (``_RoundBF16`` / ``_RoundGradBF16``).
+
+Widths: hidden widths must be multiples of 16 for the native kernel (64 and 128 are the main cases);
+input and output widths may be anything (the kernel zero-pads them internally to 16 (fp32) or 32
+(bf16) columns). Other shapes, non-fp32 inputs, or non-CPU tensors use the reference (backend 'auto').
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch.autograd.function import once_differentiable
+
+from ngpkit.errors import NgpError
+from ngpkit.ops.backend import get_backend, use_native
+
+HIDDEN_ACTIVATIONS = ("relu", "none")
+OUTPUT_ACTIVATIONS = ("none", "relu", "sigmoid", "exp")
+PRECISIONS = ("fp32", "bf16")
+
+
+def _check(x: torch.Tensor, weights: Sequence[torch.Tensor], hidden: str, output: str, precision: str) -> None:
+    if hidden not in HIDDEN_ACTIVATIONS:
+        raise NgpError(f"fused_mlp: hidden_activation must be one of {HIDDEN_ACTIVATIONS}, got {hidden!r}")
+    if output not in OUTPUT_ACTIVATIONS:
+        raise NgpError(f"fused_mlp: output_activation must be one of {OUTPUT_ACTIVATIONS}, got {output!r}")
+    if precision not in PRECISIONS:
+        raise NgpError(f"fused_mlp: precision must be one of {PRECISIONS}, got {precision!r}")
+    if x.dim() != 2:
+        raise NgpError(f"fused_mlp: x must be (N, in), got shape {tuple(x.shape)}")
+    if len(weights) == 0:
+        raise NgpError("fused_mlp: need at least one weight matrix")
+    width = x.shape[1]
+    for k, w in enumerate(weights):
+        if w.dim() != 2 or w.shape[1] != width:
+            raise NgpError(f"fused_mlp: weights[{k}] must be (out, {width}), got shape {tuple(w.shape)}")
+        width = w.shape[0]
+
+
+class _RoundBF16(torch.autograd.Function):
+    """Forward: round to bfloat16 (kept in the input dtype). Backward: identity."""
+
+    @staticmethod
+    def forward(ctx, t: torch.Tensor) -> torch.Tensor:
+        return t.to(torch.bfloat16).to(t.dtype)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor) -> torch.Tensor:
+        return g
+
+
+class _RoundGradBF16(torch.autograd.Function):
+    """Forward: identity. Backward: round the incoming gradient to bfloat16."""
+
+    @staticmethod
+    def forward(ctx, t: torch.Tensor) -> torch.Tensor:
+        return t.view_as(t)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor) -> torch.Tensor:
+        return g.to(torch.bfloat16).to(g.dtype)
+
+
+def _activation(z: torch.Tensor, name: str) -> torch.Tensor:
+    if name == "relu":
+        return torch.relu(z)
+    if name == "sigmoid":
+        return torch.sigmoid(z)
+    if name == "exp":
+        return torch.exp(z)
+    return z
+
+
+def fused_mlp_torch(
+    x: torch.Tensor,
+    weights: Sequence[torch.Tensor],
+    hidden_activation: str = "relu",
+    output_activation: str = "none",
+    precision: str = "fp32",
+) -> torch.Tensor:
+    """Reference: plain torch matmuls with exactly the math of the native kernel."""
+    _check(x, weights, hidden_activation, output_activation, precision)
+    bf16 = precision == "bf16"
+    h = x
+    last = len(weights) - 1
+    for k, w in enumerate(weights):
+        if bf16:
+            z = _RoundGradBF16.apply(_RoundBF16.apply(h) @ _RoundBF16.apply(w).t())
+        else:
+            z = h @ w.t()
+        h = _activation(z, output_activation if k == last else hidden_activation)
+    return h
+
+
+_HID_CODE = {"none": 0, "relu": 1}
+_OUT_CODE = {"none": 0, "relu": 1, "sigmoid": 2, "exp": 3}
+
+
+class _FusedMLPFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, hid: int, out: int, bf16: bool, *weights: torch.Tensor) -> torch.Tensor:
+        from ngpkit.ops.native import load
+
+        ext = load("mlp")
+        y = ext.forward(x, list(weights), hid, out, bf16)
+        ctx.save_for_backward(x, y, *weights)
+        ctx.codes = (hid, out, bf16)
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dy: torch.Tensor):
+        from ngpkit.ops.native import load
+
+        x, y, *weights = ctx.saved_tensors
+        hid, out, bf16 = ctx.codes
+        dx, dws = load("mlp").backward(x, weights, y, dy.contiguous().float(), hid, out, bf16, ctx.needs_input_grad[0])
+        return (dx if ctx.needs_input_grad[0] else None, None, None, None, *dws)
+
+
+def native_supports(x: torch.Tensor, weights: Sequence[torch.Tensor]) -> str | None:
+    """None when the native kernel can run this call, else the reason it cannot."""
+    if x.dtype != torch.float32 or any(w.dtype != torch.float32 for w in weights):
+        return "the native kernel takes float32 x and weights"
+    bad = [w.shape[0] for w in weights[:-1] if w.shape[0] % 16]
+    if bad:
+        return f"the native kernel needs hidden widths that are multiples of 16, got {bad}"
+    return None
+
+
+def fused_mlp(
+    x: torch.Tensor,
+    weights: Sequence[torch.Tensor],
+    hidden_activation: str = "relu",
+    output_activation: str = "none",
+    precision: str = "fp32",
+) -> torch.Tensor:
+    """(N, in) -> (N, out) through the bias-free MLP ``weights``; differentiable w.r.t. x and weights.
+
+    Dispatches to the native fused kernel where it is built and supports the call (see module doc),
+    else to ``fused_mlp_torch``; both compute the same math.
+    """
+    _check(x, weights, hidden_activation, output_activation, precision)
+    if use_native("mlp", x, *weights):
+        reason = native_supports(x, weights)
+        if reason is None:
+            ws = [w.contiguous() for w in weights]
+            return _FusedMLPFunction.apply(
+                x.contiguous(), _HID_CODE[hidden_activation], _OUT_CODE[output_activation], precision == "bf16", *ws
+            )
+        if get_backend() == "native":
+            raise NgpError(f"fused_mlp: backend 'native' cannot run this call: {reason}")
+    return fused_mlp_torch(x, weights, hidden_activation, output_activation, precision)
+
+
+def bf16_uses_amx() -> bool:
+    """True when precision='bf16' runs on AMX tiles here (else on the fp32 kernel with bf16 roundings)."""
+    from ngpkit.ops.native import load
+
+    ext = load("mlp")
+    return bool(ext is not None and ext.amx_available())

@@ -1,0 +1,277 @@
+"""Occupancy-grid ray marching into packed samples (Instant-NGP style).
+
+The grid: `n_cascades` cascades of `resolution`^3 cells; cascade k covers the box centre ± half * 2^k.
+Occupancy is a bitfield, uint8 [K * res^3 / 8]: cell (k, x, y, z) has linear index
+k res^3 + (x res + y) res + z, stored in bit (index & 7) of byte index >> 3.
+
+Marching, per ray, in float32 (the native kernel performs exactly these operations, so both backends
+emit bit-identical samples):
+
+- the ray is clipped to the outermost cascade and to [t_near, t_far]: t in [ts, te);
+  an optional jitter j in [0, 1) moves the start to ts + j dt(ts);
+- step length dt(t) = clamp(t cone_angle, min_step, max_step); with cone_angle 0 the steps lie on the
+  lattice t_i = ts + i dt (no accumulated rounding);
+- step [t0, t1 = min(t0 + dt, te)] is tested at its midpoint in cascade
+  mip = max(the finest cascade containing the point, the cascade whose cells are 2-4 dt wide);
+  an occupied step is emitted, an empty one makes the ray skip all later steps whose midpoint lies before
+  the point where the ray leaves that cell (Instant-NGP's jump to the next cell boundary, kept on the
+  step lattice so that samples do not depend on where a skip started);
+- at most `max_samples_per_ray` samples are emitted; `t_resume` tells where each ray stopped, so that
+  marching can continue from there (used by round-based inference rendering).
+
+Directions should be unit length: then dt is a world distance. Components below 1e-9 in magnitude are
+replaced by ±1e-9 so that the cell-exit distances stay finite.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from ngpkit.errors import NgpError
+from ngpkit.ops.backend import use_native
+
+_TINY_DIR = 1e-9
+_MAX_CASCADES = 24
+
+
+@dataclass(frozen=True)
+class GridMeta:
+    """Geometry of a cascaded occupancy grid: cascade 0 is centre ± half, cascade k is centre ± half * 2^k."""
+
+    center: tuple[float, float, float]
+    half: tuple[float, float, float]
+    n_cascades: int
+    resolution: int
+
+    @staticmethod
+    def from_aabb(aabb: torch.Tensor, n_cascades: int = 1, resolution: int = 128) -> "GridMeta":
+        aabb = torch.as_tensor(aabb, dtype=torch.float64)
+        if aabb.shape != (2, 3) or not bool((aabb[1] > aabb[0]).all()):
+            raise NgpError(f"occupancy grid: aabb must be [[min x,y,z],[max x,y,z]] with max > min, got {aabb.tolist()}")
+        if not 1 <= n_cascades <= _MAX_CASCADES:
+            raise NgpError(f"occupancy grid: n_cascades must be in 1..{_MAX_CASCADES}, got {n_cascades}")
+        if resolution < 4 or resolution % 4:
+            raise NgpError(f"occupancy grid: resolution must be a multiple of 4, got {resolution}")
+        center = ((aabb[0] + aabb[1]) / 2).tolist()
+        half = ((aabb[1] - aabb[0]) / 2).tolist()
+        return GridMeta(tuple(center), tuple(half), int(n_cascades), int(resolution))
+
+    @property
+    def n_cells(self) -> int:
+        return self.n_cascades * self.resolution**3
+
+    def default_steps(self) -> tuple[float, float]:
+        """(min_step, max_step) as Instant-NGP: sqrt(3)/1024 of the cascade-0 box side, and one cell diagonal
+        of the coarsest cascade."""
+        side = 2.0 * max(self.half)
+        return math.sqrt(3.0) / 1024.0 * side, math.sqrt(3.0) * side * 2 ** (self.n_cascades - 1) / self.resolution
+
+
+@dataclass
+class PackedSamples:
+    """Samples of R rays, packed: samples of ray r are ray_indices == r, at [t0, t1], ordered along the ray."""
+
+    ray_indices: torch.Tensor  # (S,) int64, sorted
+    t0: torch.Tensor  # (S,)
+    t1: torch.Tensor  # (S,)
+    packed_info: torch.Tensor  # (R, 2) int64: (start, count)
+    t_resume: torch.Tensor  # (R,): where each ray stopped (continue marching from here)
+
+    @property
+    def n_rays(self) -> int:
+        return int(self.packed_info.shape[0])
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.t0.shape[0])
+
+    @property
+    def deltas(self) -> torch.Tensor:
+        return self.t1 - self.t0
+
+    @property
+    def t_mids(self) -> torch.Tensor:
+        return (self.t0 + self.t1) * 0.5
+
+
+def _f32(value: float) -> torch.Tensor:
+    return torch.tensor(value, dtype=torch.float32)
+
+
+def _prepare(origins, dirs, t_near, t_far, meta: GridMeta, min_step, max_step, cone, jitter):
+    """Rays in cascade-0 grid units relative to the centre, clipped to the outermost cascade (shared by both paths)."""
+    o = origins.detach().to(torch.float32)
+    d = dirs.detach().to(torch.float32)
+    tiny = _f32(_TINY_DIR)
+    d = torch.where(d.abs() < tiny, torch.where(d < 0, -tiny, tiny), d)
+    center = torch.tensor(meta.center, dtype=torch.float32)
+    scale = torch.tensor([meta.resolution / (2.0 * h) for h in meta.half], dtype=torch.float32)
+    qo = ((o - center) * scale).contiguous()
+    qd = (d * scale).contiguous()
+    igd = (1.0 / qd).contiguous()
+    bound = _f32(meta.resolution / 2 * 2 ** (meta.n_cascades - 1))
+    ta = (-bound - qo) * igd
+    tb = (bound - qo) * igd
+    t_in = torch.minimum(ta, tb).amax(dim=1)
+    t_out = torch.maximum(ta, tb).amin(dim=1)
+    ts = torch.maximum(t_near.detach().to(torch.float32), t_in)
+    te = torch.minimum(t_far.detach().to(torch.float32), t_out).contiguous()
+    if jitter is not None:
+        dt0 = torch.minimum(torch.maximum(ts * _f32(cone), _f32(min_step)), _f32(max_step))
+        ts = ts + jitter.detach().to(torch.float32) * dt0
+    return qo, qd, igd, ts.contiguous(), te
+
+
+def _march_torch(qo, qd, igd, ts, te, bits, meta: GridMeta, min_step, max_step, cone, max_n):
+    """Reference marcher: the per-ray loop of the native kernel, vectorised over the rays still marching."""
+    n_rays = ts.shape[0]
+    res, n_casc = meta.resolution, meta.n_cascades
+    cells = res**3
+    hr, inv_hr = _f32(res / 2), _f32(2.0 / res)
+    dt_scale = _f32(res / max(meta.half))
+    f_min, f_max, f_cone = _f32(min_step), _f32(max_step), _f32(cone)
+    down = torch.tensor([2.0**-k for k in range(n_casc)], dtype=torch.float32)
+    up = torch.tensor([2.0**k for k in range(n_casc)], dtype=torch.float32)
+    half, zero, one = _f32(0.5), _f32(0.0), _f32(1.0)
+    lattice = float(f_cone) == 0.0
+    dtc = torch.minimum(torch.maximum(zero, f_min), f_max)
+    bits = bits.to(torch.int64)
+
+    step = torch.zeros(n_rays, dtype=torch.int64)  # lattice index i
+    t = ts.clone()
+    target = torch.full((n_rays,), -math.inf, dtype=torch.float32)
+    count = torch.zeros(n_rays, dtype=torch.int64)
+    t_resume = ts.clone()
+    out_r, out_t0, out_t1 = [], [], []
+    act = torch.arange(n_rays)
+    while act.numel():
+        a_ts, a_te = ts[act], te[act]
+        if lattice:
+            t0 = a_ts + step[act].to(torch.float32) * dtc
+            t1 = torch.minimum(a_ts + (step[act] + 1).to(torch.float32) * dtc, a_te)
+            go = t0 < a_te
+            dt = dtc.expand_as(t0)
+        else:
+            t0 = t[act]
+            dt = torch.minimum(torch.maximum(t0 * f_cone, f_min), f_max)
+            t1 = torch.minimum(t0 + dt, a_te)
+            go = (t0 < a_te) & (t1 > t0)
+        t_resume[act[~go]] = t0[~go]
+        act, a_ts, t0, t1, dt = act[go], a_ts[go], t0[go], t1[go], dt[go]
+        tm = (t0 + t1) * half
+        if not lattice:
+            skip = tm < target[act]
+            t[act[skip]] = t1[skip]
+            look = ~skip
+            keep_act = act[skip]
+            act, a_ts, t0, t1, dt, tm = act[look], a_ts[look], t0[look], t1[look], dt[look], tm[look]
+        q = qo[act] + qd[act] * tm[:, None]
+        if n_casc > 1:
+            u = q.abs().amax(dim=1) * inv_hr
+            e_pos = torch.frexp(u).exponent.to(torch.int64)
+            e_dt = torch.frexp(dt * dt_scale).exponent.to(torch.int64)
+            mip = torch.clamp(torch.maximum(e_pos.clamp(min=0), e_dt), max=n_casc - 1)
+        else:
+            mip = torch.zeros(act.numel(), dtype=torch.int64)
+        g = q * down[mip][:, None] + hr
+        fl = torch.floor(g)
+        ijk = fl.to(torch.int64).clamp(0, res - 1)
+        idx = mip * cells + (ijk[:, 0] * res + ijk[:, 1]) * res + ijk[:, 2]
+        occ = ((bits[idx >> 3] >> (idx & 7)) & 1).bool()
+        # occupied: emit and advance one step
+        r_occ = act[occ]
+        out_r.append(r_occ)
+        out_t0.append(t0[occ])
+        out_t1.append(t1[occ])
+        count[r_occ] += 1
+        if lattice:
+            step[r_occ] += 1
+        else:
+            t[r_occ] = t1[occ]
+        full = count[r_occ] >= max_n
+        r_full = r_occ[full]
+        t_resume[r_full] = a_ts[occ][full] + step[r_full].to(torch.float32) * dtc if lattice else t[r_full]
+        # empty: skip to the exit of the cell
+        emp = ~occ
+        r_emp = act[emp]
+        b = fl[emp] + (qd[r_emp] > zero).to(torch.float32)
+        tx = (b - g[emp]) * igd[r_emp] * up[mip[emp]][:, None]
+        dist = torch.maximum(torch.minimum(torch.minimum(tx[:, 0], tx[:, 1]), tx[:, 2]), zero)
+        tgt = tm[emp] + dist
+        target[r_emp] = tgt
+        if lattice:
+            k = torch.minimum(torch.ceil((tgt - a_ts[emp]) / dtc - half), _f32(1073741824.0)).to(torch.int64)
+            step[r_emp] = torch.maximum(step[r_emp] + 1, k)
+        else:
+            t[r_emp] = t1[emp]
+        still = torch.cat([r_occ[~full], r_emp])
+        act = torch.cat([keep_act, still]) if not lattice else still
+    ray_indices = torch.cat(out_r) if out_r else torch.zeros(0, dtype=torch.int64)
+    t0_all = torch.cat(out_t0) if out_t0 else torch.zeros(0)
+    t1_all = torch.cat(out_t1) if out_t1 else torch.zeros(0)
+    order = torch.sort(ray_indices, stable=True).indices
+    counts = torch.bincount(ray_indices, minlength=n_rays)
+    info = torch.stack([torch.cumsum(counts, 0) - counts, counts], dim=1)
+    return ray_indices[order], t0_all[order], t1_all[order], info, t_resume
+
+
+def march_rays(
+    origins: torch.Tensor,
+    dirs: torch.Tensor,
+    t_near: torch.Tensor | float,
+    t_far: torch.Tensor | float,
+    bitfield: torch.Tensor,
+    meta: GridMeta,
+    *,
+    min_step: float | None = None,
+    max_step: float | None = None,
+    cone_angle: float = 0.0,
+    max_samples_per_ray: int = 1024,
+    jitter: torch.Tensor | None = None,
+) -> PackedSamples:
+    """March rays through the occupancy grid; see the module docstring for the exact rule.
+
+    origins, dirs: (R, 3); t_near, t_far: (R,) or scalars; bitfield: uint8 [K res^3 / 8];
+    jitter: optional (R,) in [0, 1), the fraction of the first step by which each ray's start is moved.
+    min_step / max_step default to `meta.default_steps()`. Marching runs on the CPU; the float32
+    samples are returned on the device of `origins`.
+    """
+    if origins.dim() != 2 or origins.shape[1] != 3 or dirs.shape != origins.shape:
+        raise NgpError(f"march_rays: origins and dirs must be (R, 3), got {tuple(origins.shape)} and {tuple(dirs.shape)}")
+    n_rays = origins.shape[0]
+    t_near = torch.as_tensor(t_near, dtype=torch.float32).expand(n_rays)
+    t_far = torch.as_tensor(t_far, dtype=torch.float32).expand(n_rays)
+    if bitfield.dtype != torch.uint8 or bitfield.numel() * 8 != meta.n_cells:
+        raise NgpError(
+            f"march_rays: bitfield must be uint8 with {meta.n_cells // 8} bytes for {meta.n_cascades} cascade(s) "
+            f"of {meta.resolution}^3, got {bitfield.dtype} with {bitfield.numel()}"
+        )
+    default_min, default_max = meta.default_steps()
+    min_step = default_min if min_step is None else float(min_step)
+    max_step = default_max if max_step is None else float(max_step)
+    if not (min_step > 0 and max_step >= min_step) or cone_angle < 0:
+        raise NgpError(f"march_rays: need 0 < min_step <= max_step and cone_angle >= 0, got {min_step}, {max_step}, {cone_angle}")
+    if max_samples_per_ray < 1:
+        raise NgpError(f"march_rays: max_samples_per_ray must be >= 1, got {max_samples_per_ray}")
+    if jitter is not None and jitter.shape != (n_rays,):
+        raise NgpError(f"march_rays: jitter must be ({n_rays},), got {tuple(jitter.shape)}")
+    # round the step parameters to float32 once, so both paths see the same values
+    min_step, max_step, cone_angle = (float(_f32(v)) for v in (min_step, max_step, cone_angle))
+    device = origins.device
+    origins, dirs, t_near, t_far = origins.cpu(), dirs.cpu(), t_near.cpu(), t_far.cpu()
+    jitter = None if jitter is None else jitter.cpu()
+    qo, qd, igd, ts, te = _prepare(origins, dirs, t_near, t_far, meta, min_step, max_step, cone_angle, jitter)
+    bits = bitfield.detach().reshape(-1).cpu().contiguous()
+    if use_native("raymarch", qo, bits):
+        from ngpkit.ops.native import load
+
+        out = load("raymarch").march(
+            qo, qd, igd, ts, te, bits, meta.resolution, meta.n_cascades,
+            float(_f32(2.0 / meta.resolution)), float(_f32(meta.resolution / max(meta.half))), min_step, max_step, cone_angle, int(max_samples_per_ray),
+        )  # fmt: skip
+    else:
+        out = _march_torch(qo, qd, igd, ts, te, bits, meta, min_step, max_step, cone_angle, max_samples_per_ray)
+    return PackedSamples(*(x.to(device) for x in out))

@@ -1,0 +1,134 @@
+"""Stateless volume rendering over packed samples; the field is a callback.
+
+`field_fn(points[S,3], dirs[S,3]) -> (sigma[S], rgb[S,3])` evaluates the radiance field; samples come from a
+sampler (e.g. OccupancyGrid.march) as ngpkit.ops.raymarch.PackedSamples. Fields are evaluated at the
+midpoint of each sample interval. Depth is the expected ray distance sum_i w_i t_i (not divided by the
+opacity); the background colour fills the remaining transmittance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from ngpkit.errors import NgpError
+from ngpkit.ops.composite import composite
+from ngpkit.ops.raymarch import PackedSamples
+
+FieldFn = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+# (origins, dirs, t_near, t_far, max_samples_per_ray) -> PackedSamples
+MarchFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int], PackedSamples]
+
+
+@dataclass
+class Rendered:
+    """Per-ray render outputs; `weights` is per sample for render_packed and empty for round-based rendering."""
+
+    rgb: torch.Tensor  # (R, 3), background included
+    opacity: torch.Tensor  # (R,)
+    depth: torch.Tensor  # (R,)
+    weights: torch.Tensor  # (S,)
+    n_samples: int
+
+
+def sample_points(origins: torch.Tensor, dirs: torch.Tensor, samples: PackedSamples) -> tuple[torch.Tensor, torch.Tensor]:
+    """Midpoint positions [S,3] and the matching ray directions [S,3] of packed samples."""
+    ray_dirs = dirs.index_select(0, samples.ray_indices)
+    points = origins.index_select(0, samples.ray_indices) + ray_dirs * samples.t_mids[:, None]
+    return points, ray_dirs
+
+
+def _with_background(rgb: torch.Tensor, opacity: torch.Tensor, background: torch.Tensor | None) -> torch.Tensor:
+    if background is None:
+        return rgb
+    background = torch.as_tensor(background, dtype=rgb.dtype, device=rgb.device)
+    if background.shape not in ((3,), (rgb.shape[0], 3)):
+        raise NgpError(f"render: background must be (3,) or ({rgb.shape[0]}, 3), got {tuple(background.shape)}")
+    return rgb + (1.0 - opacity)[:, None] * background
+
+
+def _evaluate(field_fn: FieldFn, points: torch.Tensor, dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    sigma, rgb = field_fn(points, dirs)
+    n = points.shape[0]
+    sigma = sigma.reshape(-1)
+    if sigma.shape != (n,) or rgb.shape != (n, 3):
+        raise NgpError(f"render: field_fn must return sigma [{n}] and rgb [{n},3], got {tuple(sigma.shape)}, {tuple(rgb.shape)}")
+    return sigma, rgb
+
+
+def render_packed(
+    field_fn: FieldFn,
+    origins: torch.Tensor,
+    dirs: torch.Tensor,
+    samples: PackedSamples,
+    *,
+    background: torch.Tensor | None = None,
+    transmittance_threshold: float = 1e-4,
+) -> Rendered:
+    """Differentiable render of all given samples (training): one field call, one compositing pass."""
+    points, ray_dirs = sample_points(origins, dirs, samples)
+    sigma, rgb = _evaluate(field_fn, points, ray_dirs)
+    out = composite(
+        sigma, rgb, samples.deltas, samples.t_mids, samples.ray_indices, samples.n_rays,
+        packed_info=samples.packed_info, transmittance_threshold=transmittance_threshold,
+    )  # fmt: skip
+    return Rendered(_with_background(out.rgb, out.opacity, background), out.opacity, out.depth, out.weights, samples.n_samples)
+
+
+@torch.no_grad()
+def render_rounds(
+    field_fn: FieldFn,
+    march_fn: MarchFn,
+    origins: torch.Tensor,
+    dirs: torch.Tensor,
+    t_near: torch.Tensor | float,
+    t_far: torch.Tensor | float,
+    *,
+    background: torch.Tensor | None = None,
+    samples_per_round: int = 1 << 18,
+    max_steps_per_round: int = 64,
+    max_samples_per_ray: int = 1024,
+    transmittance_threshold: float = 1e-4,
+) -> Rendered:
+    """Inference render that marches in rounds and drops finished rays (no gradients).
+
+    Each round marches every live ray for k = clamp(samples_per_round / live rays, 1, max_steps_per_round)
+    more samples from where it stopped, evaluates the field once, composites, and folds the round into the
+    ray's colour with the transmittance so far. A ray stops when its marching ends, its transmittance falls
+    below `transmittance_threshold` (tested after each round, so the rest of that round still adds at most
+    the threshold's worth of weight), or it has `max_samples_per_ray` samples (never more).
+    """
+    n_rays = origins.shape[0]
+    t_cur = torch.as_tensor(t_near, dtype=torch.float32).expand(n_rays).clone()
+    t_far = torch.as_tensor(t_far, dtype=torch.float32).expand(n_rays)
+    rgb = origins.new_zeros(n_rays, 3)
+    depth = origins.new_zeros(n_rays)
+    trans = origins.new_ones(n_rays)
+    alive = torch.arange(n_rays)
+    used = 0  # samples per live ray so far: every live ray got k samples in each round
+    total = 0
+    while alive.numel() and used < max_samples_per_ray:
+        k = int(max(1, min(max_steps_per_round, samples_per_round // alive.numel(), max_samples_per_ray - used)))
+        o, d = origins[alive], dirs[alive]
+        samples = march_fn(o, d, t_cur[alive], t_far[alive], k)
+        counts = samples.packed_info[:, 1]
+        if samples.n_samples:
+            points, ray_dirs = sample_points(o, d, samples)
+            sigma, col = _evaluate(field_fn, points, ray_dirs)
+            out = composite(
+                sigma, col, samples.deltas, samples.t_mids, samples.ray_indices, alive.numel(),
+                packed_info=samples.packed_info, transmittance_threshold=0.0,
+            )  # fmt: skip
+            t_alive = trans[alive]
+            rgb[alive] += t_alive[:, None] * out.rgb
+            depth[alive] += t_alive * out.depth
+            trans[alive] = t_alive * (1.0 - out.opacity)
+            total += samples.n_samples
+        t_cur[alive] = samples.t_resume
+        used += k
+        keep = (counts == k) & (trans[alive] >= transmittance_threshold)
+        alive = alive[keep]
+    opacity = 1.0 - trans
+    return Rendered(_with_background(rgb, opacity, background), opacity, depth, origins.new_zeros(0), total)

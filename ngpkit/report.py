@@ -1,0 +1,304 @@
+"""Run reports: RUN/report.md and RUN/report.json with the dataset, method, config, steps, time,
+final metrics, the evaluation protocol, PSNR-vs-time and loss plots, and validation renders
+beside ground truth.
+
+Everything comes from files the run already holds (config.json, metrics.json(l), val/ renders,
+eval_<split>/metrics.json from `ngp eval`); `render_views` > 0 renders fresh validation views
+with the trained model instead of reusing the images the Trainer wrote.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ngpkit.errors import NgpError, RunError
+from ngpkit.runio import atomic_write_text, read_json, write_json
+
+PROTOCOL = ("Held-out views (the dataset's val/test split), images in [0, 1], composited on white for "
+            "Blender data; PSNR = -10 log10(MSE) computed per view and averaged over views; SSIM with an "
+            "11x11 Gaussian window, sigma = 1.5, K = (0.01, 0.03); LPIPS with the AlexNet backbone where "
+            "its weights are present. Validation during training uses the first few val views (PSNR only); "
+            "`ngp eval` applies the full protocol to a whole split.")
+REPORT_DIR = "report"
+
+
+def read_metrics_lines(run_dir: Path) -> list[dict]:
+    """The records of RUN/metrics.jsonl (train and val lines); a torn last line is skipped."""
+    path = Path(run_dir) / "metrics.jsonl"
+    records = []
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return records
+
+
+def read_evaluations(run_dir: Path) -> dict[str, dict]:
+    """split -> {"mean": {...}, "views": n} from RUN/eval_<split>/metrics.json written by `ngp eval`."""
+    out = {}
+    for path in sorted(Path(run_dir).glob("eval_*/metrics.json")):
+        try:
+            data = json.loads(path.read_text())
+            out[data.get("split", path.parent.name[5:])] = {"mean": data["mean"], "views": len(data.get("views", []))}
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue
+    return out
+
+
+def run_summary(run_dir: Path) -> dict:
+    """Method, data, steps, time and final metrics of a run (what `ngp runs` lists)."""
+    run_dir = Path(run_dir)
+    config = read_json(run_dir / "config.json")
+    if not isinstance(config, dict) or "method" not in config:
+        raise RunError(f"{run_dir / 'config.json'}: not a run config (no 'method')")
+    final, finished = {}, False
+    if (run_dir / "metrics.json").is_file():
+        final = dict(read_json(run_dir / "metrics.json").get("final", {}))
+        finished = True
+    else:  # interrupted or still training: the last logged line
+        lines = read_metrics_lines(run_dir)
+        if lines:
+            last = lines[-1]
+            vals = [r for r in lines if r.get("kind") == "val"]
+            final = {"step": last.get("step"), "train_seconds": last.get("train_seconds")}
+            if vals:
+                final["psnr"] = vals[-1].get("psnr")
+    return {
+        "run": str(run_dir),
+        "method": config["method"],
+        "data": config.get("data"),
+        "downscale": config.get("downscale", 1),
+        "finished": finished,
+        "final": final,
+        "evaluations": read_evaluations(run_dir),
+    }
+
+
+# --- plots ------------------------------------------------------------------------------------
+
+
+def _plot_psnr(records: list[dict], path: Path) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    val = [r for r in records if r.get("kind") == "val" and r.get("psnr") is not None]
+    train = [r for r in records if r.get("kind") == "train" and r.get("psnr") is not None]
+    if not val and not train:
+        return False
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    if train:
+        ax.plot([r["train_seconds"] for r in train], [r["psnr"] for r in train], lw=0.8, alpha=0.6,
+                label="training batch")
+    if val:
+        ax.plot([r["train_seconds"] for r in val], [r["psnr"] for r in val], "o-", label="validation views")
+    ax.set_xlabel("training time (s)")
+    ax.set_ylabel("PSNR (dB)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    _save_fig(fig, path)
+    return True
+
+
+def _plot_loss(records: list[dict], path: Path) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    train = [r for r in records if r.get("kind") == "train" and r.get("loss") is not None]
+    if not train:
+        return False
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    ax.plot([r["step"] for r in train], [r["loss"] for r in train], lw=1.0)
+    if all(r["loss"] > 0 for r in train):
+        ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("training loss")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    _save_fig(fig, path)
+    return True
+
+
+def _save_fig(fig, path: Path) -> None:
+    import io
+
+    import matplotlib.pyplot as plt
+
+    from ngpkit.runio import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+# --- validation renders -----------------------------------------------------------------------
+
+
+def _trainer_val_images(run_dir: Path, rows: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(label, render, ground truth) from the Trainer's RUN/val/step_*/ images (each is render | GT
+    side by side): one view at up to `rows` validation steps, evenly spaced, ending at the last."""
+    from PIL import Image
+
+    steps = sorted(p for p in (Path(run_dir) / "val").glob("step_*") if p.is_dir() and any(p.glob("*.png")))
+    if not steps:
+        return []
+    picks = sorted({int(round(i)) for i in np.linspace(0, len(steps) - 1, min(rows, len(steps)))})
+    out = []
+    for i in picks:
+        png = sorted(steps[i].glob("*.png"))[0]
+        img = np.asarray(Image.open(png).convert("RGB"), dtype=np.float32) / 255.0
+        half = img.shape[1] // 2
+        out.append((f"{png.stem}, step {int(steps[i].name[5:])}", img[:, :half], img[:, half:]))
+    return out
+
+
+def _fresh_val_images(run_dir: Path, count: int, device: str) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    from ngpkit.run import open_run
+    from ngpkit.tasks.radiance import pick_val_views
+
+    _, task, scene = open_run(run_dir, device=device)
+    out = []
+    for index in pick_val_views(scene, count):
+        render = task.render_view(scene, index)["rgb"]
+        out.append((scene.names[index], render, scene.image_float(index, task.background())))
+    return out
+
+
+def _val_grid(images: list[tuple[str, np.ndarray, np.ndarray]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ngpkit.metrics import psnr
+
+    fig, axes = plt.subplots(len(images), 2, figsize=(6, 3 * len(images)), dpi=100, squeeze=False)
+    for row, (label, render, gt) in enumerate(images):
+        axes[row, 0].imshow(np.clip(render, 0, 1), interpolation="nearest")
+        axes[row, 0].set_title(f"{label}: render, {psnr(render, gt):.2f} dB", fontsize=8)
+        axes[row, 1].imshow(np.clip(gt, 0, 1), interpolation="nearest")
+        axes[row, 1].set_title("ground truth", fontsize=8)
+        for ax in axes[row]:
+            ax.axis("off")
+    fig.tight_layout()
+    _save_fig(fig, path)
+
+
+# --- the report -------------------------------------------------------------------------------
+
+
+def _fmt(value, digits: int = 4) -> str:
+    if value is None:
+        return "n/a"
+    if isinstance(value, float):
+        return f"{value:.{digits}g}"
+    return str(value)
+
+
+def write_report(run_dir: Path, render_views: int = 0, device: str = "cpu") -> Path:
+    """Write RUN/report.md, RUN/report.json and RUN/report/*.png; returns the report.md path.
+
+    Validation renders: `render_views` > 0 renders that many val views with the trained model;
+    otherwise the Trainer's RUN/val/ images are reused (rendering 3 views if there are none)."""
+    run_dir = Path(run_dir)
+    summary = run_summary(run_dir)
+    config = read_json(run_dir / "config.json")
+    records = read_metrics_lines(run_dir)
+    history = read_json(run_dir / "metrics.json").get("history", []) if summary["finished"] else \
+        [r for r in records if r.get("kind") == "val"]
+    plot_dir = run_dir / REPORT_DIR
+    plots, notes = {}, []
+    if _plot_psnr(records, plot_dir / "psnr_vs_time.png"):
+        plots["psnr_vs_time"] = f"{REPORT_DIR}/psnr_vs_time.png"
+    else:
+        notes.append("no PSNR records in metrics.jsonl: no PSNR-vs-time plot")
+    if _plot_loss(records, plot_dir / "loss.png"):
+        plots["loss"] = f"{REPORT_DIR}/loss.png"
+    else:
+        notes.append("no training records in metrics.jsonl: no loss plot")
+    images, source = [], ""
+    try:
+        if render_views <= 0:
+            images, source = _trainer_val_images(run_dir, rows=4), "the Trainer's validation renders (RUN/val/)"
+        if not images:
+            images = _fresh_val_images(run_dir, render_views if render_views > 0 else 3, device)
+            source = "validation views rendered for this report"
+    except (NgpError, OSError) as exc:  # a missing dataset or checkpoint must not lose the rest of the report
+        notes.append(f"validation renders unavailable: {exc}")
+    if images:
+        _val_grid(images, plot_dir / "val_grid.png")
+        plots["val_grid"] = f"{REPORT_DIR}/val_grid.png"
+    final = summary["final"]
+    report = {
+        "run": run_dir.name,
+        "dataset": {"path": config.get("data"), "name": Path(str(config.get("data", ""))).name,
+                    "downscale": config.get("downscale", 1)},
+        "method": config["method"],
+        "config": {"model": config.get("model", {}), "train": config.get("train", {})},
+        "finished": summary["finished"],
+        "steps": final.get("step"),
+        "train_seconds": final.get("train_seconds"),
+        "final": final,
+        "evaluations": summary["evaluations"],
+        "protocol": PROTOCOL,
+        "plots": plots,
+        "val_renders": source if images else None,
+        "history": history,
+        "notes": notes,
+    }
+    write_json(run_dir / "report.json", report)
+    md = _markdown(report)
+    atomic_write_text(run_dir / "report.md", md)
+    return run_dir / "report.md"
+
+
+def _markdown(r: dict) -> str:
+    final = r["final"]
+    seconds = r["train_seconds"]
+    lines = [f"# Run report: {r['run']}", "",
+             "| | |", "|---|---|",
+             f"| dataset | `{r['dataset']['path']}` (downscale {r['dataset']['downscale']}) |",
+             f"| method | {r['method']} |",
+             f"| steps | {_fmt(r['steps'])} |",
+             f"| training time | {_fmt(seconds)} s" + (f" ({seconds / 60:.1f} min)" if seconds else "") + " |",
+             f"| status | {'finished' if r['finished'] else 'not finished (interrupted or still training)'} |"]
+    for key, value in final.items():
+        if key not in ("step", "train_seconds"):
+            lines.append(f"| final validation {key} | {_fmt(value)} |")
+    lines.append("")
+    if r["evaluations"]:
+        lines += ["## Evaluation (`ngp eval`)", "", "| split | views | PSNR | SSIM | LPIPS |", "|---|---|---|---|---|"]
+        for split, ev in r["evaluations"].items():
+            m = ev["mean"]
+            lines.append(f"| {split} | {ev['views']} | {_fmt(m.get('psnr'))} | {_fmt(m.get('ssim'))} | "
+                         f"{_fmt(m.get('lpips'))} |")
+        lines.append("")
+    lines += ["## Evaluation protocol", "", r["protocol"], ""]
+    plots = r["plots"]
+    if "psnr_vs_time" in plots or "loss" in plots:
+        lines += ["## Training curves", ""]
+        if "psnr_vs_time" in plots:
+            lines += [f"![PSNR vs training time]({plots['psnr_vs_time']})", ""]
+        if "loss" in plots:
+            lines += [f"![training loss]({plots['loss']})", ""]
+    if "val_grid" in plots:
+        lines += ["## Validation renders (left) beside ground truth (right)", "", f"From {r['val_renders']}.", "",
+                  f"![validation renders]({plots['val_grid']})", ""]
+    if r["history"]:
+        lines += ["## Validation history", "", "| step | time (s) | PSNR |", "|---|---|---|"]
+        lines += [f"| {h.get('step')} | {_fmt(h.get('train_seconds'))} | {_fmt(h.get('psnr'))} |" for h in r["history"]]
+        lines.append("")
+    lines += ["## Configuration", "", "```json", json.dumps(r["config"], indent=2), "```", ""]
+    if r["notes"]:
+        lines += ["## Notes", ""] + [f"- {n}" for n in r["notes"]] + [""]
+    return "\n".join(lines)

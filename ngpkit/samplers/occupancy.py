@@ -1,0 +1,203 @@
+"""Instant-NGP's cascaded occupancy grid: which cells can hold density, so that marching skips empty space.
+
+State (module buffers, saved with the model): an EMA density per cell `density` [K res^3] (a negative
+value marks a cell that no training camera sees: never occupied), the occupancy `occupancy` [K res^3]
+and its bitfield (see ngpkit.ops.raymarch for the layout). Cascade k covers centre ± half * 2^k.
+
+Update rule (every `update_interval` steps, Instant-NGP):
+- cells: during the first `warmup_steps` steps every cell once; afterwards `samples_fraction` * K res^3
+  uniformly random cells plus as many random currently occupied cells;
+- each chosen cell is evaluated at one uniformly jittered point inside it; several hits keep the maximum;
+- every cell decays, sampled ones take the fresh value if larger: density = max(0.95 density, fresh);
+- occupied iff density * min_step > min(threshold, mean over cascade 0 of density * min_step)
+  (`mean_clamp=True`, Instant-NGP's rule: early in training, when all densities are small, the cells
+  above the mean stay occupied); with `mean_clamp=False` simply density * min_step > threshold;
+- the inner half of cascade k >= 1 is covered by cascade k - 1: it is never evaluated, its occupancy is
+  the 2x2x2 OR-pool of the finer cascade (so a coarse lookup never misses finer occupied cells).
+Before the first update every cell is occupied.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch import nn
+
+from ngpkit.errors import NgpError
+from ngpkit.ops.raymarch import GridMeta, PackedSamples, march_rays
+
+DensityFn = Callable[[torch.Tensor], torch.Tensor]
+
+
+def pack_bits(occupancy: torch.Tensor) -> torch.Tensor:
+    """Bool [N] (N divisible by 8) -> uint8 [N / 8]; cell i is bit (i & 7) of byte i >> 3."""
+    weights = torch.tensor([1 << b for b in range(8)], dtype=torch.uint8, device=occupancy.device)
+    return (occupancy.reshape(-1, 8).to(torch.uint8) * weights).sum(dim=1).to(torch.uint8)
+
+
+class OccupancyGrid(nn.Module):
+    """A cascaded occupancy grid over `aabb` (cascade 0), with Instant-NGP's update rule; see the module docstring."""
+
+    def __init__(
+        self,
+        aabb: torch.Tensor,
+        n_cascades: int = 1,
+        resolution: int = 128,
+        *,
+        decay: float = 0.95,
+        threshold: float = 0.01,
+        mean_clamp: bool = True,
+        update_interval: int = 16,
+        warmup_steps: int = 256,
+        samples_fraction: float = 0.25,
+        min_step: float | None = None,
+        max_step: float | None = None,
+        chunk: int = 1 << 18,
+    ) -> None:
+        super().__init__()
+        self.meta = GridMeta.from_aabb(aabb, n_cascades, resolution)
+        if not 0.0 < decay <= 1.0 or threshold < 0 or update_interval < 1 or not 0.0 < samples_fraction <= 1.0:
+            raise NgpError(
+                "occupancy grid: need 0 < decay <= 1, threshold >= 0, update_interval >= 1, 0 < samples_fraction <= 1; "
+                f"got {decay}, {threshold}, {update_interval}, {samples_fraction}"
+            )
+        self.decay, self.threshold, self.mean_clamp = float(decay), float(threshold), bool(mean_clamp)
+        self.update_interval, self.warmup_steps = int(update_interval), int(warmup_steps)
+        self.samples_fraction, self.chunk = float(samples_fraction), int(chunk)
+        default_min, default_max = self.meta.default_steps()
+        self.min_step = default_min if min_step is None else float(min_step)
+        self.max_step = default_max if max_step is None else float(max_step)
+        n = self.meta.n_cells
+        self.register_buffer("density", torch.zeros(n))
+        self.register_buffer("occupancy", torch.ones(n, dtype=torch.bool))
+        self.register_buffer("bitfield", pack_bits(self.occupancy))
+        self.register_buffer("own", self._own_cells(), persistent=False)
+
+    # --- geometry -------------------------------------------------------------------------------------------
+    def _own_cells(self) -> torch.Tensor:
+        """Cells not covered by a finer cascade (all of cascade 0, the outer shell of the others)."""
+        res, k = self.meta.resolution, self.meta.n_cascades
+        own = torch.ones(k, res, res, res, dtype=torch.bool)
+        lo, hi = res // 4, 3 * res // 4
+        own[1:, lo:hi, lo:hi, lo:hi] = False
+        return own.reshape(-1)
+
+    def cell_points(self, cells: torch.Tensor, jitter: torch.Tensor | None = None) -> torch.Tensor:
+        """World positions of `cells` (linear indices), at the cell centre or at `jitter` in [0,1)^3 inside it."""
+        res = self.meta.resolution
+        per = res**3
+        k, rem = cells // per, cells % per
+        ijk = torch.stack([rem // (res * res), (rem // res) % res, rem % res], dim=1).to(torch.float32)
+        offset = torch.full_like(ijk, 0.5) if jitter is None else jitter
+        unit = (ijk + offset) / res * 2.0 - 1.0  # [-1, 1) within the cascade
+        center = torch.tensor(self.meta.center, dtype=torch.float32, device=cells.device)
+        half = torch.tensor(self.meta.half, dtype=torch.float32, device=cells.device)
+        return center + unit * half * (2.0 ** k.to(torch.float32))[:, None]
+
+    # --- update ---------------------------------------------------------------------------------------------
+    def _choose_cells(self, step: int) -> torch.Tensor:
+        own = self.own
+        if step < self.warmup_steps:
+            return own.nonzero().squeeze(1)
+        n = self.meta.n_cells
+        m = max(1, int(self.samples_fraction * n))
+        uniform = torch.randint(0, n, (m,), device=own.device)
+        uniform = uniform[own[uniform]]
+        occupied = (self.occupancy & own & (self.density >= 0)).nonzero().squeeze(1)
+        if occupied.numel() == 0:
+            return uniform
+        return torch.cat([uniform, occupied[torch.randint(0, occupied.numel(), (m,), device=own.device)]])
+
+    @torch.no_grad()
+    def update(self, step: int, density_fn: DensityFn, *, force: bool = False) -> bool:
+        """Refresh the grid from `density_fn` (world points [M,3] -> densities [M]) if `step` is an update step.
+
+        Returns True when an update ran. The density function is called in chunks of `chunk` points.
+        """
+        if not force and step % self.update_interval != 0:
+            return False
+        cells = self._choose_cells(step)
+        points = self.cell_points(cells, torch.rand(cells.numel(), 3, device=cells.device))
+        fresh_vals = torch.cat(
+            [density_fn(points[i : i + self.chunk]).reshape(-1).to(torch.float32) for i in range(0, len(points), self.chunk)]
+        )
+        if fresh_vals.shape != (cells.numel(),):
+            raise NgpError(f"occupancy update: density_fn returned {fresh_vals.numel()} values for {cells.numel()} points")
+        fresh = torch.zeros_like(self.density).scatter_reduce_(0, cells, fresh_vals.clamp(min=0), "amax")
+        updated = torch.maximum(self.density * self.decay, fresh)
+        self.density.copy_(torch.where(self.density < 0, self.density, updated))
+        self._refresh_occupancy()
+        return True
+
+    def _refresh_occupancy(self) -> None:
+        thickness = self.density * self.min_step
+        thr = self.threshold
+        if self.mean_clamp:
+            per = self.meta.resolution**3
+            thr = min(thr, float(thickness[:per].clamp(min=0).mean()))
+        occ = (thickness > thr) & self.own
+        res = self.meta.resolution
+        grid = occ.view(self.meta.n_cascades, res, res, res)
+        lo, hi, h = res // 4, 3 * res // 4, res // 2
+        for k in range(1, self.meta.n_cascades):
+            pooled = grid[k - 1].view(h, 2, h, 2, h, 2).any(dim=5).any(dim=3).any(dim=1)
+            grid[k, lo:hi, lo:hi, lo:hi] = pooled
+        self.occupancy.copy_(occ)
+        self.bitfield.copy_(pack_bits(occ))
+
+    @torch.no_grad()
+    def mark_unseen(self, c2w: torch.Tensor, fx, fy, cx, cy, width, height) -> int:
+        """Mark cells that no camera sees as never occupied (Instant-NGP does this for NeRF training).
+
+        Cameras: c2w (N,4,4) OpenGL camera-to-world, pinhole intrinsics per view (tensors (N,) or scalars).
+        A cell counts as seen when its bounding sphere projects, at least partly, inside an image in front of
+        a camera (distortion is ignored; the sphere margin covers it for moderate distortion). Returns the
+        number of cells marked.
+        """
+        n = c2w.shape[0]
+        per_view = [torch.as_tensor(v, dtype=torch.float32).expand(n) for v in (fx, fy, cx, cy, width, height)]
+        cells = torch.arange(self.meta.n_cells)
+        centers = self.cell_points(cells)
+        k = (cells // self.meta.resolution**3).to(torch.float32)
+        # twice the cell's half-diagonal: a margin for distortion and for the cell's extent
+        radius = 2.0 * torch.tensor(self.meta.half).norm() / self.meta.resolution * 2.0**k
+        seen = torch.zeros(self.meta.n_cells, dtype=torch.bool)
+        for v in range(n):
+            rot, pos = c2w[v, :3, :3].float(), c2w[v, :3, 3].float()
+            cam = (centers - pos) @ rot  # world -> camera (OpenGL: looking along -z)
+            depth = -cam[:, 2]
+            front = depth > -radius
+            d = depth.clamp(min=1e-6)
+            u = per_view[0][v] * cam[:, 0] / d + per_view[2][v]
+            w = -per_view[1][v] * cam[:, 1] / d + per_view[3][v]
+            mu, mw = per_view[0][v] * radius / d, per_view[1][v] * radius / d
+            inside = (u > -mu) & (u < per_view[4][v] + mu) & (w > -mw) & (w < per_view[5][v] + mw)
+            seen |= front & (inside | (depth < radius))
+        unseen = ~seen & self.own
+        self.density[unseen] = -1.0
+        self._refresh_occupancy()
+        return int(unseen.sum())
+
+    # --- queries --------------------------------------------------------------------------------------------
+    def occupancy_fraction(self) -> float:
+        """Fraction of own (non-duplicated) cells that are occupied."""
+        return float(self.occupancy[self.own].float().mean())
+
+    def march(
+        self,
+        origins: torch.Tensor,
+        dirs: torch.Tensor,
+        t_near: torch.Tensor | float,
+        t_far: torch.Tensor | float,
+        *,
+        cone_angle: float = 0.0,
+        max_samples_per_ray: int = 1024,
+        jitter: torch.Tensor | None = None,
+    ) -> PackedSamples:
+        """March rays through this grid with its step sizes (ngpkit.ops.raymarch.march_rays)."""
+        return march_rays(
+            origins, dirs, t_near, t_far, self.bitfield, self.meta,
+            min_step=self.min_step, max_step=self.max_step, cone_angle=cone_angle,
+            max_samples_per_ray=max_samples_per_ray, jitter=jitter,
+        )  # fmt: skip

@@ -1,0 +1,1 @@
+"""Live viewer: `ngp view RUN` or `ngp train ... --view` (see server.py)."""

@@ -1,0 +1,218 @@
+"""Fused MLP: native kernel vs the PyTorch reference (forward and every gradient), reference gradcheck."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from ngpkit.errors import NgpError
+from ngpkit.ops import get_backend, set_backend
+from ngpkit.ops.mlp import fused_mlp, fused_mlp_torch
+from ngpkit.ops.native import load
+
+# (widths, output activation): the Instant-NGP density and colour nets, a wide 3-input net, odd widths.
+SHAPES = [
+    ((32, 64, 16), "none"),
+    ((32, 64, 64, 3), "sigmoid"),
+    ((3, 128, 128, 1), "exp"),
+    ((16, 48, 64, 5), "relu"),
+]
+SIZES = [1, 37, 300, 1000]  # below, between and above the kernel's 128-row blocks
+
+
+@pytest.fixture(scope="module")
+def ext():
+    module = load("mlp")
+    if module is None:
+        pytest.skip("the native 'mlp' kernel could not be built on this machine")
+    return module
+
+
+@pytest.fixture
+def native_backend():
+    previous = get_backend()
+    set_backend("native")
+    yield
+    set_backend(previous)
+
+
+@pytest.fixture
+def fp32_engine(ext):
+    ext.set_amx_enabled(False)
+    yield
+    ext.set_amx_enabled(True)
+
+
+def _problem(widths, n, seed, dtype=torch.float32, scale=1.0):
+    gen = torch.Generator().manual_seed(seed)
+    x = (torch.randn(n, widths[0], generator=gen, dtype=dtype) * scale).requires_grad_()
+    ws = [
+        (torch.randn(o, i, generator=gen, dtype=dtype) * (2.0 / i) ** 0.5).requires_grad_()
+        for i, o in zip(widths[:-1], widths[1:])
+    ]
+    grad = torch.randn(n, widths[-1], generator=gen, dtype=dtype)
+    return x, ws, grad
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    """max |a - b| relative to max |b| (elementwise relative error is meaningless near zero)."""
+    return ((a - b).abs().max() / b.abs().max().clamp_min(1e-12)).item() if b.numel() else 0.0
+
+
+def _forward_backward(fn, x, ws, grad, **kw):
+    y = fn(x, ws, **kw)
+    grads = torch.autograd.grad(y, [x, *ws], grad)
+    return y, grads
+
+
+def _compare(x, ws, grad, out_act, precision, tol, ref_precision=None, hidden="relu"):
+    kw = dict(hidden_activation=hidden, output_activation=out_act)
+    y, g = _forward_backward(fused_mlp, x, ws, grad, precision=precision, **kw)
+    yr, gr = _forward_backward(fused_mlp_torch, x, ws, grad, precision=ref_precision or precision, **kw)
+    assert y.shape == yr.shape and y.dtype == torch.float32
+    assert _rel(y, yr) <= tol, f"forward: {_rel(y, yr):.2e}"
+    names = ["x"] + [f"W{k}" for k in range(len(ws))]
+    for name, a, b in zip(names, g, gr):
+        assert a.shape == b.shape
+        assert _rel(a, b) <= tol, f"d{name}: {_rel(a, b):.2e}"
+
+
+@pytest.mark.parametrize("widths,out_act", SHAPES)
+@pytest.mark.parametrize("n", SIZES)
+def test_fp32_parity(ext, native_backend, widths, out_act, n):
+    x, ws, grad = _problem(widths, n, seed=n + len(widths))
+    _compare(x, ws, grad, out_act, "fp32", 1e-5)
+
+
+@pytest.mark.parametrize("widths,out_act", SHAPES)
+@pytest.mark.parametrize("n", [37, 1000])
+def test_bf16_matches_bf16_reference(ext, native_backend, widths, out_act, n):
+    """Same roundings as the reference: only the fp32 accumulation order differs."""
+    x, ws, grad = _problem(widths, n, seed=7 * n + len(widths))
+    _compare(x, ws, grad, out_act, "bf16", 2e-3)
+
+
+@pytest.mark.parametrize("widths,out_act", SHAPES)
+def test_bf16_close_to_fp32(ext, native_backend, widths, out_act):
+    x, ws, grad = _problem(widths, 500, seed=3)
+    _compare(x, ws, grad, out_act, "bf16", 2e-2, ref_precision="fp32")
+
+
+@pytest.mark.parametrize("widths,out_act", SHAPES[:2])
+def test_bf16_emulation_engine(ext, native_backend, fp32_engine, widths, out_act):
+    """Where AMX is missing, the fp32 engine rounds like the AMX engine; forced here."""
+    assert not ext.amx_available()
+    x, ws, grad = _problem(widths, 300, seed=11)
+    _compare(x, ws, grad, out_act, "bf16", 2e-3)
+
+
+def test_bf16_engines_agree(ext, native_backend):
+    x, ws, grad = _problem((32, 64, 64, 3), 700, seed=5)
+    y_a, g_a = _forward_backward(fused_mlp, x, ws, grad, output_activation="sigmoid", precision="bf16")
+    ext.set_amx_enabled(False)
+    try:
+        y_b, g_b = _forward_backward(fused_mlp, x, ws, grad, output_activation="sigmoid", precision="bf16")
+    finally:
+        ext.set_amx_enabled(True)
+    for a, b in zip((y_a, *g_a), (y_b, *g_b)):
+        assert _rel(a, b) <= 2e-3
+
+
+def test_hidden_none_and_single_layer(ext, native_backend):
+    x, ws, grad = _problem((20, 32, 7), 130, seed=2)
+    _compare(x, ws, grad, "none", "fp32", 1e-5, hidden="none")
+    x, ws, grad = _problem((5, 9), 130, seed=4)  # one layer: no hidden width at all
+    _compare(x, ws, grad, "sigmoid", "fp32", 1e-5)
+
+
+@pytest.mark.parametrize("out_act,fn", [("none", lambda t: t), ("relu", torch.relu), ("sigmoid", torch.sigmoid), ("exp", torch.exp)])
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_identity_weight_gives_activation(ext, native_backend, out_act, fn, precision):
+    """One layer with W = I is the output activation itself (inputs exact in bf16)."""
+    x = (torch.randint(-64, 64, (257, 16)).float() / 16).requires_grad_()
+    w = torch.eye(16).requires_grad_()
+    y = fused_mlp(x, [w], output_activation=out_act, precision=precision)
+    torch.testing.assert_close(y, fn(x.detach()), rtol=2e-6, atol=1e-6)
+    (dx,) = torch.autograd.grad(y.sum(), [x])
+    expected = {"none": torch.ones_like(y), "relu": (y > 0).float(), "sigmoid": y * (1 - y), "exp": y}[out_act]
+    torch.testing.assert_close(dx, expected.detach(), rtol=2e-6 if precision == "fp32" else 8e-3, atol=1e-6)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_zero_batch(ext, native_backend, precision):
+    x, ws, grad = _problem((32, 64, 64, 3), 0, seed=0)
+    y = fused_mlp(x, ws, output_activation="sigmoid", precision=precision)
+    assert y.shape == (0, 3)
+    grads = torch.autograd.grad(y, [x, *ws], grad)
+    assert grads[0].shape == (0, 32)
+    for w, g in zip(ws, grads[1:]):
+        assert g.shape == w.shape and torch.count_nonzero(g) == 0
+
+
+def test_weights_only_and_noncontiguous(ext, native_backend):
+    x, ws, grad = _problem((32, 64, 16), 200, seed=9)
+    xt = x.detach().t().contiguous().t()  # same values, transposed strides, no grad
+    assert not xt.is_contiguous()
+    g = torch.autograd.grad(fused_mlp(xt, ws), ws, grad)
+    gr = torch.autograd.grad(fused_mlp_torch(xt, ws), ws, grad)
+    for a, b in zip(g, gr):
+        assert _rel(a, b) <= 1e-5
+
+
+def test_single_thread_matches(ext, native_backend):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        x, ws, grad = _problem((32, 64, 64, 3), 600, seed=21)
+        _compare(x, ws, grad, "sigmoid", "fp32", 1e-5)
+        _compare(x, ws, grad, "sigmoid", "bf16", 2e-3)
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("out_act", ["none", "relu", "sigmoid", "exp"])
+@pytest.mark.parametrize("hidden", ["relu", "none"])
+def test_reference_gradcheck(out_act, hidden):
+    x, ws, _ = _problem((4, 8, 8, 3), 6, seed=1, dtype=torch.float64)
+    assert torch.autograd.gradcheck(
+        lambda x_, *w_: fused_mlp_torch(x_, list(w_), hidden, out_act), (x, *ws), eps=1e-6, atol=1e-5
+    )
+
+
+def test_reference_matches_closed_form():
+    """Two layers by hand: sigmoid(W1 relu(W0 x))."""
+    x, ws, _ = _problem((6, 16, 2), 10, seed=8, dtype=torch.float64)
+    expected = torch.sigmoid(torch.relu(x @ ws[0].T) @ ws[1].T)
+    torch.testing.assert_close(fused_mlp_torch(x, ws, output_activation="sigmoid"), expected)
+
+
+def test_reference_bf16_rounds_operands():
+    x = torch.tensor([[1.0 + 2.0**-10]])  # not representable in bf16: rounds to 1.0
+    w = torch.tensor([[1.0]])
+    assert fused_mlp_torch(x, [w], precision="bf16").item() == 1.0
+    assert fused_mlp_torch(x, [w]).item() == 1.0 + 2.0**-10
+
+
+def test_bad_inputs():
+    x = torch.randn(4, 8)
+    with pytest.raises(NgpError, match=r"weights\[1\]"):
+        fused_mlp(x, [torch.randn(16, 8), torch.randn(3, 15)])
+    with pytest.raises(NgpError, match="output_activation"):
+        fused_mlp(x, [torch.randn(3, 8)], output_activation="tanh")
+    with pytest.raises(NgpError, match="precision"):
+        fused_mlp(x, [torch.randn(3, 8)], precision="fp16")
+    with pytest.raises(NgpError, match=r"\(N, in\)"):
+        fused_mlp(torch.randn(8), [torch.randn(3, 8)])
+
+
+def test_unsupported_shape_falls_back_or_raises(ext):
+    x, ws, grad = _problem((8, 20, 3), 50, seed=6)  # hidden width 20 is not a multiple of 16
+    previous = get_backend()
+    try:
+        set_backend("auto")
+        torch.testing.assert_close(fused_mlp(x, ws), fused_mlp_torch(x, ws), rtol=0, atol=0)
+        set_backend("native")
+        with pytest.raises(NgpError, match="multiples of 16"):
+            fused_mlp(x, ws)
+    finally:
+        set_backend(previous)
