@@ -88,7 +88,8 @@ class MeshSDF:
         self.prepared: PreparedMesh = prepare_mesh(self.vertices, self.faces)
         tri = self.prepared.tri.to(torch.float64)
         areas = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).norm(dim=-1) * 0.5
-        self._area_weights = (areas / areas.sum()).to(torch.float32)
+        cdf = torch.cumsum(areas, 0)
+        self._area_cdf = (cdf / cdf[-1]).to(torch.float64)
 
     @classmethod
     def from_file(cls, path: str | Path, margin: float = 0.05, sign: str = "auto") -> tuple["MeshSDF", MeshNormalization]:
@@ -109,8 +110,10 @@ class MeshSDF:
         return winding_number(points, self.prepared)
 
     def sample_surface(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """n points uniform over the surface area (face by area, then uniform barycentrics)."""
-        face = torch.multinomial(self._area_weights, n, replacement=True, generator=generator)
+        """n points uniform over the surface area (face by area via the inverse CDF, then uniform
+        barycentrics)."""
+        u = torch.rand(n, generator=generator, dtype=torch.float64)
+        face = torch.searchsorted(self._area_cdf, u, right=True).clamp_(max=self._area_cdf.numel() - 1)
         r = torch.rand(n, 2, generator=generator)
         s = r[:, :1].sqrt()
         w0, w1, w2 = 1.0 - s, s * (1.0 - r[:, 1:]), s * r[:, 1:]

@@ -253,6 +253,7 @@ def write_report(run_dir: Path, render_views: int = 0, device: str = "cpu") -> P
         "protocol": PROTOCOL,
         "plots": plots,
         "val_renders": source if images else None,
+        "val_render_labels": [label for label, _, _ in images],
         "history": history,
         "notes": notes,
     }

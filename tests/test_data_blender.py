@@ -37,6 +37,7 @@ def test_blender_views_poses_and_focal(tmp_path, with_extension):
     for view, (split, i) in enumerate(order):
         np.testing.assert_allclose(cams.c2w[view].numpy(), written[split]["poses"][i], atol=1e-6)
         assert scene.images[view].dtype == np.uint8 and scene.images[view].shape == (6, 8, 4)
+        assert scene.images[view].flags.writeable
         np.testing.assert_array_equal(scene.images[view], written[split]["images"][i])
     assert scene.white_background and not scene.forward_facing
     assert scene.near.tolist() == [2.0] * 7 and scene.far.tolist() == [6.0] * 7

@@ -197,3 +197,14 @@ def test_truncated_binary(tmp_path):
     (tmp_path / "sparse/0/images.bin").write_bytes(data[:-10])
     with pytest.raises(DatasetError, match=r"images.bin: truncated at byte"):
         load_scene(tmp_path)
+
+
+def test_image_size_must_match_camera(tmp_path):
+    build(tmp_path, n=3)
+    write_png(tmp_path / "images" / "view_01.png", pattern(H, W - 1, 3, 0))
+    with pytest.raises(DatasetError, match=r"images.txt: image 'view_01.png': image .*view_01.png is 11x10 but the file declares 12x10"):
+        load_scene(tmp_path)
+    (tmp_path / "images" / "view_01.png").unlink()
+    with pytest.warns(UserWarning, match=r"skipping 1 of 3 frames whose image is missing: images.txt image 'view_01.png'"):
+        scene = load_scene(tmp_path)
+    assert scene.names == ["view_00", "view_02"]

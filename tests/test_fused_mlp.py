@@ -92,10 +92,29 @@ def test_bf16_matches_bf16_reference(ext, native_backend, widths, out_act, n):
     _compare(x, ws, grad, out_act, "bf16", 2e-3)
 
 
+def _frobenius(a: torch.Tensor, b: torch.Tensor) -> float:
+    return ((a - b).norm() / b.norm().clamp_min(1e-12)).item()
+
+
 @pytest.mark.parametrize("widths,out_act", SHAPES)
 def test_bf16_close_to_fp32(ext, native_backend, widths, out_act):
-    x, ws, grad = _problem(widths, 500, seed=3)
-    _compare(x, ws, grad, out_act, "bf16", 2e-2, ref_precision="fp32")
+    """bf16 vs the fp32 reference, on bf16-exact x and W so that only the in-network roundings differ.
+
+    Without activations the chain is linear: forward and gradients agree to ~1e-2 elementwise.
+    With ReLU, rounding flips a few masks (pre-activations within a bf16 ulp of zero), and each flip
+    moves that row's gradient by a whole unit's contribution: gradients then agree to ~5% in norm.
+    """
+    for hidden, out, grad_tol, metric in (("none", "none", 2e-2, _rel), ("relu", out_act, 1e-1, _frobenius)):
+        x, ws, grad = _problem(widths, 500, seed=3)
+        with torch.no_grad():
+            for t in (x, *ws):
+                t.copy_(t.to(torch.bfloat16).float())
+        kw = dict(hidden_activation=hidden, output_activation=out)
+        y, g = _forward_backward(fused_mlp, x, ws, grad, precision="bf16", **kw)
+        yr, gr = _forward_backward(fused_mlp_torch, x, ws, grad, precision="fp32", **kw)
+        assert _rel(y, yr) <= 2e-2
+        for a, b in zip(g, gr):
+            assert metric(a, b) <= grad_tol, f"{hidden}: {metric(a, b):.2e}"
 
 
 @pytest.mark.parametrize("widths,out_act", SHAPES[:2])

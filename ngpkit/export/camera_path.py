@@ -317,7 +317,10 @@ def path_bounds(scene: Scene, cameras: Cameras) -> tuple[np.ndarray, np.ndarray]
 
 
 def _vector(value, n: int, where: str) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64) if isinstance(value, list) else None
+    try:
+        arr = np.asarray(value, dtype=np.float64) if isinstance(value, list) else None
+    except (TypeError, ValueError):
+        arr = None
     if arr is None or arr.shape != (n,) or not np.all(np.isfinite(arr)):
         raise NgpError(f"{where}: expected a list of {n} finite numbers, got {json.dumps(value)[:80]}")
     return arr

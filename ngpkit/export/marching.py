@@ -75,12 +75,22 @@ def extract_mesh(
     hi: tuple[float, float, float] = (1.0, 1.0, 1.0),
     level: float = 0.0,
     chunk: int = 1 << 18,
+    pad_value: float | None = None,
 ):
-    """Sample `field` on a grid over [lo, hi] and return the welded trimesh.Trimesh of its level set."""
+    """Sample `field` on a grid over [lo, hi] and return the welded trimesh.Trimesh of its level set.
+
+    With `pad_value` (> level: outside) the grid gets one extra layer of that value on every side,
+    so a surface that leaves the box is closed along the box instead of staying open.
+    """
     import trimesh
 
     volume = sample_grid(field, resolution, lo, hi, chunk)
-    verts, faces = marching_cubes(volume, level, lo, hi)
+    lo_a, hi_a = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    if pad_value is not None:
+        spacing = (hi_a - lo_a) / (resolution - 1)
+        volume = np.pad(volume, 1, mode="constant", constant_values=np.float32(pad_value))
+        lo_a, hi_a = lo_a - spacing, hi_a + spacing
+    verts, faces = marching_cubes(volume, level, tuple(lo_a), tuple(hi_a))
     return trimesh.Trimesh(verts, faces, process=True)
 
 

@@ -15,7 +15,9 @@ emit bit-identical samples):
   mip = max(the finest cascade containing the point, the cascade whose cells are 2-4 dt wide);
   an occupied step is emitted, an empty one makes the ray skip all later steps whose midpoint lies before
   the point where the ray leaves that cell (Instant-NGP's jump to the next cell boundary, kept on the
-  step lattice so that samples do not depend on where a skip started);
+  step lattice so that samples do not depend on where a skip started) or, when the whole 8^3-cell block
+  around it is empty, that block (a two-level lookup: fewer steps through empty space, same samples up
+  to rounding at cell faces);
 - at most `max_samples_per_ray` samples are emitted; `t_resume` tells where each ray stopped, so that
   marching can continue from there (used by round-based inference rendering).
 
@@ -53,8 +55,8 @@ class GridMeta:
             raise NgpError(f"occupancy grid: aabb must be [[min x,y,z],[max x,y,z]] with max > min, got {aabb.tolist()}")
         if not 1 <= n_cascades <= _MAX_CASCADES:
             raise NgpError(f"occupancy grid: n_cascades must be in 1..{_MAX_CASCADES}, got {n_cascades}")
-        if resolution < 4 or resolution % 4:
-            raise NgpError(f"occupancy grid: resolution must be a multiple of 4, got {resolution}")
+        if resolution < 8 or resolution % 8:
+            raise NgpError(f"occupancy grid: resolution must be a multiple of 8, got {resolution}")
         center = ((aabb[0] + aabb[1]) / 2).tolist()
         half = ((aabb[1] - aabb[0]) / 2).tolist()
         return GridMeta(tuple(center), tuple(half), int(n_cascades), int(resolution))
@@ -125,96 +127,100 @@ def _prepare(origins, dirs, t_near, t_far, meta: GridMeta, min_step, max_step, c
     return qo, qd, igd, ts.contiguous(), te
 
 
-def _march_torch(qo, qd, igd, ts, te, bits, meta: GridMeta, min_step, max_step, cone, max_n):
-    """Reference marcher: the per-ray loop of the native kernel, vectorised over the rays still marching."""
+def block_field(bits: torch.Tensor, meta: GridMeta) -> torch.Tensor:
+    """uint8 [K (res/8)^3]: 1 where an 8^3-cell block has an occupied cell (z runs of 8 cells are one byte)."""
+    res, nb = meta.resolution, meta.resolution // 8
+    b = bits.view(meta.n_cascades, nb, 8, nb, 8, nb)
+    return (b.amax(dim=(2, 4)) > 0).to(torch.uint8).reshape(-1).contiguous()
+
+
+def _march_torch(qo, qd, igd, ts, te, bits, blocks, meta: GridMeta, min_step, max_step, cone, max_n):
+    """Reference marcher: one step of every ray still marching per iteration, the native kernel's step math."""
     n_rays = ts.shape[0]
-    res, n_casc = meta.resolution, meta.n_cascades
-    cells = res**3
+    res, n_casc, nb = meta.resolution, meta.n_cascades, meta.resolution // 8
     hr, inv_hr = _f32(res / 2), _f32(2.0 / res)
     dt_scale = _f32(res / max(meta.half))
     f_min, f_max, f_cone = _f32(min_step), _f32(max_step), _f32(cone)
     down = torch.tensor([2.0**-k for k in range(n_casc)], dtype=torch.float32)
     up = torch.tensor([2.0**k for k in range(n_casc)], dtype=torch.float32)
-    half, zero, one = _f32(0.5), _f32(0.0), _f32(1.0)
+    up8 = up * 8
+    half, eighth, zero = _f32(0.5), _f32(0.125), _f32(0.0)
     lattice = float(f_cone) == 0.0
     dtc = torch.minimum(torch.maximum(zero, f_min), f_max)
-    bits = bits.to(torch.int64)
+    inv_dtc = 1.0 / dtc
+    bits, blocks = bits.to(torch.int64), blocks.bool()
 
     step = torch.zeros(n_rays, dtype=torch.int64)  # lattice index i
-    t = ts.clone()
+    t = ts.clone()  # cone mode: current t
     target = torch.full((n_rays,), -math.inf, dtype=torch.float32)
     count = torch.zeros(n_rays, dtype=torch.int64)
-    t_resume = ts.clone()
+    t_resume = torch.empty_like(ts)
     out_r, out_t0, out_t1 = [], [], []
+
+    def finish(rays: torch.Tensor) -> None:
+        t_resume[rays] = ts[rays] + step[rays].to(torch.float32) * dtc if lattice else t[rays]
+
     act = torch.arange(n_rays)
     while act.numel():
         a_ts, a_te = ts[act], te[act]
         if lattice:
             t0 = a_ts + step[act].to(torch.float32) * dtc
             t1 = torch.minimum(a_ts + (step[act] + 1).to(torch.float32) * dtc, a_te)
-            go = t0 < a_te
             dt = dtc.expand_as(t0)
+            valid = t0 < a_te
         else:
             t0 = t[act]
             dt = torch.minimum(torch.maximum(t0 * f_cone, f_min), f_max)
             t1 = torch.minimum(t0 + dt, a_te)
-            go = (t0 < a_te) & (t1 > t0)
-        t_resume[act[~go]] = t0[~go]
-        act, a_ts, t0, t1, dt = act[go], a_ts[go], t0[go], t1[go], dt[go]
+            valid = (t0 < a_te) & (t1 > t0)
+        finish(act[~valid])
+        act, a_ts, t0, t1, dt = act[valid], a_ts[valid], t0[valid], t1[valid], dt[valid]
         tm = (t0 + t1) * half
-        if not lattice:
-            skip = tm < target[act]
-            t[act[skip]] = t1[skip]
-            look = ~skip
-            keep_act = act[skip]
-            act, a_ts, t0, t1, dt, tm = act[look], a_ts[look], t0[look], t1[look], dt[look], tm[look]
-        q = qo[act] + qd[act] * tm[:, None]
+        a_qd = qd[act]
+        q = qo[act] + a_qd * tm[:, None]
         if n_casc > 1:
             u = q.abs().amax(dim=1) * inv_hr
-            e_pos = torch.frexp(u).exponent.to(torch.int64)
+            e_pos = torch.frexp(u).exponent.to(torch.int64).clamp(min=0)
             e_dt = torch.frexp(dt * dt_scale).exponent.to(torch.int64)
-            mip = torch.clamp(torch.maximum(e_pos.clamp(min=0), e_dt), max=n_casc - 1)
+            mip = torch.clamp(torch.maximum(e_pos, e_dt), max=n_casc - 1)
         else:
             mip = torch.zeros(act.numel(), dtype=torch.int64)
         g = q * down[mip][:, None] + hr
+        bg = g * eighth
+        fb = torch.floor(bg)
+        bijk = fb.to(torch.int64).clamp(0, nb - 1)
+        block_occ = blocks[mip * nb**3 + (bijk[:, 0] * nb + bijk[:, 1]) * nb + bijk[:, 2]]
         fl = torch.floor(g)
         ijk = fl.to(torch.int64).clamp(0, res - 1)
-        idx = mip * cells + (ijk[:, 0] * res + ijk[:, 1]) * res + ijk[:, 2]
-        occ = ((bits[idx >> 3] >> (idx & 7)) & 1).bool()
-        # occupied: emit and advance one step
-        r_occ = act[occ]
-        out_r.append(r_occ)
-        out_t0.append(t0[occ])
-        out_t1.append(t1[occ])
-        count[r_occ] += 1
+        idx = mip * res**3 + (ijk[:, 0] * res + ijk[:, 1]) * res + ijk[:, 2]
+        occ = block_occ & ((bits[idx >> 3] >> (idx & 7)) & 1).bool()
+        # where the ray leaves the empty block (block empty) or the empty cell (block occupied)
+        bo = block_occ[:, None]
+        sel_f, sel_g = torch.where(bo, fl, fb), torch.where(bo, g, bg)
+        scale = torch.where(block_occ, up[mip], up8[mip])[:, None]
+        tx = (sel_f + (a_qd > zero).to(torch.float32) - sel_g) * igd[act] * scale
+        tgt = tm + torch.maximum(torch.minimum(torch.minimum(tx[:, 0], tx[:, 1]), tx[:, 2]), zero)
         if lattice:
-            step[r_occ] += 1
+            emit = occ
+            k = torch.minimum(torch.ceil((tgt - a_ts) * inv_dtc - half), _f32(1073741824.0)).to(torch.int64)
+            step[act] = torch.where(occ, step[act] + 1, torch.maximum(step[act] + 1, k))
         else:
-            t[r_occ] = t1[occ]
-        full = count[r_occ] >= max_n
-        r_full = r_occ[full]
-        t_resume[r_full] = a_ts[occ][full] + step[r_full].to(torch.float32) * dtc if lattice else t[r_full]
-        # empty: skip to the exit of the cell
-        emp = ~occ
-        r_emp = act[emp]
-        b = fl[emp] + (qd[r_emp] > zero).to(torch.float32)
-        tx = (b - g[emp]) * igd[r_emp] * up[mip[emp]][:, None]
-        dist = torch.maximum(torch.minimum(torch.minimum(tx[:, 0], tx[:, 1]), tx[:, 2]), zero)
-        tgt = tm[emp] + dist
-        target[r_emp] = tgt
-        if lattice:
-            k = torch.minimum(torch.ceil((tgt - a_ts[emp]) / dtc - half), _f32(1073741824.0)).to(torch.int64)
-            step[r_emp] = torch.maximum(step[r_emp] + 1, k)
-        else:
-            t[r_emp] = t1[emp]
-        still = torch.cat([r_occ[~full], r_emp])
-        act = torch.cat([keep_act, still]) if not lattice else still
+            skip = tm < target[act]
+            emit = occ & ~skip
+            target[act] = torch.where(skip | occ, target[act], tgt)
+            t[act] = t1
+        out_r.append(act[emit])
+        out_t0.append(t0[emit])
+        out_t1.append(t1[emit])
+        count[act] += emit.to(torch.int64)
+        full = count[act] >= max_n
+        finish(act[full])
+        act = act[~full]
     ray_indices = torch.cat(out_r) if out_r else torch.zeros(0, dtype=torch.int64)
     t0_all = torch.cat(out_t0) if out_t0 else torch.zeros(0)
     t1_all = torch.cat(out_t1) if out_t1 else torch.zeros(0)
     order = torch.sort(ray_indices, stable=True).indices
-    counts = torch.bincount(ray_indices, minlength=n_rays)
-    info = torch.stack([torch.cumsum(counts, 0) - counts, counts], dim=1)
+    info = torch.stack([torch.cumsum(count, 0) - count, count], dim=1)
     return ray_indices[order], t0_all[order], t1_all[order], info, t_resume
 
 
@@ -265,13 +271,14 @@ def march_rays(
     jitter = None if jitter is None else jitter.cpu()
     qo, qd, igd, ts, te = _prepare(origins, dirs, t_near, t_far, meta, min_step, max_step, cone_angle, jitter)
     bits = bitfield.detach().reshape(-1).cpu().contiguous()
+    blocks = block_field(bits, meta)
     if use_native("raymarch", qo, bits):
         from ngpkit.ops.native import load
 
         out = load("raymarch").march(
-            qo, qd, igd, ts, te, bits, meta.resolution, meta.n_cascades,
+            qo, qd, igd, ts, te, bits, blocks, meta.resolution, meta.n_cascades,
             float(_f32(2.0 / meta.resolution)), float(_f32(meta.resolution / max(meta.half))), min_step, max_step, cone_angle, int(max_samples_per_ray),
         )  # fmt: skip
     else:
-        out = _march_torch(qo, qd, igd, ts, te, bits, meta, min_step, max_step, cone_angle, max_samples_per_ray)
+        out = _march_torch(qo, qd, igd, ts, te, bits, blocks, meta, min_step, max_step, cone_angle, max_samples_per_ray)
     return PackedSamples(*(x.to(device) for x in out))

@@ -85,12 +85,37 @@ def bilinear_sample(pixels: torch.Tensor, uv: torch.Tensor, scale: float = 1.0) 
     y1 = (y0f.long() + 1).clamp(0, h - 1) * w
 
     def gather(idx: torch.Tensor) -> torch.Tensor:
-        return flat.index_select(0, idx).float()
+        return _gather_rows(flat, idx).float()
 
     top = gather(y0 + x0) * (1 - fx) + gather(y0 + x1) * fx
     bottom = gather(y1 + x0) * (1 - fx) + gather(y1 + x1) * fx
     out = top * (1 - fy) + bottom * fy
     return out * scale if scale != 1.0 else out
+
+
+_ROW_TYPES = {2: torch.int16, 4: torch.int32, 8: torch.int64}
+
+
+def _gather_rows(flat: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """flat[idx] for an (M, C) tensor; rows of 2, 4 or 8 bytes are gathered as single integers,
+    which is several times faster than a row gather of small float16 / uint8 rows."""
+    c = flat.shape[1]
+    as_int = _ROW_TYPES.get(c * flat.element_size())
+    if as_int is None or not flat.is_contiguous():
+        return flat.index_select(0, idx)
+    return flat.view(as_int).reshape(-1).index_select(0, idx).view(flat.dtype).reshape(-1, c)
+
+
+def pack_rgb(image: StoredImage) -> torch.Tensor:
+    """(H, W, 4) tensor whose first three channels are the image's RGB, in the storage dtype, so
+    a pixel is one 4- or 8-byte word for `bilinear_sample` (still compact: no float32 copy).
+    RGBA storage is used as it is (the alpha channel is never read); otherwise the 4th is zero."""
+    px = image.pixels
+    if px.shape[2] == 4 and px.flags.c_contiguous and px.flags.writeable:
+        return torch.from_numpy(px)
+    out = np.zeros((image.height, image.width, 4), dtype=px.dtype)
+    out[..., :3] = image.rgb()
+    return torch.from_numpy(out)
 
 
 def pixel_centres(width: int, height: int, rows: slice | None = None) -> torch.Tensor:
@@ -119,9 +144,7 @@ class ImageTask:
         self.config = config
         self.image = image if image is not None else read_image(config.image)
         self.device = torch.device(device)
-        rgb = self.image.rgb()
-        rgb = rgb if rgb.flags.c_contiguous and rgb.flags.writeable else rgb.copy()
-        self.pixels = torch.from_numpy(rgb).to(self.device)  # compact dtype, (H, W, 3)
+        self.pixels = pack_rgb(self.image).to(self.device)  # compact dtype, (H, W, 4): RGB + unused
         self.scale = self.image.scale
         self.field = make_field(config, self.image.width, self.image.height).to(self.device)
 
@@ -134,7 +157,7 @@ class ImageTask:
 
     def train_step(self, step: int, generator: torch.Generator) -> StepOutput:
         uv = torch.rand(self.config.batch, 2, generator=generator).to(self.device)
-        target = bilinear_sample(self.pixels, uv, self.scale)
+        target = bilinear_sample(self.pixels, uv, self.scale)[:, :3]
         pred = self.field(uv)
         loss = torch.mean((pred - target) ** 2)
         with torch.no_grad():
@@ -166,7 +189,7 @@ class ImageTask:
     def psnr(self) -> float:
         """PSNR of the reconstruction at the pixel centres (all of them, or a fixed subset)."""
         h, w = self.image.height, self.image.width
-        flat = self.pixels.reshape(h * w, 3)
+        flat = self.pixels.reshape(h * w, 4)[:, :3]
         if h * w <= self.config.val_max_pixels:
             total, count = 0.0, 0
             rows_per_chunk = max(1, self.config.render_chunk // w)
@@ -209,7 +232,7 @@ class ImageTask:
         ys = (top + t) / h
         uv = torch.stack([xs.repeat(n), ys.repeat_interleave(n)], dim=1)
         recon = to_display(self.predict(uv).reshape(n, n, 3).numpy(), self.image.linear)
-        src = self.pixels[top : top + size, left : left + size].float().cpu().numpy() * self.scale
+        src = self.pixels[top : top + size, left : left + size, :3].float().cpu().numpy() * self.scale
         orig = to_display(np.repeat(np.repeat(src, zoom, axis=0), zoom, axis=1), self.image.linear)
         gap = np.full((n, max(2, n // 64), 3), 255, dtype=np.uint8)
         return np.concatenate([recon, gap, orig], axis=1)

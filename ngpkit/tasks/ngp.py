@@ -87,9 +87,19 @@ def _frustum_aabb(scene: Scene) -> np.ndarray:
     return np.stack([pts.min(0), pts.max(0)])
 
 
+def n_cascades_for(scene: Scene) -> int:
+    """One cascade per power of two of the scene extent: instant-ngp's aabb_scale where the data has
+    it (cascade 0 is the unit cube), else 1."""
+    aabb_scale = float(scene.meta.get("aabb_scale", 1.0)) if scene.format == "instant-ngp" else 1.0
+    return max(1, int(math.ceil(math.log2(max(aabb_scale, 1.0)))) + 1)
+
+
 def ngp_normalization(scene: Scene) -> Normalization:
-    """Blender-like object scenes: their AABB onto the unit cube. Real captures: the box of the
+    """Blender-like object scenes: their AABB onto the unit cube. instant-ngp data: already in
+    instant-ngp's frame (the reader applied scale and offset). Other real captures: the box of the
     camera frusta (near to far) onto the unit cube."""
+    if scene.format == "instant-ngp":
+        return Normalization()
     if scene.white_background or scene.format == "blender":
         return unit_cube_normalization(scene)
     import dataclasses
@@ -101,10 +111,10 @@ class NgpTask(RadianceTask):
     def __init__(self, scene: Scene, config: NgpConfig, device: torch.device):
         super().__init__(scene, device, val_views=config.val_views, normalize_dirs=True)
         self.config = config
-        self.synthetic = scene.white_background or scene.format == "blender"
+        self.synthetic = scene.format == "blender" or (scene.white_background and scene.format != "instant-ngp")
         self.cone_angle = config.cone_angle if config.cone_angle is not None else (0.0 if self.synthetic else 1 / 256)
         # Cascades: the unit cube, and one more per power of two needed to hold the cameras' far points.
-        n_cascades = 1 if self.synthetic else int(scene.meta.get("n_cascades", 1))
+        n_cascades = n_cascades_for(scene)
         self.grid = OccupancyGrid(torch.tensor([[0.0] * 3, [1.0] * 3]), n_cascades=n_cascades,
                                   resolution=config.grid_resolution, decay=config.grid_decay,
                                   threshold=config.grid_threshold, warmup_steps=config.grid_warmup,

@@ -60,6 +60,12 @@ class FairLock:
             self._serving += 1
             self._cond.notify_all()
 
+    @property
+    def waiting(self) -> int:
+        """Threads queued behind the holder."""
+        with self._cond:
+            return max(self._next - self._serving - 1, 0)
+
     def __enter__(self) -> "FairLock":
         self.acquire()
         return self

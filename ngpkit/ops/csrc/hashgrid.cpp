@@ -9,6 +9,7 @@
 #include <torch/extension.h>
 
 #include <omp.h>
+#include <sys/mman.h>
 
 #include <algorithm>
 #include <cstdint>
@@ -30,6 +31,17 @@ struct Level {
   uint32_t mask;     // T - 1
   bool dense;
 };
+
+// Ask for transparent huge pages on the 2 MiB-aligned interior of a buffer: hashed levels are
+// read and written at random, and with 4 KiB pages nearly every access misses the TLB.
+void advise_hugepages(void* ptr, size_t bytes) {
+#ifdef MADV_HUGEPAGE
+  constexpr uintptr_t kHuge = uintptr_t(2) << 20;
+  const uintptr_t begin = (reinterpret_cast<uintptr_t>(ptr) + kHuge - 1) & ~(kHuge - 1);
+  const uintptr_t end = (reinterpret_cast<uintptr_t>(ptr) + bytes) & ~(kHuge - 1);
+  if (end > begin) madvise(reinterpret_cast<void*>(begin), end - begin, MADV_HUGEPAGE);  // advisory only
+#endif
+}
 
 std::vector<Level> make_levels(const std::vector<int64_t>& res, const std::vector<int64_t>& offsets,
                                const std::vector<int64_t>& dense, int64_t log2_T) {
@@ -137,47 +149,130 @@ inline void corners(const T* __restrict x, int64_t n0, int count, const Level& l
     corners_kind<T, D, true, kWantDx>(x + n0 * D, count, lv, b);
 }
 
-// FC > 0: compile-time feature count; FC == 0: runtime count F.
+template <typename T, int D>
+inline void prefetch_rows(const T* tab, int F, int count, const Block<T, D>& b) {
+  for (int c = 0; c < (1 << D); ++c)
+    for (int j = 0; j < count; ++j) __builtin_prefetch(tab + int64_t(b.row[c][j]) * F, 0, 3);
+}
+
+// out[j] = sum_c w_c t[row_c] for the points of a block at one level (FC > 0: compile-time F).
+template <typename T, int D, int FC>
+inline void gather_block(const T* __restrict tab, T* __restrict out, int64_t out_stride, int F_rt, int count,
+                         const Block<T, D>& b) {
+  constexpr int C = 1 << D;
+  const int F = FC > 0 ? FC : F_rt;
+  for (int j = 0; j < count; ++j) {
+    T* __restrict o = out + j * out_stride;
+    if constexpr (FC > 0) {
+      T acc[FC] = {};
+      for (int c = 0; c < C; ++c) {
+        const T* t = tab + int64_t(b.row[c][j]) * FC;
+        const T w = b.w[c][j];
+        for (int f = 0; f < FC; ++f) acc[f] += w * t[f];
+      }
+      for (int f = 0; f < FC; ++f) o[f] = acc[f];
+    } else {
+      for (int f = 0; f < F; ++f) o[f] = T(0);
+      for (int c = 0; c < C; ++c) {
+        const T* t = tab + int64_t(b.row[c][j]) * F;
+        const T w = b.w[c][j];
+        for (int f = 0; f < F; ++f) o[f] += w * t[f];
+      }
+    }
+  }
+}
+
+// grad[row_c] += w_c g[j] for the points of a block at one level. Consecutive points in the same
+// cell (common along rays at coarse levels) are summed in registers first, which breaks the chain
+// of dependent read-modify-writes on the same rows.
+template <typename T, int D, int FC>
+inline void scatter_block(const T* __restrict g, int64_t g_stride, T* __restrict grad, int F_rt, int count,
+                          const Block<T, D>& b) {
+  constexpr int C = 1 << D;
+  const int F = FC > 0 ? FC : F_rt;
+  if constexpr (FC > 0) {
+    if (g_variant & 32) {
+      T acc[C][FC] = {};
+      for (int j = 0; j < count; ++j) {
+        const T* __restrict gj = g + j * g_stride;
+        if (j > 0) {
+          bool same = true;
+          for (int c = 0; c < C; ++c) same &= b.row[c][j] == b.row[c][j - 1];
+          if (!same) {
+            for (int c = 0; c < C; ++c) {
+              T* t = grad + int64_t(b.row[c][j - 1]) * FC;
+              for (int f = 0; f < FC; ++f) {
+                t[f] += acc[c][f];
+                acc[c][f] = T(0);
+              }
+            }
+          }
+        }
+        for (int c = 0; c < C; ++c) {
+          const T w = b.w[c][j];
+          for (int f = 0; f < FC; ++f) acc[c][f] += w * gj[f];
+        }
+      }
+      for (int c = 0; c < C; ++c) {
+        T* t = grad + int64_t(b.row[c][count - 1]) * FC;
+        for (int f = 0; f < FC; ++f) t[f] += acc[c][f];
+      }
+      return;
+    }
+  }
+  for (int j = 0; j < count; ++j) {
+    const T* __restrict gj = g + j * g_stride;
+    if constexpr (FC > 0) {
+      T gv[FC];
+      for (int f = 0; f < FC; ++f) gv[f] = gj[f];
+      for (int c = 0; c < C; ++c) {
+        T* t = grad + int64_t(b.row[c][j]) * FC;
+        const T w = b.w[c][j];
+        for (int f = 0; f < FC; ++f) t[f] += w * gv[f];
+      }
+    } else {
+      for (int c = 0; c < C; ++c) {
+        T* t = grad + int64_t(b.row[c][j]) * F;
+        const T w = b.w[c][j];
+        for (int f = 0; f < F; ++f) t[f] += w * gj[f];
+      }
+    }
+  }
+}
+
 template <typename T, int D, int FC>
 void forward_impl(const T* x, const T* table, T* out, int64_t n, int F_rt, const std::vector<Level>& levels,
                   int threads) {
-  constexpr int C = 1 << D;
   const int F = FC > 0 ? FC : F_rt;
   const int L = static_cast<int>(levels.size());
   const int64_t LF = int64_t(L) * F;
   const int64_t n_blocks = (n + kBlock - 1) / kBlock;
 #pragma omp parallel num_threads(threads)
   {
-    Block<T, D> b;
+    Block<T, D> b[2];
 #pragma omp for schedule(static)
     for (int64_t blk = 0; blk < n_blocks; ++blk) {
       const int64_t n0 = blk * kBlock;
       const int count = static_cast<int>(std::min<int64_t>(kBlock, n - n0));
-      for (int l = 0; l < L; ++l) {
-        const Level& lv = levels[l];
-        corners<T, D, false>(x, n0, count, lv, b);
-        const T* __restrict tab = table + lv.offset * F;
-        if ((g_variant & 1) && !lv.dense)
-          for (int c = 0; c < C; ++c)
-            for (int j = 0; j < count; ++j) __builtin_prefetch(tab + int64_t(b.row[c][j]) * F, 0, 3);
-        for (int j = 0; j < count; ++j) {
-          T* __restrict o = out + (n0 + j) * LF + int64_t(l) * F;
-          if constexpr (FC > 0) {
-            T acc[FC > 0 ? FC : 1] = {};
-            for (int c = 0; c < C; ++c) {
-              const T* t = tab + int64_t(b.row[c][j]) * FC;
-              const T w = b.w[c][j];
-              for (int f = 0; f < FC; ++f) acc[f] += w * t[f];
-            }
-            for (int f = 0; f < FC; ++f) o[f] = acc[f];
-          } else {
-            for (int f = 0; f < F; ++f) o[f] = T(0);
-            for (int c = 0; c < C; ++c) {
-              const T* t = tab + int64_t(b.row[c][j]) * F;
-              const T w = b.w[c][j];
-              for (int f = 0; f < F; ++f) o[f] += w * t[f];
-            }
+      if (g_variant & 4) {
+        corners<T, D, false>(x, n0, count, levels[0], b[0]);
+        if (!levels[0].dense) prefetch_rows(table + levels[0].offset * F, F, count, b[0]);
+        for (int l = 0; l < L; ++l) {
+          if (l + 1 < L) {
+            const Level& nx = levels[l + 1];
+            corners<T, D, false>(x, n0, count, nx, b[(l + 1) & 1]);
+            if (!nx.dense) prefetch_rows(table + nx.offset * F, F, count, b[(l + 1) & 1]);
           }
+          gather_block<T, D, FC>(table + levels[l].offset * F, out + n0 * LF + int64_t(l) * F, LF, F, count,
+                                 b[l & 1]);
+        }
+      } else {
+        for (int l = 0; l < L; ++l) {
+          const Level& lv = levels[l];
+          corners<T, D, false>(x, n0, count, lv, b[0]);
+          const T* tab = table + lv.offset * F;
+          if ((g_variant & 1) && !lv.dense) prefetch_rows(tab, F, count, b[0]);
+          gather_block<T, D, FC>(tab, out + n0 * LF + int64_t(l) * F, LF, F, count, b[0]);
         }
       }
     }
@@ -195,48 +290,63 @@ std::vector<int> level_order(const std::vector<Level>& levels) {
   return order;
 }
 
+constexpr int64_t kChunk = 4096;
+
 template <typename T, int D, int FC>
 void backward_table_impl(const T* grad_out, const T* x, T* grad, int64_t n, int F_rt,
                          const std::vector<Level>& levels, int64_t total_rows, int threads) {
-  constexpr int C = 1 << D;
   const int F = FC > 0 ? FC : F_rt;
   const int L = static_cast<int>(levels.size());
   const int64_t LF = int64_t(L) * F;
   const std::vector<int> order = level_order(levels);
+  auto level_end = [&](int l) { return (l + 1 < L) ? levels[l + 1].offset : total_rows; };
+  auto run = [&](int l, int64_t begin, int64_t end, Block<T, D>* b) {
+    const Level& lv = levels[l];
+    T* g_tab = grad + lv.offset * F;
+    if ((g_variant & 2) && !lv.dense) {
+      int cur = 0;
+      int count = static_cast<int>(std::min<int64_t>(kBlock, end - begin));
+      corners<T, D, false>(x, begin, count, lv, b[0]);
+      for (int64_t n0 = begin; n0 < end; n0 += kBlock) {
+        const int64_t n1 = n0 + kBlock;
+        int next_count = 0;
+        if (n1 < end) {
+          next_count = static_cast<int>(std::min<int64_t>(kBlock, end - n1));
+          corners<T, D, false>(x, n1, next_count, lv, b[cur ^ 1]);
+          for (int c = 0; c < (1 << D); ++c)
+            for (int j = 0; j < next_count; ++j) __builtin_prefetch(g_tab + int64_t(b[cur ^ 1].row[c][j]) * F, 1, 3);
+        }
+        scatter_block<T, D, FC>(grad_out + n0 * LF + int64_t(l) * F, LF, g_tab, F, count, b[cur]);
+        cur ^= 1;
+        count = next_count;
+      }
+      return;
+    }
+    for (int64_t n0 = begin; n0 < end; n0 += kBlock) {
+      const int count = static_cast<int>(std::min<int64_t>(kBlock, end - n0));
+      corners<T, D, false>(x, n0, count, lv, b[0]);
+      scatter_block<T, D, FC>(grad_out + n0 * LF + int64_t(l) * F, LF, g_tab, F, count, b[0]);
+    }
+  };
 #pragma omp parallel num_threads(threads)
   {
-    Block<T, D> b;
+    Block<T, D> b[2];
+    if (g_variant & 8) {
 #pragma omp for schedule(dynamic, 1)
-    for (int li = 0; li < L; ++li) {
-      const int l = order[li];
-      const Level& lv = levels[l];
-      const int64_t end = (l + 1 < L) ? levels[l + 1].offset : total_rows;
-      T* __restrict g_tab = grad + lv.offset * F;
-      std::memset(g_tab, 0, sizeof(T) * (end - lv.offset) * F);
-      for (int64_t n0 = 0; n0 < n; n0 += kBlock) {
-        const int count = static_cast<int>(std::min<int64_t>(kBlock, n - n0));
-        corners<T, D, false>(x, n0, count, lv, b);
-        if ((g_variant & 2) && !lv.dense)
-          for (int c = 0; c < C; ++c)
-            for (int j = 0; j < count; ++j) __builtin_prefetch(g_tab + int64_t(b.row[c][j]) * F, 1, 3);
-        for (int j = 0; j < count; ++j) {
-          const T* __restrict g = grad_out + (n0 + j) * LF + int64_t(l) * F;
-          if constexpr (FC > 0) {
-            T gv[FC];
-            for (int f = 0; f < FC; ++f) gv[f] = g[f];
-            for (int c = 0; c < C; ++c) {
-              T* t = g_tab + int64_t(b.row[c][j]) * FC;
-              const T w = b.w[c][j];
-              for (int f = 0; f < FC; ++f) t[f] += w * gv[f];
-            }
-          } else {
-            for (int c = 0; c < C; ++c) {
-              T* t = g_tab + int64_t(b.row[c][j]) * F;
-              const T w = b.w[c][j];
-              for (int f = 0; f < F; ++f) t[f] += w * g[f];
-            }
-          }
-        }
+      for (int li = 0; li < L; ++li) {
+        const int l = order[li];
+        if (!(g_variant & 16)) std::memset(grad + levels[l].offset * F, 0, sizeof(T) * (level_end(l) - levels[l].offset) * F);
+      }
+      for (int64_t c0 = 0; c0 < n; c0 += kChunk) {
+#pragma omp for schedule(dynamic, 1)
+        for (int li = 0; li < L; ++li) run(order[li], c0, std::min(n, c0 + kChunk), b);
+      }
+    } else {
+#pragma omp for schedule(dynamic, 1)
+      for (int li = 0; li < L; ++li) {
+        const int l = order[li];
+        if (!(g_variant & 16)) std::memset(grad + levels[l].offset * F, 0, sizeof(T) * (level_end(l) - levels[l].offset) * F);
+        run(l, 0, n, b);
       }
     }
   }
@@ -348,6 +458,7 @@ torch::Tensor backward_table(const torch::Tensor& grad_out, const torch::Tensor&
                   grad_out.size(0) == n && grad_out.size(1) == int64_t(levels.size()) * F,
               "hashgrid: grad_out must be a contiguous (N, L*F) tensor of the table dtype");
   auto grad = torch::empty_like(table);  // every row is zeroed by the thread that owns its level
+  if (g_variant & 64) advise_hugepages(grad.data_ptr(), grad.nbytes());
   AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "hashgrid_backward_table", [&] {
     HG_DISPATCH(x.size(1), F,
       backward_table_impl<scalar_t, D, FC>(grad_out.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(),
@@ -380,6 +491,9 @@ torch::Tensor backward_x(const torch::Tensor& grad_out, const torch::Tensor& x, 
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "Multiresolution hash encoding: forward gather, table and point gradients (CPU, OpenMP)";
+  m.def(
+      "advise_hugepages", [](torch::Tensor t) { advise_hugepages(t.data_ptr(), t.nbytes()); },
+      "ask for transparent huge pages on a tensor's storage (call before first touch)");
   m.def("set_variant", [](int v) { g_variant = v; });
   m.def("forward", &forward, "encode points: (N, d), (E, F) -> (N, L*F)");
   m.def("backward_table", &backward_table, "gradient of the table: (N, L*F) -> (E, F)");

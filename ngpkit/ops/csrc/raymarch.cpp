@@ -30,7 +30,7 @@
 namespace {
 
 constexpr int kMaxCascades = 24;
-constexpr int kLanes = 8;
+constexpr int kLanes = 16;
 
 struct Params {
   int res, nb;          // cells and blocks per axis
@@ -106,13 +106,13 @@ inline bool lane_step(Lane& L, const Rays& R, const uint8_t* bits, const uint8_t
   const int64_t bx = std::min(std::max(static_cast<int>(fbx), 0), lastb);
   const int64_t by = std::min(std::max(static_cast<int>(fby), 0), lastb);
   const int64_t bz = std::min(std::max(static_cast<int>(fbz), 0), lastb);
-  const bool block_occ = blocks[mip * p.blocks + (bx * p.nb + by) * p.nb + bz] != 0;
+  const int block_occ = blocks[mip * p.blocks + (bx * p.nb + by) * p.nb + bz];  // 0 or 1
   const float fx = std::floor(gx), fy = std::floor(gy), fz = std::floor(gz);
   const int64_t ix = std::min(std::max(static_cast<int>(fx), 0), last);
   const int64_t iy = std::min(std::max(static_cast<int>(fy), 0), last);
   const int64_t iz = std::min(std::max(static_cast<int>(fz), 0), last);
   const int64_t idx = mip * p.cells + (ix * p.res + iy) * p.res + iz;
-  const bool occ = block_occ && ((bits[idx >> 3] >> (idx & 7)) & 1);
+  const int occ = block_occ & (bits[idx >> 3] >> (idx & 7)) & 1;  // no short-circuit: keep the step branch-free
   // where the ray leaves the empty block (block empty) or the empty cell (block occupied)
   const float sx = block_occ ? fx : fbx, sy = block_occ ? fy : fby, sz = block_occ ? fz : fbz;
   const float hx = block_occ ? gx : bgx, hy = block_occ ? gy : bgy, hz = block_occ ? gz : bgz;
@@ -124,23 +124,21 @@ inline bool lane_step(Lane& L, const Rays& R, const uint8_t* bits, const uint8_t
   if (kLattice) {
     L.out[2 * L.n] = t0;
     L.out[2 * L.n + 1] = t1;
-    L.n += occ ? 1 : 0;
+    L.n += occ;
     const float k = std::min(std::ceil((target - ts) * p.inv_dtc - 0.5f), 1073741824.0f);
     const int64_t jump = std::max(L.i + 1, static_cast<int64_t>(k));
     L.i = occ ? L.i + 1 : jump;
   } else {
     const bool skip = tm < L.target;
-    const bool emit = occ && !skip;
+    const int emit = occ & (skip ? 0 : 1);
     L.out[2 * L.n] = t0;
     L.out[2 * L.n + 1] = t1;
-    L.n += emit ? 1 : 0;
+    L.n += emit;
     L.target = (skip || occ) ? L.target : target;
     L.t = t1;
   }
   return L.n < p.max_n;
 }
-
-#pragma GCC pop_options
 
 struct Buffers {
   std::vector<float> t0, t1;
@@ -188,6 +186,8 @@ void march_chunk(int64_t begin, int64_t end, const Rays& R, const uint8_t* bits,
     }
   }
 }
+
+#pragma GCC pop_options
 
 }  // namespace
 
