@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import random
+import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -196,65 +197,122 @@ class Trainer:
             return True
         return cfg.max_minutes is not None and self.train_seconds >= cfg.max_minutes * 60.0
 
+    def _eta(self) -> str:
+        """Remaining training time from the budget used so far (steps or minutes)."""
+        used = self.budget_used()
+        if used <= 0.0 or self.train_seconds <= 0.0:
+            return "?"
+        left = int(self.train_seconds * (1.0 - used) / used)
+        return f"{left // 3600}:{left // 60 % 60:02d}:{left % 60:02d}" if left >= 3600 else f"{left // 60}:{left % 60:02d}"
+
     def fit(self) -> dict:
-        """Train until the step or time limit; returns the final metrics. Ctrl-C saves and returns."""
+        """Train until the step or time limit; returns the final metrics (empty after Ctrl-C).
+
+        Ctrl-C (SIGINT, when run in the main thread) stops at the next step boundary, saves a
+        checkpoint and returns; a second Ctrl-C aborts at once, saving only when no step was
+        half done (the last periodic checkpoint stands otherwise)."""
         cfg = self.config
         bar = None
         if cfg.progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=cfg.steps, initial=self.step, dynamic_ncols=True, desc="train")
+            # tqdm's own ETA assumes the step limit; the postfix shows one from the whole budget
+            bar = tqdm(total=cfg.steps, initial=self.step, dynamic_ncols=True, desc="train",
+                       bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
         last_val_time = self.train_seconds
-        interrupted = False
+        stop = _StopFlag()
+        in_step = False
         window_rays, window_seconds = 0, 0.0
         try:
-            while not self._limit_reached():
-                with self.step_lock or contextlib.nullcontext():
-                    t0 = time.perf_counter()
-                    lr = self._set_lr()
-                    out = self.task.train_step(self.step, self.generator)
-                    self.optimizer.zero_grad(set_to_none=True)
-                    out.loss.backward()
-                    self.optimizer.step()
-                    self.step += 1
-                    self.task.after_step(self.step, self.generator)
-                    dt = time.perf_counter() - t0
-                    self.train_seconds += dt
-                    window_rays += out.rays
-                    window_seconds += dt
-                    if self.step % cfg.log_every == 0 or self.step == 1:
-                        rays_per_s = window_rays / max(window_seconds, 1e-9)
-                        record = {"kind": "train", "step": self.step, "train_seconds": round(self.train_seconds, 3),
-                                  "loss": float(out.loss.detach()), "lr": lr, "rays_per_s": rays_per_s,
-                                  "samples": out.samples, **out.log}
-                        self._log(record)
+            with stop:
+                while not self._limit_reached() and not stop.requested:
+                    with self.step_lock or contextlib.nullcontext():
+                        in_step = True
+                        t0 = time.perf_counter()
+                        lr = self._set_lr()
+                        out = self.task.train_step(self.step, self.generator)
+                        self.optimizer.zero_grad(set_to_none=True)
+                        out.loss.backward()
+                        self.optimizer.step()
+                        self.step += 1
+                        self.task.after_step(self.step, self.generator)
+                        dt = time.perf_counter() - t0
+                        self.train_seconds += dt
+                        in_step = False
+                        window_rays += out.rays
+                        window_seconds += dt
+                        if self.step % cfg.log_every == 0 or self.step == 1:
+                            rays_per_s = window_rays / max(window_seconds, 1e-9)
+                            record = {"kind": "train", "step": self.step,
+                                      "train_seconds": round(self.train_seconds, 3),
+                                      "loss": float(out.loss.detach()), "lr": lr, "rays_per_s": rays_per_s,
+                                      "samples": out.samples, **out.log}
+                            self._log(record)
+                            if bar is not None:
+                                shown = {"loss": f"{record['loss']:.4f}"}
+                                shown.update({k: f"{v:.2f}" for k, v in out.log.items() if k == "psnr"})
+                                shown.update({"rays/s": f"{rays_per_s:,.0f}", "eta": self._eta()})
+                                bar.set_postfix(shown, refresh=False)
+                            window_rays, window_seconds = 0, 0.0
                         if bar is not None:
-                            shown = {"loss": f"{record['loss']:.4f}", "rays/s": f"{rays_per_s:,.0f}"}
-                            shown.update({k: f"{v:.2f}" for k, v in out.log.items() if k == "psnr"})
-                            bar.set_postfix(shown, refresh=False)
-                        window_rays, window_seconds = 0, 0.0
-                    if bar is not None:
-                        bar.update(1)
-                    due_steps = cfg.val_every and self.step % cfg.val_every == 0
-                    due_time = cfg.val_minutes and self.train_seconds - last_val_time >= cfg.val_minutes * 60.0
-                    if (due_steps or due_time) and not self._limit_reached():
-                        self.validate()
-                        last_val_time = self.train_seconds
-                    if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
-                        self.save()
+                            bar.update(1)
+                        if stop.requested:
+                            break
+                        due_steps = cfg.val_every and self.step % cfg.val_every == 0
+                        due_time = cfg.val_minutes and self.train_seconds - last_val_time >= cfg.val_minutes * 60.0
+                        if (due_steps or due_time) and not self._limit_reached():
+                            self.validate()
+                            last_val_time = self.train_seconds
+                        if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+                            self.save()
         except KeyboardInterrupt:
-            interrupted = True
+            stop.requested = True
         finally:
             if bar is not None:
                 bar.close()
-        self.save()
-        if interrupted:
-            print(f"interrupted at step {self.step}; checkpoint saved to {self.run_dir / CHECKPOINT}")
+        if stop.requested:
+            if in_step:
+                print(f"aborted during step {self.step + 1}; not saved (the last periodic checkpoint stands)")
+            else:
+                self.save()
+                print(f"interrupted at step {self.step}; checkpoint saved to {self.run_dir / CHECKPOINT}")
+            self._close_writer()
             return {}
+        self.save()
         with self.step_lock or contextlib.nullcontext():
             final = self.validate()
         summary = {"step": self.step, "train_seconds": self.train_seconds, **final}
         write_json(self.run_dir / "metrics.json", {"final": summary, "history": self.history})
+        self._close_writer()
+        return summary
+
+    def _close_writer(self) -> None:
         if self._writer is not None:
             self._writer.close()
-        return summary
+            self._writer = None
+
+
+class _StopFlag:
+    """While entered (in the main thread), the first SIGINT sets `requested` and the second raises
+    KeyboardInterrupt; the previous handler is restored on exit. Elsewhere it does nothing, and a
+    KeyboardInterrupt raised by other means still stops the loop."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous = None
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\nCtrl-C: stopping after this step and saving a checkpoint (Ctrl-C again to abort)", flush=True)
+
+    def __enter__(self) -> "_StopFlag":
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None

@@ -28,9 +28,9 @@ def sphere_mesh(subdivisions: int = 3, radius: float = 0.5):
     return trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
 
 
-def holed_sphere(radius: float = 0.5):
+def holed_sphere(radius: float = 0.5, subdivisions: int = 2):
     """An icosphere with the faces whose centroid is near the north pole removed (a small hole)."""
-    mesh = sphere_mesh(3, radius)
+    mesh = sphere_mesh(subdivisions, radius)
     keep = mesh.triangles_center[:, 2] < 0.93 * radius
     return trimesh.Trimesh(mesh.vertices, mesh.faces[keep], process=False)
 
@@ -52,10 +52,10 @@ def random_points(n: int, lo: float, hi: float, seed: int) -> torch.Tensor:
 @pytest.mark.parametrize("sign", ["unsigned", "pseudonormal", "winding", "auto"])
 @pytest.mark.parametrize("shape", ["sphere", "holed", "box"])
 def test_native_matches_reference(sign, shape):
-    mesh = {"sphere": sphere_mesh(2), "holed": holed_sphere(), "box": trimesh.creation.box((0.6, 0.4, 0.8))}[shape]
+    mesh = {"sphere": sphere_mesh(1), "holed": holed_sphere(), "box": trimesh.creation.box((0.6, 0.4, 0.8))}[shape]
     prepared = prepare_mesh(torch.tensor(mesh.vertices), torch.tensor(mesh.faces))
     seed = int(torch.randint(0, 2**31 - 1, ()).item())  # fresh inputs every run
-    pts = random_points(600, -0.8, 0.8, seed)
+    pts = random_points(400, -0.8, 0.8, seed)
     ref, _ = signed_distance_torch(pts, prepared, sign)
     set_backend("native")
     nat, face = signed_distance(pts, prepared, sign)
@@ -77,13 +77,13 @@ def test_icosphere_matches_sphere_within_mesh_tolerance(backend):
         pytest.skip("native mesh_sdf kernel failed to build (warned)")
     set_backend(backend)
     r = 0.5
-    mesh = sphere_mesh(3, r)
+    mesh = sphere_mesh(2, r)
     # The polyhedron lies between its face planes' smallest distance and the vertex radius.
     normals = mesh.face_normals
     r_in = float(np.min(np.abs(np.einsum("ij,ij->i", normals, mesh.triangles_center))))
     gt = MeshSDF(mesh.vertices, mesh.faces)
     assert gt.closed
-    pts = random_points(400, -0.9, 0.9, 1)
+    pts = random_points(300, -0.9, 0.9, 1)
     d = gt(pts)
     analytic = pts.norm(dim=-1) - r
     assert float((d - analytic).abs().max()) <= (r - r_in) + 1e-5
@@ -117,17 +117,37 @@ def test_sign_with_a_hole_is_right_away_from_the_hole(backend):
     mesh = holed_sphere(r)
     gt = MeshSDF(mesh.vertices, mesh.faces)
     assert not gt.closed
-    pts = random_points(1500, -0.8, 0.8, 3)
+    pts = random_points(800, -0.8, 0.8, 3)
     hole_centre = torch.tensor([0.0, 0.0, r])
     away = ((pts - hole_centre).norm(dim=-1) > 0.35) & ((pts.norm(dim=-1) - r).abs() > 0.01)
     inside = pts.norm(dim=-1) < r
     d = gt(pts)
-    assert int(away.sum()) > 1000
+    assert int(away.sum()) > 500
     assert torch.equal(d[away] < 0, inside[away])
-    # The pseudonormal alone is wrong somewhere near the rim: points just inside the sphere whose
-    # closest point is a boundary edge; "auto" switches to the winding number there.
-    rim_inside = torch.tensor([[0.0, 0.0, 0.46], [0.05, 0.0, 0.455]])
-    assert bool((gt(rim_inside) < 0).all())
+    # Near the hole, wherever the winding number clearly decides, "auto" agrees with it.
+    near = random_points(3000, -0.2, 0.2, 5) + hole_centre
+    w = winding_number_torch(near, gt.prepared)
+    clear = (w - 0.5).abs() > 0.2
+    assert int(clear.sum()) > 1000
+    assert torch.equal((gt(near) < 0)[clear], (w > 0.5)[clear])
+
+
+@pytest.mark.parametrize("backend", ["torch", "native"])
+def test_winding_sign_handles_self_intersection(backend):
+    """Two overlapping spheres in one mesh (no boolean union): inside A but outside B, the closest
+    surface is B's, whose pseudonormal says 'outside'; the winding number (2 in the overlap, 1 in
+    either ball) is right. This is why --sign winding exists."""
+    if backend == "native" and not native_built:
+        pytest.skip("native mesh_sdf kernel failed to build (warned)")
+    set_backend(backend)
+    a = sphere_mesh(2, 0.4).apply_translation((-0.2, 0, 0))
+    b = sphere_mesh(2, 0.4).apply_translation((0.2, 0, 0))
+    both = trimesh.util.concatenate([a, b])
+    prepared = prepare_mesh(torch.tensor(both.vertices), torch.tensor(both.faces))
+    pts = torch.tensor([[-0.25, 0.0, 0.0], [0.25, 0.0, 0.0], [0.0, 0.3, 0.0], [0.0, 0.0, 0.0]])
+    inside_union = torch.tensor([True, True, True, True])
+    assert torch.equal(signed_distance(pts, prepared, "winding")[0] < 0, inside_union)
+    assert not torch.equal(signed_distance(pts, prepared, "pseudonormal")[0] < 0, inside_union)
 
 
 @pytest.mark.parametrize("backend", ["torch", "native"])

@@ -123,7 +123,7 @@ def test_coarse_cascade_pools_the_fine_one():
 
 
 def test_mark_unseen():
-    grid = OccupancyGrid(CUBE, n_cascades=1, resolution=16)
+    grid = OccupancyGrid(CUBE, n_cascades=1, resolution=64)
     c2w = torch.eye(4)[None].clone()
     c2w[0, :3, 3] = torch.tensor([0.0, 0.0, 3.0])  # looks along -z at the cube, narrow field of view
     marked = grid.mark_unseen(c2w, 400.0, 400.0, 50.0, 50.0, 100, 100)
@@ -161,7 +161,8 @@ def _ball_field(radius: float, sigma: float, color=(0.9, 0.3, 0.1)):
 
     def field(points, dirs):
         inside = points.norm(dim=1) < radius
-        return torch.where(inside, torch.full_like(points[:, 0], sigma), torch.zeros_like(points[:, 0])), col.expand(len(points), 3)
+        density = torch.where(inside, torch.full_like(points[:, 0], sigma), torch.zeros_like(points[:, 0]))
+        return density, col.expand(len(points), 3)
 
     return field
 
@@ -182,7 +183,8 @@ def test_render_packed_ball_closed_form():
     grid.update(0, lambda x: torch.where(x.norm(dim=1) < radius + cell_diagonal, 1e3, 0.0), force=True)
     origins, dirs = _front_rays(300)
     samples = grid.march(origins, dirs, 0.0, 10.0)
-    out = render_packed(_ball_field(radius, sigma), origins, dirs, samples, background=torch.ones(3), transmittance_threshold=0.0)
+    field = _ball_field(radius, sigma)
+    out = render_packed(field, origins, dirs, samples, background=torch.ones(3), transmittance_threshold=0.0)
     r2 = (origins[:, :2] ** 2).sum(1)
     chord = 2 * torch.sqrt((radius**2 - r2).clamp(min=0))
     expected = 1 - torch.exp(-sigma * chord)
@@ -213,9 +215,13 @@ def test_render_rounds_matches_full_render(threshold):
     grid.update(0, lambda x: torch.where(x.norm(dim=1) < radius + 0.11, 1e3, 0.0), force=True)
     origins, dirs = _front_rays(400, seed=2)
     field = _ball_field(radius, sigma)
-    full = render_packed(field, origins, dirs, grid.march(origins, dirs, 0.0, 10.0), background=torch.zeros(3), transmittance_threshold=threshold)
+    black = torch.zeros(3)
+    samples = grid.march(origins, dirs, 0.0, 10.0)
+    full = render_packed(field, origins, dirs, samples, background=black, transmittance_threshold=threshold)
     march = lambda o, d, tn, tf, n: grid.march(o, d, tn, tf, max_samples_per_ray=n)  # noqa: E731
-    rounds = render_rounds(field, march, origins, dirs, 0.0, 10.0, background=torch.zeros(3), samples_per_round=800, transmittance_threshold=threshold)
+    rounds = render_rounds(
+        field, march, origins, dirs, 0.0, 10.0, background=black, samples_per_round=800, transmittance_threshold=threshold
+    )
     assert torch.allclose(rounds.rgb, full.rgb, atol=2e-4)
     assert torch.allclose(rounds.opacity, full.opacity, atol=2e-4)
     assert torch.allclose(rounds.depth, full.depth, atol=2e-3)

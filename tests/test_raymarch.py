@@ -42,7 +42,8 @@ def _rays(n: int, seed: int):
     dirs[-4:] = torch.tensor([[1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0], [0.6, 0.8, 0]])
     origins[-4:] = torch.tensor([[-3.0, 0.1, 0.2], [0.3, 3.0, -0.2], [0.1, 0.1, -3.0], [-2.0, -2.5, 0.4]])
     origins[-8:-4] = torch.tensor([10.0, 10.0, 10.0])  # these miss (pointing away or past)
-    dirs[-8:-4] = torch.nn.functional.normalize(torch.tensor([[1.0, 0.2, 0.1], [0.0, 1.0, 0.0], [1.0, -1.0, 0.3], [0.5, 0.5, 1.0]]), dim=1)
+    away = torch.tensor([[1.0, 0.2, 0.1], [0.0, 1.0, 0.0], [1.0, -1.0, 0.3], [0.5, 0.5, 1.0]])
+    dirs[-8:-4] = torch.nn.functional.normalize(away, dim=1)
     t_near = torch.rand(n, generator=g) * 0.3
     t_far = torch.full((n,), 12.0)
     return origins, dirs, t_near, t_far, g
@@ -54,7 +55,13 @@ def _random_bits(meta: GridMeta, fraction: float, g: torch.Generator) -> torch.T
 
 @pytest.mark.parametrize(
     "n_cascades,res,cone,fraction,max_n",
-    [(1, 32, 0.0, 0.1, 1024), (3, 16, 0.0, 0.3, 1024), (3, 16, 1 / 256, 0.2, 1024), (4, 16, 1 / 32, 0.5, 9), (1, 32, 0.0, 0.6, 5)],
+    [
+        (1, 32, 0.0, 0.1, 1024),
+        (3, 16, 0.0, 0.3, 1024),
+        (3, 16, 1 / 256, 0.2, 1024),
+        (4, 16, 1 / 32, 0.5, 9),
+        (1, 32, 0.0, 0.6, 5),
+    ],
 )
 @pytest.mark.parametrize("jitter", [False, True])
 def test_native_matches_reference(n_cascades, res, cone, fraction, max_n, jitter):

@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     method = get_method("ngp")
     scene = load_scene(data_dir)
     model_config = method.config_cls(**{**method.presets["cpu"], "log2_T": 17, "n_max": 512,
-                                        "target_samples": 2**15, "initial_rays": 1024})
+                                        "target_samples": 2**15})
     norm = method.normalize(scene)
     scene = apply_normalization(scene, norm)
     # Build the native kernels before the clock for training starts (a no-op once cached).
@@ -51,8 +51,8 @@ def run(args: argparse.Namespace) -> int:
     task = method.build(scene, model_config, torch.device("cpu"))
     render_budget = 15.0
     minutes = max((args.minutes * 60.0 - (time.perf_counter() - start) - render_budget) / 60.0, 0.25)
-    train_config = TrainConfig(**{**method.train_defaults, "steps": 100000}, max_minutes=minutes,
-                               val_every=0, progress=not args.no_progress, tensorboard=False)
+    train_config = TrainConfig(**{**method.train_defaults, "steps": 100000, "val_every": 0}, max_minutes=minutes,
+                               progress=not args.no_progress, tensorboard=False)
     run_dir = args.out / "run"
     write_run_config(run_dir, RunInfo(method, model_config, train_config, data_dir.resolve(), 1, norm))
     print(f"training Instant-NGP for {minutes * 60:.0f} s ...")

@@ -1,7 +1,8 @@
 """`ngp image fit|render`: fit one image with a 2D hash-grid field, render it at any resolution.
 
 A run directory holds config.json (image and loop configs, the source's size), checkpoint.pt,
-metrics.json (the Trainer's final/history plus top-level `psnr` and `samples_per_s`),
+metrics.json (the Trainer's final/history plus top-level `psnr`, for EXR inputs `psnr_display`
+(sRGB-encoded values), and `samples_per_s`),
 metrics.jsonl, reconstruction.png (full resolution) and crop_comparison.png
 ([zoomed reconstruction | original] of a crop).
 """
@@ -90,6 +91,8 @@ def run_fit(args: argparse.Namespace) -> int:
     metrics = read_json(run_dir / "metrics.json")
     metrics.update({"psnr": summary["psnr"], "samples_per_s": samples_per_s, "steps": trainer.step,
                     "train_seconds": trainer.train_seconds})
+    if "psnr_display" in summary:
+        metrics["psnr_display"] = summary["psnr_display"]
     write_json(run_dir / "metrics.json", metrics)
     write_png(run_dir / "reconstruction.png", render_image(task.field, image.width, image.height, image.linear))
     write_png(run_dir / "crop_comparison.png", task.crop_comparison())

@@ -30,6 +30,8 @@ def register(subparsers) -> None:
     fit.add_argument("--steps", type=int, help="stop after this many steps (default 100000, or 10000 without --max-minutes)")
     fit.add_argument("--max-minutes", type=float, help="stop after this many minutes of training")
     fit.add_argument("--log2-T", dest="log2_T", type=int, default=19, help="hash table size per level, 2^T")
+    fit.add_argument("--levels", type=int, default=16, help="number of levels L")
+    fit.add_argument("--n-min", type=int, default=16, help="coarsest grid resolution")
     fit.add_argument("--n-max", type=int, default=2048, help="finest grid resolution")
     fit.add_argument("--batch", type=int, default=1 << 16, help="training points per step (default 2^16)")
     fit.add_argument("--lr", type=float, default=1e-2, help="Adam learning rate")
@@ -82,7 +84,8 @@ def run_fit(args: argparse.Namespace) -> int:
     from ngpkit.train import TrainConfig, Trainer
 
     set_backend(args.backend)
-    config = SdfConfig(mesh=str(args.mesh.resolve()), sign=args.sign, log2_T=args.log2_T, n_max=args.n_max,
+    config = SdfConfig(mesh=str(args.mesh.resolve()), sign=args.sign, n_levels=args.levels, log2_T=args.log2_T,
+                       n_min=args.n_min, n_max=args.n_max,
                        batch=args.batch, precision=args.precision)
     gt, normalization = MeshSDF.from_file(args.mesh, config.margin, config.sign)
     steps = args.steps if args.steps is not None else (100000 if args.max_minutes else 10000)

@@ -20,7 +20,8 @@ def register(subparsers) -> None:
     p.add_argument("--method", default="ngp", help="ngp (default) or nerf")
     p.add_argument("--preset", default=None, help="named configuration of the method (nerf: paper, cpu-small)")
     p.add_argument("--ablation", action="append", default=[],
-                   help="NeRF Table 2 switches: no-pe, no-viewdirs, no-hierarchical, L5, L15, 25-images, 50-images")
+                   help="NeRF Table 2 switches, repeatable or comma-separated: no-pe, no-viewdirs, "
+                        "no-hierarchical, L5, L15, 25-images, 50-images")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a model config field (JSON value), e.g. --set log2_T=17")
     p.add_argument("--encoding", choices=["hash", "frequency", "dense"], help="ngp: position encoding")
@@ -61,6 +62,7 @@ def build_model_config(method, preset: str | None, ablations: list[str], overrid
         if preset not in method.presets:
             raise NgpError(f"method '{method.name}' has no preset '{preset}' (have: {', '.join(method.presets)})")
         values.update(method.presets[preset])
+    ablations = [a.strip() for item in ablations for a in item.split(",") if a.strip()]
     if ablations:
         from ngpkit.tasks.nerf import ABLATIONS
 
@@ -76,6 +78,8 @@ def build_model_config(method, preset: str | None, ablations: list[str], overrid
             raise NgpError(f"--set {key}: {method.config_cls.__name__} has no field '{key}' "
                            f"(fields: {', '.join(sorted(names))})")
     values.update(overrides)
+    if "tags" in names and "tags" not in overrides:
+        values["tags"] = ([f"preset:{preset}"] if preset else []) + [f"ablation:{a}" for a in ablations]
     return method.config_cls(**values)
 
 

@@ -6,7 +6,7 @@ import torch
 from torch import nn
 
 from ngpkit.errors import NgpError
-from ngpkit.ops.hashgrid import HashGridMeta, hash_encode
+from ngpkit.ops.hashgrid import HashGridMeta, hash_encode, new_table
 
 INIT_RANGE = 1e-4  # table init U(-1e-4, 1e-4), as in the paper
 
@@ -33,7 +33,7 @@ class HashGridEncoding(nn.Module):
         self.meta = HashGridMeta.create(dim, n_levels, n_features, log2_T, n_min, n_max, kind)
         self.n_min = n_min
         self.n_max = n_max
-        self.table = nn.Parameter(torch.empty(self.meta.total_entries, n_features))
+        self.table = nn.Parameter(new_table(self.meta))
         self.reset_parameters()
 
     def reset_parameters(self) -> None:

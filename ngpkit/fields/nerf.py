@@ -14,6 +14,11 @@ Density activation: ReLU as in the paper and its code (``sigma_activation="relu"
 Initialisation follows the official TensorFlow code (Keras Dense default): Glorot-uniform
 weights, zero biases. Points are used as given (the task normalises them); directions are
 normalised to unit length here, as the original code does before encoding them.
+
+``compute_dtype=torch.bfloat16`` runs every layer in bfloat16 (the encodings are computed in
+fp32 and rounded once; weights stay fp32 and are rounded per call, so the optimizer keeps fp32
+master weights; outputs are in the points' dtype). Unlike autocast, activations and the skip concatenation stay
+bf16 between layers, which roughly halves the time of a step on CPUs with AMX.
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ class NeRFField(nn.Module):
         dir_include_input: bool = True,
         sigma_activation: str = "relu",
         encoding_scale: float = math.pi,
+        compute_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
         if depth < 1 or width < 2:
@@ -62,6 +68,7 @@ class NeRFField(nn.Module):
         self.depth, self.width, self.skip = depth, width, skip
         self.use_viewdirs = use_viewdirs
         self.sigma_activation = sigma_activation
+        self.compute_dtype = compute_dtype
 
         self.pos_encoding = FrequencyEncoding(3, pos_freqs, include_input=pos_include_input, scale=encoding_scale)
         n_pos = self.pos_encoding.output_dim
@@ -80,12 +87,18 @@ class NeRFField(nn.Module):
             self.dir_encoding = None
             self.output_head = _linear(width, 4)  # rgb (3) then sigma (1), as the original code
 
+    @staticmethod
+    def _apply(layer: nn.Linear, h: torch.Tensor) -> torch.Tensor:
+        """layer(h) in h's dtype (a no-op cast for fp32)."""
+        return F.linear(h, layer.weight.to(h.dtype), layer.bias.to(h.dtype))
+
     def trunk_features(self, points: torch.Tensor) -> torch.Tensor:
-        """gamma(x) through the ReLU trunk (with the skip concatenations) -> (N, width)."""
-        enc = self.pos_encoding(points)
+        """gamma(x) through the ReLU trunk (with the skip concatenations) -> (N, width), in compute_dtype
+        (None: the points' dtype)."""
+        enc = self.pos_encoding(points).to(self.compute_dtype or points.dtype)
         h = enc
         for i, layer in enumerate(self.trunk):
-            h = F.relu(layer(h))
+            h = F.relu(self._apply(layer, h))
             if i in self.skip:
                 h = torch.cat([enc, h], dim=-1)
         return h
@@ -113,12 +126,12 @@ class NeRFField(nn.Module):
                 raise ValueError("NeRFField: this field uses view directions; pass dirs (..., 3)")
             if dirs.shape != points.shape:
                 raise ValueError(f"NeRFField: dirs shape {tuple(dirs.shape)} != points shape {tuple(points.shape)}")
-            raw_sigma = self.sigma_head(h)[..., 0]
+            raw_sigma = self._apply(self.sigma_head, h)[..., 0].to(points.dtype)
             unit = dirs / torch.linalg.vector_norm(dirs, dim=-1, keepdim=True).clamp_min(1e-12)
-            hv = torch.cat([self.feature(h), self.dir_encoding(unit)], dim=-1)
-            rgb = torch.sigmoid(self.rgb_head(F.relu(self.view_layer(hv))))
+            hv = torch.cat([self._apply(self.feature, h), self.dir_encoding(unit).to(h.dtype)], dim=-1)
+            rgb = torch.sigmoid(self._apply(self.rgb_head, F.relu(self._apply(self.view_layer, hv))).to(points.dtype))
         else:
-            out = self.output_head(h)
+            out = self._apply(self.output_head, h).to(points.dtype)
             rgb, raw_sigma = torch.sigmoid(out[..., :3]), out[..., 3]
         if sigma_noise_std > 0.0:
             noise = torch.randn(raw_sigma.shape, generator=generator, device=raw_sigma.device, dtype=raw_sigma.dtype)
@@ -128,5 +141,5 @@ class NeRFField(nn.Module):
     def density(self, points: torch.Tensor) -> torch.Tensor:
         """Density only (for meshing / occupancy); skips the colour branch."""
         h = self.trunk_features(points)
-        raw = self.sigma_head(h)[..., 0] if self.use_viewdirs else self.output_head(h)[..., 3]
-        return self._activate_sigma(raw)
+        raw = self._apply(self.sigma_head, h)[..., 0] if self.use_viewdirs else self._apply(self.output_head, h)[..., 3]
+        return self._activate_sigma(raw.to(points.dtype))

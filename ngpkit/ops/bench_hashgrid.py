@@ -15,7 +15,7 @@ from typing import Callable
 
 import torch
 
-from ngpkit.ops.hashgrid import HashGridMeta, _HashEncodeNative, hash_encode_torch
+from ngpkit.ops.hashgrid import HashGridMeta, _HashEncodeNative, hash_encode_torch, new_table
 from ngpkit.ops.native import load
 
 
@@ -75,7 +75,10 @@ def bench_hashgrid(
     generator = torch.Generator().manual_seed(seed)
     meta = HashGridMeta.create(dim, n_levels, n_features, log2_T, n_min, n_max)
     x = sample_points(n_points, dim, pattern, generator)
-    table = (torch.rand(meta.total_entries, n_features, generator=generator) * 2e-4 - 1e-4).requires_grad_()
+    table = new_table(meta)
+    with torch.no_grad():
+        table.copy_(torch.rand(meta.total_entries, n_features, generator=generator) * 2e-4 - 1e-4)
+    table.requires_grad_()
     result: dict = {
         "n_points": n_points,
         "dim": dim,

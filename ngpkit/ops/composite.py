@@ -23,6 +23,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+from torch.autograd.function import once_differentiable
 
 from ngpkit.errors import NgpError
 from ngpkit.ops.backend import use_native
@@ -106,6 +107,7 @@ class _CompositeNative(torch.autograd.Function):
         return rgb, opacity, depth, w
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, g_rgb, g_op, g_depth, g_w):
         from ngpkit.ops.native import load
 
@@ -144,7 +146,9 @@ def composite(
     if packed_info is None:
         packed_info = packed_info_from_indices(ray_indices, n_rays)
     elif packed_info.shape != (n_rays, 2) or packed_info.dtype != torch.int64:
-        raise NgpError(f"composite: packed_info must be int64 [{n_rays}, 2], got {packed_info.dtype} {tuple(packed_info.shape)}")
+        raise NgpError(
+            f"composite: packed_info must be int64 [{n_rays}, 2], got {packed_info.dtype} {tuple(packed_info.shape)}"
+        )
     dtype = sigmas.dtype
     out = _CompositeNative.apply(
         sigmas.contiguous(),

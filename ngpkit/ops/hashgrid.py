@@ -218,6 +218,21 @@ class _HashEncodeNative(torch.autograd.Function):
         return grad_x, grad_table, None
 
 
+def new_table(meta: HashGridMeta, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """An uninitialised (total_entries, F) CPU table.
+
+    Where the native kernel is in use its storage is advised to transparent huge pages before
+    the first touch: hashed levels are accessed at random and with 4 KiB pages the TLB misses
+    cost about a quarter of the encoding time.
+    """
+    table = torch.empty(meta.total_entries, meta.n_features, dtype=dtype)
+    if use_native("hashgrid", table):
+        from ngpkit.ops.native import load
+
+        load("hashgrid").advise_hugepages(table)
+    return table
+
+
 def hash_encode(x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta) -> torch.Tensor:
     """Encode points x (N, d) in [0, 1]^d (clamped) with the grid `table` (E, F) -> (N, L*F).
 

@@ -8,7 +8,8 @@ Distance: the exact Euclidean distance to the closest triangle. Sign (negative i
   self-intersections; the kernel uses the first-order dipole far field of Barill et al. 2018;
 - "auto" (default): pseudonormal, except where the closest feature touches an open (boundary,
   non-manifold or inconsistently oriented) edge, where the pseudonormal is meaningless and the
-  winding number decides; on a closed mesh this is the pseudonormal everywhere;
+  winding number decides; on a closed mesh this is the pseudonormal everywhere. Meshes that are
+  closed but self-intersecting (overlapping parts never merged) need "winding";
 - "unsigned": |d| only.
 
 Why a hand-written kernel: on the 2-core target (bunny, 4,968 faces, 1M uniform points in the

@@ -259,7 +259,9 @@ def march_rays(
     min_step = default_min if min_step is None else float(min_step)
     max_step = default_max if max_step is None else float(max_step)
     if not (min_step > 0 and max_step >= min_step) or cone_angle < 0:
-        raise NgpError(f"march_rays: need 0 < min_step <= max_step and cone_angle >= 0, got {min_step}, {max_step}, {cone_angle}")
+        raise NgpError(
+            f"march_rays: need 0 < min_step <= max_step and cone_angle >= 0, got {min_step}, {max_step}, {cone_angle}"
+        )
     if max_samples_per_ray < 1:
         raise NgpError(f"march_rays: max_samples_per_ray must be >= 1, got {max_samples_per_ray}")
     if jitter is not None and jitter.shape != (n_rays,):
@@ -271,14 +273,15 @@ def march_rays(
     jitter = None if jitter is None else jitter.cpu()
     qo, qd, igd, ts, te = _prepare(origins, dirs, t_near, t_far, meta, min_step, max_step, cone_angle, jitter)
     bits = bitfield.detach().reshape(-1).cpu().contiguous()
-    blocks = block_field(bits, meta)
     if use_native("raymarch", qo, bits):
         from ngpkit.ops.native import load
 
+        inv_hr, dt_scale = float(_f32(2.0 / meta.resolution)), float(_f32(meta.resolution / max(meta.half)))
         out = load("raymarch").march(
-            qo, qd, igd, ts, te, bits, blocks, meta.resolution, meta.n_cascades,
-            float(_f32(2.0 / meta.resolution)), float(_f32(meta.resolution / max(meta.half))), min_step, max_step, cone_angle, int(max_samples_per_ray),
+            qo, qd, igd, ts, te, bits, meta.resolution, meta.n_cascades, inv_hr, dt_scale,
+            min_step, max_step, cone_angle, int(max_samples_per_ray),
         )  # fmt: skip
     else:
+        blocks = block_field(bits, meta)
         out = _march_torch(qo, qd, igd, ts, te, bits, blocks, meta, min_step, max_step, cone_angle, max_samples_per_ray)
     return PackedSamples(*(x.to(device) for x in out))

@@ -54,7 +54,9 @@ def _evaluate(field_fn: FieldFn, points: torch.Tensor, dirs: torch.Tensor) -> tu
     n = points.shape[0]
     sigma = sigma.reshape(-1)
     if sigma.shape != (n,) or rgb.shape != (n, 3):
-        raise NgpError(f"render: field_fn must return sigma [{n}] and rgb [{n},3], got {tuple(sigma.shape)}, {tuple(rgb.shape)}")
+        raise NgpError(
+            f"render: field_fn must return sigma [{n}] and rgb [{n},3], got {tuple(sigma.shape)}, {tuple(rgb.shape)}"
+        )
     return sigma, rgb
 
 
@@ -74,7 +76,8 @@ def render_packed(
         sigma, rgb, samples.deltas, samples.t_mids, samples.ray_indices, samples.n_rays,
         packed_info=samples.packed_info, transmittance_threshold=transmittance_threshold,
     )  # fmt: skip
-    return Rendered(_with_background(out.rgb, out.opacity, background), out.opacity, out.depth, out.weights, samples.n_samples)
+    rgb = _with_background(out.rgb, out.opacity, background)
+    return Rendered(rgb, out.opacity, out.depth, out.weights, samples.n_samples)
 
 
 @torch.no_grad()

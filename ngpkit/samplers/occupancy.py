@@ -147,33 +147,42 @@ class OccupancyGrid(nn.Module):
         self.bitfield.copy_(pack_bits(occ))
 
     @torch.no_grad()
-    def mark_unseen(self, c2w: torch.Tensor, fx, fy, cx, cy, width, height) -> int:
+    def mark_unseen(self, c2w: torch.Tensor, fx, fy, cx, cy, width, height, *, chunk: int = 4096) -> int:
         """Mark cells that no camera sees as never occupied (Instant-NGP does this for NeRF training).
 
         Cameras: c2w (N,4,4) OpenGL camera-to-world, pinhole intrinsics per view (tensors (N,) or scalars).
-        A cell counts as seen when its bounding sphere projects, at least partly, inside an image in front of
-        a camera (distortion is ignored; the sphere margin covers it for moderate distortion). Returns the
-        number of cells marked.
+        Visibility is decided per block of 4^3 cells: a block counts as seen when its bounding sphere
+        (enlarged by half, a margin for lens distortion) projects at least partly inside an image, in front
+        of the camera. Returns the number of cells marked.
         """
         n = c2w.shape[0]
-        per_view = [torch.as_tensor(v, dtype=torch.float32).expand(n) for v in (fx, fy, cx, cy, width, height)]
-        cells = torch.arange(self.meta.n_cells)
-        centers = self.cell_points(cells)
-        k = (cells // self.meta.resolution**3).to(torch.float32)
-        # twice the cell's half-diagonal: a margin for distortion and for the cell's extent
-        radius = 2.0 * torch.tensor(self.meta.half).norm() / self.meta.resolution * 2.0**k
-        seen = torch.zeros(self.meta.n_cells, dtype=torch.bool)
-        for v in range(n):
-            rot, pos = c2w[v, :3, :3].float(), c2w[v, :3, 3].float()
-            cam = (centers - pos) @ rot  # world -> camera (OpenGL: looking along -z)
-            depth = -cam[:, 2]
-            front = depth > -radius
+        fx, fy, cx, cy, width, height = (
+            torch.as_tensor(v, dtype=torch.float32).expand(n) for v in (fx, fy, cx, cy, width, height)
+        )
+        rot = c2w[:, :3, :3].to(torch.float32)  # world -> camera: (p - pos) @ rot
+        offset = (c2w[:, :3, 3].to(torch.float32)[:, None, :] @ rot).squeeze(1)  # pos @ rot, (N, 3)
+        g = 4
+        res, n_casc = self.meta.resolution, self.meta.n_cascades
+        nb = res // g
+        k, i, j, l = torch.meshgrid(*(torch.arange(m) for m in (n_casc, nb, nb, nb)), indexing="ij")
+        ijk = torch.stack([i, j, l], dim=-1).reshape(-1, 3).to(torch.float32)
+        scale = (2.0 ** k.reshape(-1).to(torch.float32))[:, None]
+        center = torch.tensor(self.meta.center, dtype=torch.float32)
+        half = torch.tensor(self.meta.half, dtype=torch.float32)
+        points = center + ((ijk + 0.5) * g / res * 2.0 - 1.0) * half * scale
+        radius = 1.5 * float(half.norm()) * g / res * scale[:, 0]
+        seen = torch.zeros(points.shape[0], dtype=torch.bool)
+        for a in range(0, points.shape[0], chunk):
+            p, r = points[a : a + chunk], radius[a : a + chunk, None]
+            cam = torch.einsum("bj,njk->bnk", p, rot) - offset[None]
+            depth = -cam[..., 2]
             d = depth.clamp(min=1e-6)
-            u = per_view[0][v] * cam[:, 0] / d + per_view[2][v]
-            w = -per_view[1][v] * cam[:, 1] / d + per_view[3][v]
-            mu, mw = per_view[0][v] * radius / d, per_view[1][v] * radius / d
-            inside = (u > -mu) & (u < per_view[4][v] + mu) & (w > -mw) & (w < per_view[5][v] + mw)
-            seen |= front & (inside | (depth < radius))
+            u = fx * cam[..., 0] / d + cx
+            v = -fy * cam[..., 1] / d + cy
+            mu, mv = fx * r / d, fy * r / d
+            inside = (u > -mu) & (u < width + mu) & (v > -mv) & (v < height + mv) & (depth > 0)
+            seen[a : a + chunk] = (inside | (depth.abs() < r)).any(dim=1)
+        seen = seen.view(n_casc, nb, 1, nb, 1, nb, 1).expand(n_casc, nb, g, nb, g, nb, g).reshape(-1)
         unseen = ~seen & self.own
         self.density[unseen] = -1.0
         self._refresh_occupancy()

@@ -7,9 +7,9 @@ The RGB channels are fitted; alpha, where present, is ignored (the paper fits RG
 
 Metrics: PSNR = −10 log10(MSE) over pixel centres and RGB channels, with prediction and target
 clipped to [0, 1]. 8-bit images are compared in their stored (sRGB-encoded) values / 255; EXR
-images on their linear values clipped to [0, 1] (PNG outputs of EXR fits are tone mapped with the
-sRGB curve, which does not enter the metric). Images above `val_max_pixels` are scored on a fixed
-random subset of pixel centres.
+images on their linear values clipped to [0, 1] (`psnr`); their PNG outputs are tone mapped with
+the sRGB curve, and `psnr_display` reports the PSNR of those encoded values as well. Images above
+`val_max_pixels` are scored on a fixed random subset of pixel centres.
 """
 
 from __future__ import annotations
@@ -133,6 +133,11 @@ def budget_decay(progress: float, start: float, final: float) -> float:
     return final ** min(1.0, (progress - start) / max(1e-9, 1.0 - start))
 
 
+def _srgb(x: torch.Tensor) -> torch.Tensor:
+    """The sRGB transfer curve on values in [0, 1] (as ngpkit.imageio_utils.srgb_encode)."""
+    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp_min(0.0031308) ** (1 / 2.4) - 0.055)
+
+
 def psnr_from_mse(mse: float) -> float:
     return float("inf") if mse <= 0 else -10.0 * math.log10(mse)
 
@@ -169,7 +174,7 @@ class ImageTask:
 
     @torch.no_grad()
     def validate(self, step: int, out_dir: Path | None) -> dict[str, float]:
-        metrics = {"psnr": self.psnr()}
+        metrics = self.psnr_metrics()
         if out_dir is not None:
             out_dir = Path(out_dir)
             write_png(out_dir / "crop_comparison.png", self.crop_comparison())
@@ -187,25 +192,46 @@ class ImageTask:
 
     @torch.no_grad()
     def psnr(self) -> float:
-        """PSNR of the reconstruction at the pixel centres (all of them, or a fixed subset)."""
+        return self.psnr_metrics()["psnr"]
+
+    @torch.no_grad()
+    def psnr_metrics(self) -> dict[str, float]:
+        """PSNR of the reconstruction at the pixel centres (all of them, or a fixed subset).
+
+        `psnr` compares the stored values clipped to [0, 1] (linear ones for EXR); for linear
+        images `psnr_display` also compares their sRGB encodings (what the PNG outputs show).
+        """
         h, w = self.image.height, self.image.width
         flat = self.pixels.reshape(h * w, 4)[:, :3]
+        linear = self.image.linear
+        sums = {"psnr": 0.0, "psnr_display": 0.0}
+        count = 0
+
+        def accumulate(pred: torch.Tensor, target: torch.Tensor) -> None:
+            nonlocal count
+            sums["psnr"] += float(((pred - target) ** 2).sum(dtype=torch.float64))
+            if linear:
+                sums["psnr_display"] += float(((_srgb(pred) - _srgb(target)) ** 2).sum(dtype=torch.float64))
+            count += target.numel()
+
         if h * w <= self.config.val_max_pixels:
-            total, count = 0.0, 0
             rows_per_chunk = max(1, self.config.render_chunk // w)
             for r0 in range(0, h, rows_per_chunk):
                 rows = slice(r0, min(h, r0 + rows_per_chunk))
                 pred = self.predict(pixel_centres(w, h, rows)).clamp(0, 1)
                 target = (flat[rows.start * w : rows.stop * w].float().cpu() * self.scale).clamp(0, 1)
-                total += float(((pred - target) ** 2).sum(dtype=torch.float64))
-                count += target.numel()
-            return psnr_from_mse(total / count)
-        g = torch.Generator().manual_seed(1234)
-        idx = torch.randint(0, h * w, (self.config.val_max_pixels,), generator=g)
-        uv = torch.stack([((idx % w).float() + 0.5) / w, ((idx // w).float() + 0.5) / h], dim=1)
-        pred = self.predict(uv).clamp(0, 1)
-        target = (flat.index_select(0, idx.to(flat.device)).float().cpu() * self.scale).clamp(0, 1)
-        return psnr_from_mse(float(((pred - target) ** 2).mean(dtype=torch.float64)))
+                accumulate(pred, target)
+        else:
+            g = torch.Generator().manual_seed(1234)
+            idx = torch.randint(0, h * w, (self.config.val_max_pixels,), generator=g)
+            uv = torch.stack([((idx % w).float() + 0.5) / w, ((idx // w).float() + 0.5) / h], dim=1)
+            pred = self.predict(uv).clamp(0, 1)
+            target = (flat.index_select(0, idx.to(flat.device)).float().cpu() * self.scale).clamp(0, 1)
+            accumulate(pred, target)
+        out = {"psnr": psnr_from_mse(sums["psnr"] / count)}
+        if linear:
+            out["psnr_display"] = psnr_from_mse(sums["psnr_display"] / count)
+        return out
 
     def render(self, width: int, height: int, dtype=np.uint8) -> np.ndarray:
         return render_image(self.field, width, height, self.image.linear, self.config.render_chunk, dtype)

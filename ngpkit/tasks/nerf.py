@@ -33,7 +33,7 @@ class NerfConfig:
     dir_freqs: int = 4  # L for d
     depth: int = 8
     width: int = 256
-    skip_layer: int = 4  # input joined to the 5th layer's activation (the original code's skips=[4])
+    skip_layer: int = 4  # input joined to the 5th layer's activation (the original code's skips=[4]); -1: none
     use_viewdirs: bool = True
     n_coarse: int = 64
     n_fine: int = 128  # 0 = no hierarchical sampling
@@ -43,9 +43,10 @@ class NerfConfig:
     decay_steps: int | None = None  # None: decay over the run's budget (steps or minutes)
     perturb: bool = True
     train_views: int | None = None  # the "fewer images" ablation (25 / 50)
-    bf16: bool = False  # bf16 autocast for the MLP (CPU AMX); fp32 when False
+    raw_noise_std: float | None = None  # N(0, std^2) on raw density in training; None: 1 in NDC, else 0
+    bf16: bool = False  # run the MLPs in bfloat16 (fp32 master weights; CPU AMX); fp32 when False
     val_views: int = 3
-    tags: list[str] = field(default_factory=list)
+    tags: list[str] = field(default_factory=list)  # the preset and ablations this config came from
 
 
 PRESETS: dict[str, dict] = {
@@ -91,7 +92,13 @@ class NerfTask(RadianceTask):
         self.center = torch.tensor(center, dtype=torch.float32, device=device)
         self.inv_half = 1.0 / half
         kwargs = dict(pos_freqs=config.pos_freqs, dir_freqs=config.dir_freqs, depth=config.depth,
-                      width=config.width, skip=(config.skip_layer,), use_viewdirs=config.use_viewdirs)
+                      width=config.width, skip=() if config.skip_layer < 0 else (config.skip_layer,), use_viewdirs=config.use_viewdirs,
+                      compute_dtype=torch.bfloat16 if config.bf16 else torch.float32)
+        # the original code's regulariser for real (LLFF) scenes
+        self.raw_noise_std = (1.0 if self.ndc else 0.0) if config.raw_noise_std is None else config.raw_noise_std
+        # rays per rendering chunk: about 2^18 samples, so a chunk of the 8x256 MLP's activations
+        # stays near a gigabyte whatever the image size
+        self.chunk = max(256, (1 << 18) // (config.n_coarse + config.n_fine))
         self.coarse = NeRFField(**kwargs).to(device)
         self.fine = NeRFField(**kwargs).to(device) if config.n_fine > 0 else None
         self.sampler = PixelSampler(scene, "train", device="cpu", normalize=False)
@@ -123,15 +130,17 @@ class NerfTask(RadianceTask):
             self.fine.load_state_dict(state["fine"])
 
     # --- rendering ------------------------------------------------------------------------
-    def _field(self, net: NeRFField, points: torch.Tensor, viewdirs: torch.Tensor):
+    def _field(self, net: NeRFField, points: torch.Tensor, viewdirs: torch.Tensor,
+               generator: torch.Generator | None):
+        """(sigma (R, S), rgb (R, S, 3)) at points (R, S, 3); raw-density noise when a generator is given."""
         shape = points.shape[:-1]
         pts = points.reshape(-1, 3)
         if not self.ndc:
             pts = (pts - self.center) * self.inv_half
         d = viewdirs[:, None, :].expand(*shape, 3).reshape(-1, 3)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.bf16 and pts.device.type == "cpu"):
-            sigma, rgb = net(pts, d)
-        return sigma.float().reshape(shape), rgb.float().reshape(*shape, 3)
+        noise = self.raw_noise_std if generator is not None else 0.0
+        sigma, rgb = net(pts, d, sigma_noise_std=noise, generator=generator)
+        return sigma.reshape(shape), rgb.reshape(*shape, 3)
 
     def _render(self, origins, dirs, near, far, train: bool, generator: torch.Generator | None) -> dict:
         cfg = self.config
@@ -141,8 +150,9 @@ class NerfTask(RadianceTask):
             near, far = torch.zeros_like(near), torch.ones_like(far)
         white = self.scene.white_background
         t_c = stratified_samples(near, far, cfg.n_coarse, perturb=train and cfg.perturb, generator=generator)
+        noise_gen = generator if train else None
         pts = origins[:, None, :] + dirs[:, None, :] * t_c[..., None]
-        sigma, rgb = self._field(self.coarse, pts, viewdirs)
+        sigma, rgb = self._field(self.coarse, pts, viewdirs, noise_gen)
         dnorm = dirs.norm(dim=-1)
         coarse = composite(sigma, rgb, t_c, dnorm, white_background=white)
         if self.fine is None:
@@ -150,7 +160,7 @@ class NerfTask(RadianceTask):
         t_all = hierarchical_samples(t_c, coarse["weights"].detach(), cfg.n_fine,
                                      deterministic=not (train and cfg.perturb), generator=generator)
         pts = origins[:, None, :] + dirs[:, None, :] * t_all[..., None]
-        sigma, rgb = self._field(self.fine, pts, viewdirs)
+        sigma, rgb = self._field(self.fine, pts, viewdirs, noise_gen)
         fine = composite(sigma, rgb, t_all, dnorm, white_background=white)
         return {"coarse": coarse, "final": fine}
 
@@ -170,6 +180,7 @@ class NerfTask(RadianceTask):
         mse_fine = loss.detach()
         if self.fine is not None:
             loss = loss + torch.mean((out["coarse"]["rgb"] - target) ** 2)
-        n_samples = self.config.rays * (self.config.n_coarse + self.config.n_fine)
+        cfg = self.config
+        n_samples = cfg.rays * (cfg.n_coarse + (cfg.n_coarse + cfg.n_fine if self.fine is not None else 0))
         return StepOutput(loss=loss, log={"psnr": float(-10.0 * math.log10(max(float(mse_fine), 1e-10)))},
                           rays=self.config.rays, samples=n_samples)

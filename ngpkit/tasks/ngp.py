@@ -47,7 +47,8 @@ class NgpConfig:
     decay_every: int = 10000
     decay_factor: float = 0.33
     target_samples: int = 2**18  # samples per step; the ray count adapts toward it
-    initial_rays: int = 4096
+    initial_rays: int | None = None  # None: target_samples / 512 (the grid starts fully occupied)
+    min_rays: int = 64
     max_rays: int = 2**16
     grid_resolution: int = 128
     grid_every: int = 16
@@ -64,7 +65,7 @@ class NgpConfig:
 PRESETS: dict[str, dict] = {
     "paper": {},
     # Fewer samples per step so that a 2-core CPU takes many more optimizer steps per minute.
-    "cpu": {"target_samples": 2**16, "initial_rays": 1024},
+    "cpu": {"target_samples": 2**16},
     # The encoding comparison of the paper (Fig. 8 / §5.4): frequency encoding with a larger MLP.
     "frequency": {"encoding": "frequency", "hidden": 128, "density_layers": 3, "color_layers": 2},
     "dense": {"encoding": "dense"},
@@ -126,7 +127,7 @@ class NgpTask(RadianceTask):
                               freq_bands=config.freq_bands).to(device)
         self.field.set_precision(config.precision)
         self.sampler = PixelSampler(scene, "train", device="cpu")
-        self.n_rays = config.initial_rays
+        self.n_rays = config.initial_rays or max(config.target_samples // 512, config.min_rays)
         lo = torch.tensor(self.grid.meta.center) - torch.tensor(self.grid.meta.half) * 2 ** (n_cascades - 1)
         hi = torch.tensor(self.grid.meta.center) + torch.tensor(self.grid.meta.half) * 2 ** (n_cascades - 1)
         self.box = (lo.float(), hi.float())
@@ -204,7 +205,7 @@ class NgpTask(RadianceTask):
         n_samples = samples.n_samples
         # Adapt the ray count toward the target sample count (instant-ngp's batch-size rule).
         per_ray = max(n_samples / max(origins.shape[0], 1), 1.0)
-        self.n_rays = int(min(max(cfg.target_samples / per_ray, 256), cfg.max_rays))
+        self.n_rays = int(min(max(cfg.target_samples / per_ray, cfg.min_rays), cfg.max_rays))
         mse = float(loss.detach())
         return StepOutput(loss=loss, log={"psnr": -10.0 * math.log10(max(mse, 1e-10)), "rays": origins.shape[0],
                                           "samples_per_ray": per_ray},

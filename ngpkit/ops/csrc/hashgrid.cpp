@@ -4,8 +4,11 @@
 //
 // Points are processed in blocks of kBlock: a vectorisable pass computes the 2^d corner rows and
 // weights of a block for one level, then a second pass gathers (forward) or scatters (backward).
-// The table backward gives each thread whole levels, so no two threads write the same rows and
-// no atomics are needed; each level's gradient slice is zeroed by its owner right before use.
+// Rows of hashed levels (random access into megabytes) are prefetched a block ahead.
+// The table backward gives each thread whole levels, so no two threads write the same rows and no
+// atomics are needed, and its result does not depend on the thread count. It walks the points in
+// chunks (all levels of a chunk, then the next chunk) so that the chunk's incoming gradient rows
+// stay in cache while every level reads its columns.
 #include <torch/extension.h>
 
 #include <omp.h>
@@ -18,8 +21,8 @@
 
 namespace {
 
-constexpr int kBlock = 64;
-int g_variant = 0;
+constexpr int kBlock = 64;      // points per corner pass
+constexpr int64_t kChunk = 4096;  // points per backward chunk
 constexpr uint32_t kPrime1 = 2654435761u;
 constexpr uint32_t kPrime2 = 805459861u;
 
@@ -182,44 +185,12 @@ inline void gather_block(const T* __restrict tab, T* __restrict out, int64_t out
   }
 }
 
-// grad[row_c] += w_c g[j] for the points of a block at one level. Consecutive points in the same
-// cell (common along rays at coarse levels) are summed in registers first, which breaks the chain
-// of dependent read-modify-writes on the same rows.
+// grad[row_c] += w_c g[j] for the points of a block at one level.
 template <typename T, int D, int FC>
 inline void scatter_block(const T* __restrict g, int64_t g_stride, T* __restrict grad, int F_rt, int count,
                           const Block<T, D>& b) {
   constexpr int C = 1 << D;
   const int F = FC > 0 ? FC : F_rt;
-  if constexpr (FC > 0) {
-    if (g_variant & 32) {
-      T acc[C][FC] = {};
-      for (int j = 0; j < count; ++j) {
-        const T* __restrict gj = g + j * g_stride;
-        if (j > 0) {
-          bool same = true;
-          for (int c = 0; c < C; ++c) same &= b.row[c][j] == b.row[c][j - 1];
-          if (!same) {
-            for (int c = 0; c < C; ++c) {
-              T* t = grad + int64_t(b.row[c][j - 1]) * FC;
-              for (int f = 0; f < FC; ++f) {
-                t[f] += acc[c][f];
-                acc[c][f] = T(0);
-              }
-            }
-          }
-        }
-        for (int c = 0; c < C; ++c) {
-          const T w = b.w[c][j];
-          for (int f = 0; f < FC; ++f) acc[c][f] += w * gj[f];
-        }
-      }
-      for (int c = 0; c < C; ++c) {
-        T* t = grad + int64_t(b.row[c][count - 1]) * FC;
-        for (int f = 0; f < FC; ++f) t[f] += acc[c][f];
-      }
-      return;
-    }
-  }
   for (int j = 0; j < count; ++j) {
     const T* __restrict gj = g + j * g_stride;
     if constexpr (FC > 0) {
@@ -249,31 +220,17 @@ void forward_impl(const T* x, const T* table, T* out, int64_t n, int F_rt, const
   const int64_t n_blocks = (n + kBlock - 1) / kBlock;
 #pragma omp parallel num_threads(threads)
   {
-    Block<T, D> b[2];
+    Block<T, D> b;
 #pragma omp for schedule(static)
     for (int64_t blk = 0; blk < n_blocks; ++blk) {
       const int64_t n0 = blk * kBlock;
       const int count = static_cast<int>(std::min<int64_t>(kBlock, n - n0));
-      if (g_variant & 4) {
-        corners<T, D, false>(x, n0, count, levels[0], b[0]);
-        if (!levels[0].dense) prefetch_rows(table + levels[0].offset * F, F, count, b[0]);
-        for (int l = 0; l < L; ++l) {
-          if (l + 1 < L) {
-            const Level& nx = levels[l + 1];
-            corners<T, D, false>(x, n0, count, nx, b[(l + 1) & 1]);
-            if (!nx.dense) prefetch_rows(table + nx.offset * F, F, count, b[(l + 1) & 1]);
-          }
-          gather_block<T, D, FC>(table + levels[l].offset * F, out + n0 * LF + int64_t(l) * F, LF, F, count,
-                                 b[l & 1]);
-        }
-      } else {
-        for (int l = 0; l < L; ++l) {
-          const Level& lv = levels[l];
-          corners<T, D, false>(x, n0, count, lv, b[0]);
-          const T* tab = table + lv.offset * F;
-          if ((g_variant & 1) && !lv.dense) prefetch_rows(tab, F, count, b[0]);
-          gather_block<T, D, FC>(tab, out + n0 * LF + int64_t(l) * F, LF, F, count, b[0]);
-        }
+      for (int l = 0; l < L; ++l) {
+        const Level& lv = levels[l];
+        corners<T, D, false>(x, n0, count, lv, b);
+        const T* tab = table + lv.offset * F;
+        if (!lv.dense) prefetch_rows(tab, F, count, b);
+        gather_block<T, D, FC>(tab, out + n0 * LF + int64_t(l) * F, LF, F, count, b);
       }
     }
   }
@@ -290,7 +247,29 @@ std::vector<int> level_order(const std::vector<Level>& levels) {
   return order;
 }
 
-constexpr int64_t kChunk = 4096;
+// Scatter points begin..end of one level into its gradient rows; on hashed levels the rows of
+// the next block are prefetched (for writing) while the current block is scattered.
+template <typename T, int D, int FC>
+void scatter_level(const T* grad_out, const T* x, T* g_tab, int64_t LF, int l, int F, int64_t begin, int64_t end,
+                   const Level& lv, Block<T, D>* b) {
+  int cur = 0;
+  int count = static_cast<int>(std::min<int64_t>(kBlock, end - begin));
+  corners<T, D, false>(x, begin, count, lv, b[0]);
+  for (int64_t n0 = begin; n0 < end; n0 += kBlock) {
+    const int64_t n1 = n0 + kBlock;
+    int next_count = 0;
+    if (n1 < end) {
+      next_count = static_cast<int>(std::min<int64_t>(kBlock, end - n1));
+      corners<T, D, false>(x, n1, next_count, lv, b[cur ^ 1]);
+      if (!lv.dense)
+        for (int c = 0; c < (1 << D); ++c)
+          for (int j = 0; j < next_count; ++j) __builtin_prefetch(g_tab + int64_t(b[cur ^ 1].row[c][j]) * F, 1, 3);
+    }
+    scatter_block<T, D, FC>(grad_out + n0 * LF + int64_t(l) * F, LF, g_tab, F, count, b[cur]);
+    cur ^= 1;
+    count = next_count;
+  }
+}
 
 template <typename T, int D, int FC>
 void backward_table_impl(const T* grad_out, const T* x, T* grad, int64_t n, int F_rt,
@@ -299,54 +278,22 @@ void backward_table_impl(const T* grad_out, const T* x, T* grad, int64_t n, int 
   const int L = static_cast<int>(levels.size());
   const int64_t LF = int64_t(L) * F;
   const std::vector<int> order = level_order(levels);
-  auto level_end = [&](int l) { return (l + 1 < L) ? levels[l + 1].offset : total_rows; };
-  auto run = [&](int l, int64_t begin, int64_t end, Block<T, D>* b) {
-    const Level& lv = levels[l];
-    T* g_tab = grad + lv.offset * F;
-    if ((g_variant & 2) && !lv.dense) {
-      int cur = 0;
-      int count = static_cast<int>(std::min<int64_t>(kBlock, end - begin));
-      corners<T, D, false>(x, begin, count, lv, b[0]);
-      for (int64_t n0 = begin; n0 < end; n0 += kBlock) {
-        const int64_t n1 = n0 + kBlock;
-        int next_count = 0;
-        if (n1 < end) {
-          next_count = static_cast<int>(std::min<int64_t>(kBlock, end - n1));
-          corners<T, D, false>(x, n1, next_count, lv, b[cur ^ 1]);
-          for (int c = 0; c < (1 << D); ++c)
-            for (int j = 0; j < next_count; ++j) __builtin_prefetch(g_tab + int64_t(b[cur ^ 1].row[c][j]) * F, 1, 3);
-        }
-        scatter_block<T, D, FC>(grad_out + n0 * LF + int64_t(l) * F, LF, g_tab, F, count, b[cur]);
-        cur ^= 1;
-        count = next_count;
-      }
-      return;
-    }
-    for (int64_t n0 = begin; n0 < end; n0 += kBlock) {
-      const int count = static_cast<int>(std::min<int64_t>(kBlock, end - n0));
-      corners<T, D, false>(x, n0, count, lv, b[0]);
-      scatter_block<T, D, FC>(grad_out + n0 * LF + int64_t(l) * F, LF, g_tab, F, count, b[0]);
-    }
-  };
 #pragma omp parallel num_threads(threads)
   {
     Block<T, D> b[2];
-    if (g_variant & 8) {
+#pragma omp for schedule(dynamic, 1)
+    for (int li = 0; li < L; ++li) {
+      const Level& lv = levels[order[li]];
+      const int64_t end = (order[li] + 1 < L) ? levels[order[li] + 1].offset : total_rows;
+      std::memset(grad + lv.offset * F, 0, sizeof(T) * (end - lv.offset) * F);
+    }
+    // The implicit barrier of each loop keeps one level's rows to one thread at a time.
+    for (int64_t c0 = 0; c0 < n; c0 += kChunk) {
+      const int64_t c1 = std::min(n, c0 + kChunk);
 #pragma omp for schedule(dynamic, 1)
       for (int li = 0; li < L; ++li) {
         const int l = order[li];
-        if (!(g_variant & 16)) std::memset(grad + levels[l].offset * F, 0, sizeof(T) * (level_end(l) - levels[l].offset) * F);
-      }
-      for (int64_t c0 = 0; c0 < n; c0 += kChunk) {
-#pragma omp for schedule(dynamic, 1)
-        for (int li = 0; li < L; ++li) run(order[li], c0, std::min(n, c0 + kChunk), b);
-      }
-    } else {
-#pragma omp for schedule(dynamic, 1)
-      for (int li = 0; li < L; ++li) {
-        const int l = order[li];
-        if (!(g_variant & 16)) std::memset(grad + levels[l].offset * F, 0, sizeof(T) * (level_end(l) - levels[l].offset) * F);
-        run(l, 0, n, b);
+        scatter_level<T, D, FC>(grad_out, x, grad + levels[l].offset * F, LF, l, F, c0, c1, levels[l], b);
       }
     }
   }
@@ -375,6 +322,7 @@ void backward_x_impl(const T* grad_out, const T* x, const T* table, T* grad_x, i
         const Level& lv = levels[l];
         corners<T, D, true>(x, n0, count, lv, b);
         const T* __restrict tab = table + lv.offset * F;
+        if (!lv.dense) prefetch_rows(tab, F, count, b);
         for (int j = 0; j < count; ++j) {
           const T* __restrict g = grad_out + (n0 + j) * LF + int64_t(l) * F;
           T d[D] = {};
@@ -458,7 +406,7 @@ torch::Tensor backward_table(const torch::Tensor& grad_out, const torch::Tensor&
                   grad_out.size(0) == n && grad_out.size(1) == int64_t(levels.size()) * F,
               "hashgrid: grad_out must be a contiguous (N, L*F) tensor of the table dtype");
   auto grad = torch::empty_like(table);  // every row is zeroed by the thread that owns its level
-  if (g_variant & 64) advise_hugepages(grad.data_ptr(), grad.nbytes());
+  advise_hugepages(grad.data_ptr(), grad.nbytes());
   AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "hashgrid_backward_table", [&] {
     HG_DISPATCH(x.size(1), F,
       backward_table_impl<scalar_t, D, FC>(grad_out.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(),
@@ -494,7 +442,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def(
       "advise_hugepages", [](torch::Tensor t) { advise_hugepages(t.data_ptr(), t.nbytes()); },
       "ask for transparent huge pages on a tensor's storage (call before first touch)");
-  m.def("set_variant", [](int v) { g_variant = v; });
   m.def("forward", &forward, "encode points: (N, d), (E, F) -> (N, L*F)");
   m.def("backward_table", &backward_table, "gradient of the table: (N, L*F) -> (E, F)");
   m.def("backward_x", &backward_x, "gradient of the points: (N, L*F) -> (N, d)");

@@ -353,43 +353,44 @@ inline bf16_t to_bf16(float f) {
   return static_cast<bf16_t>(u >> 16);
 }
 
-// C tiles (ng <= 4 column chunks of 16, fp32) (+)= sum over nk steps of A(16 x 32 bf16) B(VNNI 16 x 16 pairs).
-// Strides in bytes; k/j steps in elements.
-inline void amx_mm(int ng, int nk, const bf16_t* A, int as, long ak, const bf16_t* B, int bs, long bk, long bj,
-                   float* C, int cs, bool load_c) {
+// 2x2 register blocking: C_ij (+)= sum over nk steps of A_i (16 x 32 bf16) B_j (VNNI, 16 x 16 pairs),
+// i < nm row tiles, j < nn column tiles; A_i = A + i * am, B_j = B + j * bj, C_ij = C + i * cm + 16 j.
+// Each A and B tile feeds two products (tile registers are not renamed, so reuse is what keeps TMUL busy).
+// Strides in bytes, steps in elements.
+inline void amx_2x2(int nm, int nn, int nk, const bf16_t* A, int as, long am, long ak, const bf16_t* B, int bs,
+                    long bk, long bj, float* C, int cs, long cm, bool load_c) {
+  float* C1 = C + cm;
   if (load_c) {
     _tile_loadd(0, C, cs);
-    if (ng > 1) _tile_loadd(1, C + 16, cs);
-    if (ng > 2) _tile_loadd(2, C + 32, cs);
-    if (ng > 3) _tile_loadd(3, C + 48, cs);
+    if (nn > 1) _tile_loadd(1, C + 16, cs);
+    if (nm > 1) _tile_loadd(2, C1, cs);
+    if (nm > 1 && nn > 1) _tile_loadd(3, C1 + 16, cs);
   } else {
     _tile_zero(0);
-    if (ng > 1) _tile_zero(1);
-    if (ng > 2) _tile_zero(2);
-    if (ng > 3) _tile_zero(3);
+    if (nn > 1) _tile_zero(1);
+    if (nm > 1) _tile_zero(2);
+    if (nm > 1 && nn > 1) _tile_zero(3);
   }
   for (int k = 0; k < nk; ++k) {
-    _tile_loadd(4, A + k * ak, as);
+    const bf16_t* a = A + k * ak;
     const bf16_t* b = B + k * bk;
-    _tile_loadd(5, b, bs);
-    _tile_dpbf16ps(0, 4, 5);
-    if (ng > 1) {
-      _tile_loadd(6, b + bj, bs);
-      _tile_dpbf16ps(1, 4, 6);
+    _tile_loadd(4, a, as);
+    _tile_loadd(6, b, bs);
+    _tile_dpbf16ps(0, 4, 6);
+    if (nn > 1) {
+      _tile_loadd(7, b + bj, bs);
+      _tile_dpbf16ps(1, 4, 7);
     }
-    if (ng > 2) {
-      _tile_loadd(7, b + 2 * bj, bs);
-      _tile_dpbf16ps(2, 4, 7);
-    }
-    if (ng > 3) {
-      _tile_loadd(5, b + 3 * bj, bs);
-      _tile_dpbf16ps(3, 4, 5);
+    if (nm > 1) {
+      _tile_loadd(5, a + am, as);
+      _tile_dpbf16ps(2, 5, 6);
+      if (nn > 1) _tile_dpbf16ps(3, 5, 7);
     }
   }
   _tile_stored(0, C, cs);
-  if (ng > 1) _tile_stored(1, C + 16, cs);
-  if (ng > 2) _tile_stored(2, C + 32, cs);
-  if (ng > 3) _tile_stored(3, C + 48, cs);
+  if (nn > 1) _tile_stored(1, C + 16, cs);
+  if (nm > 1) _tile_stored(2, C1, cs);
+  if (nm > 1 && nn > 1) _tile_stored(3, C1 + 16, cs);
 }
 
 inline __m512 exp512(__m512 x) {
@@ -473,6 +474,7 @@ struct NetAmx {
   std::vector<size_t> dw_off;                // private dW_l: (p16[l+1], p16[l]) fp32
   size_t dw_size = 0;
   int smax = 0;                              // scratch row length (floats)
+  std::vector<int32_t> out_idx;              // output p of a 16-row strip -> its scratch offset
 };
 
 NetAmx pack_amx(const Geometry& g, const std::vector<torch::Tensor>& ws, int hid, int out) {
@@ -497,17 +499,19 @@ NetAmx pack_amx(const Geometry& g, const std::vector<torch::Tensor>& ws, int hid
     n.dw_size += static_cast<size_t>(po) * pi;
   }
   n.smax = *std::max_element(g.p16.begin(), g.p16.end());
+  const int wl = g.w[g.L];
+  for (int p = 0; p < 16 * wl; ++p) n.out_idx.push_back((p / wl) * n.smax + p % wl);
   return n;
 }
 
 struct WorkAmx {
   Arena<uint8_t> mem;
   std::vector<bf16_t*> act, actv, dz, dzt;  // act/actv: l = 0..L-1; dz/dzt: l = 1..L (index l)
-  float* scratch;                           // (16, smax)
+  float* scratch;                           // (32, smax)
   float* dw;
   static constexpr int B = kBlockAmx;
   static size_t size(const NetAmx& n) {
-    size_t s = 16 * n.smax * 4 + n.dw_size * 4 + 64 * 8;
+    size_t s = 32 * n.smax * 4 + n.dw_size * 4 + 64 * 8;
     for (int l = 0; l <= n.g.L; ++l) s += static_cast<size_t>(B) * (2 * n.q[l] + 2 * n.g.p16[l]) * 2 + 128;
     return s;
   }
@@ -518,7 +522,7 @@ struct WorkAmx {
       p += (bytes + 63) / 64 * 64;
       return r;
     };
-    scratch = reinterpret_cast<float*>(take(16 * n.smax * 4));
+    scratch = reinterpret_cast<float*>(take(32 * n.smax * 4));
     dw = reinterpret_cast<float*>(take(n.dw_size * 4));
     act.assign(n.g.L + 1, nullptr), actv.assign(n.g.L + 1, nullptr), dz.assign(n.g.L + 1, nullptr),
         dzt.assign(n.g.L + 1, nullptr);
@@ -555,32 +559,46 @@ void amx_load_input(const NetAmx& n, WorkAmx& wk, const float* x, int rows, int 
 void amx_forward_layer(const NetAmx& n, WorkAmx& wk, int l, int rows, int rows_pad, float* y, bool vnni) {
   const Geometry& g = n.g;
   const bool last = l == g.L - 1;
-  const int no = g.p16[l + 1], nk = n.q[l] / 32, ss = n.smax;
-  for (int r0 = 0; r0 < rows_pad; r0 += 16) {
-    for (int c0 = 0; c0 < no; c0 += 64)
-      amx_mm(std::min(4, (no - c0) / 16), nk, wk.act[l] + r0 * n.q[l], n.q[l] * 2, 32, n.bf[l].data() + c0 * 2, no * 4,
-             16L * no * 2, 32, wk.scratch + c0, ss * 4, false);
-    if (last) {
-      const int wl = g.w[g.L];
-      for (int r = 0; r < 16 && r0 + r < rows; ++r)
-        for (int c = 0; c < no; c += 16) {
-          const __mmask16 cm = static_cast<__mmask16>(wl - c >= 16 ? 0xffff : (1u << (wl - c)) - 1);
-          _mm512_mask_storeu_ps(y + static_cast<long>(r0 + r) * wl + c, cm,
-                                act512(_mm512_loadu_ps(wk.scratch + r * ss + c), n.out));
+  const int no = g.p16[l + 1], qi = n.q[l], nk = qi / 32, ss = n.smax;
+  for (int r2 = 0; r2 < rows_pad; r2 += 32) {
+    for (int c0 = 0; c0 < no; c0 += 32)
+      amx_2x2(2, std::min(2, (no - c0) / 16), nk, wk.act[l] + r2 * qi, qi * 2, 16L * qi, 32, n.bf[l].data() + c0 * 2,
+              no * 4, 16L * no * 2, 32, wk.scratch + c0, ss * 4, 16L * ss, false);
+    for (int r0 = r2; r0 < r2 + 32; r0 += 16) {
+      const float* sp = wk.scratch + (r0 - r2) * ss;
+      if (last) {
+        const int wl = g.w[g.L];
+        if (wl < 16) {
+          // The strip's outputs are 16 * wl contiguous floats of y: gather them compactly from the
+          // scratch rows, so the activation runs on wl vectors instead of 16 mostly empty ones.
+          const int total = std::max(0, std::min(16, rows - r0)) * wl;
+          for (int p = 0; p < total; p += 16) {
+            const __m512i idx = _mm512_loadu_si512(n.out_idx.data() + p);
+            const __mmask16 m = static_cast<__mmask16>(total - p >= 16 ? 0xffff : (1u << (total - p)) - 1);
+            _mm512_mask_storeu_ps(y + static_cast<long>(r0) * wl + p, m,
+                                  act512(_mm512_mask_i32gather_ps(_mm512_setzero_ps(), m, idx, sp, 4), n.out));
+          }
+          continue;
         }
-      continue;
-    }
-    bf16_t* a = wk.act[l + 1];
-    const int qa = n.q[l + 1];
-    for (int r = 0; r < 16; r += 2)
-      for (int c = 0; c < no; c += 16) {
-        __m512 v0 = _mm512_loadu_ps(wk.scratch + r * ss + c), v1 = _mm512_loadu_ps(wk.scratch + (r + 1) * ss + c);
-        if (n.hid == kRelu) v0 = act512(v0, kRelu), v1 = act512(v1, kRelu);
-        const __m512i pk = pack2(v0, v1);
-        _mm256_storeu_si256(reinterpret_cast<__m256i*>(a + (r0 + r) * qa + c), _mm512_castsi512_si256(pk));
-        _mm256_storeu_si256(reinterpret_cast<__m256i*>(a + (r0 + r + 1) * qa + c), _mm512_extracti64x4_epi64(pk, 1));
-        if (vnni) _mm512_storeu_si512(wk.actv[l + 1] + ((r0 + r) / 2) * no * 2 + c * 2, interleave_rows(pk));
+        for (int r = 0; r < 16 && r0 + r < rows; ++r)
+          for (int c = 0; c < no; c += 16) {
+            const __mmask16 cm = static_cast<__mmask16>(wl - c >= 16 ? 0xffff : (1u << (wl - c)) - 1);
+            _mm512_mask_storeu_ps(y + static_cast<long>(r0 + r) * wl + c, cm, act512(_mm512_loadu_ps(sp + r * ss + c), n.out));
+          }
+        continue;
       }
+      bf16_t* a = wk.act[l + 1];
+      const int qa = n.q[l + 1];
+      for (int r = 0; r < 16; r += 2)
+        for (int c = 0; c < no; c += 16) {
+          __m512 v0 = _mm512_loadu_ps(sp + r * ss + c), v1 = _mm512_loadu_ps(sp + (r + 1) * ss + c);
+          if (n.hid == kRelu) v0 = act512(v0, kRelu), v1 = act512(v1, kRelu);
+          const __m512i pk = pack2(v0, v1);
+          _mm256_storeu_si256(reinterpret_cast<__m256i*>(a + (r0 + r) * qa + c), _mm512_castsi512_si256(pk));
+          _mm256_storeu_si256(reinterpret_cast<__m256i*>(a + (r0 + r + 1) * qa + c), _mm512_extracti64x4_epi64(pk, 1));
+          if (vnni) _mm512_storeu_si512(wk.actv[l + 1] + ((r0 + r) / 2) * no * 2 + c * 2, interleave_rows(pk));
+        }
+    }
   }
 }
 
@@ -626,36 +644,39 @@ void amx_backward_block(const NetAmx& n, WorkAmx& wk, const float* x, const floa
   for (int l = L - 1; l >= 0; --l) {
     const int pi = g.p16[l], po = g.p16[l + 1];
     float* dw = wk.dw + n.dw_off[l];
-    for (int o0 = 0; o0 < po; o0 += 16)
-      for (int c0 = 0; c0 < pi; c0 += 64)
-        amx_mm(std::min(4, (pi - c0) / 16), rows_pad / 32, wk.dzt[l + 1] + o0 * B, B * 2, 32, wk.actv[l] + c0 * 2,
-               pi * 4, 16L * pi * 2, 32, dw + o0 * pi + c0, pi * 4, true);
+    for (int o0 = 0; o0 < po; o0 += 32)
+      for (int c0 = 0; c0 < pi; c0 += 32)
+        amx_2x2(std::min(2, (po - o0) / 16), std::min(2, (pi - c0) / 16), rows_pad / 32, wk.dzt[l + 1] + o0 * B, B * 2,
+                16L * B, 32, wk.actv[l] + c0 * 2, pi * 4, 16L * pi * 2, 32, dw + o0 * pi + c0, pi * 4, 16L * pi, true);
     if (l == 0 && dx == nullptr) break;
     const int qo = n.q[l + 1];
-    for (int r0 = 0; r0 < rows_pad; r0 += 16) {
-      for (int c0 = 0; c0 < pi; c0 += 64)
-        amx_mm(std::min(4, (pi - c0) / 16), qo / 32, wk.dz[l + 1] + r0 * qo, qo * 2, 32, n.bb[l].data() + c0 * 2,
-               pi * 4, 16L * pi * 2, 32, wk.scratch + c0, ss * 4, false);
-      if (l == 0) {
-        const int w0 = g.w[0];
-        for (int r = 0; r < 16 && r0 + r < rows; ++r)
-          for (int c = 0; c < pi; c += 16) {
-            const __mmask16 cm = static_cast<__mmask16>(w0 - c >= 16 ? 0xffff : (1u << (w0 - c)) - 1);
-            _mm512_mask_storeu_ps(dx + static_cast<long>(r0 + r) * w0 + c, cm, _mm512_loadu_ps(wk.scratch + r * ss + c));
-          }
-        continue;
-      }
-      const int ql = n.q[l];
-      for (int c = 0; c < pi; c += 16) {
-        __m512 v[16];
-        for (int r = 0; r < 16; ++r) {
-          v[r] = _mm512_loadu_ps(wk.scratch + r * ss + c);
-          if (n.hid == kRelu) {
-            const __m256i a = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(wk.act[l] + (r0 + r) * ql + c));
-            v[r] = _mm512_maskz_mov_ps(_mm256_cmpgt_epi16_mask(a, _mm256_setzero_si256()), v[r]);
-          }
+    for (int r2 = 0; r2 < rows_pad; r2 += 32) {
+      for (int c0 = 0; c0 < pi; c0 += 32)
+        amx_2x2(2, std::min(2, (pi - c0) / 16), qo / 32, wk.dz[l + 1] + r2 * qo, qo * 2, 16L * qo, 32,
+                n.bb[l].data() + c0 * 2, pi * 4, 16L * pi * 2, 32, wk.scratch + c0, ss * 4, 16L * ss, false);
+      for (int r0 = r2; r0 < r2 + 32; r0 += 16) {
+        const float* sp = wk.scratch + (r0 - r2) * ss;
+        if (l == 0) {
+          const int w0 = g.w[0];
+          for (int r = 0; r < 16 && r0 + r < rows; ++r)
+            for (int c = 0; c < pi; c += 16) {
+              const __mmask16 cm = static_cast<__mmask16>(w0 - c >= 16 ? 0xffff : (1u << (w0 - c)) - 1);
+              _mm512_mask_storeu_ps(dx + static_cast<long>(r0 + r) * w0 + c, cm, _mm512_loadu_ps(sp + r * ss + c));
+            }
+          continue;
         }
-        amx_store_dz(n, wk, l, r0, c, v);
+        const int ql = n.q[l];
+        for (int c = 0; c < pi; c += 16) {
+          __m512 v[16];
+          for (int r = 0; r < 16; ++r) {
+            v[r] = _mm512_loadu_ps(sp + r * ss + c);
+            if (n.hid == kRelu) {
+              const __m256i a = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(wk.act[l] + (r0 + r) * ql + c));
+              v[r] = _mm512_maskz_mov_ps(_mm256_cmpgt_epi16_mask(a, _mm256_setzero_si256()), v[r]);
+            }
+          }
+          amx_store_dz(n, wk, l, r0, c, v);
+        }
       }
     }
   }

@@ -2,9 +2,9 @@
 //
 // Inputs are prepared in Python (shared with the PyTorch reference): per ray, the origin and direction in
 // cascade-0 grid units relative to the grid centre (q = qo + qd t), 1/qd, the clipped interval [ts, te),
-// the cell bitfield and a byte per 8^3-cell block (any cell occupied). One step of one ray below performs
-// exactly the float32 operations of one iteration of ops/raymarch.py::_march_torch, so floating-point
-// contraction (FMA) is disabled for it: both backends produce bit-identical samples.
+// and the cell bitfield; a byte per 8^3-cell block (any cell occupied) is derived here. One step of one
+// ray below performs exactly the float32 operations of one iteration of ops/raymarch.py::_march_torch,
+// so floating-point contraction (FMA) is disabled for it: both backends produce bit-identical samples.
 //
 // Step rule: dt = clamp(t * cone, min_step, max_step); cone == 0 uses the lattice t_i = ts + i dt.
 // Step [t0, t1 = min(t0 + dt, te)] is tested at its midpoint in cascade
@@ -30,7 +30,7 @@
 namespace {
 
 constexpr int kMaxCascades = 24;
-constexpr int kLanes = 16;
+constexpr int kLanes = 8;
 
 struct Params {
   int res, nb;          // cells and blocks per axis
@@ -68,6 +68,9 @@ inline int frexp_exponent(float x) {
 
 #pragma GCC push_options
 #pragma GCC optimize("fp-contract=off")
+#ifdef __clang__
+#pragma clang fp contract(off)
+#endif
 
 // One step of one ray; false when the ray is finished (then the lane state is final).
 template <bool kLattice>
@@ -189,10 +192,30 @@ void march_chunk(int64_t begin, int64_t end, const Rays& R, const uint8_t* bits,
 
 #pragma GCC pop_options
 
+// Byte per 8^3-cell block: 1 when any of its cells is occupied. Along z, 8 cells are one bitfield byte.
+std::vector<uint8_t> block_field(const uint8_t* bits, int64_t res, int64_t n_cascades) {
+  const int64_t nb = res / 8, row = res / 8;  // bytes per z row
+  std::vector<uint8_t> blocks(static_cast<size_t>(n_cascades * nb * nb * nb));
+#pragma omp parallel for schedule(static)
+  for (int64_t kb = 0; kb < n_cascades * nb; ++kb) {  // cascade and block x
+    const int64_t k = kb / nb, bx = kb % nb;
+    for (int64_t by = 0; by < nb; ++by) {
+      for (int64_t bz = 0; bz < nb; ++bz) {
+        uint8_t any = 0;
+        for (int64_t x = 8 * bx; x < 8 * bx + 8; ++x) {
+          for (int64_t y = 8 * by; y < 8 * by + 8; ++y) any |= bits[((k * res + x) * res + y) * row + bz];
+        }
+        blocks[((k * nb + bx) * nb + by) * nb + bz] = any != 0;
+      }
+    }
+  }
+  return blocks;
+}
+
 }  // namespace
 
 std::vector<torch::Tensor> march(torch::Tensor qo, torch::Tensor qd, torch::Tensor igd, torch::Tensor ts,
-                                 torch::Tensor te, torch::Tensor bits, torch::Tensor blocks, int64_t res,
+                                 torch::Tensor te, torch::Tensor bits, int64_t res,
                                  int64_t n_cascades, double inv_hr, double dt_scale, double min_step, double max_step,
                                  double cone, int64_t max_n) {
   for (const auto* x : {&qo, &qd, &igd, &ts, &te}) {
@@ -200,11 +223,9 @@ std::vector<torch::Tensor> march(torch::Tensor qo, torch::Tensor qd, torch::Tens
                 "march: ray tensors must be contiguous float32 CPU tensors");
   }
   TORCH_CHECK(bits.scalar_type() == torch::kUInt8 && bits.is_contiguous(), "march: bitfield must be contiguous uint8");
-  TORCH_CHECK(blocks.scalar_type() == torch::kUInt8 && blocks.is_contiguous(), "march: blocks must be contiguous uint8");
   TORCH_CHECK(n_cascades >= 1 && n_cascades <= kMaxCascades, "march: 1..24 cascades");
   TORCH_CHECK(res >= 8 && res % 8 == 0, "march: resolution must be a multiple of 8");
   TORCH_CHECK(bits.numel() * 8 == n_cascades * res * res * res, "march: bitfield size does not match the grid");
-  TORCH_CHECK(blocks.numel() * 512 == n_cascades * res * res * res, "march: block field size does not match the grid");
   TORCH_CHECK(max_n >= 1, "march: max_n >= 1");
   const int64_t n_rays = ts.numel();
   Params p;
@@ -241,7 +262,8 @@ std::vector<torch::Tensor> march(torch::Tensor qo, torch::Tensor qd, torch::Tens
   std::vector<int64_t> counts(n_rays);
   auto t_resume = torch::empty({n_rays}, ts.options());
   const uint8_t* pbits = bits.data_ptr<uint8_t>();
-  const uint8_t* pblocks = blocks.data_ptr<uint8_t>();
+  const std::vector<uint8_t> block_bytes = block_field(pbits, res, n_cascades);
+  const uint8_t* pblocks = block_bytes.data();
   float* ptr = t_resume.data_ptr<float>();
 
 #pragma omp parallel num_threads(n_threads)

@@ -1,0 +1,181 @@
+"""SDF fitting: marching cubes on analytic fields, sphere tracing, metrics, a short fit, the CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from PIL import Image
+
+from ngpkit.cli import main
+from ngpkit.errors import NgpError
+from ngpkit.export.marching import extract_mesh, marching_cubes, sample_grid, write_mesh
+from ngpkit.mesh_sdf import MeshSDF
+from ngpkit.tasks.sdf import (
+    SdfConfig,
+    SdfTask,
+    chamfer_distance,
+    iou,
+    mesh_report,
+    sample_training_points,
+    sphere_trace,
+)
+from ngpkit.train import TrainConfig, Trainer
+
+
+def sphere_field(centre=(0.5, 0.5, 0.5), radius=0.3):
+    c = torch.tensor(centre)
+    return lambda p: (p - c).norm(dim=-1) - radius
+
+
+# --- marching cubes -------------------------------------------------------------------------------
+
+
+def test_marching_cubes_sphere_is_watertight_with_the_right_radius():
+    r = 0.3
+    mesh = extract_mesh(sphere_field(radius=r), resolution=48, chunk=5000)  # several chunks
+    report = mesh_report(mesh)
+    assert report["watertight"] and report["components"] == 1
+    radii = np.linalg.norm(mesh.vertices - 0.5, axis=1)
+    spacing = 1 / 47
+    assert abs(radii.mean() - r) < 0.05 * spacing
+    assert radii.max() - radii.min() < spacing
+    assert mesh.volume == pytest.approx(4 / 3 * math.pi * r**3, rel=0.01)  # positive: outward normals
+
+
+def test_sample_grid_layout_and_chunking():
+    f = lambda p: p[:, 0] + 10 * p[:, 1] + 100 * p[:, 2]  # noqa: E731
+    grid = sample_grid(f, 5, chunk=7)
+    t = np.linspace(0, 1, 5)
+    assert grid[2, 0, 0] == pytest.approx(t[2])
+    assert grid[0, 3, 0] == pytest.approx(10 * t[3])
+    assert grid[1, 2, 4] == pytest.approx(t[1] + 10 * t[2] + 100 * t[4])
+
+
+def test_padding_closes_a_surface_cut_by_the_box():
+    cut = sphere_field(radius=0.6)  # pokes out of [0, 1]^3 on every side
+    open_mesh = extract_mesh(cut, resolution=32)
+    assert not open_mesh.is_watertight
+    closed = extract_mesh(cut, resolution=32, pad_value=1.0)
+    assert closed.is_watertight and len(closed.split(only_watertight=False)) == 1
+
+
+def test_marching_cubes_needs_a_crossing():
+    with pytest.raises(NgpError, match="never crosses"):
+        marching_cubes(np.ones((4, 4, 4), dtype=np.float32))
+
+
+def test_write_mesh_ply_and_obj(tmp_path):
+    mesh = trimesh.creation.icosphere(subdivisions=1)
+    for name in ("m.ply", "m.obj"):
+        path = write_mesh(tmp_path / name, mesh)
+        back = trimesh.load(path, force="mesh")
+        assert len(back.faces) == len(mesh.faces) and back.is_watertight
+    with pytest.raises(NgpError, match="m.stl"):
+        write_mesh(tmp_path / "m.stl", mesh)
+    assert not list(tmp_path.glob(".*tmp"))
+
+
+# --- tracing and metrics --------------------------------------------------------------------------
+
+
+def test_sphere_trace_hits_an_analytic_sphere():
+    origins = torch.tensor([[0.5, 0.5, -1.0], [0.5 + 0.2, 0.5, -1.0], [0.95, 0.95, -1.0]])
+    dirs = torch.tensor([[0.0, 0.0, 1.0]] * 3)
+    t_near, t_far = torch.full((3,), 1.0), torch.full((3,), 2.0)
+    t, hit = sphere_trace(sphere_field(radius=0.3), origins, dirs, t_near, t_far, torch.ones(3, dtype=torch.bool))
+    assert hit.tolist() == [True, True, False]
+    expected = torch.tensor([1.5 - 0.3, 1.5 - math.sqrt(0.3**2 - 0.2**2)])
+    assert torch.allclose(t[:2], expected, atol=1e-3)
+
+
+def test_iou_hand_case():
+    a = torch.tensor([True, True, False, False])
+    b = torch.tensor([True, False, True, False])
+    assert iou(a, b) == pytest.approx(1 / 3)
+    assert iou(torch.zeros(3, dtype=torch.bool), torch.zeros(3, dtype=torch.bool)) == 1.0
+
+
+def test_chamfer_of_spheres():
+    gt_mesh = trimesh.creation.icosphere(subdivisions=4, radius=0.3).apply_translation((0.5, 0.5, 0.5))
+    gt = MeshSDF(gt_mesh.vertices, gt_mesh.faces)
+    assert chamfer_distance(gt_mesh, gt, samples=20000) < 1e-6
+    bigger = trimesh.creation.icosphere(subdivisions=4, radius=0.32).apply_translation((0.5, 0.5, 0.5))
+    assert chamfer_distance(bigger, gt, samples=20000) == pytest.approx(2 * 0.02, rel=0.05)
+
+
+def test_training_points_mix():
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.3).apply_translation((0.5, 0.5, 0.5))
+    gt = MeshSDF(mesh.vertices, mesh.faces)
+    pts = sample_training_points(gt, 8000, 0.25, (0.01, 0.001), torch.Generator().manual_seed(0))
+    assert pts.shape == (8000, 3) and float(pts.min()) >= 0 and float(pts.max()) <= 1
+    d = gt(pts).abs()
+    uniform, near_a, near_b = d[:2000], d[2000:5000], d[5000:]
+    assert float(near_b.median()) < 0.002 < float(near_a.median()) < 0.02 < float(uniform.median())
+
+
+# --- fitting --------------------------------------------------------------------------------------
+
+TINY = dict(n_levels=6, log2_T=14, n_min=8, n_max=64, hidden=32, batch=4096, eval_points=8192, precision="fp32")
+
+
+def sphere_mesh_file(tmp_path):
+    path = tmp_path / "ball.obj"
+    trimesh.creation.icosphere(subdivisions=3, radius=1.0).export(path)
+    return path
+
+
+def test_fit_raises_iou(tmp_path):
+    gt, norm = MeshSDF.from_file(sphere_mesh_file(tmp_path))
+    task = SdfTask(SdfConfig(**TINY), gt, norm)
+    start = task.validate(0, None)
+    train = TrainConfig(steps=40, val_every=0, checkpoint_every=0, progress=False, tensorboard=False)
+    summary = Trainer(task, train, tmp_path / "run").fit()
+    assert summary["iou"] > 0.8 and summary["iou"] > start["iou"] + 0.1
+    assert summary["iou_near_surface"] > 0.8
+    assert summary["mae_near_surface"] < start["mae_near_surface"]
+
+
+def test_cli_fit_eval_render_mesh(tmp_path, capsys):
+    src = sphere_mesh_file(tmp_path)
+    run = tmp_path / "run"
+    argv = ["sdf", "fit", str(src), "--out", str(run), "--steps", "30", "--levels", "6", "--log2-T", "14",
+            "--n-min", "8", "--n-max", "64", "--batch", "4096", "--mesh-resolution", "32", "--no-progress",
+            "--precision", "fp32"]
+    assert main(argv) == 0
+    metrics = json.loads((run / "metrics.json").read_text())
+    for key in ("iou", "iou_near_surface", "chamfer", "watertight", "components", "final", "history"):
+        assert key in metrics
+    config = json.loads((run / "config.json").read_text())
+    assert config["kind"] == "sdf" and config["normalization"]["scale"] == pytest.approx(0.9 / 2, rel=1e-3)
+    exported = trimesh.load(run / "mesh.ply", force="mesh")
+    assert np.abs(np.linalg.norm(exported.vertices, axis=1).mean() - 1.0) < 0.15  # input-mesh coordinates
+
+    out_json = tmp_path / "eval.json"
+    assert main(["sdf", "eval", str(run), "--json", str(out_json), "--points", "20000", "--resolution", "32"]) == 0
+    result = json.loads(out_json.read_text())
+    assert result["iou"] > 0.5 and 0 <= result["iou_near_surface"] <= 1 and result["chamfer"] > 0
+
+    png = tmp_path / "render.png"
+    assert main(["sdf", "render", str(run), "--out", str(png), "--res", "48"]) == 0
+    image = np.asarray(Image.open(png))
+    assert image.shape == (48, 48, 3)
+    assert (image[24, 24] < 250).any() and (image[0, 0] == 255).all()  # object in the middle, white corner
+
+    obj = tmp_path / "surface.obj"
+    assert main(["sdf", "mesh", str(run), "--out", str(obj), "--resolution", "24", "--unit"]) == 0
+    unit = trimesh.load(obj, force="mesh")
+    assert unit.vertices.min() >= -0.05 and unit.vertices.max() <= 1.05
+
+
+def test_cli_mesh_errors(tmp_path, capsys):
+    empty = tmp_path / "empty.obj"
+    empty.write_text("# nothing\n")
+    assert main(["sdf", "fit", str(empty), "--out", str(tmp_path / "r"), "--steps", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "empty.obj" in err and err.count("\n") == 1
+    assert main(["sdf", "render", str(tmp_path / "norun"), "--out", str(tmp_path / "x.png")]) == 2
