@@ -128,6 +128,9 @@ def _test_points(meta: HashGridMeta, n_random: int, generator: torch.Generator) 
     corners = torch.tensor([[(c >> i) & 1 for i in range(d)] for c in range(2**d)], dtype=torch.float64)
     parts.append(corners)
     parts.append(torch.rand(64, d, generator=generator) * 3 - 1)  # mostly outside [0, 1]
+    nan_rows = torch.rand(4, d, generator=generator, dtype=torch.float64)
+    nan_rows[torch.arange(4), torch.arange(4) % d] = float("nan")  # NaN coordinates count as 0
+    parts.append(nan_rows)
     return torch.cat(parts).float()
 
 
@@ -154,11 +157,12 @@ def test_native_matches_reference(native, dim, n_features, log2_T, kind):
     out_nat = _HashEncodeNative.apply(x_nat, t_nat, meta)
     gx_nat, gt_nat = torch.autograd.grad(out_nat, (x_nat, t_nat), grad_out)
 
+    assert torch.isfinite(out_ref).all() and torch.isfinite(out_nat).all()
     assert rel_err(out_nat, out_ref) <= 1e-5
     assert rel_err(gt_nat, gt_ref) <= 1e-5
     assert rel_err(gx_nat, gx_ref) <= 1e-5
     # Points outside the cube get no gradient along the clamped axes.
-    outside = (x < 0) | (x > 1)
+    outside = (x < 0) | (x > 1) | x.isnan()
     assert outside.any() and (gx_nat[outside] == 0).all()
 
 

@@ -129,12 +129,22 @@ def test_mark_unseen():
     marked = grid.mark_unseen(c2w, 400.0, 400.0, 50.0, 50.0, 100, 100)
     assert 0 < marked < grid.meta.n_cells
     points = grid.cell_points(torch.arange(grid.meta.n_cells))
-    seen = grid.density >= 0
+    seen = grid.seen.clone()
+    assert int((~seen).sum()) == marked
     assert bool(seen[(points[:, :2].abs() < 0.2).all(dim=1)].all())  # the central column is seen
     assert not bool(seen[(points[:, :2].abs() > 0.8).all(dim=1)].any())  # the far corners are not
-    grid.update(0, lambda x: torch.full((x.shape[0],), 1e3), force=True)
+    asked = []
+
+    def density(x):
+        asked.append(x)
+        return torch.full((x.shape[0],), 1e3)
+
+    grid.update(0, density, force=True)
     assert torch.equal(grid.occupancy, seen)  # unseen cells never become occupied
-    assert bool((grid.density[~seen] == -1).all())
+    assert sum(len(x) for x in asked) == int(seen.sum())  # ... and are never evaluated
+    b = OccupancyGrid(CUBE, n_cascades=1, resolution=64)
+    b.load_state_dict(grid.state_dict())
+    assert torch.equal(b.seen, seen)
 
 
 def test_state_dict_roundtrip():

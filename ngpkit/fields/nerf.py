@@ -88,7 +88,7 @@ class NeRFField(nn.Module):
             self.output_head = _linear(width, 4)  # rgb (3) then sigma (1), as the original code
 
     @staticmethod
-    def _apply(layer: nn.Linear, h: torch.Tensor) -> torch.Tensor:
+    def _dense(layer: nn.Linear, h: torch.Tensor) -> torch.Tensor:
         """layer(h) in h's dtype (a no-op cast for fp32)."""
         return F.linear(h, layer.weight.to(h.dtype), layer.bias.to(h.dtype))
 
@@ -98,7 +98,7 @@ class NeRFField(nn.Module):
         enc = self.pos_encoding(points).to(self.compute_dtype or points.dtype)
         h = enc
         for i, layer in enumerate(self.trunk):
-            h = F.relu(self._apply(layer, h))
+            h = F.relu(self._dense(layer, h))
             if i in self.skip:
                 h = torch.cat([enc, h], dim=-1)
         return h
@@ -126,12 +126,12 @@ class NeRFField(nn.Module):
                 raise ValueError("NeRFField: this field uses view directions; pass dirs (..., 3)")
             if dirs.shape != points.shape:
                 raise ValueError(f"NeRFField: dirs shape {tuple(dirs.shape)} != points shape {tuple(points.shape)}")
-            raw_sigma = self._apply(self.sigma_head, h)[..., 0].to(points.dtype)
+            raw_sigma = self._dense(self.sigma_head, h)[..., 0].to(points.dtype)
             unit = dirs / torch.linalg.vector_norm(dirs, dim=-1, keepdim=True).clamp_min(1e-12)
-            hv = torch.cat([self._apply(self.feature, h), self.dir_encoding(unit).to(h.dtype)], dim=-1)
-            rgb = torch.sigmoid(self._apply(self.rgb_head, F.relu(self._apply(self.view_layer, hv))).to(points.dtype))
+            hv = torch.cat([self._dense(self.feature, h), self.dir_encoding(unit).to(h.dtype)], dim=-1)
+            rgb = torch.sigmoid(self._dense(self.rgb_head, F.relu(self._dense(self.view_layer, hv))).to(points.dtype))
         else:
-            out = self._apply(self.output_head, h).to(points.dtype)
+            out = self._dense(self.output_head, h).to(points.dtype)
             rgb, raw_sigma = torch.sigmoid(out[..., :3]), out[..., 3]
         if sigma_noise_std > 0.0:
             noise = torch.randn(raw_sigma.shape, generator=generator, device=raw_sigma.device, dtype=raw_sigma.dtype)
@@ -141,5 +141,5 @@ class NeRFField(nn.Module):
     def density(self, points: torch.Tensor) -> torch.Tensor:
         """Density only (for meshing / occupancy); skips the colour branch."""
         h = self.trunk_features(points)
-        raw = self._apply(self.sigma_head, h)[..., 0] if self.use_viewdirs else self._apply(self.output_head, h)[..., 3]
+        raw = self._dense(self.sigma_head, h)[..., 0] if self.use_viewdirs else self._dense(self.output_head, h)[..., 3]
         return self._activate_sigma(raw.to(points.dtype))

@@ -5,7 +5,7 @@ Convention (the same in the PyTorch reference and the native kernel):
 * Level l has N_l = floor(N_min * b^l) cells per axis, b = exp((ln N_max - ln N_min) / (L - 1)),
   and vertices 0..N_l, i.e. a resolution of N_l + 1 vertices per axis.
 * A point x in [0, 1]^d is clamped to [0, 1] (points outside the unit cube take the value of the
-  nearest border point; the gradient with respect to x is zero strictly outside and one-sided at
+  nearest border point, NaN coordinates count as 0; the gradient with respect to x is zero strictly outside and one-sided at
   x = 0 and x = 1), then pos = x * N_l,
   cell = min(floor(pos), N_l - 1), frac = pos - cell, so x = k / N_l lies exactly on a vertex and
   x = 1 uses the last cell with frac = 1.
@@ -123,12 +123,13 @@ def _check(x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta) -> None:
 
 
 def clamp_unit(x: torch.Tensor) -> torch.Tensor:
-    """Clamp to [0, 1]; the gradient is 1 on the closed interval (one-sided at its ends), 0 outside.
+    """Clamp to [0, 1] (NaN -> 0); the gradient is 1 on the closed interval (one-sided at its ends)
+    and 0 outside.
 
     torch.clamp's gradient convention at the ends has changed between versions; this one is explicit
     and the native kernel uses the same.
     """
-    return torch.where((x >= 0) & (x <= 1), x, x.detach().clamp(0, 1))
+    return torch.where((x >= 0) & (x <= 1), x, x.detach().clamp(0, 1).nan_to_num(0.0))
 
 
 def _corner_bits(dim: int, device: torch.device) -> torch.Tensor:

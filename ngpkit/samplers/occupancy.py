@@ -1,17 +1,20 @@
 """Instant-NGP's cascaded occupancy grid: which cells can hold density, so that marching skips empty space.
 
-State (module buffers, saved with the model): an EMA density per cell `density` [K res^3] (a negative
-value marks a cell that no training camera sees: never occupied), the occupancy `occupancy` [K res^3]
-and its bitfield (see ngpkit.ops.raymarch for the layout). Cascade k covers centre ± half * 2^k.
+State (module buffers, saved with the model): an EMA density per cell `density` [K res^3], `seen`
+[K res^3] (False for cells that no training camera sees: never occupied, never evaluated, see
+`mark_unseen`), the occupancy `occupancy` [K res^3] and its bitfield (see ngpkit.ops.raymarch for the
+layout). Cascade k covers centre ± half * 2^k.
 
 Update rule (every `update_interval` steps, Instant-NGP):
 - cells: during the first `warmup_steps` steps every cell once; afterwards `samples_fraction` * K res^3
-  uniformly random cells plus as many random currently occupied cells;
+  uniformly random cells plus as many random currently occupied cells (Instant-NGP: 1/4 each; on a CPU,
+  where each update costs about as much as a few training steps, a smaller fraction is a fair trade);
 - each chosen cell is evaluated at one uniformly jittered point inside it; several hits keep the maximum;
 - every cell decays, sampled ones take the fresh value if larger: density = max(0.95 density, fresh);
 - occupied iff density * min_step > min(threshold, mean over cascade 0 of density * min_step)
   (`mean_clamp=True`, Instant-NGP's rule: early in training, when all densities are small, the cells
-  above the mean stay occupied); with `mean_clamp=False` simply density * min_step > threshold;
+  above the mean stay occupied); with `mean_clamp=False` simply density * min_step > threshold
+  (evaluated as density > threshold / min_step);
 - the inner half of cascade k >= 1 is covered by cascade k - 1: it is never evaluated, its occupancy is
   the 2x2x2 OR-pool of the finer cascade (so a coarse lookup never misses finer occupied cells).
 Before the first update every cell is occupied.
@@ -70,6 +73,7 @@ class OccupancyGrid(nn.Module):
         self.max_step = default_max if max_step is None else float(max_step)
         n = self.meta.n_cells
         self.register_buffer("density", torch.zeros(n))
+        self.register_buffer("seen", torch.ones(n, dtype=torch.bool))
         self.register_buffer("occupancy", torch.ones(n, dtype=torch.bool))
         self.register_buffer("bitfield", pack_bits(self.occupancy))
         self.register_buffer("own", self._own_cells(), persistent=False)
@@ -96,18 +100,22 @@ class OccupancyGrid(nn.Module):
         return center + unit * half * (2.0 ** k.to(torch.float32))[:, None]
 
     # --- update ---------------------------------------------------------------------------------------------
+    def _usable(self) -> torch.Tensor:
+        """Cells that may be occupied: own (not duplicated by a finer cascade) and seen."""
+        return self.own & self.seen if self.meta.n_cascades > 1 else self.seen
+
     def _choose_cells(self, step: int) -> torch.Tensor:
-        own = self.own
+        usable = self._usable()
         if step < self.warmup_steps:
-            return own.nonzero().squeeze(1)
+            return usable.nonzero().squeeze(1)
         n = self.meta.n_cells
         m = max(1, int(self.samples_fraction * n))
-        uniform = torch.randint(0, n, (m,), device=own.device)
-        uniform = uniform[own[uniform]]
-        occupied = (self.occupancy & own & (self.density >= 0)).nonzero().squeeze(1)
+        uniform = torch.randint(0, n, (m,), device=usable.device)
+        uniform = uniform[usable[uniform]]
+        occupied = (self.occupancy & usable).nonzero().squeeze(1)
         if occupied.numel() == 0:
             return uniform
-        return torch.cat([uniform, occupied[torch.randint(0, occupied.numel(), (m,), device=own.device)]])
+        return torch.cat([uniform, occupied[torch.randint(0, occupied.numel(), (m,), device=usable.device)]])
 
     @torch.no_grad()
     def update(self, step: int, density_fn: DensityFn, *, force: bool = False) -> bool:
@@ -119,24 +127,22 @@ class OccupancyGrid(nn.Module):
             return False
         cells = self._choose_cells(step)
         points = self.cell_points(cells, torch.rand(cells.numel(), 3, device=cells.device))
-        fresh_vals = torch.cat(
-            [density_fn(points[i : i + self.chunk]).reshape(-1).to(torch.float32) for i in range(0, len(points), self.chunk)]
-        )
-        if fresh_vals.shape != (cells.numel(),):
-            raise NgpError(f"occupancy update: density_fn returned {fresh_vals.numel()} values for {cells.numel()} points")
-        fresh = torch.zeros_like(self.density).scatter_reduce_(0, cells, fresh_vals.clamp(min=0), "amax")
-        updated = torch.maximum(self.density * self.decay, fresh)
-        self.density.copy_(torch.where(self.density < 0, self.density, updated))
+        parts = [density_fn(points[i : i + self.chunk]).reshape(-1) for i in range(0, len(points), self.chunk)]
+        fresh = (torch.cat(parts) if len(parts) > 1 else parts[0] if parts else torch.zeros(0)).to(torch.float32)
+        if fresh.shape != (cells.numel(),):
+            raise NgpError(f"occupancy update: density_fn returned {fresh.numel()} values for {cells.numel()} points")
+        self.density.mul_(self.decay)  # every cell decays ...
+        self.density.scatter_reduce_(0, cells, fresh.clamp(min=0), "amax")  # ... sampled ones keep the max
         self._refresh_occupancy()
         return True
 
     def _refresh_occupancy(self) -> None:
-        thickness = self.density * self.min_step
         thr = self.threshold
         if self.mean_clamp:
             per = self.meta.resolution**3
-            thr = min(thr, float(thickness[:per].clamp(min=0).mean()))
-        occ = (thickness > thr) & self.own
+            thr = min(thr, float(self.density[:per].mean()) * self.min_step)
+        occ = torch.gt(self.density, thr / self.min_step)
+        occ &= self._usable()
         res = self.meta.resolution
         grid = occ.view(self.meta.n_cascades, res, res, res)
         lo, hi, h = res // 4, 3 * res // 4, res // 2
@@ -183,10 +189,9 @@ class OccupancyGrid(nn.Module):
             inside = (u > -mu) & (u < width + mu) & (v > -mv) & (v < height + mv) & (depth > 0)
             seen[a : a + chunk] = (inside | (depth.abs() < r)).any(dim=1)
         seen = seen.view(n_casc, nb, 1, nb, 1, nb, 1).expand(n_casc, nb, g, nb, g, nb, g).reshape(-1)
-        unseen = ~seen & self.own
-        self.density[unseen] = -1.0
+        self.seen.copy_(seen)
         self._refresh_occupancy()
-        return int(unseen.sum())
+        return int((~seen & self.own).sum())
 
     # --- queries --------------------------------------------------------------------------------------------
     def occupancy_fraction(self) -> float:

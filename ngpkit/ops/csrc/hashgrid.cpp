@@ -22,7 +22,7 @@
 namespace {
 
 constexpr int kBlock = 64;      // points per corner pass
-constexpr int64_t kChunk = 4096;  // points per backward chunk
+constexpr int64_t kChunk = 8192;  // points per backward chunk
 constexpr uint32_t kPrime1 = 2654435761u;
 constexpr uint32_t kPrime2 = 805459861u;
 
@@ -158,6 +158,12 @@ inline void prefetch_rows(const T* tab, int F, int count, const Block<T, D>& b) 
     for (int j = 0; j < count; ++j) __builtin_prefetch(tab + int64_t(b.row[c][j]) * F, 0, 3);
 }
 
+// A GCC/Clang vector of N values of T: one load, one fused multiply-add per corner for all features.
+template <typename T, int N>
+struct VecOf {
+  typedef T type __attribute__((vector_size(N * sizeof(T))));
+};
+
 // out[j] = sum_c w_c t[row_c] for the points of a block at one level (FC > 0: compile-time F).
 template <typename T, int D, int FC>
 inline void gather_block(const T* __restrict tab, T* __restrict out, int64_t out_stride, int F_rt, int count,
@@ -167,13 +173,14 @@ inline void gather_block(const T* __restrict tab, T* __restrict out, int64_t out
   for (int j = 0; j < count; ++j) {
     T* __restrict o = out + j * out_stride;
     if constexpr (FC > 0) {
-      T acc[FC] = {};
+      using V = typename VecOf<T, FC>::type;
+      V acc = {};
       for (int c = 0; c < C; ++c) {
-        const T* t = tab + int64_t(b.row[c][j]) * FC;
-        const T w = b.w[c][j];
-        for (int f = 0; f < FC; ++f) acc[f] += w * t[f];
+        V t;
+        std::memcpy(&t, tab + int64_t(b.row[c][j]) * FC, sizeof(V));
+        acc += b.w[c][j] * t;
       }
-      for (int f = 0; f < FC; ++f) o[f] = acc[f];
+      std::memcpy(o, &acc, sizeof(V));
     } else {
       for (int f = 0; f < F; ++f) o[f] = T(0);
       for (int c = 0; c < C; ++c) {
@@ -194,12 +201,15 @@ inline void scatter_block(const T* __restrict g, int64_t g_stride, T* __restrict
   for (int j = 0; j < count; ++j) {
     const T* __restrict gj = g + j * g_stride;
     if constexpr (FC > 0) {
-      T gv[FC];
-      for (int f = 0; f < FC; ++f) gv[f] = gj[f];
+      using V = typename VecOf<T, FC>::type;
+      V gv;
+      std::memcpy(&gv, gj, sizeof(V));
       for (int c = 0; c < C; ++c) {
-        T* t = grad + int64_t(b.row[c][j]) * FC;
-        const T w = b.w[c][j];
-        for (int f = 0; f < FC; ++f) t[f] += w * gv[f];
+        T* p = grad + int64_t(b.row[c][j]) * FC;
+        V t;
+        std::memcpy(&t, p, sizeof(V));
+        t += b.w[c][j] * gv;
+        std::memcpy(p, &t, sizeof(V));
       }
     } else {
       for (int c = 0; c < C; ++c) {
