@@ -8,10 +8,13 @@ queries (negative inside) and draws area-uniform surface samples.
 The distance kernel (ngpkit.ops.mesh_sdf) is a BVH closest-point search with the sign from the
 closest feature's angle-weighted pseudonormal, switching to the generalised winding number
 where that feature touches an open edge; so closed meshes are signed exactly and meshes with
-holes stay right away from the holes. Measured on the 2-core x86 target (Stanford bunny, 4,968
-faces, normalised as here, 10^6 points, median of 3, under the benchmark lock): see
-`ngp sdf bench` and the project notes; libigl's signed_distance on the same input ran at
-0.29M (pseudonormal) and 0.21M (fast winding number) queries/s.
+holes stay right away from the holes. Why this choice: on the 2-core x86 target (Stanford bunny,
+4,968 faces with open edges, normalised as here, 10^6 points, median of 5, benchmark lock held;
+`python -m ngpkit.ops.bench_mesh_sdf MESH`) it answers 1.0M queries/s uniform in the cube,
+3.2M/s near the surface and 2.7M/s on the SDF task's training mix (the winding number for every
+point: 0.55-0.6M/s), while libigl's signed_distance ran at 0.29M/s (pseudonormal) and 0.21M/s
+(fast winding number) and point-cloud-utils at 0.14M/s on points uniform in the mesh's bounding
+box (a nearer, easier set); the pysdf package did not build here.
 """
 
 from __future__ import annotations

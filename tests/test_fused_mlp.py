@@ -16,6 +16,7 @@ SHAPES = [
     ((32, 64, 64, 3), "sigmoid"),
     ((3, 128, 128, 1), "exp"),
     ((16, 48, 64, 5), "relu"),
+    ((48, 64, 20), "sigmoid"),  # input and output widths that are not multiples of 32 / 16
 ]
 SIZES = [1, 37, 300, 1000]  # below, between and above the kernel's 128-row blocks
 

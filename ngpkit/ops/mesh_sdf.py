@@ -12,11 +12,12 @@ Distance: the exact Euclidean distance to the closest triangle. Sign (negative i
   closed but self-intersecting (overlapping parts never merged) need "winding";
 - "unsigned": |d| only.
 
-Why a hand-written kernel: on the 2-core target (bunny, 4,968 faces, 1M uniform points in the
-bounding box) libigl's `signed_distance` ran at 0.29M (pseudonormal) / 0.21M (fast winding number)
-queries/s and point-cloud-utils at 0.14M; training an SDF needs fresh ground truth every step, so
-this BVH (median split, leaves of 4, nearest child first) does the same exact math several times
-faster; see the SDF task's documentation for the measured rate.
+Why a hand-written kernel: on the 2-core target (bunny, 4,968 faces, 10^6 points uniform in its
+bounding box) libigl's `signed_distance` ran at 0.29M (pseudonormal) / 0.21M (fast winding
+number) queries/s and point-cloud-utils at 0.14M; training an SDF needs fresh ground truth every
+step. This BVH (binned SAH, leaves of 4, nearest child first, plane-distance rejection) computes
+the same exact distance at 1.0M/s uniform in the (larger) normalised cube and 3.2M/s near the
+surface with the "auto" sign (ngpkit.ops.bench_mesh_sdf).
 """
 
 from __future__ import annotations

@@ -46,7 +46,9 @@ class NgpConfig:
     decay_start: int = 20000
     decay_every: int = 10000
     decay_factor: float = 0.33
-    target_samples: int = 2**18  # samples per step; the ray count adapts toward it
+    # Samples per step; the ray count adapts toward it. None: the paper's 2^18 on a GPU, 2^16 on a
+    # CPU, where four times as many optimizer steps per minute train faster.
+    target_samples: int | None = None
     initial_rays: int | None = None  # None: target_samples / 512 (the grid starts fully occupied)
     min_rays: int = 64
     max_rays: int = 2**16
@@ -66,6 +68,7 @@ PRESETS: dict[str, dict] = {
     "paper": {},
     # Fewer samples per step so that a 2-core CPU takes many more optimizer steps per minute.
     "cpu": {"target_samples": 2**16},
+    "gpu": {"target_samples": 2**18},
     # The encoding comparison of the paper (Fig. 8 / §5.4): frequency encoding with a larger MLP.
     "frequency": {"encoding": "frequency", "hidden": 128, "density_layers": 3, "color_layers": 2},
     "dense": {"encoding": "dense"},
@@ -111,6 +114,8 @@ def ngp_normalization(scene: Scene) -> Normalization:
 class NgpTask(RadianceTask):
     def __init__(self, scene: Scene, config: NgpConfig, device: torch.device):
         super().__init__(scene, device, val_views=config.val_views, normalize_dirs=True)
+        if config.target_samples is None:
+            config.target_samples = 2**18 if device.type == "cuda" else 2**16
         self.config = config
         self.synthetic = scene.format == "blender" or (scene.white_background and scene.format != "instant-ngp")
         self.cone_angle = config.cone_angle if config.cone_angle is not None else (0.0 if self.synthetic else 1 / 256)

@@ -6,7 +6,7 @@
 // (cheaper than writing and re-reading them through memory), then walks the layers back:
 //   dW_l += dZ_{l+1}^T A_l  (thread-private, summed after the parallel loop; no atomics)
 //   dA_l  = dZ_{l+1} W_l,  dZ_l = dA_l * act_hid'(A_l)
-// Two engines:
+// Two engines (this file: the fp32 engine, the threading and the bindings; mlp_amx.h: the AMX engine):
 //   fp32: a register-blocked GEMM micro-kernel (AVX-512 FMA, or a portable loop) on fp32 buffers.
 //         With bf16 emulation it rounds every matmul operand to bf16, as the AMX engine does.
 //   AMX (bf16 precision, where the CPU and OS allow tiles): bf16 operands, fp32 accumulation.
@@ -15,6 +15,9 @@
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 #include <omp.h>
+
+#include <atomic>
+#include <memory>
 
 #include "mlp_amx.h"
 #include "mlp_common.h"
@@ -226,8 +229,7 @@ void f32_backward_block(const NetF32& n, WorkF32& wk, const float* x, const floa
   }
 }
 
-
-bool g_amx_enabled = true;  // tests turn it off to exercise the fp32 engine's bf16 emulation
+std::atomic<bool> g_amx_enabled{true};  // tests turn it off to exercise the fp32 engine's bf16 emulation
 
 void set_amx_enabled(bool on) { g_amx_enabled = on; }
 
@@ -239,16 +241,19 @@ bool amx_ok() {
 #endif
 }
 
-// Runs body(work, block_begin_row, rows) over all blocks on at::get_num_threads() OpenMP threads, and
-// sums the threads' private dW into dws (when dw_size > 0).
+// Runs body(work, block_begin_row, rows) over all blocks on at::get_num_threads() OpenMP threads (dynamic
+// schedule: the machine is shared, a late thread must not hold the others up), then sums the threads'
+// private dW into dws. Work buffers are allocated before the parallel region so that nothing inside it
+// can throw.
 template <class Work, class Net, class Body>
 void run_blocks(const Net& n, int64_t N, int block, bool amx, std::vector<torch::Tensor>* dws, Body body) {
   const int64_t nblocks = (N + block - 1) / block;
   const int nt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nblocks)));
-  std::vector<std::vector<float>> priv(dws ? nt : 0);
+  std::vector<std::unique_ptr<Work>> works;
+  for (int t = 0; t < nt; ++t) works.push_back(std::make_unique<Work>(n));
 #pragma omp parallel num_threads(nt)
   {
-    Work wk(n);
+    Work& wk = *works[omp_get_thread_num()];
 #if defined(NGP_AMX)
     if (amx) amx_begin();
 #endif
@@ -260,7 +265,6 @@ void run_blocks(const Net& n, int64_t N, int block, bool amx, std::vector<torch:
 #if defined(NGP_AMX)
     if (amx) _tile_release();
 #endif
-    if (dws) priv[omp_get_thread_num()].assign(wk.dw, wk.dw + n.dw_size);
   }
   (void)amx;
   if (!dws) return;
@@ -271,7 +275,7 @@ void run_blocks(const Net& n, int64_t N, int block, bool amx, std::vector<torch:
     for (int r = 0; r < o; ++r)
       for (int c = 0; c < in; ++c) {
         float s = 0.f;
-        for (int t = 0; t < nt; ++t) s += priv[t][n.dw_off[l] + static_cast<size_t>(r) * ld + c];
+        for (int t = 0; t < nt; ++t) s += works[t]->dw[n.dw_off[l] + static_cast<size_t>(r) * ld + c];
         d[r * in + c] = s;
       }
   }

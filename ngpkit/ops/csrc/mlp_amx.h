@@ -32,8 +32,10 @@ struct TileConfig {
 };
 
 void amx_begin() {
-  TileConfig cfg;
+  alignas(64) TileConfig cfg;
   for (int i = 0; i < 8; ++i) cfg.colsb[i] = 64, cfg.rows[i] = 16;
+  // GCC's ldtilecfg asm declares an 8-byte input, so it may drop the stores above: force them out.
+  asm volatile("" : : "r"(&cfg) : "memory");
   _tile_loadconfig(&cfg);
 }
 
@@ -50,6 +52,8 @@ inline bf16_t to_bf16(float f) {
 // Strides in bytes, steps in elements.
 inline void amx_2x2(int nm, int nn, int nk, const bf16_t* A, int as, long am, long ak, const bf16_t* B, int bs,
                     long bk, long bj, float* C, int cs, long cm, bool load_c) {
+  // GCC's tileloadd asm declares no memory input: make every earlier store land before the loads.
+  asm volatile("" : : : "memory");
   float* C1 = C + cm;
   if (load_c) {
     _tile_loadd(0, C, cs);
