@@ -143,7 +143,8 @@ def test_native_matches_reference(native, dim, n_features, log2_T, kind):
     generator = torch.Generator().manual_seed(dim * 100 + n_features * 10 + log2_T)
     n_max = 64 if kind == "dense" and dim == 3 else 256
     meta = HashGridMeta.create(dim, 8, n_features, log2_T, 4, n_max, kind)
-    x = _test_points(meta, 3000, generator)
+    # More points than the native backward's chunk (8192) in the first case, and not a multiple of its blocks.
+    x = _test_points(meta, 20011 if (dim, n_features, kind) == (3, 2, "hash") else 3001, generator)
     table = torch.randn(meta.total_entries, n_features, generator=generator)
     grad_out = torch.randn(x.shape[0], meta.output_dim, generator=generator)
 
@@ -164,6 +165,16 @@ def test_native_matches_reference(native, dim, n_features, log2_T, kind):
     # Points outside the cube get no gradient along the clamped axes.
     outside = (x < 0) | (x > 1) | x.isnan()
     assert outside.any() and (gx_nat[outside] == 0).all()
+
+
+def test_native_empty_input(native):
+    meta = HashGridMeta.create(3, 4, 2, 10, 4, 64)
+    x = torch.empty(0, 3)
+    table = torch.randn(meta.total_entries, 2, requires_grad=True)
+    out = _HashEncodeNative.apply(x, table, meta)
+    assert out.shape == (0, 8)
+    (grad,) = torch.autograd.grad(out, table, torch.empty(0, 8))
+    assert torch.equal(grad, torch.zeros_like(table))
 
 
 def test_native_deterministic_across_threads(native):

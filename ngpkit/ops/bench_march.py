@@ -54,7 +54,11 @@ def bench(
     repeats: int = 5,
     reference: bool = True,
 ) -> dict[str, float]:
-    """Median wall-clock ms of marching and of compositing (forward + backward) per backend, and the ratios."""
+    """Median wall-clock ms of marching and of compositing (forward + backward) per backend, and the ratios.
+
+    Timings on a shared machine mean something only when nothing else runs: callers serialise benchmarks
+    (e.g. under a lock file) and report the ratios, which are measured side by side.
+    """
     from ngpkit.samplers.occupancy import pack_bits
 
     meta = GridMeta.from_aabb(AABB, 1, 128)
@@ -86,7 +90,7 @@ def bench(
     try:
         for name in (("torch", "native") if reference else ("native",)):
             set_backend(name)
-            result[f"march_samples"] = float(march().n_samples)
+            result["march_samples"] = float(march().n_samples)
             result[f"march_ms_{name}"] = _median_ms(march, repeats if name == "native" else max(1, repeats // 2))
             result[f"composite_ms_{name}"] = _median_ms(comp, repeats)
     finally:

@@ -7,7 +7,8 @@ sample's ray, `packed_info[R, 2] = (start, count)` is the same layout per ray. W
     rgb = sum_i w_i c_i,  opacity = sum_i w_i,  depth = sum_i w_i t_i
 
 The threshold implements Instant-NGP's early ray termination (a sample whose transmittance has already
-fallen below 1e-4 contributes nothing); threshold 0 gives the plain quadrature. Gradients flow to sigmas
+fallen below 1e-4 contributes nothing); threshold 0 gives the plain quadrature (the native kernel stops
+at T < 1e-30 even then, which changes nothing measurable and keeps it out of denormal arithmetic). Gradients flow to sigmas
 and rgbs (deltas and t_mids are treated as constants by both implementations). The native backward is one
 reverse pass per ray:
 

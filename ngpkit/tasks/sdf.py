@@ -166,7 +166,8 @@ def chamfer_distance(pred_mesh, gt: MeshSDF, samples: int = 100_000, seed: int =
     """Symmetric point-to-mesh Chamfer distance: mean over `samples` area-uniform points of each
     mesh of the exact distance to the other mesh, summed over both directions."""
     g = torch.Generator().manual_seed(seed)
-    pred = MeshSDF(np.asarray(pred_mesh.vertices, dtype=np.float32), np.asarray(pred_mesh.faces), sign="unsigned")
+    faces = np.asarray(pred_mesh.faces)[pred_mesh.nondegenerate_faces()]  # marching cubes makes slivers
+    pred = MeshSDF(np.asarray(pred_mesh.vertices, dtype=np.float32), faces, sign="unsigned")
     pred_pts = pred.sample_surface(samples, g)
     gt_pts = gt.sample_surface(samples, g)
     from ngpkit.ops.mesh_sdf import signed_distance
@@ -200,7 +201,7 @@ def sphere_trace(sdf, origins: torch.Tensor, dirs: torch.Tensor, t_near: torch.T
     return t, hit
 
 
-def orbit_camera(resolution: int, azimuth: float, elevation: float, distance: float = 1.8, fov_deg: float = 35.0,
+def orbit_camera(resolution: int, azimuth: float, elevation: float, distance: float = 2.0, fov_deg: float = 35.0,
                  up: tuple[float, float, float] = (0.0, 1.0, 0.0)):
     """A pinhole camera looking at the cube centre from (azimuth, elevation) degrees about `up`."""
     from ngpkit.data.scene import Cameras

@@ -35,8 +35,9 @@ struct Level {
   bool dense;
 };
 
-// Ask for transparent huge pages on the 2 MiB-aligned interior of a buffer: hashed levels are
-// read and written at random, and with 4 KiB pages nearly every access misses the TLB.
+// Ask for transparent huge pages on the 2 MiB-aligned interior of a buffer before its first touch:
+// hashed levels are read and written at random, and with 4 KiB pages nearly every access misses
+// the TLB; fresh outputs also fault 512 times less often.
 void advise_hugepages(void* ptr, size_t bytes) {
 #ifdef MADV_HUGEPAGE
   constexpr uintptr_t kHuge = uintptr_t(2) << 20;
@@ -382,6 +383,12 @@ void backward_x_impl(const T* grad_out, const T* x, const T* table, T* grad_x, i
     TORCH_CHECK(false, "hashgrid: dim must be 2 or 3, got ", DIM); \
   }
 
+// Small batches run on one thread: a parallel region costs more than it saves below a few
+// thousand points (and results do not depend on the thread count).
+int thread_count(int64_t requested, int64_t n) {
+  return static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(requested, n / 2048)));
+}
+
 void check_inputs(const torch::Tensor& x, const torch::Tensor& table, const std::vector<int64_t>& offsets) {
   TORCH_CHECK(x.device().is_cpu() && table.device().is_cpu(), "hashgrid: CPU tensors expected");
   TORCH_CHECK(x.dim() == 2 && (x.size(1) == 2 || x.size(1) == 3), "hashgrid: x must be (N, 2|3)");
@@ -398,10 +405,11 @@ torch::Tensor forward(const torch::Tensor& x, const torch::Tensor& table, const 
   const auto levels = make_levels(res, offsets, dense, log2_T);
   const int64_t n = x.size(0), F = table.size(1);
   auto out = torch::empty({n, int64_t(levels.size()) * F}, table.options());
+  advise_hugepages(out.data_ptr(), out.nbytes());  // fewer page faults on a fresh output
   AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "hashgrid_forward", [&] {
     HG_DISPATCH(x.size(1), F,
       forward_impl<scalar_t, D, FC>(x.data_ptr<scalar_t>(), table.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), n,
-                                    static_cast<int>(F), levels, static_cast<int>(threads)));
+                                    static_cast<int>(F), levels, thread_count(threads, n)));
   });
   return out;
 }
@@ -421,7 +429,7 @@ torch::Tensor backward_table(const torch::Tensor& grad_out, const torch::Tensor&
     HG_DISPATCH(x.size(1), F,
       backward_table_impl<scalar_t, D, FC>(grad_out.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(),
                                            grad.data_ptr<scalar_t>(), n, static_cast<int>(F), levels,
-                                           table.size(0), static_cast<int>(threads)));
+                                           table.size(0), thread_count(threads, n)));
   });
   return grad;
 }
@@ -440,7 +448,7 @@ torch::Tensor backward_x(const torch::Tensor& grad_out, const torch::Tensor& x, 
     HG_DISPATCH(x.size(1), F,
       backward_x_impl<scalar_t, D, FC>(grad_out.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(),
                                        table.data_ptr<scalar_t>(), grad_x.data_ptr<scalar_t>(), n,
-                                       static_cast<int>(F), levels, static_cast<int>(threads)));
+                                       static_cast<int>(F), levels, thread_count(threads, n)));
   });
   return grad_x;
 }

@@ -30,7 +30,7 @@
 namespace {
 
 constexpr int kMaxCascades = 24;
-constexpr int kLanes = 4;
+constexpr int kLanes = 8;
 
 struct Params {
   int res, nb;          // cells and blocks per axis
