@@ -4,11 +4,11 @@ Convention (the same in the PyTorch reference and the native kernel):
 
 * Level l has N_l = floor(N_min * b^l) cells per axis, b = exp((ln N_max - ln N_min) / (L - 1)),
   and vertices 0..N_l, i.e. a resolution of N_l + 1 vertices per axis.
-* A point x in [0, 1]^d is clamped to [0, 1] (points outside the unit cube take the value of the
-  nearest border point, NaN coordinates count as 0; the gradient with respect to x is zero strictly outside and one-sided at
-  x = 0 and x = 1), then pos = x * N_l,
-  cell = min(floor(pos), N_l - 1), frac = pos - cell, so x = k / N_l lies exactly on a vertex and
-  x = 1 uses the last cell with frac = 1.
+* A point x is clamped to [0, 1]^d: points outside the unit cube take the value of the nearest
+  border point, NaN coordinates count as 0, and the gradient with respect to x is zero strictly
+  outside and one-sided at x = 0 and x = 1. Then pos = x * N_l, cell = min(floor(pos), N_l - 1),
+  frac = pos - cell, so x = k / N_l lies exactly on a vertex and x = 1 uses the last cell with
+  frac = 1.
 * A level whose dense grid (N_l + 1)^d fits into T = 2^log2_T entries is indexed densely,
   index = v_0 + res * v_1 + res^2 * v_2; every other level hashes,
   index = (v_0 * 1 XOR v_1 * 2654435761 XOR v_2 * 805459861) mod 2^32 mod T. The reference does
@@ -237,8 +237,9 @@ def new_table(meta: HashGridMeta, dtype: torch.dtype = torch.float32) -> torch.T
 def hash_encode(x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta) -> torch.Tensor:
     """Encode points x (N, d) in [0, 1]^d (clamped) with the grid `table` (E, F) -> (N, L*F).
 
-    Differentiable with respect to the table and x. The native kernel gives first-order
-    gradients only; use backend 'torch' for second-order terms (for example an eikonal loss).
+    Differentiable with respect to the table and x. The native kernel (CPU, float32/float64)
+    gives first-order gradients only; use backend 'torch' for second-order terms (for example an
+    eikonal loss). Other dtypes and devices use the reference.
     """
     _check(x, table, meta)
     x = x.to(table.dtype)
