@@ -98,7 +98,7 @@ class NeRFField(nn.Module):
         enc = self.pos_encoding(points).to(self.compute_dtype or points.dtype)
         h = enc
         for i, layer in enumerate(self.trunk):
-            h = F.relu(self._dense(layer, h))
+            h = F.relu(self._dense(layer, h), inplace=True)
             if i in self.skip:
                 h = torch.cat([enc, h], dim=-1)
         return h
@@ -129,7 +129,7 @@ class NeRFField(nn.Module):
             raw_sigma = self._dense(self.sigma_head, h)[..., 0].to(points.dtype)
             unit = dirs / torch.linalg.vector_norm(dirs, dim=-1, keepdim=True).clamp_min(1e-12)
             hv = torch.cat([self._dense(self.feature, h), self.dir_encoding(unit).to(h.dtype)], dim=-1)
-            rgb = torch.sigmoid(self._dense(self.rgb_head, F.relu(self._dense(self.view_layer, hv))).to(points.dtype))
+            rgb = torch.sigmoid(self._dense(self.rgb_head, F.relu(self._dense(self.view_layer, hv), inplace=True)).to(points.dtype))
         else:
             out = self._dense(self.output_head, h).to(points.dtype)
             rgb, raw_sigma = torch.sigmoid(out[..., :3]), out[..., 3]

@@ -13,12 +13,16 @@ Precision:
 - ``"bf16"``: the operands of every matmul (inputs, weights, hidden activations, and the gradients
   flowing back into each layer) are rounded to bfloat16, products are accumulated in fp32, and
   outputs, dx and dW are fp32. On CPUs with AMX this runs on the tile unit; elsewhere the fp32 kernel
-  applies the same roundings, so the math is identical on every machine. The reference applies the
-  same roundings too (``_RoundBF16`` / ``_RoundGradBF16``).
+  applies the same roundings, so the math is the same on every machine (up to fp32 summation order).
+  The reference applies the same roundings too (``_RoundBF16`` / ``_RoundGradBF16``).
+
+The native kernel ignores torch.autocast (precision is chosen by the argument, the output is fp32);
+the reference, being plain torch, follows autocast like any torch code.
 
 Widths: hidden widths must be multiples of 16 for the native kernel (64 and 128 are the main cases);
 input and output widths may be anything (the kernel zero-pads them internally to 16 (fp32) or 32
-(bf16) columns). Other shapes, non-fp32 inputs, or non-CPU tensors use the reference (backend 'auto').
+(bf16) columns). Other shapes, non-fp32 inputs, or non-CPU tensors use the reference under backend
+'auto'; backend 'native' raises NgpError for them.
 """
 
 from __future__ import annotations

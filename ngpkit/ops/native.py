@@ -61,7 +61,7 @@ def load(name: str) -> ModuleType | None:
             sources=[str(s) for s in sources],
             extra_cflags=["-O3", "-march=native", "-fopenmp"],
             extra_ldflags=["-fopenmp"],
-            build_directory=str(_build_dir(name, sources)),
+            build_directory=str(_build_dir(name, sources + sorted(CSRC.glob(f"{name}*.h")))),
             verbose=bool(os.environ.get("NGPKIT_VERBOSE_BUILD")),
         )
     except Exception as exc:  # any build failure means: use the reference path
