@@ -164,6 +164,18 @@ class NerfTask(RadianceTask):
         fine = composite(sigma, rgb, t_all, dnorm, white_background=white)
         return {"coarse": coarse, "final": fine}
 
+    @torch.no_grad()
+    def query(self, points: torch.Tensor, dirs: torch.Tensor):
+        """The fine network (the coarse one without hierarchical sampling) at world points."""
+        if self.ndc:
+            from ngpkit.errors import NgpError
+
+            raise NgpError("this NeRF run works in NDC (forward-facing scene): its field has no world-space density")
+        net = self.fine if self.fine is not None else self.coarse
+        d = dirs / dirs.norm(dim=-1, keepdim=True)
+        sigma, rgb = self._field(net, points.to(self.device)[:, None, :], d.to(self.device), None)
+        return sigma[:, 0].cpu(), rgb[:, 0].cpu()
+
     def render_rays(self, origins, dirs, near, far, view: int) -> RenderOutput:
         out = self._render(origins, dirs, near, far, train=False, generator=None)["final"]
         return RenderOutput(rgb=out["rgb"], depth=out["depth"], opacity=out["opacity"])

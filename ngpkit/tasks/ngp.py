@@ -167,6 +167,11 @@ class NgpTask(RadianceTask):
         return self.grid.march(origins, dirs, t_near, t_far, cone_angle=self.cone_angle,
                                max_samples_per_ray=self.config.max_samples_per_ray, jitter=jitter)
 
+    @torch.no_grad()
+    def query(self, points: torch.Tensor, dirs: torch.Tensor):
+        sigma, rgb = self._field_fn(points, dirs)
+        return sigma.float().cpu(), rgb.float().cpu()
+
     def _field_fn(self, points: torch.Tensor, dirs: torch.Tensor):
         return self.field(points.to(self.device), dirs.to(self.device))
 

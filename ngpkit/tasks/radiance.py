@@ -54,6 +54,10 @@ class RadianceTask:
     def background(self) -> tuple[float, float, float]:
         return (1.0, 1.0, 1.0) if self.scene.white_background else (0.0, 0.0, 0.0)
 
+    def query(self, points: torch.Tensor, dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Density and colour of the trained field at points (method frame) seen along dirs."""
+        raise NotImplementedError("subclasses query their field")
+
     def render_rays(self, origins: torch.Tensor, dirs: torch.Tensor, near: torch.Tensor, far: torch.Tensor,
                     view: int) -> RenderOutput:
         raise NotImplementedError("subclasses render rays")
@@ -115,3 +119,8 @@ class RadianceTask:
             vals = [v[key] for v in views if v[key] is not None]
             mean[key] = float(np.mean(vals)) if vals and len(vals) == len(views) else None
         return {"mean": mean, "views": views}
+
+
+def export_box(task: RadianceTask) -> tuple[np.ndarray, np.ndarray]:
+    """The region a mesh is extracted from, in the method's frame: the scene AABB."""
+    return task.scene.aabb[0].astype(np.float64), task.scene.aabb[1].astype(np.float64)
