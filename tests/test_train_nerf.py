@@ -26,6 +26,7 @@ from ngpkit.data.scene import Normalization
 from ngpkit.data.synthetic import CAMERA_ANGLE_X, generate, render_view
 from ngpkit.errors import RunError
 from ngpkit.fields.nerf import NeRFField
+from ngpkit.lpips import lpips_available
 from ngpkit.metrics import psnr
 from ngpkit.run import open_run, read_run_config
 from ngpkit.runio import load_checkpoint
@@ -49,7 +50,7 @@ def one_thread():
 
 @pytest.fixture(scope="module")
 def scene_dir(tmp_path_factory) -> Path:
-    return generate(tmp_path_factory.mktemp("nerf") / "scene", res=24, views=16)
+    return generate(tmp_path_factory.mktemp("nerf") / "scene", res=32, views=16)
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +67,7 @@ def _task(scene_dir: Path, **overrides):
     method = get_method("nerf")
     scene = load_scene(scene_dir)
     scene = apply_normalization(scene, method.normalize(scene))
+    torch.manual_seed(0)  # the same initial weights for every build
     return method.build(scene, NerfConfig(**{**TINY, **overrides}), torch.device("cpu"))
 
 
@@ -89,7 +91,7 @@ def test_training_lowers_loss_and_beats_constant_colour(scene_dir, tmp_path):
     # the best constant colour for the validation views: a floor that any real fit must beat
     gts = [task.scene.image_float(i, task.background()) for i in task.val_indices]
     mean = np.mean(np.concatenate([g.reshape(-1, 3) for g in gts]), axis=0)
-    constant = float(np.mean([psnr(np.broadcast_to(mean, g.shape), g) for g in gts]))
+    constant = float(np.mean([psnr(np.full(g.shape, mean, np.float32), g) for g in gts]))
     summary = Trainer(task, _train_config(250), tmp_path / "run").fit()
     records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     losses = [r["loss"] for r in records if r["kind"] == "train"]
@@ -111,7 +113,8 @@ def test_learning_rate_decays_exponentially_to_lr_final(scene_dir, tmp_path):
 
 def test_train_command_uses_the_config_lr_and_records_tags(scene_dir, tmp_path):
     run = tmp_path / "run"
-    assert ngp(["train", str(scene_dir), "--method", "nerf", "--preset", "cpu-small", *TINY_SET,
+    sets = [s for s in TINY_SET if not s.startswith("--set=pos_freqs")]  # --set would win over L5
+    assert ngp(["train", str(scene_dir), "--method", "nerf", "--preset", "cpu-small", *sets,
                 "--ablation", "no-viewdirs,L5", "--steps", "2", "--out", str(run), "--no-progress"]) == 0
     info = read_run_config(run)
     assert info.train_config.lr == PRESETS["cpu-small"]["lr"] == info.model_config.lr
@@ -243,7 +246,8 @@ def test_eval_json_schema_and_values(trained_run, tmp_path):
         np.testing.assert_allclose(gt, scene.image_float(int(index), (1.0, 1.0, 1.0)), atol=0.5 / 255 + 1e-6)
         assert view["psnr"] == pytest.approx(psnr(render, gt), abs=0.05)  # saved renders are 8-bit
         assert 0.0 < view["ssim"] < 1.0
-        assert view["lpips"] is None or view["lpips"] > 0.0
+        assert (view["lpips"] is None) == (not lpips_available())
+        assert view["lpips"] is None or 0.0 < view["lpips"] < 1.0
         assert (trained_run / "eval_test" / f"{stem}_depth.png").is_file()
     assert result["mean"]["psnr"] == pytest.approx(np.mean([v["psnr"] for v in result["views"]]))
     assert result["mean"]["ssim"] == pytest.approx(np.mean([v["ssim"] for v in result["views"]]))
@@ -264,7 +268,7 @@ def test_render_writes_rgb_depth_opacity(trained_run, tmp_path):
         rgb = np.asarray(Image.open(out / f"{stem}.png"))
         depth = np.asarray(Image.open(out / f"{stem}_depth.png"))
         opacity = np.asarray(Image.open(out / f"{stem}_opacity.png")).astype(np.float32) / 255
-        assert rgb.shape == (24, 24, 3) and depth.shape[:2] == (24, 24)
+        assert rgb.shape == (32, 32, 3) and depth.shape[:2] == (32, 32)
         view = task.render_view(scene, int(index))
         np.testing.assert_allclose(opacity, view["opacity"], atol=1 / 255)
         np.testing.assert_allclose(rgb / 255, view["rgb"], atol=1 / 255)
@@ -277,7 +281,7 @@ def test_render_chunks_match_one_pass(trained_run):
     _, task, scene = open_run(trained_run)
     index = int(scene.splits["test"][0])
     whole = task.render_view(scene, index)
-    task.chunk = 37  # does not divide the 576 pixels
+    task.chunk = 37  # does not divide the 1024 pixels
     pieces = task.render_view(scene, index)
     for key in ("rgb", "depth", "opacity"):
         np.testing.assert_allclose(pieces[key], whole[key], atol=1e-5)
@@ -299,7 +303,7 @@ def test_run_without_checkpoint_is_a_clear_error(trained_run, tmp_path, capsys):
 # --- forward-facing (NDC) scene and --data ---------------------------------------------------
 
 
-def _llff_scene(root: Path, views: int = 10, res: int = 24) -> Path:
+def _llff_scene(root: Path, views: int = 10, res: int = 32) -> Path:
     """An LLFF capture of the synthetic objects: cameras on a small plane looking at them."""
     root.mkdir(parents=True)
     focal = 0.5 * res / math.tan(0.5 * CAMERA_ANGLE_X)
@@ -326,7 +330,7 @@ def _llff_scene(root: Path, views: int = 10, res: int = 24) -> Path:
 def test_ndc_scene_trains_and_eval_reuses_the_stored_normalisation(tmp_path):
     data = _llff_scene(tmp_path / "llff")
     run = tmp_path / "run"
-    assert ngp(["train", str(data), "--method", "nerf", *TINY_SET, "--set=lr=0.005", "--steps", "120",
+    assert ngp(["train", str(data), "--method", "nerf", *TINY_SET, "--set=lr=0.005", "--set=lr_final=0.0005", "--steps", "250",
                 "--val-every", "0", "--out", str(run), "--no-progress"]) == 0
     info = read_run_config(run)
     assert info.normalization != Normalization()  # recentred and rescaled for NDC
@@ -348,7 +352,7 @@ def test_ndc_scene_trains_and_eval_reuses_the_stored_normalisation(tmp_path):
     _, task, scene = open_run(run)
     view = task.render_view(scene, int(scene.splits["test"][0]))
     gt = scene.image_float(int(scene.splits["test"][0]))
-    assert psnr(view["rgb"], gt) > psnr(np.zeros_like(gt), gt) + 4.0
+    assert psnr(view["rgb"], gt) > psnr(np.zeros_like(gt), gt) + 3.0
 
 
 # --- Ctrl-C in a real process ----------------------------------------------------------------

@@ -45,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"mean over {len(indices)} views: PSNR {m['psnr']:.2f}  SSIM {m['ssim']:.4f}  LPIPS {lp}")
     if not with_lpips and not args.no_lpips:
         print("LPIPS unavailable: its AlexNet weights were not found (see README, 'LPIPS').")
+    elif with_lpips and m["lpips"] is None:
+        print("LPIPS skipped: AlexNet needs views of at least 31 pixels on each side.")
     write_json(out_dir / "metrics.json", result)
     if args.json:
         write_json(args.json, result)

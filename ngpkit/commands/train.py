@@ -85,12 +85,14 @@ def build_model_config(method, preset: str | None, ablations: list[str], overrid
 
 def run(args: argparse.Namespace) -> int:
     from ngpkit.data.normalize import apply_normalization
+    from ngpkit.heap import retain_freed_memory
     from ngpkit.ops import set_backend
     from ngpkit.run import RunInfo, load_dataset, read_run_config, write_run_config
     from ngpkit.tasks import get_method
     from ngpkit.train import TrainConfig, Trainer
 
     set_backend(args.backend)
+    retain_freed_memory()  # steps reuse their activation memory instead of page-faulting it
     device = torch.device(args.device)
     if args.resume is not None:
         info = read_run_config(args.resume)
@@ -127,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
         run_dir.mkdir(parents=True, exist_ok=True)
         write_run_config(run_dir, info)
     scene = apply_normalization(load_dataset(info.data, info.downscale, args.strict), info.normalization)
+    torch.manual_seed(info.train_config.seed)  # the initial weights follow --seed
     task = info.method.build(scene, info.model_config, device)
     from ngpkit.viewer.server import FairLock
 

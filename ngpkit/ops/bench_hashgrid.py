@@ -35,26 +35,26 @@ def sample_points(n_points: int, dim: int, pattern: str, generator: torch.Genera
     return points.reshape(-1, dim)[:n_points].clamp(0, 1).contiguous()
 
 
-def _median_ms(fn: Callable[[], object], repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times)
-
-
 def _time_impl(encode: Callable, x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta, repeats: int) -> dict:
+    """Median forward, backward (table gradient) and total milliseconds, both timed in each repeat."""
     grad_out = torch.randn(x.shape[0], meta.output_dim, generator=torch.Generator().manual_seed(1))
-    forward_ms = _median_ms(lambda: encode(x, table, meta), repeats)
-
-    def backward() -> None:
+    forward, backward, total = [], [], []
+    for repeat in range(repeats + 1):  # the first is a warm-up
+        t0 = time.perf_counter()
         out = encode(x, table, meta)
+        t1 = time.perf_counter()
         torch.autograd.grad(out, table, grad_out)
-
-    total_ms = _median_ms(backward, repeats)
-    return {"forward_ms": forward_ms, "backward_ms": max(total_ms - forward_ms, 0.0), "total_ms": total_ms}
+        t2 = time.perf_counter()
+        del out
+        if repeat:
+            forward.append((t1 - t0) * 1e3)
+            backward.append((t2 - t1) * 1e3)
+            total.append((t2 - t0) * 1e3)
+    return {
+        "forward_ms": statistics.median(forward),
+        "backward_ms": statistics.median(backward),
+        "total_ms": statistics.median(total),
+    }
 
 
 def bench_hashgrid(

@@ -99,8 +99,9 @@ class RadianceTask:
         return {"psnr": float(np.mean(values))}
 
     def evaluate(self, scene: Scene, indices: list[int], out_dir: Path, with_lpips: bool = True) -> dict:
-        """The evaluation protocol: render each view, write it beside ground truth, score it."""
-        from ngpkit.lpips import lpips_alex
+        """The evaluation protocol: render each view, write it beside ground truth, score it.
+        LPIPS is None without its weights or for views smaller than AlexNet's 31-pixel minimum."""
+        from ngpkit.lpips import MIN_SIZE, lpips_alex
 
         views = []
         for index in indices:
@@ -112,7 +113,7 @@ class RadianceTask:
             save_png(out_dir / f"{stem}_gt.png", gt)
             save_depth_png(out_dir / f"{stem}_depth.png", out["depth"], out["opacity"])
             entry = {"name": name, "psnr": psnr(out["rgb"], gt), "ssim": ssim(out["rgb"], gt)}
-            entry["lpips"] = lpips_alex(out["rgb"], gt) if with_lpips else None
+            entry["lpips"] = lpips_alex(out["rgb"], gt) if with_lpips and min(gt.shape[:2]) >= MIN_SIZE else None
             views.append(entry)
         mean = {}
         for key in ("psnr", "ssim", "lpips"):

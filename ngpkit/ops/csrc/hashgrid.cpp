@@ -22,7 +22,7 @@
 namespace {
 
 constexpr int kBlock = 64;      // points per corner pass
-constexpr int64_t kChunk = 8192;  // points per backward chunk
+constexpr int64_t kChunk = 16384;  // points per backward chunk (one barrier each)
 constexpr uint32_t kPrime1 = 2654435761u;
 constexpr uint32_t kPrime2 = 805459861u;
 
