@@ -4,7 +4,8 @@
 //
 // Points are processed in blocks of kBlock: a vectorisable pass computes the 2^d corner rows and
 // weights of a block for one level, then a second pass gathers (forward) or scatters (backward).
-// Rows of hashed levels (random access into megabytes) are prefetched a block ahead.
+// Rows of hashed levels (random access into megabytes) are prefetched: in the forward pass all
+// rows of a block right before its gather, in the backward pass the next block's during a scatter.
 // The table backward gives each thread whole levels, so no two threads write the same rows and no
 // atomics are needed, and its result does not depend on the thread count. It walks the points in
 // chunks (all levels of a chunk, then the next chunk) so that the chunk's incoming gradient rows
@@ -12,7 +13,9 @@
 #include <torch/extension.h>
 
 #include <omp.h>
+#if defined(__linux__)
 #include <sys/mman.h>
+#endif
 
 #include <algorithm>
 #include <cstdint>
@@ -21,7 +24,7 @@
 
 namespace {
 
-constexpr int kBlock = 64;      // points per corner pass
+constexpr int kBlock = 64;         // points per corner pass
 constexpr int64_t kChunk = 16384;  // points per backward chunk (one barrier each)
 constexpr uint32_t kPrime1 = 2654435761u;
 constexpr uint32_t kPrime2 = 805459861u;
@@ -39,11 +42,14 @@ struct Level {
 // hashed levels are read and written at random, and with 4 KiB pages nearly every access misses
 // the TLB; fresh outputs also fault 512 times less often.
 void advise_hugepages(void* ptr, size_t bytes) {
-#ifdef MADV_HUGEPAGE
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
   constexpr uintptr_t kHuge = uintptr_t(2) << 20;
   const uintptr_t begin = (reinterpret_cast<uintptr_t>(ptr) + kHuge - 1) & ~(kHuge - 1);
   const uintptr_t end = (reinterpret_cast<uintptr_t>(ptr) + bytes) & ~(kHuge - 1);
   if (end > begin) madvise(reinterpret_cast<void*>(begin), end - begin, MADV_HUGEPAGE);  // advisory only
+#else
+  (void)ptr;
+  (void)bytes;
 #endif
 }
 
