@@ -24,8 +24,7 @@ SIZES = [1, 37, 300, 1000]  # below, between and above the kernel's 128-row bloc
 @pytest.fixture(scope="module")
 def ext():
     module = load("mlp")
-    if module is None:
-        pytest.skip("the native 'mlp' kernel could not be built on this machine")
+    assert module is not None, "the native extension failed to build"
     return module
 
 

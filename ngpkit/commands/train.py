@@ -143,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         from ngpkit.commands.view import start_viewer
 
         server = start_viewer(task, scene, args.host, args.port, lock, Path(run_dir).resolve().name, info.method.name)
-    print(f"run: {run_dir}  method: {info.method.name}  views: {len(scene.splits['train'])} train")
+    print(f"run: {run_dir}  method: {info.method.name}  views: {len(task.scene.splits['train'])} train")
     summary = trainer.fit()
     if summary:
         shown = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items())

@@ -1,9 +1,11 @@
-"""The one loader for all native kernels.
+"""The one loader for all native kernels, built as one binding module.
 
-Each kernel family lives in `csrc/<name>.cpp` and is compiled on first use with
-torch.utils.cpp_extension (ninja, -O3 -march=native, OpenMP), cached under
-$NGPKIT_CACHE (default ~/.cache/ngpkit). A failed build warns once and returns None, so callers
-fall back to the PyTorch reference.
+Each kernel family lives in `csrc/<name>.cpp` and registers its functions with `bind_<name>`;
+`csrc/bindings.cpp` gathers them into a single extension, `ngpkit_native`, with one submodule per
+family. It is compiled on first use with torch.utils.cpp_extension (ninja builds the translation
+units in parallel; -O3 -march=native, OpenMP) and cached under $NGPKIT_CACHE (default
+~/.cache/ngpkit), keyed by every source and header, the torch version and the CPU. A failed build
+warns once and `load` returns None for every family, so callers fall back to the PyTorch reference.
 """
 
 from __future__ import annotations
@@ -18,18 +20,21 @@ from types import ModuleType
 import torch
 
 CSRC = Path(__file__).parent / "csrc"
-_modules: dict[str, ModuleType | None] = {}
+KERNELS = ("composite", "hashgrid", "mesh_sdf", "mlp", "raymarch")
+_UNBUILT = object()
+_extension: ModuleType | None | object = _UNBUILT
 
 
 def cache_root() -> Path:
     return Path(os.environ.get("NGPKIT_CACHE", Path.home() / ".cache" / "ngpkit"))
 
 
-def _build_dir(name: str, sources: list[Path]) -> Path:
+def _build_dir(files: list[Path]) -> Path:
     """A directory keyed by the sources, torch version and CPU, so stale builds are never reused."""
     digest = hashlib.sha256()
-    for src in sources:
-        digest.update(src.read_bytes())
+    for path in files:
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
     digest.update(torch.__version__.encode())
     digest.update(platform.machine().encode())
     try:
@@ -37,40 +42,52 @@ def _build_dir(name: str, sources: list[Path]) -> Path:
         digest.update(flags.encode())
     except (OSError, StopIteration):
         pass
-    path = cache_root() / "extensions" / f"{name}_{digest.hexdigest()[:16]}"
+    path = cache_root() / "extensions" / f"native_{digest.hexdigest()[:16]}"
     path.mkdir(parents=True, exist_ok=True)
     return path
 
 
-def load(name: str) -> ModuleType | None:
-    """Compile (once) and import the native extension `name`, or None if that is impossible."""
-    if name in _modules:
-        return _modules[name]
-    module = None
+def _build() -> ModuleType | None:
+    """Compile (once per source state) and import the extension, or warn and return None."""
     if os.environ.get("NGPKIT_NO_NATIVE"):
-        _modules[name] = None
         return None
-    sources = sorted(CSRC.glob(f"{name}.cpp"))
     try:
-        if not sources:
-            raise FileNotFoundError(f"no source csrc/{name}.cpp")
+        sources = [CSRC / "bindings.cpp"] + [CSRC / f"{name}.cpp" for name in KERNELS]
+        missing = [s.name for s in sources if not s.is_file()]
+        if missing:
+            raise FileNotFoundError(f"missing kernel sources: {', '.join(missing)}")
         from torch.utils.cpp_extension import load as cpp_load
 
-        module = cpp_load(
-            name=f"ngpkit_{name}",
+        return cpp_load(
+            name="ngpkit_native",
             sources=[str(s) for s in sources],
             extra_cflags=["-O3", "-march=native", "-fopenmp"],
             extra_ldflags=["-fopenmp"],
-            build_directory=str(_build_dir(name, sources + sorted(CSRC.glob(f"{name}*.h")))),
+            build_directory=str(_build_dir(sources + sorted(CSRC.glob("*.h")))),
             verbose=bool(os.environ.get("NGPKIT_VERBOSE_BUILD")),
         )
     except Exception as exc:  # any build failure means: use the reference path
         warnings.warn(
-            f"ngpkit: native kernel '{name}' could not be built ({type(exc).__name__}: {str(exc)[:300]}); "
+            f"ngpkit: the native kernels could not be built ({type(exc).__name__}: {str(exc)[:300]}); "
             "using the PyTorch reference path",
             RuntimeWarning,
-            stacklevel=2,
+            stacklevel=3,
         )
-        module = None
-    _modules[name] = module
-    return module
+        return None
+
+
+def load(name: str) -> ModuleType | None:
+    """The native kernel family `name` (a submodule of the one extension), or None if the
+    extension cannot be built here."""
+    global _extension
+    if name not in KERNELS:
+        raise ValueError(f"unknown native kernel family {name!r} (known: {', '.join(KERNELS)})")
+    if _extension is _UNBUILT:
+        _extension = _build()
+    return None if _extension is None else getattr(_extension, name)
+
+
+def reset() -> None:
+    """Forget the loaded extension so the next `load` builds (or finds in the cache) again; for tests."""
+    global _extension
+    _extension = _UNBUILT

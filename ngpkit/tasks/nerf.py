@@ -53,8 +53,10 @@ PRESETS: dict[str, dict] = {
     # The paper's full configuration, sized for a GPU.
     "paper": {},
     # A laptop-sized network and sampling budget (see README).
-    "cpu-small": {"depth": 4, "width": 128, "skip_layer": 2, "n_coarse": 32, "n_fine": 64, "rays": 1024,
-                  "lr": 2e-3, "lr_final": 1e-4, "bf16": True, "pos_freqs": 8},
+    # Chosen on lego at 100x100 from side-by-side 6-minute runs: at this resolution more, cheaper
+    # optimizer steps beat bigger batches and more samples (see README "NeRF presets").
+    "cpu-small": {"depth": 4, "width": 128, "skip_layer": 2, "n_coarse": 16, "n_fine": 32, "rays": 512,
+                  "lr": 5e-3, "lr_final": 2e-4, "bf16": True, "pos_freqs": 8},
 }
 
 ABLATIONS: dict[str, dict] = {

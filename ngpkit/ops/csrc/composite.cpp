@@ -141,7 +141,7 @@ std::vector<torch::Tensor> composite_backward(torch::Tensor g_rgb, torch::Tensor
   return {d_sig, d_rgb};
 }
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+void bind_composite(pybind11::module_& m) {
   m.def("forward", &composite_forward, "packed compositing forward: rgb, opacity, depth, weights, transmittance");
   m.def("backward", &composite_backward, "packed compositing backward: d sigmas, d rgbs");
 }

@@ -461,7 +461,7 @@ torch::Tensor backward_x(const torch::Tensor& grad_out, const torch::Tensor& x, 
 
 }  // namespace
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+void bind_hashgrid(pybind11::module_& m) {
   m.doc() = "Multiresolution hash encoding: forward gather, table and point gradients (CPU, OpenMP)";
   m.def(
       "advise_hugepages", [](torch::Tensor t) { advise_hugepages(t.data_ptr(), t.nbytes()); },

@@ -403,7 +403,7 @@ torch::Tensor mesh_winding_number(torch::Tensor points, torch::Tensor tri, torch
   return out;
 }
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+void bind_mesh_sdf(pybind11::module_& m) {
   m.def("bvh_build", &bvh_build, "BVH over triangles (F, 9)");
   m.def("mesh_sdf_query", &mesh_sdf_query, "signed distance queries");
   m.def("mesh_winding_number", &mesh_winding_number, "fast generalised winding numbers");

@@ -340,7 +340,7 @@ std::tuple<torch::Tensor, std::vector<torch::Tensor>> backward(const torch::Tens
 
 }  // namespace ngp_mlp
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+void bind_mlp(pybind11::module_& m) {
   m.doc() = "ngpkit fused tiny MLP (fp32 AVX-512 / portable, bf16 AMX)";
   m.def("forward", &ngp_mlp::forward, "y = MLP(x); (x, weights, hidden_act, output_act, bf16)");
   m.def("backward", &ngp_mlp::backward, "(dx, dWs) from (x, weights, y, dy, hidden_act, output_act, bf16, need_dx)");

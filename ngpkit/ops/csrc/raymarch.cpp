@@ -316,6 +316,6 @@ std::vector<torch::Tensor> march(torch::Tensor qo, torch::Tensor qd, torch::Tens
   return {ray_indices, t0, t1, packed_info, t_resume};
 }
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+void bind_raymarch(pybind11::module_& m) {
   m.def("march", &march, "occupancy-grid ray marching: ray_indices, t0, t1, packed_info, t_resume");
 }
