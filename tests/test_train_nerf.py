@@ -277,6 +277,17 @@ def test_render_writes_rgb_depth_opacity(trained_run, tmp_path):
         assert view["opacity"][hit].mean() > view["opacity"][~hit].mean() + 0.3
 
 
+def test_render_selected_views_of_a_split(trained_run, tmp_path, capsys):
+    out = tmp_path / "some"
+    assert ngp(["render", str(trained_run), "--split", "test", "--views", "1", "--out", str(out), "--no-progress"]) == 0
+    _, _, scene = open_run(trained_run)
+    stem = scene.names[int(scene.splits["test"][1])].replace("/", "_")
+    assert sorted(p.name for p in out.iterdir()) == sorted(f"{stem}{s}.png" for s in ("", "_depth", "_opacity"))
+    n_test = len(scene.splits["test"])
+    assert ngp(["render", str(trained_run), "--split", "test", "--views", f"0,{n_test}", "--out", str(out)]) == 2
+    assert f"outside the test split, which has {n_test} views" in capsys.readouterr().err
+
+
 def test_render_chunks_match_one_pass(trained_run):
     _, task, scene = open_run(trained_run)
     index = int(scene.splits["test"][0])

@@ -4,6 +4,7 @@ camera path (orbit, spiral, spline through training views, JSON file) to MP4 / P
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -30,7 +31,8 @@ def register(subparsers) -> None:
     g.add_argument("--res", type=int, help="longer side of the frame, keeping the training aspect")
     g.add_argument("--fps", type=float, help="frames per second (default 30 or the file's)")
     g.add_argument("--outputs", default="rgb", help="comma-separated: rgb,depth,opacity (default rgb)")
-    g.add_argument("--views", help="--path interp: training views to pass through, e.g. 0,3,5")
+    g.add_argument("--views", help="without --path: positions in the split to render, e.g. 0,3,5; "
+                                   "--path interp: training views to pass through")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -41,10 +43,11 @@ def run(args: argparse.Namespace) -> int:
     from ngpkit.imsave import save_depth_png, save_png
     from ngpkit.run import open_run
 
+    views = parse_views(args.views)
     _, task, scene = open_run(args.run, args.data, args.device)
-    indices = [int(i) for i in scene.split_indices(args.split)[:: max(args.every, 1)]]
+    indices = select_views(scene.split_indices(args.split), args.split, views, args.every)
     out_dir = args.out or args.run / f"render_{args.split}"
-    for index in tqdm(indices, desc="render"):
+    for index in tqdm(indices, desc="render", disable=args.no_progress):
         out = task.render_view(scene, index)
         stem = scene.names[index].replace("/", "_")
         save_png(out_dir / f"{stem}.png", out["rgb"])
@@ -63,6 +66,18 @@ def parse_views(text: str | None) -> list[int] | None:
         return [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise NgpError(f"--views expects comma-separated integers, got '{text}'") from None
+
+
+def select_views(split: Sequence[int], split_name: str, views: list[int] | None, every: int) -> list[int]:
+    """Scene indices to render: the split's views at the given positions, else every `every`-th."""
+    from ngpkit.errors import NgpError
+
+    if views is None:
+        return [int(i) for i in split[:: max(every, 1)]]
+    bad = [v for v in views if not 0 <= v < len(split)]
+    if bad:
+        raise NgpError(f"--views {bad} outside the {split_name} split, which has {len(split)} views (0..{len(split) - 1})")
+    return [int(split[v]) for v in views]
 
 
 def run_path(args: argparse.Namespace) -> int:
