@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ngpkit.errors import DatasetError
-from ngpkit.runio import atomic_write_bytes
+from ngpkit.runio import atomic_output, atomic_write_bytes
 
 EXR_SUFFIXES = (".exr",)
 PIL_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -161,9 +161,6 @@ def write_png(path: str | Path, image: np.ndarray) -> Path:
 
 def write_exr(path: str | Path, rgb: np.ndarray, half: bool = True) -> Path:
     """Write an (H, W, 3|4) float array as an OpenEXR file (half or float channels), atomically."""
-    import os
-    import tempfile
-
     import OpenEXR
 
     path = Path(path)
@@ -171,16 +168,8 @@ def write_exr(path: str | Path, rgb: np.ndarray, half: bool = True) -> Path:
     dtype = np.float16 if half else np.float32
     channels = {n: np.ascontiguousarray(rgb[..., k].astype(dtype)) for k, n in enumerate(names)}
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".exr")
-    os.close(fd)
-    try:
-        with OpenEXR.File(header, channels) as f:
-            f.write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_output(path, suffix=".exr") as tmp, OpenEXR.File(header, channels) as f:
+        f.write(str(tmp))
     return path
 
 

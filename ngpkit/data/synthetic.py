@@ -20,13 +20,13 @@ from __future__ import annotations
 import json
 import math
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
 from ngpkit.errors import NgpError
+from ngpkit.runio import temp_sibling
 
 CAMERA_ANGLE_X = 0.6911112070083618  # as in nerf_synthetic
 CAMERA_RADIUS = 4.0
@@ -325,7 +325,7 @@ def generate(out: Path, res: int = 64, views: int = 24, seed: int = 0) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     poses = camera_poses(views, seed)
     splits = split_views(views, seed)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    tmp = temp_sibling(out, suffix=".tmp", directory=True)
     try:
         for split, indices in splits.items():
             (tmp / split).mkdir()
@@ -346,7 +346,7 @@ def generate(out: Path, res: int = 64, views: int = 24, seed: int = 0) -> Path:
             (tmp / f"transforms_{split}.json").write_text(json.dumps(meta, indent=2) + "\n")
         old = None
         if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            old = temp_sibling(out, suffix=".old", directory=True)
             out.rename(old / "data")
         tmp.rename(out)
         if old is not None:

@@ -10,7 +10,6 @@ row/column) into a temporary file that is renamed into place when the last frame
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Protocol
 
@@ -19,6 +18,7 @@ import numpy as np
 from ngpkit.data.scene import Cameras
 from ngpkit.errors import NgpError
 from ngpkit.imsave import save_png, to_uint8
+from ngpkit.runio import temp_sibling
 
 OUTPUTS = ("rgb", "depth", "opacity")
 
@@ -82,10 +82,7 @@ class Mp4Writer:
         self.frames = 0
         self._gen = None
         self._size: tuple[int, int] | None = None
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.stem}.", suffix=".tmp.mp4")
-        os.close(fd)
-        self._tmp = Path(tmp)
+        self._tmp = temp_sibling(self.path, suffix=".tmp.mp4")  # renamed over path by close()
 
     def write(self, frame: np.ndarray) -> None:
         import imageio_ffmpeg
