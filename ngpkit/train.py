@@ -49,6 +49,9 @@ class StepOutput:
     log: dict[str, float]  # scalars shown and logged (e.g. psnr)
     rays: int = 0
     samples: int = 0
+    # True when the task has already accumulated the gradients itself (a batch split into
+    # passes that each fit in memory); `loss` is then only logged
+    backward_done: bool = False
 
 
 class Task(Protocol):
@@ -230,9 +233,10 @@ class Trainer:
                         in_step = True
                         t0 = time.perf_counter()
                         lr = self._set_lr()
-                        out = self.task.train_step(self.step, self.generator)
                         self.optimizer.zero_grad(set_to_none=True)
-                        out.loss.backward()
+                        out = self.task.train_step(self.step, self.generator)
+                        if not out.backward_done:
+                            out.loss.backward()
                         self.optimizer.step()
                         self.step += 1
                         self.task.after_step(self.step, self.generator)

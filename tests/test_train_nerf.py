@@ -102,6 +102,24 @@ def test_training_lowers_loss_and_beats_constant_colour(scene_dir, tmp_path):
     assert (tmp_path / "run" / "checkpoint.pt").is_file() and (tmp_path / "run" / "metrics.json").is_file()
 
 
+def test_batch_split_into_passes_gives_the_same_update(scene_dir, tmp_path):
+    """A batch rendered in passes (gradients accumulated) trains exactly like one pass."""
+    fixed = dict(perturb=False, raw_noise_std=0.0, rays=100)
+    whole = _task(scene_dir, **fixed, pass_samples=1 << 20)
+    passes = _task(scene_dir, **fixed, pass_samples=37 * (2 * TINY["n_coarse"] + TINY["n_fine"]))
+    assert whole.rays_per_pass() >= 100 and passes.rays_per_pass() == 37  # 37 + 37 + 26 rays
+    for task in (whole, passes):
+        Trainer(task, _train_config(3), tmp_path / f"run{id(task)}").fit()
+    for a, b in zip(_params(whole), _params(passes)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    logs = [[r for line in (tmp_path / f"run{id(t)}" / "metrics.jsonl").read_text().splitlines()
+             if (r := json.loads(line))["kind"] == "train"] for t in (whole, passes)]
+    assert len(logs[0]) == len(logs[1]) == 3
+    for r_whole, r_passes in zip(*logs):
+        assert r_passes["loss"] == pytest.approx(r_whole["loss"], rel=1e-4)
+        assert r_passes["psnr"] == pytest.approx(r_whole["psnr"], rel=1e-4)
+
+
 def test_learning_rate_decays_exponentially_to_lr_final(scene_dir, tmp_path):
     task = _task(scene_dir, lr=5e-4, lr_final=5e-5)
     Trainer(task, _train_config(20, lr=5e-4), tmp_path / "run").fit()

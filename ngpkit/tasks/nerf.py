@@ -45,6 +45,10 @@ class NerfConfig:
     train_views: int | None = None  # the "fewer images" ablation (25 / 50)
     raw_noise_std: float | None = None  # N(0, std^2) on raw density in training; None: 1 in NDC, else 0
     bf16: bool = False  # run the MLPs in bfloat16 (fp32 master weights; CPU AMX); fp32 when False
+    # samples per forward/backward pass in training: a larger batch is split into passes whose
+    # gradients are summed (the same update, bounded memory); None: 2^18 on a CPU (about 5 GB for
+    # the 8x256 network), 2^21 on CUDA
+    pass_samples: int | None = None
     val_views: int = 3
     tags: list[str] = field(default_factory=list)  # the preset and ablations this config came from
 
@@ -182,19 +186,40 @@ class NerfTask(RadianceTask):
         out = self._render(origins, dirs, near, far, train=False, generator=None)["final"]
         return RenderOutput(rgb=out["rgb"], depth=out["depth"], opacity=out["opacity"])
 
+    def rays_per_pass(self) -> int:
+        cfg = self.config
+        per_ray = cfg.n_coarse + (cfg.n_coarse + cfg.n_fine if self.fine is not None else 0)
+        budget = cfg.pass_samples or ((1 << 21) if self.device.type == "cuda" else (1 << 18))
+        return max(1, budget // per_ray)
+
     def train_step(self, step: int, generator: torch.Generator) -> StepOutput:
-        batch = self.sampler.sample(self.config.rays, generator)
-        batch = batch.to(self.device)
-        origins, dirs, near, far = batch.origins, batch.directions, batch.near, batch.far
+        """Coarse + fine MSE on one batch of rays. A batch above `rays_per_pass` is rendered in
+        passes; each pass's loss, weighted by its share of the rays, is backpropagated at once, so
+        the summed gradient is the whole batch's while only one pass's activations are held."""
+        cfg = self.config
+        batch = self.sampler.sample(cfg.rays, generator).to(self.device)
         target = batch.rgba[:, :3]
         if self.scene.white_background:
             target = target * batch.rgba[:, 3:4] + (1.0 - batch.rgba[:, 3:4])
-        out = self._render(origins, dirs, near, far, train=True, generator=generator)
-        loss = torch.mean((out["final"]["rgb"] - target) ** 2)
-        mse_fine = loss.detach()
-        if self.fine is not None:
-            loss = loss + torch.mean((out["coarse"]["rgb"] - target) ** 2)
-        cfg = self.config
+        chunk = self.rays_per_pass()
+        split = chunk < cfg.rays
+        loss_sum, mse_sum = 0.0, 0.0
+        for start in range(0, cfg.rays, chunk):
+            part = slice(start, start + chunk)
+            out = self._render(batch.origins[part], batch.directions[part], batch.near[part], batch.far[part],
+                               train=True, generator=generator)
+            loss = torch.mean((out["final"]["rgb"] - target[part]) ** 2)
+            mse_fine = loss.detach()
+            if self.fine is not None:
+                loss = loss + torch.mean((out["coarse"]["rgb"] - target[part]) ** 2)
+            if not split:
+                break
+            share = target[part].shape[0] / cfg.rays
+            (loss * share).backward()
+            loss_sum += float(loss.detach()) * share
+            mse_sum += float(mse_fine) * share
+        if split:
+            loss, mse_fine = torch.tensor(loss_sum), mse_sum
         n_samples = cfg.rays * (cfg.n_coarse + (cfg.n_coarse + cfg.n_fine if self.fine is not None else 0))
         return StepOutput(loss=loss, log={"psnr": float(-10.0 * math.log10(max(float(mse_fine), 1e-10)))},
-                          rays=self.config.rays, samples=n_samples)
+                          rays=cfg.rays, samples=n_samples, backward_done=split)
