@@ -189,6 +189,24 @@ def test_single_thread_matches(ext, native_backend):
         torch.set_num_threads(threads)
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_gradients_are_bit_identical_across_runs_and_thread_counts(ext, native_backend, precision):
+    """Weight gradients are summed per fixed slab of rows, so neither the dynamic schedule nor the
+    thread count changes a bit of them (training runs are reproducible)."""
+    x, ws, grad = _problem((32, 64, 64, 16), 20000, seed=5)  # 157 blocks: more than the 64 slabs
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for n_threads in (1, 2, 2, 3):
+            torch.set_num_threads(n_threads)
+            results.append(_forward_backward(fused_mlp, x, ws, grad, precision=precision)[1])
+    finally:
+        torch.set_num_threads(threads)
+    for other in results[1:]:
+        for a, b in zip(results[0], other):
+            assert torch.equal(a, b)
+
+
 @pytest.mark.parametrize("out_act", ["none", "relu", "sigmoid", "exp"])
 @pytest.mark.parametrize("hidden", ["relu", "none"])
 def test_reference_gradcheck(out_act, hidden):

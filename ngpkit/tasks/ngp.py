@@ -23,6 +23,7 @@ from ngpkit.fields.ngp import NgpField
 from ngpkit.ops.composite import composite
 from ngpkit.render.packed import render_rounds
 from ngpkit.samplers.occupancy import OccupancyGrid
+from ngpkit.tasks.image import resolve_precision
 from ngpkit.tasks.radiance import RadianceTask, RenderOutput
 from ngpkit.train import StepOutput
 
@@ -59,7 +60,9 @@ class NgpConfig:
     grid_threshold: float = 0.01
     cone_angle: float | None = None  # None: 0 for synthetic scenes, 1/256 for real captures
     max_samples_per_ray: int = 1024
-    precision: str = "fp32"  # MLP matrix products: fp32 or bf16
+    # MLP matrix products: fp32, bf16 (fp32 weights and accumulation), or auto: bf16 where the CPU
+    # has AMX, else fp32 (on lego, 10 min: bf16 5,389 steps and 30.08 dB against fp32's 4,099 and 29.66)
+    precision: str = "auto"
     random_background: bool = True
     val_views: int = 3
 
@@ -130,7 +133,8 @@ class NgpTask(RadianceTask):
                               log2_T=config.log2_T, n_min=config.n_min, n_max=n_max, hidden=config.hidden,
                               density_layers=config.density_layers, color_layers=config.color_layers,
                               freq_bands=config.freq_bands).to(device)
-        self.field.set_precision(config.precision)
+        precision = "fp32" if config.precision == "auto" and device.type != "cpu" else config.precision
+        self.field.set_precision(resolve_precision(precision))
         self.sampler = PixelSampler(scene, "train", device="cpu")
         self.n_rays = config.initial_rays or max(config.target_samples // 512, config.min_rays)
         lo = torch.tensor(self.grid.meta.center) - torch.tensor(self.grid.meta.half) * 2 ** (n_cascades - 1)

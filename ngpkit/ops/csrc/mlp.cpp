@@ -242,25 +242,36 @@ bool amx_ok() {
 }
 
 // Runs body(work, block_begin_row, rows) over all blocks on at::get_num_threads() OpenMP threads (dynamic
-// schedule: the machine is shared, a late thread must not hold the others up), then sums the threads'
-// private dW into dws. Work buffers are allocated before the parallel region so that nothing inside it
-// can throw.
+// schedule: the machine is shared, a late thread must not hold the others up). With dws, the blocks are
+// cut into at most kSlabs contiguous slabs; a thread takes whole slabs, accumulates each slab's dW from
+// zero in its private buffer and stores it in the slab's slot, and the slots are summed in slab order, so
+// the gradient depends neither on the schedule nor on the thread count (bit for bit). Buffers are
+// allocated before the parallel region so that nothing inside it can throw.
+constexpr int64_t kSlabs = 64;
+
 template <class Work, class Net, class Body>
 void run_blocks(const Net& n, int64_t N, int block, bool amx, std::vector<torch::Tensor>* dws, Body body) {
   const int64_t nblocks = (N + block - 1) / block;
-  const int nt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nblocks)));
+  const int64_t nslabs = dws ? std::min<int64_t>(kSlabs, nblocks) : nblocks;
+  const int nt = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nslabs)));
   std::vector<std::unique_ptr<Work>> works;
   for (int t = 0; t < nt; ++t) works.push_back(std::make_unique<Work>(n));
+  std::vector<float> slab_dw(dws ? static_cast<size_t>(nslabs) * n.dw_size : 0);
 #pragma omp parallel num_threads(nt)
   {
     Work& wk = *works[omp_get_thread_num()];
 #if defined(NGP_AMX)
     if (amx) amx_begin();
 #endif
-#pragma omp for schedule(dynamic, 4)
-    for (int64_t b = 0; b < nblocks; ++b) {
-      const int64_t r0 = b * block;
-      body(wk, r0, static_cast<int>(std::min<int64_t>(block, N - r0)));
+#pragma omp for schedule(dynamic, 1)
+    for (int64_t s = 0; s < nslabs; ++s) {
+      const int64_t b0 = s * nblocks / nslabs, b1 = (s + 1) * nblocks / nslabs;
+      if (dws) std::memset(wk.dw, 0, n.dw_size * sizeof(float));
+      for (int64_t b = b0; b < b1; ++b) {
+        const int64_t r0 = b * block;
+        body(wk, r0, static_cast<int>(std::min<int64_t>(block, N - r0)));
+      }
+      if (dws) std::memcpy(slab_dw.data() + static_cast<size_t>(s) * n.dw_size, wk.dw, n.dw_size * sizeof(float));
     }
 #if defined(NGP_AMX)
     if (amx) _tile_release();
@@ -274,9 +285,10 @@ void run_blocks(const Net& n, int64_t N, int block, bool amx, std::vector<torch:
     float* d = (*dws)[l].data_ptr<float>();
     for (int r = 0; r < o; ++r)
       for (int c = 0; c < in; ++c) {
-        float s = 0.f;
-        for (int t = 0; t < nt; ++t) s += works[t]->dw[n.dw_off[l] + static_cast<size_t>(r) * ld + c];
-        d[r * in + c] = s;
+        const size_t at = n.dw_off[l] + static_cast<size_t>(r) * ld + c;
+        float sum = 0.f;
+        for (int64_t k = 0; k < nslabs; ++k) sum += slab_dw[static_cast<size_t>(k) * n.dw_size + at];
+        d[r * in + c] = sum;
       }
   }
 }
