@@ -174,6 +174,17 @@ def fused_mlp(
     return fused_mlp_torch(x, weights, hidden_activation, output_activation, precision)
 
 
+def resolve_precision(precision: str, device: torch.device | None = None) -> str:
+    """'fp32' or 'bf16' for a precision setting; 'auto' is bf16 where the AMX kernel will run it:
+    on an AMX CPU, for a model on the CPU (device None means the CPU), else fp32."""
+    if precision == "auto":
+        on_cpu = device is None or torch.device(device).type == "cpu"
+        return "bf16" if on_cpu and bf16_uses_amx() else "fp32"
+    if precision not in ("fp32", "bf16"):
+        raise NgpError(f"precision must be auto, fp32 or bf16, got {precision!r}")
+    return precision
+
+
 def bf16_uses_amx() -> bool:
     """True when precision='bf16' runs on AMX tiles here (else on the fp32 kernel with bf16 roundings)."""
     from ngpkit.ops.native import load

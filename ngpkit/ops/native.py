@@ -85,9 +85,3 @@ def load(name: str) -> ModuleType | None:
     if _extension is _UNBUILT:
         _extension = _build()
     return None if _extension is None else getattr(_extension, name)
-
-
-def reset() -> None:
-    """Forget the loaded extension so the next `load` builds (or finds in the cache) again; for tests."""
-    global _extension
-    _extension = _UNBUILT

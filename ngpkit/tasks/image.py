@@ -24,6 +24,7 @@ import torch
 from ngpkit.errors import NgpError
 from ngpkit.fields.image import ImageField
 from ngpkit.imageio_utils import StoredImage, read_image, to_display, write_png
+from ngpkit.ops.mlp import resolve_precision
 from ngpkit.train import StepOutput
 
 
@@ -47,16 +48,6 @@ class ImageConfig:
     crop_zoom: int = 4
     val_max_pixels: int = 1 << 22
     render_chunk: int = 1 << 18
-
-
-def resolve_precision(precision: str) -> str:
-    if precision == "auto":
-        from ngpkit.ops.mlp import bf16_uses_amx
-
-        return "bf16" if bf16_uses_amx() else "fp32"
-    if precision not in ("fp32", "bf16"):
-        raise NgpError(f"precision must be auto, fp32 or bf16, got {precision!r}")
-    return precision
 
 
 def make_field(config: ImageConfig, width: int, height: int) -> ImageField:

@@ -21,9 +21,9 @@ from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Normalization, Scene
 from ngpkit.fields.ngp import NgpField
 from ngpkit.ops.composite import composite
+from ngpkit.ops.mlp import resolve_precision
 from ngpkit.render.packed import render_rounds
 from ngpkit.samplers.occupancy import OccupancyGrid
-from ngpkit.tasks.image import resolve_precision
 from ngpkit.tasks.radiance import RadianceTask, RenderOutput
 from ngpkit.train import StepOutput
 
@@ -133,8 +133,7 @@ class NgpTask(RadianceTask):
                               log2_T=config.log2_T, n_min=config.n_min, n_max=n_max, hidden=config.hidden,
                               density_layers=config.density_layers, color_layers=config.color_layers,
                               freq_bands=config.freq_bands).to(device)
-        precision = "fp32" if config.precision == "auto" and device.type != "cpu" else config.precision
-        self.field.set_precision(resolve_precision(precision))
+        self.field.set_precision(resolve_precision(config.precision, device))
         self.sampler = PixelSampler(scene, "train", device="cpu")
         self.n_rays = config.initial_rays or max(config.target_samples // 512, config.min_rays)
         lo = torch.tensor(self.grid.meta.center) - torch.tensor(self.grid.meta.half) * 2 ** (n_cascades - 1)

@@ -25,7 +25,8 @@ import torch
 
 from ngpkit.fields.sdf import SdfField
 from ngpkit.mesh_sdf import MeshNormalization, MeshSDF
-from ngpkit.tasks.image import budget_decay, resolve_precision
+from ngpkit.ops.mlp import resolve_precision
+from ngpkit.tasks.image import budget_decay
 from ngpkit.train import StepOutput
 
 
