@@ -186,11 +186,22 @@ class NerfTask(RadianceTask):
         out = self._render(origins, dirs, near, far, train=False, generator=None)["final"]
         return RenderOutput(rgb=out["rgb"], depth=out["depth"], opacity=out["opacity"])
 
-    def rays_per_pass(self) -> int:
+    def samples_per_ray(self) -> int:
+        """Field evaluations per ray in training: the coarse pass, and the fine pass on all samples."""
         cfg = self.config
-        per_ray = cfg.n_coarse + (cfg.n_coarse + cfg.n_fine if self.fine is not None else 0)
-        budget = cfg.pass_samples or ((1 << 21) if self.device.type == "cuda" else (1 << 18))
-        return max(1, budget // per_ray)
+        return cfg.n_coarse + (cfg.n_coarse + cfg.n_fine if self.fine is not None else 0)
+
+    def rays_per_pass(self) -> int:
+        budget = self.config.pass_samples or ((1 << 21) if self.device.type == "cuda" else (1 << 18))
+        return max(1, budget // self.samples_per_ray())
+
+    def _loss(self, batch, target: torch.Tensor, part: slice, generator: torch.Generator):
+        """(coarse + fine MSE, fine MSE detached) on the rays `part` of the batch."""
+        out = self._render(batch.origins[part], batch.directions[part], batch.near[part], batch.far[part],
+                           train=True, generator=generator)
+        mse_fine = torch.mean((out["final"]["rgb"] - target[part]) ** 2)
+        loss = mse_fine + torch.mean((out["coarse"]["rgb"] - target[part]) ** 2) if self.fine is not None else mse_fine
+        return loss, mse_fine.detach()
 
     def train_step(self, step: int, generator: torch.Generator) -> StepOutput:
         """Coarse + fine MSE on one batch of rays. A batch above `rays_per_pass` is rendered in
@@ -203,23 +214,17 @@ class NerfTask(RadianceTask):
             target = target * batch.rgba[:, 3:4] + (1.0 - batch.rgba[:, 3:4])
         chunk = self.rays_per_pass()
         split = chunk < cfg.rays
-        loss_sum, mse_sum = 0.0, 0.0
-        for start in range(0, cfg.rays, chunk):
-            part = slice(start, start + chunk)
-            out = self._render(batch.origins[part], batch.directions[part], batch.near[part], batch.far[part],
-                               train=True, generator=generator)
-            loss = torch.mean((out["final"]["rgb"] - target[part]) ** 2)
-            mse_fine = loss.detach()
-            if self.fine is not None:
-                loss = loss + torch.mean((out["coarse"]["rgb"] - target[part]) ** 2)
-            if not split:
-                break
-            share = target[part].shape[0] / cfg.rays
-            (loss * share).backward()
-            loss_sum += float(loss.detach()) * share
-            mse_sum += float(mse_fine) * share
-        if split:
+        if not split:
+            loss, mse_fine = self._loss(batch, target, slice(None), generator)
+        else:
+            loss_sum, mse_sum = 0.0, 0.0
+            for start in range(0, cfg.rays, chunk):
+                part = slice(start, start + chunk)
+                loss, mse = self._loss(batch, target, part, generator)
+                share = target[part].shape[0] / cfg.rays
+                (loss * share).backward()
+                loss_sum += float(loss.detach()) * share
+                mse_sum += float(mse) * share
             loss, mse_fine = torch.tensor(loss_sum), mse_sum
-        n_samples = cfg.rays * (cfg.n_coarse + (cfg.n_coarse + cfg.n_fine if self.fine is not None else 0))
         return StepOutput(loss=loss, log={"psnr": float(-10.0 * math.log10(max(float(mse_fine), 1e-10)))},
-                          rays=cfg.rays, samples=n_samples, backward_done=split)
+                          rays=cfg.rays, samples=cfg.rays * self.samples_per_ray(), backward_done=split)
