@@ -13,9 +13,6 @@ from ngpkit.errors import DatasetError
 from ngpkit.mesh_sdf import MeshNormalization, MeshSDF, load_mesh
 from ngpkit.ops import set_backend
 from ngpkit.ops.mesh_sdf import prepare_mesh, signed_distance, signed_distance_torch, winding_number, winding_number_torch
-from ngpkit.ops.native import load
-
-native_built = load("mesh_sdf") is not None
 
 
 @pytest.fixture(autouse=True)
@@ -48,7 +45,6 @@ def random_points(n: int, lo: float, hi: float, seed: int) -> torch.Tensor:
     return torch.rand(n, 3, generator=g) * (hi - lo) + lo
 
 
-@pytest.mark.skipif(not native_built, reason="native mesh_sdf kernel failed to build (warned)")
 @pytest.mark.parametrize("sign", ["unsigned", "pseudonormal", "winding", "auto"])
 @pytest.mark.parametrize("shape", ["sphere", "holed", "box"])
 def test_native_matches_reference(sign, shape):
@@ -73,8 +69,6 @@ def test_native_matches_reference(sign, shape):
 
 @pytest.mark.parametrize("backend", ["torch", "native"])
 def test_icosphere_matches_sphere_within_mesh_tolerance(backend):
-    if backend == "native" and not native_built:
-        pytest.skip("native mesh_sdf kernel failed to build (warned)")
     set_backend(backend)
     r = 0.5
     mesh = sphere_mesh(2, r)
@@ -94,8 +88,6 @@ def test_icosphere_matches_sphere_within_mesh_tolerance(backend):
 
 @pytest.mark.parametrize("backend", ["torch", "native"])
 def test_box_closed_form(backend):
-    if backend == "native" and not native_built:
-        pytest.skip("native mesh_sdf kernel failed to build (warned)")
     set_backend(backend)
     extents = (0.6, 0.4, 0.8)
     mesh = trimesh.creation.box(extents)
@@ -110,8 +102,6 @@ def test_box_closed_form(backend):
 
 @pytest.mark.parametrize("backend", ["torch", "native"])
 def test_sign_with_a_hole_is_right_away_from_the_hole(backend):
-    if backend == "native" and not native_built:
-        pytest.skip("native mesh_sdf kernel failed to build (warned)")
     set_backend(backend)
     r = 0.5
     mesh = holed_sphere(r)
@@ -137,8 +127,6 @@ def test_winding_sign_handles_self_intersection(backend):
     """Two overlapping spheres in one mesh (no boolean union): inside A but outside B, the closest
     surface is B's, whose pseudonormal says 'outside'; the winding number (2 in the overlap, 1 in
     either ball) is right. This is why --sign winding exists."""
-    if backend == "native" and not native_built:
-        pytest.skip("native mesh_sdf kernel failed to build (warned)")
     set_backend(backend)
     a = sphere_mesh(2, 0.4).apply_translation((-0.2, 0, 0))
     b = sphere_mesh(2, 0.4).apply_translation((0.2, 0, 0))
@@ -152,8 +140,6 @@ def test_winding_sign_handles_self_intersection(backend):
 
 @pytest.mark.parametrize("backend", ["torch", "native"])
 def test_winding_number(backend):
-    if backend == "native" and not native_built:
-        pytest.skip("native mesh_sdf kernel failed to build (warned)")
     set_backend(backend)
     mesh = sphere_mesh(2)
     prepared = prepare_mesh(torch.tensor(mesh.vertices), torch.tensor(mesh.faces))
