@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ngpkit.data.formats import DatasetFormat
 from ngpkit.data.images import IMAGE_EXTENSIONS, resolve_image
 from ngpkit.data.scene import Scene
 from ngpkit.data.views import (
@@ -88,7 +89,9 @@ def _depth_path(frame: dict, source: Path, index: int) -> Path | None:
 
 
 def load_blender(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
-    """Read every transforms_{split}.json in `root` into one Scene (see the module docstring)."""
+    """Read every transforms_{split}.json in `root` (a folder, or one of those files) into one
+    Scene (see the module docstring)."""
+    root = root.parent if root.is_file() else root
     files = split_files(root)
     if not files:
         raise DatasetError(f"{root}: no transforms_{{train,val,test}}.json")
@@ -130,7 +133,27 @@ def load_blender(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
         aabb=AABB.copy(),
         near=np.full(n, NEAR, dtype=np.float32),
         far=np.full(n, FAR, dtype=np.float32),
-        white_background=True,
+        kind="object",
+        background="white",
         depths=depths,
         meta={"camera_angle_x": angles, "downscale": downscale, **({"depth_type": depth_types} if depth_types else {})},
     )
+
+
+def _detect(path: Path) -> bool:
+    """transforms_{split}.json files (or one of them) without instant-ngp keys."""
+    from ngpkit.data.instant_ngp import has_ngp_keys
+    from ngpkit.data.views import read_json
+
+    if path.is_file():
+        return path.suffix == ".json" and path.name.startswith("transforms_") and not has_ngp_keys(read_json(path))
+    files = split_files(path)
+    return bool(files) and not any(has_ngp_keys(read_json(p)) for p in files.values())
+
+
+FORMAT = DatasetFormat(
+    name="blender",
+    detect=_detect,
+    load=load_blender,
+    expects="transforms_{train,val,test}.json with camera_angle_x",
+)

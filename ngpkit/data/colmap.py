@@ -13,6 +13,7 @@ images/ (or images_F/ for a downscale that F divides, as in the mip-NeRF 360 lay
   points in front of it when it lists none), times 0.9 / 1.1; without points, bounds enclosing
   the aabb.
 - Views are ordered by image name; every 8th (0, 8, 16, ...) is "test", the rest "train".
+- Kind: `ngpkit.data.kinds.detect_kind` from the cameras.
 """
 
 from __future__ import annotations
@@ -23,7 +24,11 @@ import numpy as np
 
 from ngpkit.data.colmap_io import ColmapCamera, ColmapImage, model_file, read_cameras, read_images, read_points3d
 from ngpkit.data.images import choose_image_folder, image_size, resolve_image
-from ngpkit.data.scene import OPENCV, OPENCV_FISHEYE, PINHOLE, Normalization, Scene
+from ngpkit.cameras import OPENCV, OPENCV_FISHEYE, PINHOLE, Normalization
+from ngpkit.data.background import default_background
+from ngpkit.data.formats import DatasetFormat
+from ngpkit.data.kinds import detect_kind
+from ngpkit.data.scene import Scene
 from ngpkit.data.views import ViewSpec, check_pose, holdout_splits, load_views, near_far_from_aabb, normalize_views
 from ngpkit.errors import DatasetError
 
@@ -181,6 +186,9 @@ def load_colmap(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
         aabb=aabb,
         near=near,
         far=far,
+        kind=detect_kind(cams.c2w.double().numpy(), any(img.shape[-1] == 4 for img in images)),
+        background=default_background(images),
+        extent_scale=None,  # the points box bounds the subject; the background reaches beyond it
         normalization=norm,
         meta={
             "sparse": str(sparse.relative_to(root)) if sparse != root else ".",
@@ -197,3 +205,11 @@ def _depths(xyz: np.ndarray, c2w: np.ndarray) -> np.ndarray:
     """Depths along the viewing direction (-z in OpenGL axes) of the points in front of a camera."""
     z = -(xyz - c2w[:3, 3]) @ c2w[:3, 2]
     return z[z > 1e-9]
+
+
+FORMAT = DatasetFormat(
+    name="colmap",
+    detect=lambda path: path.is_dir() and find_sparse(path) is not None,
+    load=lambda path, downscale, strict: load_colmap(path.parent if path.is_file() else path, downscale, strict),
+    expects="a COLMAP model (cameras and images .bin/.txt) in sparse/0, sparse or the folder",
+)

@@ -8,15 +8,16 @@ may also appear in a frame, where it overrides the global value for that frame.
 Coordinates, following instant-ngp: transform_matrix is camera-to-world in OpenGL axes (as in
 Blender files); positions map into the scene frame as x' = x * scale + offset with the file's
 `scale` and `offset` (instant-ngp's defaults 0.33 and (0.5, 0.5, 0.5) when absent), recorded as
-the scene's Normalization. The scene box is the unit cube scaled by `aabb_scale` (default 1)
-about its centre 0.5: [0.5 - aabb_scale/2, 0.5 + aabb_scale/2]^3. (instant-ngp additionally
-cycles the axes xyz -> yzx internally; we keep the file's axis order, which leaves this cube, and
-so the scene, unchanged.) Near/far per view enclose that box.
+the scene's Normalization. The region of interest is the unit cube [0, 1]^3 and the scene
+reaches `aabb_scale` (default 1) times it about its centre 0.5 (`Scene.extent_scale`).
+(instant-ngp additionally cycles the axes xyz -> yzx internally; we keep the file's axis order,
+which leaves these cubes, and so the scene, unchanged.) Near/far per view enclose the whole
+extent. The scene kind is detected from the cameras (`ngpkit.data.kinds`).
 
 Frames may sit in any folder layout: file_path is relative to the json. A single transforms.json
 has no split information: its frames are ordered by file_path and every 8th (0, 8, 16, ...) is
 held out as "test", the rest are "train". RGBA images composite over white when the file sets
-`white_transparent`, else over black.
+`white_transparent`, else over black; opaque images have background "none".
 """
 
 from __future__ import annotations
@@ -27,7 +28,11 @@ import numpy as np
 
 from ngpkit.data.blender import frame_path, frame_pose, frames_of, split_files
 from ngpkit.data.images import IMAGE_EXTENSIONS, resolve_image
-from ngpkit.data.scene import OPENCV, OPENCV_FISHEYE, PINHOLE, Normalization, Scene
+from ngpkit.cameras import OPENCV, OPENCV_FISHEYE, PINHOLE, Normalization
+from ngpkit.data.background import default_background
+from ngpkit.data.formats import DatasetFormat
+from ngpkit.data.kinds import detect_kind
+from ngpkit.data.scene import Scene
 from ngpkit.data.views import (
     ViewSpec,
     get_number,
@@ -174,8 +179,11 @@ def load_instant_ngp(path: Path, downscale: int = 1, strict: bool = False) -> Sc
     norm = Normalization(scale=scale, offset=offset)
     normalize_views(views, norm)
     views, images, cameras = load_views(views, downscale, strict, str(root))
-    aabb = np.array([[0.5 - 0.5 * aabb_scale] * 3, [0.5 + 0.5 * aabb_scale] * 3], dtype=np.float32)
-    near, far = near_far_from_aabb(cameras.c2w.double().numpy(), aabb)
+    aabb = np.array([[0.0] * 3, [1.0] * 3], dtype=np.float32)
+    extent = np.array([[0.5 - 0.5 * aabb_scale] * 3, [0.5 + 0.5 * aabb_scale] * 3], dtype=np.float32)
+    near, far = near_far_from_aabb(cameras.c2w.double().numpy(), extent)
+    alpha = any(img.shape[-1] == 4 for img in images)
+    background = "white" if white and alpha else default_background(images)
     return Scene(
         format="instant-ngp",
         root=root,
@@ -186,7 +194,28 @@ def load_instant_ngp(path: Path, downscale: int = 1, strict: bool = False) -> Sc
         aabb=aabb,
         near=near,
         far=far,
-        white_background=white,
+        kind=detect_kind(cameras.c2w.double().numpy(), alpha),
+        background=background,
+        extent_scale=float(aabb_scale),
         normalization=norm,
         meta={"aabb_scale": aabb_scale, "scale": scale, "offset": list(offset), "downscale": downscale},
     )
+
+
+def _detect(path: Path) -> bool:
+    """transforms.json (the file or a folder holding it), or transforms_{split}.json carrying
+    instant-ngp keys."""
+    if path.is_file():
+        return path.suffix == ".json" and (path.name == "transforms.json" or has_ngp_keys(read_json(path)))
+    if (path / "transforms.json").is_file():
+        return True
+    files = split_files(path)
+    return bool(files) and any(has_ngp_keys(read_json(p)) for p in files.values())
+
+
+FORMAT = DatasetFormat(
+    name="instant-ngp",
+    detect=_detect,
+    load=load_instant_ngp,
+    expects="transforms.json with fl_x/camera_angle_x",
+)

@@ -1,4 +1,5 @@
-"""LLFF forward-facing captures: poses_bounds.npy + images/, images_4/, images_8/ ...
+"""LLFF captures: poses_bounds.npy + images/, images_4/, images_8/ ... (forward-facing ones, and
+360 captures stored the same way, e.g. mip-NeRF 360 and DTU: the kind comes from the cameras).
 
 poses_bounds.npy is N x 17: a 3x5 matrix per view, [R | t | hwf] with the rotation columns in
 (down, right, back) order and hwf = (height, width, focal) of the full-resolution images, then the
@@ -11,9 +12,10 @@ What this reader does, following the NeRF paper's LLFF loader:
   width / W (and height / H for fy), principal point at the image centre;
 - frame: the poses stay in the dataset's (COLMAP-derived) world frame, Normalization identity.
   NeRF's LLFF preprocessing (recentre on the average pose, scale the closest near bound to
-  1 / 0.75, then NDC with near plane 1; meta["ndc"]) is a method's choice, made by
+  1 / 0.75, then NDC with near plane 1) is a method's choice for forward-facing scenes, made by
   `ngpkit.data.normalize.forward_facing_normalization`;
-- per-view near/far are the bounds; the aabb encloses every view's frustum between them;
+- per-view near/far are the bounds; the aabb encloses every camera and its frustum between them;
+- kind: `ngpkit.data.kinds.detect_kind` (forward-facing when the viewing axes agree);
 - views 0, 8, 16, ... are "test", the others "train".
 """
 
@@ -23,31 +25,18 @@ from pathlib import Path
 
 import numpy as np
 
+from ngpkit.cameras.rays import frustum_box
+from ngpkit.data.background import default_background
+from ngpkit.data.formats import DatasetFormat
 from ngpkit.data.images import choose_image_folder, image_size, list_images
+from ngpkit.data.kinds import detect_kind
 from ngpkit.data.scene import Scene
 from ngpkit.data.views import ViewSpec, check_pose, holdout_splits, load_views
 from ngpkit.errors import DatasetError
 
-BD_FACTOR = 0.75  # NeRF's LLFF margin: the closest near bound maps to 1 / 0.75 (an NDC hint)
-
-
 def llff_to_opengl(poses: np.ndarray) -> np.ndarray:
     """(N, 3, 4) [R | t] with columns (down, right, back) -> (right, up, back) camera-to-world."""
     return np.concatenate([poses[:, :, 1:2], -poses[:, :, 0:1], poses[:, :, 2:4]], axis=2)
-
-
-def frustum_aabb(c2w: np.ndarray, fx, fy, cx, cy, w, h, near, far) -> np.ndarray:
-    """(2, 3) box around every view's frustum between its near and far depth."""
-    points = []
-    for i in range(len(c2w)):
-        u = np.array([0.0, w[i], 0.0, w[i]])
-        v = np.array([0.0, 0.0, h[i], h[i]])
-        d = np.stack([(u - cx[i]) / fx[i], -(v - cy[i]) / fy[i], -np.ones(4)], axis=1)  # z-depth 1
-        d = d @ c2w[i, :3, :3].T
-        for depth in (near[i], far[i]):
-            points.append(c2w[i, :3, 3] + depth * d)
-    pts = np.concatenate(points)
-    return np.stack([pts.min(axis=0), pts.max(axis=0)]).astype(np.float32)
 
 
 def read_poses_bounds(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -99,9 +88,7 @@ def load_llff(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
     views, images, cameras = load_views(views, rest, strict, str(root))
     near = bounds[:, 0].astype(np.float32)
     far = bounds[:, 1].astype(np.float32)
-    cam = {k: getattr(cameras, k).double().numpy() for k in ("fx", "fy", "cx", "cy", "width", "height")}
-    c2w_views = np.stack([v.c2w for v in views])
-    aabb = frustum_aabb(c2w_views, cam["fx"], cam["fy"], cam["cx"], cam["cy"], cam["width"], cam["height"], near, far)
+    aabb = frustum_box(cameras, near, far).astype(np.float32)
     return Scene(
         format="llff",
         root=root,
@@ -112,11 +99,19 @@ def load_llff(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
         aabb=aabb,
         near=near,
         far=far,
-        forward_facing=True,
+        kind=detect_kind(cameras.c2w.double().numpy(), any(img.shape[-1] == 4 for img in images)),
+        background=default_background(images),
         meta={
-            "ndc": {"near": 1.0, "bd_factor": BD_FACTOR},
             "image_folder": folder.name,
             "folder_factor": folder_factor,
             "downscale": downscale,
         },
     )
+
+
+FORMAT = DatasetFormat(
+    name="llff",
+    detect=lambda path: path.name == "poses_bounds.npy" if path.is_file() else (path / "poses_bounds.npy").is_file(),
+    load=lambda path, downscale, strict: load_llff(path.parent if path.is_file() else path, downscale, strict),
+    expects="poses_bounds.npy with images/ or images_N/",
+)

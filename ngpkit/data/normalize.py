@@ -1,4 +1,4 @@
-"""Scene normalisation: map a dataset's world frame into the frame a method works in.
+"""Scene normalisation: map a scene into the frame a method works in.
 
 Every method stores the Normalization it used in its run, so evaluation on another copy of the
 same scene reuses it exactly (`apply_normalization(scene, Normalization.from_dict(...))`).
@@ -9,9 +9,10 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import torch
 
-from ngpkit.data.scene import Normalization, Scene
+from ngpkit.cameras import Normalization, average_pose
+from ngpkit.cameras.rays import frustum_box
+from ngpkit.data.scene import Scene
 
 
 def apply_normalization(scene: Scene, norm: Normalization) -> Scene:
@@ -32,26 +33,10 @@ def apply_normalization(scene: Scene, norm: Normalization) -> Scene:
     )
 
 
-def average_pose(c2w: torch.Tensor) -> np.ndarray:
-    """The mean camera (LLFF's `poses_avg`): mean position, mean viewing axis, mean up."""
-    c2w = c2w.double().numpy()
-    center = c2w[:, :3, 3].mean(0)
-    back = c2w[:, :3, 2].sum(0)
-    back /= np.linalg.norm(back)
-    up = c2w[:, :3, 1].sum(0)
-    right = np.cross(up, back)
-    right /= np.linalg.norm(right)
-    up = np.cross(back, right)
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([right, up, back], 1)
-    pose[:3, 3] = center
-    return pose
-
-
 def forward_facing_normalization(scene: Scene, bd_factor: float = 0.75) -> Normalization:
     """NeRF's LLFF preprocessing: recentre on the average pose and scale so the nearest bound is
     1 / bd_factor (the NDC near plane at 1 then lies in front of every scene point)."""
-    inv = np.linalg.inv(average_pose(scene.cameras.c2w))
+    inv = np.linalg.inv(average_pose(scene.cameras.c2w.double().numpy()))
     scale = 1.0 / (float(np.min(scene.near)) * bd_factor)
     return Normalization(
         scale=scale,
@@ -60,12 +45,24 @@ def forward_facing_normalization(scene: Scene, bd_factor: float = 0.75) -> Norma
     )
 
 
-def unit_cube_normalization(scene: Scene) -> Normalization:
-    """Map the scene AABB's largest side onto [0, 1], centred at 0.5 (instant-ngp's frame).
+def bounded_box(scene: Scene) -> np.ndarray:
+    """(2, 3) the box a bounded method maps onto its unit cube: the aabb when the scene states
+    its extent (`extent_scale`, beyond 1 reached by cascades); else the box of the training
+    cameras and their frusta between near and far."""
+    if scene.extent_scale is not None:
+        return np.asarray(scene.aabb, dtype=np.float64)
+    idx = [int(i) for i in scene.train_indices()]
+    return frustum_box(scene.cameras[idx], scene.near[idx], scene.far[idx])
 
-    Blender scenes ([-1.5, 1.5]^3) become x / 3 + 0.5, as instant-ngp's 0.33 scale and 0.5 offset.
+
+def unit_cube_normalization(scene: Scene) -> Normalization:
+    """Map `bounded_box(scene)`'s largest side onto [0, 1], centred at 0.5 (instant-ngp's frame).
+
+    Blender scenes ([-1.5, 1.5]^3) become x / 3 + 0.5, as instant-ngp's 0.33 scale and 0.5 offset;
+    instant-ngp scenes (already in that frame) are unchanged.
     """
-    lo, hi = scene.aabb[0].astype(np.float64), scene.aabb[1].astype(np.float64)
+    box = bounded_box(scene)
+    lo, hi = box[0], box[1]
     scale = 1.0 / float(np.max(hi - lo))
     center = (lo + hi) / 2.0
     return Normalization(scale=scale, offset=tuple(float(v) for v in 0.5 - center * scale))

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from ngpkit.data.images import load_images
-from ngpkit.data.scene import PINHOLE, Cameras, Normalization
+from ngpkit.cameras import PINHOLE, Cameras, Normalization
 from ngpkit.errors import DatasetError
 
 SPLIT_ORDER = ("train", "val", "test")

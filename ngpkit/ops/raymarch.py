@@ -98,6 +98,9 @@ class PackedSamples:
     def t_mids(self) -> torch.Tensor:
         return (self.t0 + self.t1) * 0.5
 
+    def to(self, device: torch.device | str) -> "PackedSamples":
+        return PackedSamples(*(t.to(device) for t in (self.ray_indices, self.t0, self.t1, self.packed_info, self.t_resume)))
+
 
 def _f32(value: float) -> torch.Tensor:
     return torch.tensor(value, dtype=torch.float32)

@@ -8,7 +8,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from ngpkit.data.scene import Normalization, Scene
+from ngpkit.cameras import Normalization
+from ngpkit.data.scene import Scene
 
 
 @dataclass
@@ -33,9 +34,10 @@ def _nerf() -> Method:
 
 
 def _ngp() -> Method:
-    from ngpkit.tasks.ngp import PRESETS, NgpConfig, NgpTask, ngp_normalization
+    from ngpkit.data.normalize import unit_cube_normalization
+    from ngpkit.tasks.ngp import PRESETS, NgpConfig, NgpTask
 
-    return Method("ngp", NgpConfig, PRESETS, ngp_normalization, NgpTask,
+    return Method("ngp", NgpConfig, PRESETS, unit_cube_normalization, NgpTask,
                   {"betas": (0.9, 0.99), "eps": 1e-15, "lr": 1e-2, "steps": 30000, "val_every": 1000})
 
 

@@ -12,17 +12,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from ngpkit.cameras import ray_aabb
-from ngpkit.data.normalize import unit_cube_normalization
 from ngpkit.data.pixels import PixelSampler
-from ngpkit.data.scene import Normalization, Scene
+from ngpkit.data.scene import Scene
 from ngpkit.fields.ngp import NgpField
-from ngpkit.ops.composite import composite
+from ngpkit.data.background import render_color, training_colors, training_targets
 from ngpkit.ops.mlp import resolve_precision
-from ngpkit.render.packed import render_rounds
+from ngpkit.render.packed import render_packed, render_rounds
 from ngpkit.samplers.occupancy import OccupancyGrid
 from ngpkit.tasks.radiance import RadianceTask, RenderOutput
 from ngpkit.train import StepOutput
@@ -78,40 +76,10 @@ PRESETS: dict[str, dict] = {
 }
 
 
-def _frustum_aabb(scene: Scene) -> np.ndarray:
-    """Box around every training camera and its view frustum between near and far."""
-    cams = scene.cameras
-    pts = []
-    for i in scene.splits.get("train", np.arange(len(scene))):
-        c2w = cams.c2w[i].double().numpy()
-        w, h, fx, fy, cx, cy = (float(v[i]) for v in (cams.width, cams.height, cams.fx, cams.fy, cams.cx, cams.cy))
-        for depth in (float(scene.near[i]), float(scene.far[i])):
-            for px, py in ((0, 0), (w, 0), (0, h), (w, h)):
-                d = np.array([(px - cx) / fx, -(py - cy) / fy, -1.0]) * depth
-                pts.append(c2w[:3, :3] @ d + c2w[:3, 3])
-        pts.append(c2w[:3, 3])
-    pts = np.array(pts)
-    return np.stack([pts.min(0), pts.max(0)])
-
-
 def n_cascades_for(scene: Scene) -> int:
-    """One cascade per power of two of the scene extent: instant-ngp's aabb_scale where the data has
-    it (cascade 0 is the unit cube), else 1."""
-    aabb_scale = float(scene.meta.get("aabb_scale", 1.0)) if scene.format == "instant-ngp" else 1.0
-    return max(1, int(math.ceil(math.log2(max(aabb_scale, 1.0)))) + 1)
-
-
-def ngp_normalization(scene: Scene) -> Normalization:
-    """Blender-like object scenes: their AABB onto the unit cube. instant-ngp data: already in
-    instant-ngp's frame (the reader applied scale and offset). Other real captures: the box of the
-    camera frusta (near to far) onto the unit cube."""
-    if scene.format == "instant-ngp":
-        return Normalization()
-    if scene.white_background or scene.format == "blender":
-        return unit_cube_normalization(scene)
-    import dataclasses
-
-    return unit_cube_normalization(dataclasses.replace(scene, aabb=_frustum_aabb(scene).astype(np.float32)))
+    """One cascade per power of two of the scene's stated extent (instant-ngp's aabb_scale;
+    cascade 0 is the unit cube), else 1."""
+    return max(1, int(math.ceil(math.log2(max(scene.extent_scale or 1.0, 1.0)))) + 1)
 
 
 class NgpTask(RadianceTask):
@@ -120,8 +88,8 @@ class NgpTask(RadianceTask):
         if config.target_samples is None:
             config.target_samples = 2**18 if device.type == "cuda" else 2**16
         self.config = config
-        self.synthetic = scene.format == "blender" or (scene.white_background and scene.format != "instant-ngp")
-        self.cone_angle = config.cone_angle if config.cone_angle is not None else (0.0 if self.synthetic else 1 / 256)
+        # constant steps inside an object's box; steps growing with distance in real surroundings
+        self.cone_angle = config.cone_angle if config.cone_angle is not None else (0.0 if scene.kind == "object" else 1 / 256)
         # Cascades: the unit cube, and one more per power of two needed to hold the cameras' far points.
         n_cascades = n_cascades_for(scene)
         self.grid = OccupancyGrid(torch.tensor([[0.0] * 3, [1.0] * 3]), n_cascades=n_cascades,
@@ -178,14 +146,6 @@ class NgpTask(RadianceTask):
     def _field_fn(self, points: torch.Tensor, dirs: torch.Tensor):
         return self.field(points.to(self.device), dirs.to(self.device))
 
-    def _shade(self, origins, dirs, samples):
-        idx = samples.ray_indices
-        t_mid = samples.t_mids
-        pts = origins[idx] + dirs[idx] * t_mid[:, None]
-        sigma, rgb = self.field(pts.to(self.device), dirs[idx].to(self.device))
-        return composite(sigma, rgb, samples.deltas.to(self.device), t_mid.to(self.device), idx.to(self.device),
-                         origins.shape[0], packed_info=samples.packed_info.to(self.device))
-
     @torch.no_grad()
     def render_rays(self, origins, dirs, near, far, view: int) -> RenderOutput:
         """Inference: march in rounds and retire rays whose transmittance fell below 1e-4."""
@@ -195,10 +155,17 @@ class NgpTask(RadianceTask):
         def march_fn(o, d, tn, tf, k):
             return self.grid.march(o, d, tn, tf, cone_angle=self.cone_angle, max_samples_per_ray=k)
 
-        bg = torch.tensor(self.background())
+        bg = torch.tensor(render_color(self.scene.background))
         out = render_rounds(self._field_fn, march_fn, origins, dirs, t_near, t_far, background=bg,
                             max_samples_per_ray=self.config.max_samples_per_ray)
         return RenderOutput(rgb=out.rgb, depth=out.depth, opacity=out.opacity)
+
+    def targets(self, batch, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """(target colours, background colour per ray) of a training batch: RGBA pixels over a
+        random colour per ray when `random_background` (so the model learns alpha), else by the
+        scene's background rule (ngpkit.data.background)."""
+        bg = training_colors(self.scene.background, len(batch), generator, self.config.random_background, self.device)
+        return training_targets(batch.rgba.to(self.device), self.scene.background, bg), bg
 
     def train_step(self, step: int, generator: torch.Generator) -> StepOutput:
         cfg = self.config
@@ -206,15 +173,10 @@ class NgpTask(RadianceTask):
         origins, dirs = batch.origins, batch.directions
         jitter = torch.rand(origins.shape[0], generator=generator)
         samples = self._march(origins, dirs, jitter)
-        out = self._shade(origins, dirs, samples)
-        rgba = batch.rgba.to(self.device)
-        if cfg.random_background and self.scene.has_alpha:
-            bg = torch.rand(origins.shape[0], 3, generator=generator).to(self.device)
-        else:
-            bg = torch.tensor(self.background(), device=self.device).expand(origins.shape[0], 3)
-        target = rgba[:, :3] * rgba[:, 3:4] + bg * (1.0 - rgba[:, 3:4])
-        pred = out.rgb + (1.0 - out.opacity[:, None]) * bg
-        loss = torch.mean((pred - target) ** 2)
+        target, bg = self.targets(batch, generator)
+        out = render_packed(self._field_fn, origins.to(self.device), dirs.to(self.device), samples.to(self.device),
+                            background=bg)
+        loss = torch.mean((out.rgb - target) ** 2)
         n_samples = samples.n_samples
         # Adapt the ray count toward the target sample count (instant-ngp's batch-size rule).
         per_ray = max(n_samples / max(origins.shape[0], 1), 1.0)

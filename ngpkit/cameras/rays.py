@@ -1,7 +1,7 @@
 """Rays from cameras: pixel -> camera-space direction (with lens undistortion), world rays,
 the forward projection, ray/box intersection and the NeRF NDC warp.
 
-Conventions (DESIGN.md section 3): poses are camera-to-world in OpenGL axes (x right, y up, the
+Conventions (docs/design.md, "Frames and conventions"): poses are camera-to-world in OpenGL axes (x right, y up, the
 camera looks along -z). Pixel (i, j) has its centre at px = i + 0.5, py = j + 0.5. Intrinsics
 and distortion follow OpenCV: normalized image coordinates are ((px - cx)/fx, (py - cy)/fy) with
 y pointing down, so the OpenGL camera direction of an undistorted point (x_u, y_u) is
@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
-from ngpkit.data.scene import OPENCV, OPENCV_FISHEYE, PINHOLE, Cameras
+from ngpkit.cameras.types import OPENCV, OPENCV_FISHEYE, PINHOLE, Cameras
 
 NEWTON_ITERS = 10  # quadratic convergence: 10 steps reach float32/float64 round-off from the distorted guess
 
@@ -169,6 +170,12 @@ def generate_rays(
     return origins, dirs
 
 
+def image_pixels(width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel-centre coordinates (column + 0.5, row + 0.5) of a whole image, row-major, each [H W]."""
+    j, i = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+    return i.reshape(-1).float() + 0.5, j.reshape(-1).float() + 0.5
+
+
 def all_pixel_rays(
     cameras: Cameras, view_index: int, normalize: bool = True, device: torch.device | str | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -217,6 +224,22 @@ def project_points(cameras: Cameras, view, points_world: torch.Tensor) -> tuple[
             is_fe = model == OPENCV_FISHEYE
             x, y = torch.where(is_fe, a * scale, x), torch.where(is_fe, b * scale, y)
     return fx * x + cx, fy * y + cy, depth
+
+
+def frustum_box(cameras: Cameras, near, far) -> np.ndarray:
+    """(2, 3) box around every camera's centre and its pinhole frustum between z-depths near[i]
+    and far[i] (lens distortion ignored)."""
+    c2w = cameras.c2w.double().numpy()
+    near, far = np.broadcast_to(np.asarray(near, np.float64), len(c2w)), np.broadcast_to(np.asarray(far, np.float64), len(c2w))
+    points = [c2w[:, :3, 3]]
+    for i in range(len(c2w)):
+        w, h = float(cameras.width[i]), float(cameras.height[i])
+        fx, fy, cx, cy = (float(v[i]) for v in (cameras.fx, cameras.fy, cameras.cx, cameras.cy))
+        u, v = np.array([0.0, w, 0.0, w]), np.array([0.0, 0.0, h, h])
+        d = np.stack([(u - cx) / fx, -(v - cy) / fy, -np.ones(4)], axis=1) @ c2w[i, :3, :3].T  # z-depth 1
+        points += [c2w[i, :3, 3] + depth * d for depth in (near[i], far[i])]
+    pts = np.concatenate(points)
+    return np.stack([pts.min(axis=0), pts.max(axis=0)])
 
 
 # --- ray / box and NDC ----------------------------------------------------------------------
@@ -270,3 +293,15 @@ def ndc_rays(
     o_ndc = torch.stack([ax * ox / oz, ay * oy / oz, 1.0 + 2.0 * near / oz], dim=-1)
     d_ndc = torch.stack([ax * (dx / dz - ox / oz), ay * (dy / dz - oy / oz), -2.0 * near / oz], dim=-1)
     return o_ndc, d_ndc
+
+
+def ndc_to_distance(t_ndc: torch.Tensor, origins: torch.Tensor, dirs: torch.Tensor, near: float = 1.0) -> torch.Tensor:
+    """Distance along the world ray (origins, dirs; |dirs| need not be 1) from its origin to the
+    point at NDC ray parameter t' (`ndc_rays`). With o shifted to the near plane by t_n, the NDC
+    point at t' is o + t d with t = o_z t' / ((1 - t') d_z); t' -> 1 is infinitely far (clamped
+    at 1 - 1e-6)."""
+    t_n = -(near + origins[..., 2]) / dirs[..., 2]
+    oz = origins[..., 2] + t_n * dirs[..., 2]
+    t = t_ndc.clamp(max=1.0 - 1e-6)
+    t_world = t_n + oz * t / ((1.0 - t) * dirs[..., 2])
+    return t_world * torch.linalg.vector_norm(dirs, dim=-1)
