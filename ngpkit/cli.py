@@ -31,14 +31,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Commands whose options come from a method's config tree: their arguments go to tyro.
+TREE_COMMANDS = {("train",): ("ngp train", None), ("image", "fit"): ("ngp image fit", "image"),
+                 ("sdf", "fit"): ("ngp sdf fit", "sdf")}
+
+
+def _tree_command(argv: list[str]) -> tuple[tuple[str, ...], str, str | None] | None:
+    for words, (prog, method) in TREE_COMMANDS.items():
+        if tuple(argv[: len(words)]) == words:
+            return words, prog, method
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    tree = _tree_command(argv)
+    if tree is not None:
+        from ngpkit.commands.train import main as train_main
+
+        words, prog, method = tree
+        return _run(lambda: train_main(argv[len(words):], prog, method))
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 1
+    return _run(lambda: args.func(args))
+
+
+def _run(command) -> int:
+    """Run a command; user-facing errors print as one line (exit 2), Ctrl-C exits 130."""
     try:
-        result = args.func(args)
+        result = command()
     except NgpError as exc:
         print(f"ngp: error: {exc}", file=sys.stderr)
         return 2

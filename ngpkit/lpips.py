@@ -121,7 +121,7 @@ class LPIPSAlex(nn.Module):
         self.requires_grad_(False)
 
     @staticmethod
-    def from_checkpoint(path: str | Path) -> "LPIPSAlex":
+    def from_checkpoint(path: str | Path) -> LPIPSAlex:
         model = LPIPSAlex()
         arrays = load_alexnet_checkpoint(path)
         with torch.no_grad():

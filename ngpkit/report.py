@@ -15,13 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from ngpkit.errors import NgpError, RunError
+from ngpkit.evaluation import PROTOCOL
 from ngpkit.runio import atomic_write_text, read_json, write_json
 
-PROTOCOL = ("Held-out views (the dataset's val/test split), images in [0, 1], composited on white for "
-            "Blender data; PSNR = -10 log10(MSE) computed per view and averaged over views; SSIM with an "
-            "11x11 Gaussian window, sigma = 1.5, K = (0.01, 0.03); LPIPS with the AlexNet backbone where "
-            "its weights are present. Validation during training uses the first few val views (PSNR only); "
-            "`ngp eval` applies the full protocol to a whole split.")
 REPORT_DIR = "report"
 
 
@@ -44,7 +40,8 @@ def read_evaluations(run_dir: Path) -> dict[str, dict]:
     for path in sorted(Path(run_dir).glob("eval_*/metrics.json")):
         try:
             data = json.loads(path.read_text())
-            out[data.get("split", path.parent.name[5:])] = {"mean": data["mean"], "views": len(data.get("views", []))}
+            split = data.get("split", path.parent.name[5:])
+            out[split] = {"mean": data["mean"], "views": len(data.get("views", [])), "label": data.get("label", split)}
         except (json.JSONDecodeError, KeyError, TypeError):
             continue
     return out
@@ -54,8 +51,9 @@ def run_summary(run_dir: Path) -> dict:
     """Method, data, steps, time and final metrics of a run (what `ngp runs` lists)."""
     run_dir = Path(run_dir)
     config = read_json(run_dir / "config.json")
-    if not isinstance(config, dict) or "method" not in config:
-        raise RunError(f"{run_dir / 'config.json'}: not a run config (no 'method')")
+    if not isinstance(config, dict) or "method" not in config or not isinstance(config.get("config"), dict):
+        raise RunError(f"{run_dir / 'config.json'}: not a run config (no 'method' and 'config')")
+    data = config["config"].get("data", {})
     final, finished = {}, False
     if (run_dir / "metrics.json").is_file():
         final = dict(read_json(run_dir / "metrics.json").get("final", {}))
@@ -71,8 +69,9 @@ def run_summary(run_dir: Path) -> dict:
     return {
         "run": str(run_dir),
         "method": config["method"],
-        "data": config.get("data"),
-        "downscale": config.get("downscale", 1),
+        "preset": config.get("preset"),
+        "data": data.get("path"),
+        "downscale": data.get("downscale", 1),
         "finished": finished,
         "final": final,
         "evaluations": read_evaluations(run_dir),
@@ -163,14 +162,17 @@ def _trainer_val_images(run_dir: Path, rows: int) -> list[tuple[str, np.ndarray,
 
 
 def _fresh_val_images(run_dir: Path, count: int, device: str) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    from ngpkit.run import open_run
-    from ngpkit.tasks.radiance import pick_val_views
+    from ngpkit.evaluation import held_out, pick_views
+    from ngpkit.runs import open_run
 
-    _, task, scene = open_run(run_dir, device=device)
+    opened = open_run(run_dir, device=device)
+    if opened.info.method.family != "radiance":
+        return []
+    task, scene = opened.task, opened.scene
     out = []
-    for index in pick_val_views(scene, count):
+    for index in pick_views(held_out(scene), count).indices:
         render = task.render_view(scene, index)["rgb"]
-        out.append((scene.names[index], render, scene.image_float(index, task.background())))
+        out.append((scene.names[index], render, scene.image_float(index)))
     return out
 
 
@@ -241,10 +243,13 @@ def write_report(run_dir: Path, render_views: int = 0, device: str = "cpu") -> P
     final = summary["final"]
     report = {
         "run": run_dir.name,
-        "dataset": {"path": config.get("data"), "name": Path(str(config.get("data", ""))).name,
-                    "downscale": config.get("downscale", 1)},
+        "dataset": {"path": summary["data"], "name": Path(str(summary["data"] or "")).name,
+                    "downscale": summary["downscale"]},
         "method": config["method"],
-        "config": {"model": config.get("model", {}), "train": config.get("train", {})},
+        "preset": config.get("preset"),
+        "ablations": config.get("ablations", []),
+        "config": config["config"],
+        "environment": config.get("environment", {}),
         "finished": summary["finished"],
         "steps": final.get("step"),
         "train_seconds": final.get("train_seconds"),
@@ -281,7 +286,7 @@ def _markdown(r: dict) -> str:
         lines += ["## Evaluation (`ngp eval`)", "", "| split | views | PSNR | SSIM | LPIPS |", "|---|---|---|---|---|"]
         for split, ev in r["evaluations"].items():
             m = ev["mean"]
-            lines.append(f"| {split} | {ev['views']} | {_fmt(m.get('psnr'))} | {_fmt(m.get('ssim'))} | "
+            lines.append(f"| {ev.get('label', split)} | {ev['views']} | {_fmt(m.get('psnr'))} | {_fmt(m.get('ssim'))} | "
                          f"{_fmt(m.get('lpips'))} |")
         lines.append("")
     lines += ["## Evaluation protocol", "", r["protocol"], ""]

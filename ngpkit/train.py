@@ -1,10 +1,12 @@
 """One generic training loop for every task (NeRF, Instant-NGP, image, SDF).
 
-A task owns its model and data and answers a small protocol (`Task`); the loop owns the
-optimizer, learning-rate schedule, progress bar, logging, validation cadence, wall-clock and
-step limits, checkpoints (atomic), exact resume (same step, optimizer state and RNG) and Ctrl-C.
+A task owns its model and data and answers a small protocol (`ngpkit.tasks.protocol.Task`); the
+loop owns the optimizer (Adam, from the config's `optim` section), learning-rate schedule,
+progress bar, logging, validation cadence, wall-clock and step limits (the `loop` section),
+checkpoints (atomic), exact resume (same step, optimizer state and RNG) and Ctrl-C.
 `max_minutes` counts training time only: validation and checkpointing are excluded, and both
-clocks are logged.
+clocks are logged. Validation is the task's own `validate` unless a validator is given (radiance
+fields are scored by `ngpkit.evaluation`).
 """
 
 from __future__ import annotations
@@ -15,66 +17,14 @@ import random
 import signal
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 import torch
 
 from ngpkit.runio import CHECKPOINT, load_checkpoint, save_checkpoint, write_json
-
-
-@dataclass
-class TrainConfig:
-    """Loop settings shared by all tasks (saved in the run's config.json)."""
-
-    steps: int = 20000
-    max_minutes: float | None = None
-    lr: float = 1e-2
-    betas: tuple[float, float] = (0.9, 0.99)
-    eps: float = 1e-15
-    val_every: int = 1000  # steps between validations (0: only at the end)
-    val_minutes: float | None = None  # also validate every this many training minutes
-    checkpoint_every: int = 2000
-    log_every: int = 25
-    seed: int = 0
-    progress: bool = True
-    tensorboard: bool = True
-
-
-@dataclass
-class StepOutput:
-    loss: torch.Tensor
-    log: dict[str, float]  # scalars shown and logged (e.g. psnr)
-    rays: int = 0
-    samples: int = 0
-    # True when the task has already accumulated the gradients itself (a batch split into
-    # passes that each fit in memory); `loss` is then only logged
-    backward_done: bool = False
-
-
-class Task(Protocol):
-    """What the loop needs from a task."""
-
-    def param_groups(self) -> list[dict]:
-        """Optimizer parameter groups; a group may set its own 'weight_decay' or 'lr_scale'."""
-
-    def lr_factor(self, step: int, progress: float) -> float:
-        """Multiplier of the base learning rate at `step`; `progress` in [0, 1] is the fraction
-        of the run's budget (steps or minutes, whichever is nearer its end) already used."""
-
-    def train_step(self, step: int, generator: torch.Generator) -> StepOutput: ...
-
-    def after_step(self, step: int, generator: torch.Generator) -> None:
-        """Bookkeeping after the optimizer step (e.g. occupancy-grid updates)."""
-
-    def validate(self, step: int, out_dir: Path | None) -> dict[str, float]:
-        """Metrics on held-out data; writes renders to out_dir when given."""
-
-    def state_dict(self) -> dict: ...
-
-    def load_state_dict(self, state: dict) -> None: ...
+from ngpkit.tasks.config import Loop, Optim
+from ngpkit.tasks.protocol import Task, Validator
 
 
 def _rng_state(generator: torch.Generator) -> dict:
@@ -96,14 +46,18 @@ def _set_rng_state(generator: torch.Generator, state: dict) -> None:
 class Trainer:
     """Runs a Task in a run directory; `fit()` trains until a limit, `resume()` restores state first."""
 
-    def __init__(self, task: Task, config: TrainConfig, run_dir: Path, extra_state: dict | None = None,
-                 step_lock: threading.Lock | None = None):
-        """`step_lock` (any lock: a context manager), when given, is held during each step and its
+    def __init__(self, task: Task, loop: Loop, optim: Optim, run_dir: Path, validator: Validator | None = None,
+                 extra_state: dict | None = None, step_lock: threading.Lock | None = None):
+        """`validator(step, out_dir)` scores the model (default: the task's `validate`).
+        `step_lock` (any lock: a context manager), when given, is held during each step and its
         validation / checkpoint, so another thread (the live viewer) can render from the task
         between steps without races."""
         self.task = task
         self.step_lock = step_lock
-        self.config = config
+        self.config = loop
+        self.optim_config = optim
+        self.validator = validator if validator is not None else task.validate
+        config = loop
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.extra_state = extra_state or {}
@@ -114,16 +68,17 @@ class Trainer:
         groups = task.param_groups()
         for g in groups:
             g.setdefault("weight_decay", 0.0)
-            g["base_lr"] = config.lr * g.pop("lr_scale", 1.0)
+            g["base_lr"] = optim.lr * g.pop("lr_scale", 1.0)
             g["lr"] = g["base_lr"]
         # fused=True: one pass over each parameter instead of several (≈7× faster on a 5M-entry
         # hash table on the 2-core CPU); same math and state_dict as the default implementation.
         for g in groups:
             g["params"] = list(g["params"])
         fused = all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for g in groups for p in g["params"])
-        self.optimizer = torch.optim.Adam(groups, lr=config.lr, betas=config.betas, eps=config.eps, fused=fused)
+        self.optimizer = torch.optim.Adam(groups, lr=optim.lr, betas=tuple(optim.betas), eps=optim.eps, fused=fused)
         self.step = 0
         self.train_seconds = 0.0
+        self.samples_seen = 0  # field samples (rays x samples, or points) trained on, for samples/s
         self.history: list[dict] = []  # validation results with step and time
         self._writer = None
 
@@ -132,6 +87,7 @@ class Trainer:
         return {
             "step": self.step,
             "train_seconds": self.train_seconds,
+            "samples_seen": self.samples_seen,
             "task": self.task.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "rng": _rng_state(self.generator),
@@ -152,6 +108,7 @@ class Trainer:
         _set_rng_state(self.generator, state["rng"])
         self.step = int(state["step"])
         self.train_seconds = float(state["train_seconds"])
+        self.samples_seen = int(state.get("samples_seen", 0))
         self.history = list(state.get("history", []))
 
     # --- logging ---------------------------------------------------------------------------
@@ -174,7 +131,7 @@ class Trainer:
 
     def validate(self) -> dict[str, float]:
         out_dir = self.run_dir / "val" / f"step_{self.step:06d}"
-        metrics = self.task.validate(self.step, out_dir)
+        metrics = self.validator(self.step, out_dir)
         entry = {"kind": "val", "step": self.step, "train_seconds": round(self.train_seconds, 3), **metrics}
         self.history.append(entry)
         self._log(entry)
@@ -185,7 +142,7 @@ class Trainer:
         factor = self.task.lr_factor(self.step, self.budget_used())
         for g in self.optimizer.param_groups:
             g["lr"] = g["base_lr"] * factor
-        return self.config.lr * factor
+        return self.optim_config.lr * factor
 
     def budget_used(self) -> float:
         cfg = self.config
@@ -244,6 +201,7 @@ class Trainer:
                         self.train_seconds += dt
                         in_step = False
                         window_rays += out.rays
+                        self.samples_seen += out.samples
                         window_seconds += dt
                         if self.step % cfg.log_every == 0 or self.step == 1:
                             rays_per_s = window_rays / max(window_seconds, 1e-9)
@@ -285,7 +243,8 @@ class Trainer:
         self.save()
         with self.step_lock or contextlib.nullcontext():
             final = self.validate()
-        summary = {"step": self.step, "train_seconds": self.train_seconds, **final}
+        summary = {"step": self.step, "train_seconds": self.train_seconds,
+                   "samples_per_s": self.samples_seen / max(self.train_seconds, 1e-9), **final}
         write_json(self.run_dir / "metrics.json", {"final": summary, "history": self.history})
         self._close_writer()
         return summary
@@ -311,7 +270,7 @@ class _StopFlag:
         self.requested = True
         print("\nCtrl-C: stopping after this step and saving a checkpoint (Ctrl-C again to abort)", flush=True)
 
-    def __enter__(self) -> "_StopFlag":
+    def __enter__(self) -> _StopFlag:
         if threading.current_thread() is threading.main_thread():
             self._previous = signal.signal(signal.SIGINT, self._handle)
         return self

@@ -1,6 +1,6 @@
 """Side-by-side timing of the hash encoding: PyTorch reference vs native kernel, same inputs.
 
-Run it under the shared benchmark lock (`flock /tmp/ngp-bench.lock python -m ngpkit.ops.bench_hashgrid`);
+Run it under the shared benchmark lock (`flock /tmp/ngp-bench.lock python -m ngpkit.bench.hashgrid`);
 the numbers are medians of `repeats` runs after one warm-up.
 """
 
@@ -11,7 +11,7 @@ import json
 import math
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 

@@ -1,6 +1,6 @@
 """Throughput of the mesh signed-distance kernel: queries per second, median of several runs.
 
-`python -m ngpkit.ops.bench_mesh_sdf [MESH] [--points N]`. The mesh (an icosphere of 20,480
+`python -m ngpkit.bench.mesh_sdf [MESH] [--points N]`. The mesh (an icosphere of 20,480
 faces when none is given) is normalised into the unit cube as the SDF task does; three point
 sets: uniform in the cube, near the surface (surface samples + N(0, 0.01²)), and the SDF task's
 training mix (1/8 uniform, the rest near the surface with σ = 0.01 and 0.001).
@@ -30,7 +30,7 @@ def _median_s(fn, repeats: int) -> float:
 
 def bench(mesh_path: str | None = None, n_points: int = 1_000_000, repeats: int = 3,
           signs: tuple[str, ...] = ("auto", "pseudonormal", "winding")) -> dict:
-    from ngpkit.mesh_sdf import MeshSDF
+    from ngpkit.meshes.sdf import MeshSDF
     from ngpkit.tasks.sdf import sample_training_points
 
     if mesh_path is None:

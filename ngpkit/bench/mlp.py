@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
@@ -74,7 +74,7 @@ def bench_mlp(n: int = 2**18, repeats: int = 7, seed: int = 0) -> dict:
             if native:
                 variants.update(native_fp32=native_of("fp32"), native_bf16=native_of("bf16"))
             times: dict[str, list[float]] = {k: [] for k in variants}
-            for k, fn in variants.items():  # warm-up (builds, page faults, thread pools)
+            for fn in variants.values():  # warm-up (builds, page faults, thread pools)
                 _step(fn, x, ws, grad)
             for _ in range(repeats):
                 for k, fn in variants.items():

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ngpkit.cameras.paths import DEFAULT_FPS, check_frames, catmull_rom, interpolate_poses, output_size, pinhole_cameras
+from ngpkit.cameras.paths import DEFAULT_FPS, catmull_rom, check_frames, interpolate_poses, output_size, pinhole_cameras
 from ngpkit.cameras.poses import look_at
 from ngpkit.cameras.rig import CameraRig
 from ngpkit.cameras.types import Cameras

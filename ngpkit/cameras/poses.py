@@ -106,7 +106,7 @@ class OrbitBasis:
     e2: np.ndarray
 
     @staticmethod
-    def create(center, up, toward=None) -> "OrbitBasis":
+    def create(center, up, toward=None) -> OrbitBasis:
         """Azimuth 0 lies towards `toward` (a point, e.g. the first camera) projected onto the
         plane normal to `up`; any perpendicular direction when it is None or on the axis."""
         center = np.asarray(center, dtype=np.float64)

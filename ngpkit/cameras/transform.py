@@ -48,7 +48,7 @@ class Normalization:
         m[:3, 3] = torch.tensor(self.offset, dtype=torch.float64)
         return m
 
-    def then(self, other: "Normalization") -> "Normalization":
+    def then(self, other: Normalization) -> Normalization:
         """The normalization that applies `self` first, then `other`."""
         r1 = torch.tensor(self.rotation, dtype=torch.float64)
         r2 = torch.tensor(other.rotation, dtype=torch.float64)
@@ -67,7 +67,7 @@ class Normalization:
         }
 
     @staticmethod
-    def from_dict(d: dict) -> "Normalization":
+    def from_dict(d: dict) -> Normalization:
         norm = Normalization(scale=float(d["scale"]), offset=tuple(float(v) for v in d["offset"]))
         if "rotation" in d:
             norm.rotation = tuple(tuple(float(v) for v in row) for row in d["rotation"])

@@ -37,16 +37,16 @@ class Cameras:
     def __len__(self) -> int:
         return int(self.c2w.shape[0])
 
-    def __getitem__(self, index) -> "Cameras":
+    def __getitem__(self, index) -> Cameras:
         """Subset by an int, slice, list or index tensor (always keeps the batch dimension)."""
         if isinstance(index, int):
             index = [index]
         return Cameras(**{name: getattr(self, name)[index] for name in self.__dataclass_fields__})
 
-    def to(self, device: torch.device | str) -> "Cameras":
+    def to(self, device: torch.device | str) -> Cameras:
         return Cameras(**{name: getattr(self, name).to(device) for name in self.__dataclass_fields__})
 
-    def scaled(self, factor: float) -> "Cameras":
+    def scaled(self, factor: float) -> Cameras:
         """Intrinsics for images resized by `factor` (e.g. 0.5 for a 2x downscale)."""
         return Cameras(
             c2w=self.c2w.clone(),
@@ -71,7 +71,7 @@ class Cameras:
         height,
         model=PINHOLE,
         dist=None,
-    ) -> "Cameras":
+    ) -> Cameras:
         """Build from numpy/torch/scalars; scalars broadcast to every view."""
         c2w = torch.as_tensor(np.asarray(c2w), dtype=torch.float32)
         if c2w.ndim == 2:

@@ -9,9 +9,24 @@ from pathlib import Path
 
 import numpy as np
 
-from ngpkit.data.scene import DIST_NAMES, MODEL_NAMES, OPENCV, OPENCV_FISHEYE, Scene
+from ngpkit.cameras import DIST_NAMES, MODEL_NAMES, OPENCV, OPENCV_FISHEYE
+from ngpkit.data.background import BACKGROUNDS
+from ngpkit.data.scene import SCENE_KINDS, Scene
 
 RELEVANT_DIST = {OPENCV: ("k1", "k2", "p1", "p2", "k3"), OPENCV_FISHEYE: ("k1", "k2", "k3", "k4")}
+
+
+KIND_TEXT = {
+    "object": "cameras around a subject on a known background",
+    "forward-facing": "every camera looks the same way",
+    "unbounded": "cameras around a subject in real surroundings",
+}
+BACKGROUND_TEXT = {
+    "white": "RGBA composited over white",
+    "black": "RGBA composited over black",
+    "random": "RGBA trained over random colours, scored over black",
+    "none": "opaque images",
+}
 
 
 def positive_int(text: str) -> int:
@@ -34,7 +49,10 @@ def register(subparsers) -> None:
     info.add_argument("--json", action="store_true", help="print JSON instead of text")
     info.add_argument("--downscale", type=positive_int, default=1, help="integer image downscale factor (default 1)")
     info.add_argument("--strict", action="store_true", help="a missing image is an error instead of a skipped frame")
-    info.add_argument("--format", choices=["blender", "instant-ngp", "llff", "colmap"], help="skip format detection")
+    info.add_argument("--format", help="skip format detection: one of the registered formats "
+                                       "(blender, instant-ngp, llff, colmap)")
+    info.add_argument("--scene-kind", choices=SCENE_KINDS, help="override the detected scene kind")
+    info.add_argument("--background", choices=BACKGROUNDS, help="override what transparent pixels mean")
     info.set_defaults(func=info_handler)
 
     synth = actions.add_parser("synth", help="generate a small synthetic scene with known geometry")
@@ -95,8 +113,10 @@ def describe(scene: Scene) -> dict:
         "aabb": np.asarray(scene.aabb, dtype=np.float64).tolist(),
         "near": _range(scene.near),
         "far": _range(scene.far),
-        "forward_facing": scene.forward_facing,
-        "white_background": scene.white_background,
+        "kind": scene.kind,
+        "background": scene.background,
+        "extent_scale": scene.extent_scale,
+        "center": [float(v) for v in scene.center()],
         "normalization": scene.normalization.to_dict(),
         "image_memory_mb": round(scene.memory_bytes() / 2**20, 2),
         "meta": _jsonable(scene.meta),
@@ -109,15 +129,21 @@ def _text(d: dict, seconds: float) -> str:
     lo, hi = d["aabb"]
     lines = [
         f"dataset     {d['root']}",
-        f"format      {d['format']}" + ("  (forward-facing)" if d["forward_facing"] else ""),
+        f"format      {d['format']}",
+        f"kind        {d['kind']}  ({KIND_TEXT[d['kind']]})",
         f"views       {d['views']}: " + ", ".join(f"{k} {v}" for k, v in d["splits"].items()),
         f"resolution  {sizes}, {d['channels']} channels ({d['image_memory_mb']:.1f} MiB of uint8 images)",
         f"intrinsics  fl_x={d['fl_x']:.4f} fl_y={d['fl_y']:.4f} cx={d['cx']:.4f} cy={d['cy']:.4f}"
         + ("  (first view; they vary)" if d["intrinsics_vary"] else ""),
         f"camera      {d['camera_model']}, distortion: {dist}",
         "aabb        [" + ", ".join(f"{v:.4g}" for v in lo) + "] .. [" + ", ".join(f"{v:.4g}" for v in hi) + "]",
+        f"extent      " + ("unknown beyond the aabb" if d["extent_scale"] is None
+                             else f"{d['extent_scale']:g} x the aabb about its centre"),
+        "centre      [" + ", ".join(f"{v:.4g}" for v in d["center"]) + "] (what the cameras look at)",
         f"near/far    near {d['near'][0]:.4g}..{d['near'][1]:.4g}, far {d['far'][0]:.4g}..{d['far'][1]:.4g}",
-        f"background  {'white' if d['white_background'] else 'black'} (for RGBA images)",
+        f"background  {d['background']}  ({BACKGROUND_TEXT[d['background']]})",
+        f"frame       scale {d['normalization']['scale']:.6g}, offset "
+        + "[" + ", ".join(f"{v:.4g}" for v in d["normalization"]["offset"]) + "] (dataset -> scene)",
         f"loaded in   {seconds:.2f} s",
     ]
     return "\n".join(lines)
@@ -127,7 +153,8 @@ def info_handler(args: argparse.Namespace) -> int:
     from ngpkit.data import load_scene
 
     start = time.perf_counter()
-    scene = load_scene(args.path, downscale=args.downscale, strict=args.strict, format=args.format)
+    scene = load_scene(args.path, downscale=args.downscale, strict=args.strict, format=args.format,
+                       kind=args.scene_kind, background=args.background)
     seconds = time.perf_counter() - start
     summary = describe(scene)
     if args.json:

@@ -26,47 +26,43 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ngpkit.data import load_scene
-    from ngpkit.data.normalize import apply_normalization
     from ngpkit.data.synthetic import generate
+    from ngpkit.evaluation import held_out
     from ngpkit.imsave import save_png
-    from ngpkit.run import RunInfo, write_run_config
-    from ngpkit.tasks import get_method
-    from ngpkit.train import TrainConfig, Trainer
+    from ngpkit.metrics import psnr
+    from ngpkit.ops.native import load
+    from ngpkit.runs import start_session
+    from ngpkit.tasks import build_config, get_method
 
     start = time.perf_counter()
     data_dir = args.out / "scene"
     if not (data_dir / "transforms_train.json").is_file():
         print(f"generating a {args.res}x{args.res} synthetic scene with {args.views} views in {data_dir} ...")
         generate(data_dir, res=args.res, views=args.views, seed=0)
+    print("loading the native kernels (compiled once on first use) ...", flush=True)
+    load("hashgrid")  # all kernels live in one module: build it before the training clock starts
     method = get_method("ngp")
-    scene = load_scene(data_dir)
-    model_config = method.config_cls(**{**method.presets["cpu"], "log2_T": 17, "n_max": 512,
-                                        "target_samples": 2**15})
-    norm = method.normalize(scene)
-    scene = apply_normalization(scene, norm)
-    # Build the native kernels before the clock for training starts (a no-op once cached).
-    task = method.build(scene, model_config, torch.device("cpu"))
-    task.train_step(0, torch.Generator().manual_seed(0))
-    task = method.build(scene, model_config, torch.device("cpu"))
     render_budget = 15.0
     minutes = max((args.minutes * 60.0 - (time.perf_counter() - start) - render_budget) / 60.0, 0.25)
-    train_config = TrainConfig(**{**method.train_defaults, "steps": 100000, "val_every": 0}, max_minutes=minutes,
-                               progress=not args.no_progress, tensorboard=False)
-    run_dir = args.out / "run"
-    write_run_config(run_dir, RunInfo(method, model_config, train_config, data_dir.resolve(), 1, norm))
+    config = build_config(method, "cpu", overrides={
+        "data.path": str(data_dir.resolve()), "model.log2_T": 17, "model.n_max": 512,
+        "sampler.target_samples": 2**15, "loop.steps": 100000, "loop.val_every": 0, "loop.max_minutes": minutes,
+        "loop.progress": not args.no_progress, "loop.tensorboard": False})
+    session = start_session(method, config, args.out / "run", torch.device("cpu"), preset="cpu")
     print(f"training Instant-NGP for {minutes * 60:.0f} s ...")
-    summary = Trainer(task, train_config, run_dir).fit()
-    test = [int(i) for i in scene.splits.get("test", scene.splits["val"])[:4]]
-    psnrs = []
-    for index in test:
+    summary = session.fit()
+    scene, task, run_dir = session.scene, session.task, session.run_dir
+    views = held_out(scene, preference=("test", "val"))
+    scores = []
+    for index in views.indices[:4]:
         out = task.render_view(scene, index)
-        gt = scene.image_float(index, task.background())
-        psnrs.append(float(-10 * np.log10(np.mean((out["rgb"] - gt) ** 2))))
+        gt = scene.image_float(index)
+        scores.append(psnr(out["rgb"], gt))
         save_png(run_dir / "novel_views" / f"{Path(scene.names[index]).name}.png", np.concatenate([out["rgb"], gt], 1))
     elapsed = time.perf_counter() - start
-    print(f"validation PSNR {summary.get('psnr', float('nan')):.2f} dB after {summary.get('step', 0)} steps; "
-          f"novel-view (test) PSNR {np.mean(psnrs):.2f} dB over {len(test)} views")
+    print(f"validation PSNR {summary.get('psnr', float('nan')):.2f} dB ({summary.get('split', '?')} views) after "
+          f"{summary.get('step', 0)} steps; novel-view PSNR {np.mean(scores):.2f} dB over {len(scores)} "
+          f"{views.label} views")
     print(f"renders: {run_dir / 'novel_views'}   total time {elapsed:.0f} s")
     from ngpkit.report import write_report
 

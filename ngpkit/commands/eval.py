@@ -1,4 +1,5 @@
-"""`ngp eval`: score a trained run on held-out views (PSNR, SSIM, LPIPS) per DESIGN.md §3."""
+"""`ngp eval`: score a trained radiance run on held-out views (PSNR, SSIM, LPIPS) by the
+evaluation protocol (docs/design.md, "Evaluation protocol")."""
 
 from __future__ import annotations
 
@@ -16,33 +17,47 @@ def register(subparsers) -> None:
                                           "per-view and mean PSNR, SSIM and LPIPS (AlexNet).")
     p.add_argument("run", type=Path, help="run directory")
     p.add_argument("--data", type=Path, help="another copy of the same scene (reuses the run's normalisation)")
-    p.add_argument("--split", default="test", help="split to evaluate (test, val, ...)")
-    p.add_argument("--every", type=int, default=1, help="evaluate every K-th view")
-    p.add_argument("--json", type=Path, help="write the results as JSON here")
-    p.add_argument("--out", type=Path, help="folder for renders (default RUN/eval_<split>)")
+    p.add_argument("--split", default="auto",
+                   help="split to evaluate (default auto: test, else val; without either the training views, "
+                        "labelled so)")
+    p.add_argument("--strict", action="store_true", help="fail instead of scoring training views when the scene "
+                                                         "has no held-out split")
+    p.add_argument("--every", type=int, default=1, help="evaluate every K-th view of the split (default 1)")
+    p.add_argument("--json", type=Path, help="also write the results to this JSON file")
+    p.add_argument("--out", type=Path, help="folder for renders and metrics.json (default RUN/eval_<split>)")
     p.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
+                   help="torch device (default: cuda when available, else cpu)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from ngpkit.errors import NgpError
+    from ngpkit.evaluation import HeldOut, evaluate_views, held_out
     from ngpkit.lpips import lpips_available
-    from ngpkit.run import open_run
+    from ngpkit.runs import open_run
 
-    _, task, scene = open_run(args.run, args.data, args.device)
-    indices = [int(i) for i in scene.split_indices(args.split)[:: max(args.every, 1)]]
-    out_dir = args.out or args.run / f"eval_{args.split}"
+    if args.every < 1:
+        raise NgpError(f"--every must be at least 1, got {args.every}")
+    opened = open_run(args.run, args.data, args.device)
+    if opened.info.method.family != "radiance":
+        raise NgpError(f"{args.run}: `ngp eval` scores radiance fields; this is a {opened.info.method.name} run "
+                       f"(see `ngp {opened.info.method.name} --help`)")
+    scene = opened.scene
+    views = held_out(scene, args.split, preference=("test", "val"), strict=args.strict)
+    if not views.honest:
+        print(f"note: {scene.root} has no test or val split: scoring TRAINING views (labelled 'training views'; "
+              "--strict refuses)")
+    views = HeldOut(views.split, views.indices[:: args.every])
+    out_dir = args.out or args.run / f"eval_{views.split}"
     with_lpips = not args.no_lpips and lpips_available()
-    result = task.evaluate(scene, indices, out_dir, with_lpips=with_lpips)
-    result["split"] = args.split
-    result["protocol"] = ("held-out views, images in [0,1], composited on white for Blender data, "
-                          "PSNR averaged per view, SSIM 11x11 Gaussian sigma 1.5 K=(0.01,0.03), LPIPS AlexNet")
+    result = evaluate_views(opened.task, scene, views, out_dir, with_lpips=with_lpips)
     for v in result["views"]:
         lp = "n/a" if v["lpips"] is None else f"{v['lpips']:.4f}"
         print(f"{v['name']:<32} PSNR {v['psnr']:6.2f}  SSIM {v['ssim']:.4f}  LPIPS {lp}")
     m = result["mean"]
     lp = "unavailable" if m["lpips"] is None else f"{m['lpips']:.4f}"
-    print(f"mean over {len(indices)} views: PSNR {m['psnr']:.2f}  SSIM {m['ssim']:.4f}  LPIPS {lp}")
+    print(f"mean over {len(views.indices)} views ({views.label}): PSNR {m['psnr']:.2f}  SSIM {m['ssim']:.4f}  LPIPS {lp}")
     if not with_lpips and not args.no_lpips:
         print("LPIPS unavailable: its AlexNet weights were not found (see README, 'LPIPS').")
     elif with_lpips and m["lpips"] is None:

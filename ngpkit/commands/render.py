@@ -7,8 +7,9 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
-import torch
 from tqdm import tqdm
+
+from ngpkit.commands.common import DEVICE_HELP, default_device, open_radiance_run
 
 
 def register(subparsers) -> None:
@@ -21,7 +22,7 @@ def register(subparsers) -> None:
     p.add_argument("--every", type=int, default=1, help="render every K-th view (without --path)")
     p.add_argument("--out", type=Path, help="output folder (default RUN/render_<split>); with --path a .mp4 file "
                                             "or a folder for PNG frames (default RUN/render_<path>.mp4)")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--device", default=default_device(), help=DEVICE_HELP)
     g = p.add_argument_group("camera paths")
     g.add_argument("--path", help="orbit | spiral (forward-facing scenes) | interp | file")
     g.add_argument("--camera-path", type=Path, help="camera-path JSON for --path file (format: README)")
@@ -41,10 +42,9 @@ def run(args: argparse.Namespace) -> int:
     if args.path is not None:
         return run_path(args)
     from ngpkit.imsave import save_depth_png, save_png
-    from ngpkit.run import open_run
 
     views = parse_views(args.views)
-    _, task, scene = open_run(args.run, args.data, args.device)
+    task, scene = open_radiance_run(args.run, args.data, args.device, "render")
     indices = select_views(scene.split_indices(args.split), args.split, views, args.every)
     out_dir = args.out or args.run / f"render_{args.split}"
     for index in tqdm(indices, desc="render", disable=args.no_progress):
@@ -83,10 +83,10 @@ def select_views(split: Sequence[int], split_name: str, views: list[int] | None,
 def run_path(args: argparse.Namespace) -> int:
     import time
 
+    from ngpkit.cameras.path_file import save_camera_path
+    from ngpkit.cameras.paths import PATH_KINDS, make_path, path_bounds
     from ngpkit.errors import NgpError
-    from ngpkit.export.camera_path import PATH_KINDS, make_path, path_bounds, save_camera_path
     from ngpkit.export.video import parse_outputs, render_path
-    from ngpkit.run import open_run
 
     if args.path not in PATH_KINDS:  # before loading anything
         raise NgpError(f"unknown camera path '{args.path}' (choose from {', '.join(PATH_KINDS)})")
@@ -94,17 +94,18 @@ def run_path(args: argparse.Namespace) -> int:
     views = parse_views(args.views)
     out = args.out or args.run / f"render_{args.path}.mp4"
     video = Path(out).suffix.lower() == ".mp4"
-    _, task, scene = open_run(args.run, args.data, args.device)
-    cameras, fps = make_path(args.path, scene, args.frames, args.width, args.height, args.res, views,
+    task, scene = open_radiance_run(args.run, args.data, args.device, "render")
+    rig = scene.rig()
+    cameras, fps = make_path(args.path, rig, args.frames, args.width, args.height, args.res, views,
                              args.camera_path, args.fps, even=video)
-    near, far = path_bounds(scene, cameras)
+    near, far = path_bounds(rig, cameras)
     w, h = int(cameras.width[0]), int(cameras.height[0])
     print(f"rendering {len(cameras)} frames of {w}x{h} ({args.path}) to {out}")
     start = time.perf_counter()
     written = render_path(task, cameras, near, far, Path(out), outputs, fps, progress=not args.no_progress)
     seconds = time.perf_counter() - start
     cams_file = (Path(out).with_suffix(".cameras.json") if video else Path(out) / "cameras.json")
-    save_camera_path(cams_file, cameras, scene, fps)
+    save_camera_path(cams_file, cameras, rig, fps)
     for name, path in written.items():
         print(f"{name}: {path}")
     print(f"camera path: {cams_file} (re-render with --path file --camera-path {cams_file})")

@@ -8,18 +8,19 @@ import os
 from pathlib import Path
 
 from ngpkit.errors import NgpError
+from ngpkit.runs import is_run
 
 _SKIP_DIRS = {"val", "tb", "report"}  # run sub-folders that never hold runs
 
 
 def find_runs(root: Path) -> list[Path]:
-    """Folders below `root` (or `root` itself) holding config.json and normalization.json."""
+    """Folders below `root` (or `root` itself) holding a run (config.json and frame.json)."""
     root = Path(root)
     if not root.is_dir():
         raise NgpError(f"{root}: no such folder")
     found = []
-    for dirpath, dirnames, filenames in os.walk(root):
-        if "config.json" in filenames and "normalization.json" in filenames:
+    for dirpath, dirnames, _files in os.walk(root):
+        if is_run(Path(dirpath)):
             found.append(Path(dirpath))
             dirnames[:] = []  # a run's sub-folders are its renders, not further runs
             continue
@@ -47,7 +48,8 @@ def run_rows(root: Path) -> list[dict]:
         rows.append({
             "name": name, "method": s["method"], "data": Path(str(s["data"])).name if s["data"] else None,
             "steps": final.get("step"), "minutes": None if seconds is None else seconds / 60.0,
-            "psnr": final.get("psnr"), "eval_split": split, "eval_psnr": mean.get("psnr"),
+            "psnr": final.get("psnr"), "val_split": final.get("split"),
+            "eval_split": ev[split].get("label", split) if split else None, "eval_psnr": mean.get("psnr"),
             "ssim": mean.get("ssim"), "lpips": mean.get("lpips"), "finished": s["finished"],
         })
     return rows
@@ -57,15 +59,16 @@ def format_table(rows: list[dict]) -> str:
     def f(value, spec: str) -> str:
         return "-" if value is None else format(value, spec)
 
-    header = ["run", "method", "data", "steps", "minutes", "val PSNR", "eval", "PSNR", "SSIM", "LPIPS"]
+    header = ["run", "method", "data", "steps", "minutes", "val PSNR", "val on", "eval", "PSNR", "SSIM", "LPIPS"]
     body = []
     for r in rows:
         if "error" in r:
-            body.append([r["name"], "?", r["error"], "", "", "", "", "", "", ""])
+            body.append([r["name"], "?", r["error"]] + [""] * (len(header) - 3))
             continue
         steps = f(r["steps"], "d") + ("" if r["finished"] else "*")
         body.append([r["name"], r["method"], r["data"] or "-", steps, f(r["minutes"], ".1f"), f(r["psnr"], ".2f"),
-                     r["eval_split"] or "-", f(r["eval_psnr"], ".2f"), f(r["ssim"], ".4f"), f(r["lpips"], ".4f")])
+                     r["val_split"] or "-", r["eval_split"] or "-", f(r["eval_psnr"], ".2f"), f(r["ssim"], ".4f"),
+                     f(r["lpips"], ".4f")])
     widths = [max(len(str(row[i])) for row in [header] + body) for i in range(len(header))]
     lines = ["  ".join(str(c).ljust(w) for c, w in zip(row, widths)).rstrip() for row in [header] + body]
     lines.insert(1, "  ".join("-" * w for w in widths))

@@ -1,158 +1,196 @@
-"""`ngp train`: train a radiance field (Instant-NGP by default, or the paper's NeRF)."""
+"""`ngp train`: train any method (Instant-NGP by default, NeRF, image or SDF fitting).
+
+The options are generated from the method's config tree by tyro (`ngp train --method M --help`
+lists every field with its default, after `--preset`); `--set KEY=VALUE` sets any field by its
+dotted (or unique bare) name, for scripts. `ngp image fit` and `ngp sdf fit` are this command
+with the method fixed.
+"""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import time
+import sys
 from pathlib import Path
+from typing import Annotated, Any, Literal
 
 import torch
+import tyro
 
 from ngpkit.errors import NgpError
+from ngpkit.tasks import METHOD_NAMES, Method, build_config, get_method
+from ngpkit.tasks.config import apply_overrides, copy_config, field_paths, parse_set
+
+# Fields a resumed run may change: its limits and how it reports.
+RESUMABLE = ("loop.steps", "loop.max_minutes", "loop.val_every", "loop.val_minutes", "loop.checkpoint_every",
+             "loop.log_every", "loop.progress", "loop.tensorboard", "data.path")
+UNLIMITED_STEPS = 10**9  # --max-minutes without --steps: time is the only limit
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("train", help="train a radiance field on posed images",
-                              description="Train Instant-NGP (default) or NeRF on a dataset folder.")
-    p.add_argument("data", nargs="?", type=Path, help="dataset folder (Blender, instant-ngp, LLFF or COLMAP)")
-    p.add_argument("--method", default="ngp", help="ngp (default) or nerf")
-    p.add_argument("--preset", default=None, help="named configuration of the method (nerf: paper, cpu-small)")
-    p.add_argument("--ablation", action="append", default=[],
-                   help="NeRF Table 2 switches, repeatable or comma-separated: no-pe, no-viewdirs, "
-                        "no-hierarchical, L5, L15, 25-images, 50-images")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a model config field (JSON value), e.g. --set log2_T=17")
-    p.add_argument("--encoding", choices=["hash", "frequency", "dense"], help="ngp: position encoding")
-    p.add_argument("--steps", type=int, help="stop after this many steps")
-    p.add_argument("--max-minutes", type=float, help="stop after this many minutes of training")
-    p.add_argument("--out", type=Path, help="run directory (default: runs/<scene>-<method>-<time>)")
-    p.add_argument("--resume", type=Path, metavar="RUN", help="continue a run exactly where it stopped")
-    p.add_argument("--downscale", type=int, default=1, help="downscale images by this factor")
-    p.add_argument("--strict", action="store_true", help="missing images are an error")
-    p.add_argument("--backend", default="auto", choices=["auto", "torch", "native"], help="kernel backend")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--val-every", type=int, help="validate every N steps")
-    p.add_argument("--val-minutes", type=float, help="also validate every M training minutes")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    from ngpkit.commands.view import add_server_args
-
-    add_server_args(p, with_flag=True)
-    p.set_defaults(func=run)
+    # Listed in `ngp --help`; `cli.main` hands the arguments to `main` (tyro parses them).
+    subparsers.add_parser("train", help="train a radiance field (or fit an image / SDF) on your data", add_help=False)
 
 
-def parse_overrides(pairs: list[str]) -> dict:
-    out = {}
-    for pair in pairs:
-        if "=" not in pair:
-            raise NgpError(f"--set expects KEY=VALUE, got '{pair}'")
-        key, value = pair.split("=", 1)
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
+def _pre_parse(argv: list[str]) -> argparse.Namespace:
+    """The options that decide the config tree's type and defaults, read before tyro parses."""
+    p = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    p.add_argument("--method")
+    p.add_argument("--preset")
+    p.add_argument("--ablation", action="append", default=[])
+    p.add_argument("--set", action="append", default=[])
+    p.add_argument("--resume")
+    known, _ = p.parse_known_args(argv)
+    return known
 
 
-def build_model_config(method, preset: str | None, ablations: list[str], overrides: dict):
-    values: dict = {}
-    if preset is not None:
-        if preset not in method.presets:
-            raise NgpError(f"method '{method.name}' has no preset '{preset}' (have: {', '.join(method.presets)})")
-        values.update(method.presets[preset])
-    ablations = [a.strip() for item in ablations for a in item.split(",") if a.strip()]
-    if ablations:
-        from ngpkit.tasks.nerf import ABLATIONS
+def _command_type(config_cls: type, default: Any, fixed_method: str | None) -> type:
+    """The dataclass tyro parses: the general options, then the method's config tree (flattened)."""
+    fields: list = [
+        ("data", Annotated[str | None, tyro.conf.Positional, tyro.conf.arg(
+            metavar="DATA", help="dataset folder (Blender, instant-ngp, LLFF, COLMAP); an image for --method "
+                                 "image; a mesh for --method sdf")], None),
+    ]
+    if fixed_method is None:
+        fields.append(("method", Annotated[Literal[METHOD_NAMES], tyro.conf.arg(  # type: ignore[valid-type]
+            help="what to train (its options are listed after --method M --help)")], "ngp"))
+    fields += [
+        ("preset", Annotated[str | None, tyro.conf.arg(
+            help="a named configuration of the method (ngp: paper, cpu, gpu, frequency, dense; nerf: paper, "
+                 "cpu-small); the defaults shown below include it")], None),
+        ("ablation", Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(
+            help="NeRF Table 2 switches, repeatable or comma-separated: no-pe, no-viewdirs, no-hierarchical, L5, "
+                 "L15, 25-images, 50-images")], ()),
+        ("set", Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(
+            metavar="KEY=VALUE", help="set any config field by dotted or bare name (JSON value), e.g. "
+                                      "--set model.log2_T=17; repeatable")], ()),
+        ("out", Annotated[str | None, tyro.conf.arg(
+            help="run directory (default runs/<data>-<method>-<time>)")], None),
+        ("resume", Annotated[str | None, tyro.conf.arg(
+            metavar="RUN", help="continue RUN exactly where it stopped (only loop limits may change)")], None),
+        ("backend", Annotated[Literal["auto", "torch", "native"], tyro.conf.arg(
+            help="kernel backend: native C++ where it builds, the PyTorch reference, or auto")], "auto"),
+        ("device", Annotated[str, tyro.conf.arg(help="torch device (cpu, cuda, cuda:1)")],
+         "cuda" if torch.cuda.is_available() else "cpu"),
+        ("view", Annotated[bool, tyro.conf.arg(help="serve a live viewer of the model while it trains "
+                                                    "(radiance fields)")], False),
+        ("port", Annotated[int, tyro.conf.arg(help="viewer port (0 picks a free one)")], 8000),
+        ("host", Annotated[str, tyro.conf.arg(help="viewer address (127.0.0.1: this machine only)")], "127.0.0.1"),
+        ("config", Annotated[config_cls, tyro.conf.arg(name="")], dataclasses.field(default_factory=lambda: default)),
+    ]
+    return dataclasses.make_dataclass("TrainCommand", fields)
 
-        if method.name != "nerf":
-            raise NgpError("--ablation applies to --method nerf")
-        for name in ablations:
-            if name not in ABLATIONS:
-                raise NgpError(f"unknown ablation '{name}' (have: {', '.join(ABLATIONS)})")
-            values.update(ABLATIONS[name])
-    names = {f.name for f in dataclasses.fields(method.config_cls)}
-    for key in overrides:
-        if key not in names:
-            raise NgpError(f"--set {key}: {method.config_cls.__name__} has no field '{key}' "
-                           f"(fields: {', '.join(sorted(names))})")
-    values.update(overrides)
-    if "tags" in names and "tags" not in overrides:
-        values["tags"] = ([f"preset:{preset}"] if preset else []) + [f"ablation:{a}" for a in ablations]
-    return method.config_cls(**values)
+
+def _explicit(argv: list[str], *names: str) -> bool:
+    return any(a in names or any(a.startswith(n + "=") for n in names) for a in argv)
 
 
-def run(args: argparse.Namespace) -> int:
-    from ngpkit.data.normalize import apply_normalization
+def _changed(before: Any, after: Any) -> list[str]:
+    """Dotted paths whose values differ between two config trees of one type."""
+    a, b = field_paths(before), field_paths(after)
+    return [p for p in a if getattr(a[p][0], a[p][1].name) != getattr(b[p][0], b[p][1].name)]
+
+
+@dataclasses.dataclass
+class TrainRequest:
+    method: Method
+    config: Any
+    args: Any  # the parsed general options
+    resume: Path | None
+    preset: str | None
+    ablations: list[str]
+
+
+def parse(argv: list[str], prog: str = "ngp train", fixed_method: str | None = None) -> TrainRequest:
+    """Parse `ngp train` arguments into the method and its complete config tree."""
+    pre = _pre_parse(argv)
+    ablations = [a.strip() for item in pre.ablation for a in item.split(",") if a.strip()]
+    if pre.resume is not None:
+        from ngpkit.runs import read_run
+
+        info = read_run(Path(pre.resume))
+        if pre.method is not None or pre.preset is not None or ablations or pre.set:
+            raise NgpError("--resume continues a run as it was configured: --method, --preset, --ablation and "
+                           "--set do not apply (change its limits with --steps / --max-minutes)")
+        method, default = info.method, info.config
+    else:
+        method = get_method(fixed_method or pre.method or "ngp")
+        default = build_config(method, pre.preset, ablations, parse_set(pre.set))
+    command = _command_type(method.config_cls, copy_config(default), fixed_method)
+    description = f"{method.summary}. " + (__doc__ or "").split("\n\n")[1].replace("\n", " ")
+    args = tyro.cli(command, args=argv, prog=prog, description=description)
+    config = args.config
+    if args.data is not None:
+        config = apply_overrides(config, {"data.path": str(Path(args.data).resolve())})
+    if _explicit(argv, "--max-minutes", "--loop.max-minutes") and not _explicit(argv, "--steps", "--loop.steps") \
+            and pre.resume is None:
+        config = apply_overrides(config, {"loop.steps": UNLIMITED_STEPS})
+    if pre.resume is not None:
+        bad = [p for p in _changed(default, config) if p not in RESUMABLE]
+        if bad:
+            raise NgpError(f"--resume: {', '.join(bad)} cannot change in a resumed run (only its limits: "
+                           f"{', '.join(p for p in RESUMABLE if p.startswith('loop.'))})")
+    elif not config.data.path:
+        raise NgpError(f"{prog} needs DATA (a dataset folder, image or mesh), or --resume RUN")
+    return TrainRequest(method, config, args, Path(pre.resume) if pre.resume else None, pre.preset, ablations)
+
+
+def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = None) -> int:
     from ngpkit.heap import retain_freed_memory
     from ngpkit.ops import set_backend
-    from ngpkit.run import RunInfo, load_dataset, read_run_config, write_run_config
-    from ngpkit.tasks import get_method
-    from ngpkit.train import TrainConfig, Trainer
+    from ngpkit.runs import new_run_dir, resume_session, start_session
 
+    request = parse(argv, prog, fixed_method)
+    args, method = request.args, request.method
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise NgpError(f"--device {args.device}: no CUDA GPU is available here (use --device cpu)")
+    if args.view and method.family != "radiance":
+        raise NgpError(f"--view shows radiance fields; method '{method.name}' has no viewer")
     set_backend(args.backend)
     retain_freed_memory()  # steps reuse their activation memory instead of page-faulting it
-    device = torch.device(args.device)
-    if args.resume is not None:
-        info = read_run_config(args.resume)
-        run_dir = args.resume
-        if args.steps is not None:
-            info.train_config.steps = args.steps
-        if args.max_minutes is not None:
-            info.train_config.max_minutes = args.max_minutes
-        info.train_config.progress = not args.no_progress
-    else:
-        if args.data is None:
-            raise NgpError("ngp train needs a dataset folder (or --resume RUN)")
-        method = get_method(args.method)
-        overrides = parse_overrides(args.set)
-        if args.encoding:
-            overrides["encoding"] = args.encoding
-        model_config = build_model_config(method, args.preset, args.ablation, overrides)
-        train_values = dict(method.train_defaults)
-        if hasattr(model_config, "lr"):
-            train_values["lr"] = model_config.lr
-        train_config = TrainConfig(**train_values, seed=args.seed, progress=not args.no_progress)
-        if args.steps is not None:
-            train_config.steps = args.steps
-        train_config.max_minutes = args.max_minutes
-        if args.val_every is not None:
-            train_config.val_every = args.val_every
-        if args.val_minutes is not None:
-            train_config.val_minutes = args.val_minutes
-        scene = load_dataset(args.data, args.downscale, args.strict)
-        info = RunInfo(method, model_config, train_config, args.data.resolve(), args.downscale,
-                       method.normalize(scene))
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        run_dir = args.out or Path("runs") / f"{args.data.resolve().name}-{method.name}-{stamp}"
-        run_dir.mkdir(parents=True, exist_ok=True)
-        write_run_config(run_dir, info)
-    scene = apply_normalization(load_dataset(info.data, info.downscale, args.strict), info.normalization)
-    torch.manual_seed(info.train_config.seed)  # the initial weights follow --seed
-    task = info.method.build(scene, info.model_config, device)
-    from ngpkit.viewer.server import FairLock
+    lock = None
+    if args.view:
+        from ngpkit.viewer.server import FairLock
 
-    lock = FairLock() if args.view else None  # the viewer renders between steps
-    trainer = Trainer(task, info.train_config, run_dir, step_lock=lock)
-    if args.resume is not None:
-        trainer.resume()
-        write_run_config(run_dir, info)
+        lock = FairLock()  # the viewer renders between steps
+    if request.resume is not None:
+        if args.out is not None:
+            raise NgpError("--resume writes into RUN itself; --out does not apply")
+        overrides = {p: v for p, v in _leaf_values(request.config).items() if p in RESUMABLE}
+        session = resume_session(request.resume, args.device, overrides, step_lock=lock)
+        if session.trainer.step >= session.info.config.loop.steps:
+            raise NgpError(f"{request.resume}: already at step {session.trainer.step}; give --steps above it to "
+                           "train on")
+    else:
+        run_dir = Path(args.out) if args.out else new_run_dir(request.config.data.path, method.name)
+        session = start_session(method, request.config, run_dir, args.device, request.preset, request.ablations,
+                                step_lock=lock)
     server = None
     if args.view:
         from ngpkit.commands.view import start_viewer
 
-        server = start_viewer(task, scene, args.host, args.port, lock, Path(run_dir).resolve().name, info.method.name)
-    print(f"run: {run_dir}  method: {info.method.name}  views: {len(task.scene.splits['train'])} train")
-    summary = trainer.fit()
-    if summary:
-        shown = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items())
-        print(f"done: {shown}")
-        from ngpkit.report import write_report
+        server = start_viewer(session.task, session.scene, args.host, args.port, lock, session.run_dir.resolve().name,
+                              method.name)
+    train_views = f"  views: {len(session.scene.train_indices())} train" if session.scene is not None else ""
+    print(f"run: {session.run_dir}  method: {method.name}{train_views}", flush=True)
+    summary = session.fit()
+    if not summary:
+        return 130
+    shown = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items())
+    print(f"done: {shown}")
+    from ngpkit.report import write_report
 
-        print(f"report: {write_report(run_dir)}")
+    print(f"report: {write_report(session.run_dir)}")
     if server is not None:
         from ngpkit.commands.view import wait_until_interrupted
 
         wait_until_interrupted(server)
     return 0
+
+
+def _leaf_values(config: Any) -> dict[str, Any]:
+    return {p: getattr(section, f.name) for p, (section, f) in field_paths(config).items()}
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

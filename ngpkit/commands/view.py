@@ -5,8 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import torch
-
+from ngpkit.commands.common import DEVICE_HELP, default_device
 from ngpkit.errors import NgpError
 
 
@@ -24,7 +23,7 @@ def register(subparsers) -> None:
                                           "coarse while moving and refined when still.")
     p.add_argument("run", type=Path, help="run directory")
     p.add_argument("--data", type=Path, help="another copy of the same scene")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--device", default=default_device(), help=DEVICE_HELP)
     add_server_args(p)
     p.set_defaults(func=run)
 
@@ -33,7 +32,7 @@ def start_viewer(task, scene, host: str, port: int, lock=None, title: str = "", 
     """Build the viewer for `task` and serve it from a daemon thread; returns the server."""
     from ngpkit.viewer.server import ViewerState, make_server, start_in_thread, url_of
 
-    state = ViewerState(task, scene, lock=lock, title=title, method=method)
+    state = ViewerState(task, scene.rig(), lock=lock, title=title, method=method)
     try:
         server = make_server(state, host, port)
     except OSError as exc:
@@ -58,10 +57,11 @@ def wait_until_interrupted(server) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ngpkit.run import open_run
+    from ngpkit.commands.common import open_radiance_run
+    from ngpkit.runs import read_run
 
-    info, task, scene = open_run(args.run, args.data, args.device)
+    task, scene = open_radiance_run(args.run, args.data, args.device, "view")
     server = start_viewer(task, scene, args.host, args.port, title=Path(args.run).resolve().name,
-                          method=info.method.name)
+                          method=read_run(args.run).method.name)
     wait_until_interrupted(server)
     return 0

@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ngpkit.data.colmap_io import ColmapCamera, ColmapImage, model_file, read_cameras, read_images, read_points3d
-from ngpkit.data.images import choose_image_folder, image_size, resolve_image
 from ngpkit.cameras import OPENCV, OPENCV_FISHEYE, PINHOLE, Normalization
 from ngpkit.data.background import default_background
+from ngpkit.data.colmap_io import ColmapCamera, ColmapImage, model_file, read_cameras, read_images, read_points3d
 from ngpkit.data.formats import DatasetFormat
+from ngpkit.data.images import choose_image_folder, image_size, resolve_image
 from ngpkit.data.kinds import detect_kind
 from ngpkit.data.scene import Scene
 from ngpkit.data.views import ViewSpec, check_pose, holdout_splits, load_views, near_far_from_aabb, normalize_views

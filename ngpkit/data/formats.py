@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from ngpkit.data.background import BACKGROUNDS
 from ngpkit.data.scene import SCENE_KINDS, Scene

@@ -26,11 +26,11 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from ngpkit.data.blender import frame_path, frame_pose, frames_of, split_files
-from ngpkit.data.images import IMAGE_EXTENSIONS, resolve_image
 from ngpkit.cameras import OPENCV, OPENCV_FISHEYE, PINHOLE, Normalization
 from ngpkit.data.background import default_background
+from ngpkit.data.blender import frame_path, frame_pose, frames_of, split_files
 from ngpkit.data.formats import DatasetFormat
+from ngpkit.data.images import IMAGE_EXTENSIONS, resolve_image
 from ngpkit.data.kinds import detect_kind
 from ngpkit.data.scene import Scene
 from ngpkit.data.views import (

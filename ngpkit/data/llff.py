@@ -34,6 +34,7 @@ from ngpkit.data.scene import Scene
 from ngpkit.data.views import ViewSpec, check_pose, holdout_splits, load_views
 from ngpkit.errors import DatasetError
 
+
 def llff_to_opengl(poses: np.ndarray) -> np.ndarray:
     """(N, 3, 4) [R | t] with columns (down, right, back) -> (right, up, back) camera-to-world."""
     return np.concatenate([poses[:, :, 1:2], -poses[:, :, 0:1], poses[:, :, 2:4]], axis=2)

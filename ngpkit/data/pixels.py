@@ -7,8 +7,8 @@ float, so a large dataset never exists as float32.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, fields
-from typing import Iterator
 
 import numpy as np
 import torch
@@ -39,22 +39,22 @@ class RayBatch:
     def shape(self) -> torch.Size:
         return self.view.shape
 
-    def _map(self, fn) -> "RayBatch":
+    def _map(self, fn) -> RayBatch:
         return RayBatch(**{f.name: fn(getattr(self, f.name)) for f in fields(self)})
 
-    def to(self, device: torch.device | str) -> "RayBatch":
+    def to(self, device: torch.device | str) -> RayBatch:
         return self._map(lambda t: t.to(device))
 
-    def flatten(self) -> "RayBatch":
+    def flatten(self) -> RayBatch:
         """The same rays with a single leading dimension."""
         lead = self.view.ndim
         return self._map(lambda t: t.reshape(-1, *t.shape[lead:]))
 
-    def chunks(self, size: int) -> Iterator["RayBatch"]:
+    def chunks(self, size: int) -> Iterator[RayBatch]:
         """Consecutive pieces of at most `size` rays of the flattened batch (for chunked eval)."""
         flat = self.flatten()
         for start in range(0, len(flat), size):
-            yield flat._map(lambda t: t[start : start + size])
+            yield flat._map(lambda t, a=start: t[a : a + size])
 
 
 class PixelSampler:

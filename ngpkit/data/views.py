@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ngpkit.data.images import load_images
 from ngpkit.cameras import PINHOLE, Cameras, Normalization
+from ngpkit.data.images import load_images
 from ngpkit.errors import DatasetError
 
 SPLIT_ORDER = ("train", "val", "test")

@@ -15,9 +15,9 @@ from typing import Protocol
 
 import numpy as np
 
-from ngpkit.data.scene import Cameras
+from ngpkit.cameras import Cameras
 from ngpkit.errors import NgpError
-from ngpkit.imsave import save_png, to_uint8
+from ngpkit.imsave import DepthColors, frame_images, save_png, to_uint8
 from ngpkit.runio import temp_sibling
 
 OUTPUTS = ("rgb", "depth", "opacity")
@@ -36,40 +36,6 @@ def parse_outputs(text: str) -> list[str]:
         if name not in OUTPUTS:
             raise NgpError(f"--outputs: unknown output '{name}' (choose from {', '.join(OUTPUTS)})")
     return list(dict.fromkeys(names))
-
-
-class DepthColors:
-    """Depth -> colour with a range fixed by the first frame (1st-99th percentile of its opaque
-    pixels), so every frame of a path uses the same colours for the same depth."""
-
-    def __init__(self, cmap: str = "turbo"):
-        import matplotlib
-
-        self.cmap = matplotlib.colormaps[cmap]
-        self.range: tuple[float, float] | None = None
-
-    def __call__(self, depth: np.ndarray, opacity: np.ndarray) -> np.ndarray:
-        if self.range is None:
-            valid = np.isfinite(depth) & (opacity > 0.5)
-            lo, hi = np.percentile(depth[valid], [1, 99]) if valid.any() else (0.0, 1.0)
-            self.range = (float(lo), float(max(hi, lo + 1e-8)))
-        lo, hi = self.range
-        rgb = self.cmap(np.clip((np.nan_to_num(depth) - lo) / (hi - lo), 0.0, 1.0))[..., :3]
-        a = np.clip(opacity, 0.0, 1.0)[..., None]
-        return (rgb * a + (1.0 - a)).astype(np.float32)
-
-
-def frame_images(out: dict[str, np.ndarray], outputs: list[str], depth_colors: DepthColors) -> dict[str, np.ndarray]:
-    """Float RGB images in [0, 1] (H, W, 3) for the requested outputs of one render."""
-    images = {}
-    for name in outputs:
-        if name == "rgb":
-            images[name] = out["rgb"]
-        elif name == "depth":
-            images[name] = depth_colors(out["depth"], out["opacity"])
-        else:
-            images[name] = np.repeat(np.clip(out["opacity"], 0, 1)[..., None], 3, axis=-1)
-    return images
 
 
 class Mp4Writer:

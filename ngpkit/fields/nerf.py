@@ -24,7 +24,7 @@ bf16 between layers, which roughly halves the time of a step on CPUs with AMX.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F

@@ -7,8 +7,8 @@ to a temporary file that is then renamed.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch

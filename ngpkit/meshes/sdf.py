@@ -10,7 +10,7 @@ closest feature's angle-weighted pseudonormal, switching to the generalised wind
 where that feature touches an open edge; so closed meshes are signed exactly and meshes with
 holes stay right away from the holes. Why this choice: on the 2-core x86 target (Stanford bunny,
 4,968 faces with open edges, normalised as here, 10^6 points, median of 5, benchmark lock held;
-`python -m ngpkit.ops.bench_mesh_sdf MESH`) it answers 1.0M queries/s uniform in the cube,
+`python -m ngpkit.bench.mesh_sdf MESH`) it answers 1.0M queries/s uniform in the cube,
 3.2M/s near the surface and 2.7M/s on the SDF task's training mix (the winding number for every
 point: 0.55-0.6M/s), while libigl's signed_distance ran at 0.29M/s (pseudonormal) and 0.21M/s
 (fast winding number) and point-cloud-utils at 0.14M/s on points uniform in the mesh's bounding
@@ -67,7 +67,7 @@ class MeshNormalization:
     scale: float
 
     @classmethod
-    def fit(cls, vertices: np.ndarray, margin: float = 0.05) -> "MeshNormalization":
+    def fit(cls, vertices: np.ndarray, margin: float = 0.05) -> MeshNormalization:
         lo, hi = vertices.min(axis=0), vertices.max(axis=0)
         extent = float((hi - lo).max())
         return cls(center=tuple(float(c) for c in (lo + hi) / 2), scale=(1.0 - 2.0 * margin) / extent)
@@ -95,7 +95,7 @@ class MeshSDF:
         self._area_cdf = (cdf / cdf[-1]).to(torch.float64)
 
     @classmethod
-    def from_file(cls, path: str | Path, margin: float = 0.05, sign: str = "auto") -> tuple["MeshSDF", MeshNormalization]:
+    def from_file(cls, path: str | Path, margin: float = 0.05, sign: str = "auto") -> tuple[MeshSDF, MeshNormalization]:
         """Load, normalise into [0, 1]^3 and prepare a mesh file."""
         mesh = load_mesh(path)
         norm = MeshNormalization.fit(np.asarray(mesh.vertices), margin)

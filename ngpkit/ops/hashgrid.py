@@ -61,7 +61,7 @@ class HashGridMeta:
         n_min: int = 16,
         n_max: int = 2048,
         kind: str = "hash",
-    ) -> "HashGridMeta":
+    ) -> HashGridMeta:
         """Resolutions, dense flags and table offsets for the given hyper-parameters."""
         if dim not in (2, 3):
             raise NgpError(f"hash grid: dim must be 2 or 3, got {dim}")

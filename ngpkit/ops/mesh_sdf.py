@@ -17,7 +17,7 @@ bounding box) libigl's `signed_distance` ran at 0.29M (pseudonormal) / 0.21M (fa
 number) queries/s and point-cloud-utils at 0.14M; training an SDF needs fresh ground truth every
 step. This BVH (binned SAH, leaves of 4, nearest child first, plane-distance rejection) computes
 the same exact distance at 1.0M/s uniform in the (larger) normalised cube and 3.2M/s near the
-surface with the "auto" sign (ngpkit.ops.bench_mesh_sdf).
+surface with the "auto" sign (ngpkit.bench.mesh_sdf).
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ input and output widths may be anything (the kernel zero-pads them internally to
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch.autograd.function import once_differentiable

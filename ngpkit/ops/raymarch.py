@@ -49,7 +49,7 @@ class GridMeta:
     resolution: int
 
     @staticmethod
-    def from_aabb(aabb: torch.Tensor, n_cascades: int = 1, resolution: int = 128) -> "GridMeta":
+    def from_aabb(aabb: torch.Tensor, n_cascades: int = 1, resolution: int = 128) -> GridMeta:
         aabb = torch.as_tensor(aabb, dtype=torch.float64)
         if aabb.shape != (2, 3) or not bool((aabb[1] > aabb[0]).all()):
             raise NgpError(f"occupancy grid: aabb must be [[min x,y,z],[max x,y,z]] with max > min, got {aabb.tolist()}")
@@ -98,7 +98,7 @@ class PackedSamples:
     def t_mids(self) -> torch.Tensor:
         return (self.t0 + self.t1) * 0.5
 
-    def to(self, device: torch.device | str) -> "PackedSamples":
+    def to(self, device: torch.device | str) -> PackedSamples:
         return PackedSamples(*(t.to(device) for t in (self.ray_indices, self.t0, self.t1, self.packed_info, self.t_resume)))
 
 
@@ -132,7 +132,7 @@ def _prepare(origins, dirs, t_near, t_far, meta: GridMeta, min_step, max_step, c
 
 def block_field(bits: torch.Tensor, meta: GridMeta) -> torch.Tensor:
     """uint8 [K (res/8)^3]: 1 where an 8^3-cell block has an occupied cell (z runs of 8 cells are one byte)."""
-    res, nb = meta.resolution, meta.resolution // 8
+    nb = meta.resolution // 8
     b = bits.view(meta.n_cascades, nb, 8, nb, 8, nb)
     return (b.amax(dim=(2, 4)) > 0).to(torch.uint8).reshape(-1).contiguous()
 

@@ -1,18 +1,13 @@
 """Rendering: pure functions from samples (densities, colours, depths) to pixels.
 
-dense: (R, S) samples per ray (NeRF's stratified / hierarchical sampling); `composite` here is the
-dense one. packed: variable-length samples from a marching sampler, the field as a callback.
+packed: the one renderer of marching samplers (nerfacc's shape: samples with ray indices, the
+field as a callback), differentiable over given samples (`render_packed`) or driving a marcher
+in rounds for inference (`render_rounds`). dense: NeRF's (R, S) samples per ray
+(`composite_dense`), the same quadrature.
 """
 
-from ngpkit.render.dense import composite, render_weights, sample_deltas
+from ngpkit.render.dense import composite_dense, render_weights, sample_deltas
 from ngpkit.render.packed import Rendered, render_packed, render_rounds, sample_points
 
-__all__ = [
-    "composite",
-    "render_weights",
-    "sample_deltas",
-    "Rendered",
-    "render_packed",
-    "render_rounds",
-    "sample_points",
-]
+__all__ = ["Rendered", "composite_dense", "render_packed", "render_rounds", "render_weights", "sample_deltas",
+           "sample_points"]

@@ -7,6 +7,8 @@ the original code:
     w_i     = T_i alpha_i,   C = sum_i w_i c_i,   depth = sum_i w_i t_i,   opacity = sum_i w_i
 
 and a background colour b composited as C + (1 - opacity) b (white for Blender scenes).
+This is NeRF's dense path ((R, S) samples per ray); packed samples of marching samplers go
+through `ngpkit.render.packed` (both implement the same quadrature).
 ``depth`` is the expected termination depth without renormalisation (as in the original code);
 divide by ``opacity`` for the depth of the visible surface.
 """
@@ -40,20 +42,20 @@ def render_weights(
     return alpha * transmittance, transmittance, alpha
 
 
-def composite(
+def composite_dense(
     sigma: torch.Tensor,
     rgb: torch.Tensor,
     t: torch.Tensor,
     dirs_norm: torch.Tensor | None = None,
     far_delta: float = 1e10,
-    white_background: bool = False,
     background: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Composite samples along each ray -> dict(rgb (R, 3), depth (R,), opacity (R,), weights (R, S)).
+    """Composite dense samples along each ray -> dict(rgb (R, 3), depth (R,), opacity (R,),
+    weights (R, S)).
 
-    ``dirs_norm`` (R,) is |d| when ray directions are not unit length (t is then in units of d).
-    The background is ``background`` ((3,) or (R, 3)) if given, else white if
-    ``white_background``, else black (nothing added).
+    ``dirs_norm`` (R,) is |d| when ray directions are not unit length (t, and so depth, is then
+    in units of d). ``background`` ((3,) or (R, 3)) fills the remaining transmittance; None adds
+    nothing (black).
     """
     if rgb.shape != (*sigma.shape, 3):
         raise ValueError(f"composite: rgb must be (R, S, 3) = {(*sigma.shape, 3)}, got {tuple(rgb.shape)}")
@@ -63,6 +65,4 @@ def composite(
     depth = torch.sum(weights * t, dim=-1)
     if background is not None:
         color = color + (1.0 - opacity)[:, None] * background.to(color)
-    elif white_background:
-        color = color + (1.0 - opacity)[:, None]
     return {"rgb": color, "depth": depth, "opacity": opacity, "weights": weights}

@@ -1,15 +1,18 @@
-"""Stateless volume rendering over packed samples; the field is a callback.
+"""Stateless volume rendering over packed samples; the field is a callback. The one renderer of
+every marching radiance method, in training (`render_packed`) and inference (`render_rounds`,
+which calls `render_packed` once per round).
 
 `field_fn(points[S,3], dirs[S,3]) -> (sigma[S], rgb[S,3])` evaluates the radiance field; samples come from a
 sampler (e.g. OccupancyGrid.march) as ngpkit.ops.raymarch.PackedSamples. Fields are evaluated at the
-midpoint of each sample interval. Depth is the expected ray distance sum_i w_i t_i (not divided by the
-opacity); the background colour fills the remaining transmittance.
+midpoint of each sample interval. Depth is the expected ray parameter sum_i w_i t_i (not divided by the
+opacity): a distance in the frame of the rays when their directions are unit length. The background
+colour fills the remaining transmittance.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 
@@ -118,12 +121,7 @@ def render_rounds(
         samples = march_fn(o, d, t_cur[alive], t_far[alive], k)
         counts = samples.packed_info[:, 1]
         if samples.n_samples:
-            points, ray_dirs = sample_points(o, d, samples)
-            sigma, col = _evaluate(field_fn, points, ray_dirs)
-            out = composite(
-                sigma, col, samples.deltas, samples.t_mids, samples.ray_indices, alive.numel(),
-                packed_info=samples.packed_info, transmittance_threshold=0.0,
-            )  # fmt: skip
+            out = render_packed(field_fn, o, d, samples, transmittance_threshold=0.0)
             t_alive = trans[alive]
             rgb[alive] += t_alive[:, None] * out.rgb
             depth[alive] += t_alive * out.depth

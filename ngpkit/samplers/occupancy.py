@@ -22,7 +22,7 @@ Before the first update every cell is occupied.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 from torch import nn

@@ -14,48 +14,93 @@ the sRGB curve, and `psnr_display` reports the PSNR of those encoded values as w
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
 
 from ngpkit.errors import NgpError
 from ngpkit.fields.image import ImageField
-from ngpkit.imageio_utils import StoredImage, read_image, to_display, write_png
+from ngpkit.imageio_utils import StoredImage, to_display, write_png
+from ngpkit.metrics import mse_to_psnr
 from ngpkit.ops.mlp import resolve_precision
-from ngpkit.train import StepOutput
+from ngpkit.tasks.config import FitOptim, Loop, alias, budget_decay
+from ngpkit.tasks.protocol import StepOutput
+
+
+@dataclass
+class ImageData:
+    """The image to fit."""
+
+    path: str = ""
+    """Image file (PNG, JPEG, TIFF, EXR, ...)."""
+
+
+@dataclass
+class ImageModel:
+    """A 2D hash grid and a bias-free ReLU MLP with a linear output."""
+
+    n_levels: int = 16
+    """Hash-grid levels L."""
+    n_features: int = 2
+    """Features per level F."""
+    log2_T: Annotated[int, alias("--log2-T")] = 22
+    """Hash-table size per level, 2^T entries (14..24)."""
+    n_min: int = 16
+    """Coarsest grid resolution."""
+    n_max: int = 0
+    """Finest grid resolution; 0: the image's larger side (one finest cell per pixel)."""
+    hidden: int = 64
+    """Width of the hidden layers."""
+    n_hidden: int = 2
+    """Hidden layers."""
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """MLP matrix products; auto: bf16 where the CPU has AMX, else fp32."""
+
+
+@dataclass
+class ImageSampler:
+    """Training coordinates per step."""
+
+    batch: int = 1 << 16
+    """Coordinates per step, uniform in the image."""
+
+
+@dataclass
+class ImageEval:
+    """Validation and the zoomed comparison crop."""
+
+    crop: tuple[float, float, float] = (0.4375, 0.4375, 0.125)
+    """Zoom crop: left, top, size as fractions of the image."""
+    crop_zoom: int = 4
+    """Magnification of the crop comparison."""
+    val_max_pixels: int = 1 << 22
+    """Images above this are scored on a fixed random subset of pixel centres."""
+    render_chunk: int = 1 << 18
+    """Pixels per field evaluation when rendering."""
 
 
 @dataclass
 class ImageConfig:
-    """Model and sampling settings of an image fit (saved in the run's config.json)."""
+    """Image fitting (Instant-NGP §5.1): uv -> RGB with a 2D hash grid."""
 
-    image: str = ""
-    n_levels: int = 16
-    n_features: int = 2
-    log2_T: int = 22
-    n_min: int = 16
-    n_max: int = 0  # 0: the image's larger side (one finest-level cell per pixel)
-    hidden: int = 64
-    n_hidden: int = 2
-    batch: int = 1 << 16
-    precision: str = "auto"  # auto: bf16 matmuls where the CPU has AMX, else fp32
-    decay_start: float = 0.5  # fraction of the budget after which the lr decays exponentially ...
-    decay_final: float = 0.1  # ... to this factor at the end (1: constant lr)
-    crop: tuple[float, float, float] = (0.4375, 0.4375, 0.125)  # zoom crop: left, top, size (fractions)
-    crop_zoom: int = 4
-    val_max_pixels: int = 1 << 22
-    render_chunk: int = 1 << 18
+    data: ImageData = field(default_factory=ImageData)
+    model: ImageModel = field(default_factory=ImageModel)
+    sampler: ImageSampler = field(default_factory=ImageSampler)
+    optim: FitOptim = field(default_factory=FitOptim)
+    eval: ImageEval = field(default_factory=ImageEval)
+    loop: Loop = field(default_factory=lambda: Loop(steps=20000, val_every=0, val_minutes=0.25, checkpoint_every=0))
 
 
 def make_field(config: ImageConfig, width: int, height: int) -> ImageField:
     """The field an image fit of a width × height image trains (n_max 0: the larger side)."""
-    n_max = config.n_max or max(width, height)
-    n_min = min(config.n_min, n_max)
-    return ImageField(3, config.n_levels, config.n_features, config.log2_T, n_min, n_max,
-                      config.hidden, config.n_hidden, resolve_precision(config.precision))
+    m = config.model
+    n_max = m.n_max or max(width, height)
+    n_min = min(m.n_min, n_max)
+    return ImageField(3, m.n_levels, m.n_features, m.log2_T, n_min, n_max, m.hidden, m.n_hidden,
+                      resolve_precision(m.precision))
 
 
 def bilinear_sample(pixels: torch.Tensor, uv: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
@@ -117,48 +162,57 @@ def pixel_centres(width: int, height: int, rows: slice | None = None) -> torch.T
     return torch.stack([xs.repeat(len(ys)), ys.repeat_interleave(width)], dim=1)
 
 
-def budget_decay(progress: float, start: float, final: float) -> float:
-    """1 until `start` of the budget, then exponential down to `final` at its end."""
-    if progress <= start or final >= 1.0:
-        return 1.0
-    return final ** min(1.0, (progress - start) / max(1e-9, 1.0 - start))
-
-
 def _srgb(x: torch.Tensor) -> torch.Tensor:
     """The sRGB transfer curve on values in [0, 1] (as ngpkit.imageio_utils.srgb_encode)."""
     return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp_min(0.0031308) ** (1 / 2.4) - 0.055)
 
 
-def psnr_from_mse(mse: float) -> float:
-    return float("inf") if mse <= 0 else -10.0 * math.log10(mse)
+def source_info(image: StoredImage) -> dict:
+    """What a reopened run needs to know of the image it was fitted to (stored in RUN/frame.json)."""
+    return {"width": image.width, "height": image.height, "channels": image.channels,
+            "dtype": str(image.pixels.dtype), "linear": image.linear}
 
 
 class ImageTask:
-    """Task protocol implementation for the generic Trainer."""
+    """An image fit; `image` may be None for a run reopened to render (`source` then gives the
+    size and whether the values are linear)."""
 
-    def __init__(self, config: ImageConfig, image: StoredImage | None = None, device: str | torch.device = "cpu"):
+    def __init__(self, config: ImageConfig, image: StoredImage | None, device: str | torch.device = "cpu",
+                 source: dict | None = None):
         self.config = config
-        self.image = image if image is not None else read_image(config.image)
+        self.image = image
+        self.source = source_info(image) if image is not None else dict(source or {})
+        if not {"width", "height", "linear"} <= set(self.source):
+            raise NgpError("image task: need the image or its size and encoding (RUN/frame.json)")
+        self.width, self.height = int(self.source["width"]), int(self.source["height"])
+        self.linear = bool(self.source["linear"])
         self.device = torch.device(device)
-        self.pixels = pack_rgb(self.image).to(self.device)  # compact dtype, (H, W, 4): RGB + unused
-        self.scale = self.image.scale
-        self.field = make_field(config, self.image.width, self.image.height).to(self.device)
+        if image is not None:
+            self.pixels = pack_rgb(image).to(self.device)  # compact dtype, (H, W, 4): RGB + unused
+            self.scale = image.scale
+        self.field = make_field(config, self.width, self.height).to(self.device)
+
+    def _require_image(self) -> StoredImage:
+        if self.image is None:
+            raise NgpError(f"{self.config.data.path}: this image run was opened without its image")
+        return self.image
 
     # --- Task protocol -------------------------------------------------------------------
     def param_groups(self) -> list[dict]:
         return [{"params": list(self.field.encoding.parameters())}, {"params": list(self.field.mlp.parameters())}]
 
     def lr_factor(self, step: int, progress: float) -> float:
-        return budget_decay(progress, self.config.decay_start, self.config.decay_final)
+        return budget_decay(progress, self.config.optim.decay_start, self.config.optim.decay_final)
 
     def train_step(self, step: int, generator: torch.Generator) -> StepOutput:
-        uv = torch.rand(self.config.batch, 2, generator=generator).to(self.device)
+        self._require_image()
+        uv = torch.rand(self.config.sampler.batch, 2, generator=generator).to(self.device)
         target = bilinear_sample(self.pixels, uv, self.scale)[:, :3]
         pred = self.field(uv)
         loss = torch.mean((pred - target) ** 2)
         with torch.no_grad():
             mse = float(torch.mean((pred.clamp(0, 1) - target.clamp(0, 1)) ** 2))
-        return StepOutput(loss=loss, log={"psnr": psnr_from_mse(mse)}, rays=uv.shape[0], samples=uv.shape[0])
+        return StepOutput(loss=loss, log={"psnr": mse_to_psnr(mse)}, rays=uv.shape[0], samples=uv.shape[0])
 
     def after_step(self, step: int, generator: torch.Generator) -> None:
         return None
@@ -171,6 +225,12 @@ class ImageTask:
             write_png(out_dir / "crop_comparison.png", self.crop_comparison())
         return metrics
 
+    def finish(self, run_dir: Path) -> dict:
+        """After training: RUN/reconstruction.png (full resolution) and RUN/crop_comparison.png."""
+        write_png(Path(run_dir) / "reconstruction.png", self.render(self.width, self.height))
+        write_png(Path(run_dir) / "crop_comparison.png", self.crop_comparison())
+        return {}
+
     def state_dict(self) -> dict:
         return {"field": self.field.state_dict()}
 
@@ -179,7 +239,7 @@ class ImageTask:
 
     # --- evaluation and rendering ------------------------------------------------------------
     def predict(self, uv: torch.Tensor) -> torch.Tensor:
-        return predict(self.field, uv, self.config.render_chunk)
+        return predict(self.field, uv, self.config.eval.render_chunk)
 
     @torch.no_grad()
     def psnr(self) -> float:
@@ -192,9 +252,10 @@ class ImageTask:
         `psnr` compares the stored values clipped to [0, 1] (linear ones for EXR); for linear
         images `psnr_display` also compares their sRGB encodings (what the PNG outputs show).
         """
-        h, w = self.image.height, self.image.width
+        self._require_image()
+        h, w = self.height, self.width
         flat = self.pixels.reshape(h * w, 4)[:, :3]
-        linear = self.image.linear
+        linear = self.linear
         sums = {"psnr": 0.0, "psnr_display": 0.0}
         count = 0
 
@@ -205,8 +266,8 @@ class ImageTask:
                 sums["psnr_display"] += float(((_srgb(pred) - _srgb(target)) ** 2).sum(dtype=torch.float64))
             count += target.numel()
 
-        if h * w <= self.config.val_max_pixels:
-            rows_per_chunk = max(1, self.config.render_chunk // w)
+        if h * w <= self.config.eval.val_max_pixels:
+            rows_per_chunk = max(1, self.config.eval.render_chunk // w)
             for r0 in range(0, h, rows_per_chunk):
                 rows = slice(r0, min(h, r0 + rows_per_chunk))
                 pred = self.predict(pixel_centres(w, h, rows)).clamp(0, 1)
@@ -214,23 +275,23 @@ class ImageTask:
                 accumulate(pred, target)
         else:
             g = torch.Generator().manual_seed(1234)
-            idx = torch.randint(0, h * w, (self.config.val_max_pixels,), generator=g)
+            idx = torch.randint(0, h * w, (self.config.eval.val_max_pixels,), generator=g)
             uv = torch.stack([((idx % w).float() + 0.5) / w, ((idx // w).float() + 0.5) / h], dim=1)
             pred = self.predict(uv).clamp(0, 1)
             target = (flat.index_select(0, idx.to(flat.device)).float().cpu() * self.scale).clamp(0, 1)
             accumulate(pred, target)
-        out = {"psnr": psnr_from_mse(sums["psnr"] / count)}
+        out = {"psnr": mse_to_psnr(sums["psnr"] / count)}
         if linear:
-            out["psnr_display"] = psnr_from_mse(sums["psnr_display"] / count)
+            out["psnr_display"] = mse_to_psnr(sums["psnr_display"] / count)
         return out
 
     def render(self, width: int, height: int, dtype=np.uint8) -> np.ndarray:
-        return render_image(self.field, width, height, self.image.linear, self.config.render_chunk, dtype)
+        return render_image(self.field, width, height, self.linear, self.config.eval.render_chunk, dtype)
 
     def crop_box(self) -> tuple[int, int, int]:
         """The zoom crop in source pixels: left, top, size (clamped into the image)."""
-        h, w = self.image.height, self.image.width
-        fx, fy, fs = self.config.crop
+        h, w = self.height, self.width
+        fx, fy, fs = self.config.eval.crop
         size = max(1, min(int(round(fs * min(w, h))), w, h))
         left = min(max(0, int(round(fx * w))), w - size)
         top = min(max(0, int(round(fy * h))), h - size)
@@ -241,16 +302,16 @@ class ImageTask:
         """[reconstruction | original] of the crop, zoomed crop_zoom× (field at the finer pixel
         centres; the original with nearest-neighbour upscaling), as uint8 (S, 2S + gap, 3)."""
         left, top, size = self.crop_box()
-        zoom = max(1, self.config.crop_zoom)
-        h, w = self.image.height, self.image.width
+        zoom = max(1, self.config.eval.crop_zoom)
+        h, w = self.height, self.width
         n = size * zoom
         t = (torch.arange(n, dtype=torch.float32) + 0.5) / zoom
         xs = (left + t) / w
         ys = (top + t) / h
         uv = torch.stack([xs.repeat(n), ys.repeat_interleave(n)], dim=1)
-        recon = to_display(self.predict(uv).reshape(n, n, 3).numpy(), self.image.linear)
+        recon = to_display(self.predict(uv).reshape(n, n, 3).numpy(), self.linear)
         src = self.pixels[top : top + size, left : left + size, :3].float().cpu().numpy() * self.scale
-        orig = to_display(np.repeat(np.repeat(src, zoom, axis=0), zoom, axis=1), self.image.linear)
+        orig = to_display(np.repeat(np.repeat(src, zoom, axis=0), zoom, axis=1), self.linear)
         gap = np.full((n, max(2, n // 64), 3), 255, dtype=np.uint8)
         return np.concatenate([recon, gap, orig], axis=1)
 

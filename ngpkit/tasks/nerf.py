@@ -1,115 +1,140 @@
 """NeRF as in Mildenhall et al. (2020): frequency encoding, 8x256 MLP, coarse + fine
-hierarchical sampling, coarse + fine MSE, Adam with exponential decay 5e-4 -> 5e-5.
+hierarchical sampling, coarse + fine MSE, Adam with exponential decay 5e-4 -> 5e-5
+(docs/design.md, "NeRF").
 
-Points are fed to the encoding in the scene's normalised frame: Blender-like scenes divided by
-the AABB's half-extent (so the object lies in [-1, 1]^3, as the paper's γ assumes), forward-facing
-scenes in NDC (already in [-1, 1]).
+Points are fed to the encoding in the scene's normalised frame: object and unbounded scenes are
+divided by the aabb's half-extent (so the region of interest lies in [-1, 1]^3, as the paper's
+γ assumes), forward-facing scenes are rendered in NDC (already in [-1, 1]).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 import torch
 
 from ngpkit.cameras import ndc_rays
+from ngpkit.cameras.rays import ndc_to_distance
+from ngpkit.data.background import render_color, training_colors, training_targets
 from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Scene
+from ngpkit.errors import NgpError
 from ngpkit.fields.nerf import NeRFField
-from ngpkit.render.dense import composite
+from ngpkit.metrics import mse_to_psnr
+from ngpkit.render.dense import composite_dense
 from ngpkit.samplers.pdf import hierarchical_samples
 from ngpkit.samplers.stratified import stratified_samples
-from ngpkit.tasks.radiance import RadianceTask, RenderOutput
-from ngpkit.train import StepOutput
+from ngpkit.tasks.config import Loop, Optim, SceneData
+from ngpkit.tasks.protocol import RenderOutput, StepOutput
+from ngpkit.tasks.radiance import RadianceTask
+
+
+@dataclass
+class NerfModel:
+    """The MLP and its encodings (the paper's Fig. 7)."""
+
+    pos_freqs: int = 10
+    """Frequency bands L for positions (0: no positional encoding)."""
+    dir_freqs: int = 4
+    """Frequency bands L for view directions."""
+    depth: int = 8
+    """Layers of the trunk."""
+    width: int = 256
+    """Width of the trunk."""
+    skip_layer: int = 4
+    """The encoded input joins the activation after this layer (0-based; the paper's 5th); -1: none."""
+    use_viewdirs: bool = True
+    """Colour depends on the view direction."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """Matrix products in bfloat16 (fp32 master weights; fast on CPUs with AMX) or fp32."""
+
+
+@dataclass
+class NerfSampler:
+    """Rays per step and samples per ray."""
+
+    rays: int = 4096
+    """Rays per step."""
+    n_coarse: int = 64
+    """Stratified samples per ray (the coarse network)."""
+    n_fine: int = 128
+    """Extra samples from the coarse weights (0: no hierarchical sampling)."""
+    perturb: bool = True
+    """Jitter the stratified samples in training."""
+    raw_noise_std: float | None = None
+    """N(0, std^2) on raw density in training; None: 1 in NDC (the original code's LLFF setting), else 0."""
+    pass_samples: int | None = None
+    """Samples per forward/backward pass (a larger batch is split, gradients summed); None: 2^18 CPU, 2^21 CUDA."""
+
+
+@dataclass
+class NerfOptim(Optim):
+    """Adam with an exponential learning-rate decay over the run."""
+
+    lr_final: float = 5e-5
+    """Learning rate at the end of the run."""
+    decay_steps: int | None = None
+    """Steps of the decay; None: over the run's budget (steps or minutes)."""
 
 
 @dataclass
 class NerfConfig:
-    """The paper's configuration; presets and ablation flags change individual fields."""
+    """NeRF as Mildenhall et al. (2020) describe it."""
 
-    pos_freqs: int = 10  # L for x (0 = no positional encoding)
-    dir_freqs: int = 4  # L for d
-    depth: int = 8
-    width: int = 256
-    skip_layer: int = 4  # input joined to the 5th layer's activation (the original code's skips=[4]); -1: none
-    use_viewdirs: bool = True
-    n_coarse: int = 64
-    n_fine: int = 128  # 0 = no hierarchical sampling
-    rays: int = 4096
-    lr: float = 5e-4
-    lr_final: float = 5e-5
-    decay_steps: int | None = None  # None: decay over the run's budget (steps or minutes)
-    perturb: bool = True
-    train_views: int | None = None  # the "fewer images" ablation (25 / 50)
-    raw_noise_std: float | None = None  # N(0, std^2) on raw density in training; None: 1 in NDC, else 0
-    bf16: bool = False  # run the MLPs in bfloat16 (fp32 master weights; CPU AMX); fp32 when False
-    # samples per forward/backward pass in training: a larger batch is split into passes whose
-    # gradients are summed (the same update, bounded memory); None: 2^18 on a CPU (about 5 GB for
-    # the 8x256 network), 2^21 on CUDA
-    pass_samples: int | None = None
-    val_views: int = 3
-    tags: list[str] = field(default_factory=list)  # the preset and ablations this config came from
+    data: SceneData = field(default_factory=SceneData)
+    model: NerfModel = field(default_factory=NerfModel)
+    sampler: NerfSampler = field(default_factory=NerfSampler)
+    optim: NerfOptim = field(default_factory=lambda: NerfOptim(lr=5e-4, betas=(0.9, 0.999), eps=1e-7))
+    loop: Loop = field(default_factory=lambda: Loop(steps=200000, val_every=2500))
 
 
 PRESETS: dict[str, dict] = {
     # The paper's full configuration, sized for a GPU.
     "paper": {},
-    # A laptop-sized network and sampling budget (see README).
-    # Chosen on lego at 100x100 from side-by-side 6-minute runs: at this resolution more, cheaper
-    # optimizer steps beat bigger batches and more samples (see README "NeRF presets").
-    "cpu-small": {"depth": 4, "width": 128, "skip_layer": 2, "n_coarse": 16, "n_fine": 32, "rays": 512,
-                  "lr": 5e-3, "lr_final": 2e-4, "bf16": True, "pos_freqs": 8},
+    # A laptop-sized network and sampling budget, chosen on lego at 100x100 from side-by-side
+    # 6-minute runs: at this resolution more, cheaper optimizer steps beat bigger batches and
+    # more samples (see README "NeRF presets").
+    "cpu-small": {"model.depth": 4, "model.width": 128, "model.skip_layer": 2, "model.pos_freqs": 8,
+                  "model.precision": "bf16", "sampler.n_coarse": 16, "sampler.n_fine": 32, "sampler.rays": 512,
+                  "optim.lr": 5e-3, "optim.lr_final": 2e-4},
 }
 
-ABLATIONS: dict[str, dict] = {
-    "no-pe": {"pos_freqs": 0, "dir_freqs": 0},
-    "no-viewdirs": {"use_viewdirs": False},
-    "no-hierarchical": {"n_coarse": 256, "n_fine": 0},
-    "L5": {"pos_freqs": 5},
-    "L15": {"pos_freqs": 15},
-    "25-images": {"train_views": 25},
-    "50-images": {"train_views": 50},
+ABLATIONS: dict[str, dict] = {  # Table 2 of the paper
+    "no-pe": {"model.pos_freqs": 0, "model.dir_freqs": 0},
+    "no-viewdirs": {"model.use_viewdirs": False},
+    "no-hierarchical": {"sampler.n_coarse": 256, "sampler.n_fine": 0},
+    "L5": {"model.pos_freqs": 5},
+    "L15": {"model.pos_freqs": 15},
+    "25-images": {"data.train_views": 25},
+    "50-images": {"data.train_views": 50},
 }
-
-
-def limit_train_views(scene: Scene, count: int | None) -> Scene:
-    """Keep `count` evenly spaced training views (the paper's 25 / 50 image ablations)."""
-    if not count:
-        return scene
-    import dataclasses
-
-    train = scene.splits["train"]
-    keep = train[np.linspace(0, len(train) - 1, min(count, len(train))).round().astype(np.int64)]
-    splits = dict(scene.splits)
-    splits["train"] = np.unique(keep)
-    return dataclasses.replace(scene, splits=splits)
 
 
 class NerfTask(RadianceTask):
     def __init__(self, scene: Scene, config: NerfConfig, device: torch.device):
-        scene = limit_train_views(scene, config.train_views)
-        super().__init__(scene, device, val_views=config.val_views, normalize_dirs=False)
+        super().__init__(scene, device, normalize_dirs=False)
         self.config = config
+        model, sampler = config.model, config.sampler
         self.ndc = scene.forward_facing
         center = (scene.aabb[0] + scene.aabb[1]) / 2.0
         half = float(np.max(scene.aabb[1] - scene.aabb[0]) / 2.0)
         self.center = torch.tensor(center, dtype=torch.float32, device=device)
         self.inv_half = 1.0 / half
-        kwargs = dict(pos_freqs=config.pos_freqs, dir_freqs=config.dir_freqs, depth=config.depth,
-                      width=config.width, skip=() if config.skip_layer < 0 else (config.skip_layer,), use_viewdirs=config.use_viewdirs,
-                      compute_dtype=torch.bfloat16 if config.bf16 else torch.float32)
+        kwargs = dict(pos_freqs=model.pos_freqs, dir_freqs=model.dir_freqs, depth=model.depth, width=model.width,
+                      skip=() if model.skip_layer < 0 else (model.skip_layer,), use_viewdirs=model.use_viewdirs,
+                      compute_dtype=torch.bfloat16 if model.precision == "bf16" else torch.float32)
         # the original code's regulariser for real (LLFF) scenes
-        self.raw_noise_std = (1.0 if self.ndc else 0.0) if config.raw_noise_std is None else config.raw_noise_std
+        self.raw_noise_std = (1.0 if self.ndc else 0.0) if sampler.raw_noise_std is None else sampler.raw_noise_std
         # rays per rendering chunk: about 2^18 samples, so a chunk of the 8x256 MLP's activations
         # stays near a gigabyte whatever the image size
-        self.chunk = max(256, (1 << 18) // (config.n_coarse + config.n_fine))
+        self.chunk = max(256, (1 << 18) // (sampler.n_coarse + sampler.n_fine))
         self.coarse = NeRFField(**kwargs).to(device)
-        self.fine = NeRFField(**kwargs).to(device) if config.n_fine > 0 else None
-        self.sampler = PixelSampler(scene, "train", device="cpu", normalize=False)
+        self.fine = NeRFField(**kwargs).to(device) if sampler.n_fine > 0 else None
+        self.sampler = PixelSampler(scene, "train", device="cpu", normalize=False) if scene.images else None
         if self.ndc:
-            first = int(scene.splits["train"][0])
+            first = int(scene.train_indices()[0])
             self.ndc_hw = (int(scene.cameras.height[first]), int(scene.cameras.width[first]))
             self.ndc_focal = float(scene.cameras.fx[first])
 
@@ -119,10 +144,10 @@ class NerfTask(RadianceTask):
         return [{"params": params, "lr_scale": 1.0}]
 
     def lr_factor(self, step: int, progress: float) -> float:
-        """Exponential decay from lr to lr_final over the run (the Trainer's base lr is cfg.lr)."""
-        cfg = self.config
-        fraction = min(step / cfg.decay_steps, 1.0) if cfg.decay_steps else progress
-        return (cfg.lr_final / cfg.lr) ** fraction
+        """Exponential decay from lr to lr_final over the run (the Trainer's base lr is optim.lr)."""
+        optim = self.config.optim
+        fraction = min(step / optim.decay_steps, 1.0) if optim.decay_steps else progress
+        return (optim.lr_final / optim.lr) ** fraction
 
     def after_step(self, step: int, generator: torch.Generator) -> None:
         return None
@@ -148,57 +173,74 @@ class NerfTask(RadianceTask):
         sigma, rgb = net(pts, d, sigma_noise_std=noise, generator=generator)
         return sigma.reshape(shape), rgb.reshape(*shape, 3)
 
-    def _render(self, origins, dirs, near, far, train: bool, generator: torch.Generator | None) -> dict:
-        cfg = self.config
+    def _render(self, origins, dirs, near, far, background: torch.Tensor, train: bool,
+                generator: torch.Generator | None) -> dict:
+        """Coarse and final (fine) composites; depth converted to distance along the world ray."""
+        sampler = self.config.sampler
         viewdirs = dirs / dirs.norm(dim=-1, keepdim=True)
+        world_o, world_d = origins, dirs
         if self.ndc:
             origins, dirs = ndc_rays(origins, dirs, self.ndc_hw[0], self.ndc_hw[1], self.ndc_focal, near=1.0)
             near, far = torch.zeros_like(near), torch.ones_like(far)
-        white = self.scene.white_background
-        t_c = stratified_samples(near, far, cfg.n_coarse, perturb=train and cfg.perturb, generator=generator)
+        t_c = stratified_samples(near, far, sampler.n_coarse, perturb=train and sampler.perturb, generator=generator)
         noise_gen = generator if train else None
         pts = origins[:, None, :] + dirs[:, None, :] * t_c[..., None]
         sigma, rgb = self._field(self.coarse, pts, viewdirs, noise_gen)
         dnorm = dirs.norm(dim=-1)
-        coarse = composite(sigma, rgb, t_c, dnorm, white_background=white)
-        if self.fine is None:
-            return {"coarse": coarse, "final": coarse}
-        t_all = hierarchical_samples(t_c, coarse["weights"].detach(), cfg.n_fine,
-                                     deterministic=not (train and cfg.perturb), generator=generator)
-        pts = origins[:, None, :] + dirs[:, None, :] * t_all[..., None]
-        sigma, rgb = self._field(self.fine, pts, viewdirs, noise_gen)
-        fine = composite(sigma, rgb, t_all, dnorm, white_background=white)
-        return {"coarse": coarse, "final": fine}
+        coarse = composite_dense(sigma, rgb, t_c, dnorm, background=background)
+        final = coarse
+        if self.fine is not None:
+            t_all = hierarchical_samples(t_c, coarse["weights"].detach(), sampler.n_fine,
+                                         deterministic=not (train and sampler.perturb), generator=generator)
+            pts = origins[:, None, :] + dirs[:, None, :] * t_all[..., None]
+            sigma, rgb = self._field(self.fine, pts, viewdirs, noise_gen)
+            final = composite_dense(sigma, rgb, t_all, dnorm, background=background)
+        if not train:
+            final["distance"] = self._distance(final, world_o, world_d, dnorm)
+        return {"coarse": coarse, "final": final}
+
+    def _distance(self, out: dict, world_o, world_d, dnorm) -> torch.Tensor:
+        """Expected distance along the (method-frame) ray from the composite's expected t."""
+        if not self.ndc:
+            return out["depth"] * dnorm
+        opacity = out["opacity"].clamp_min(1e-10)
+        return ndc_to_distance(out["depth"] / opacity, world_o, world_d, near=1.0) * out["opacity"]
 
     @torch.no_grad()
     def query(self, points: torch.Tensor, dirs: torch.Tensor):
-        """The fine network (the coarse one without hierarchical sampling) at world points."""
+        """The fine network (the coarse one without hierarchical sampling) at method-frame points."""
         if self.ndc:
-            from ngpkit.errors import NgpError
-
             raise NgpError("this NeRF run works in NDC (forward-facing scene): its field has no world-space density")
         net = self.fine if self.fine is not None else self.coarse
         d = dirs / dirs.norm(dim=-1, keepdim=True)
         sigma, rgb = self._field(net, points.to(self.device)[:, None, :], d.to(self.device), None)
         return sigma[:, 0].cpu(), rgb[:, 0].cpu()
 
-    def render_rays(self, origins, dirs, near, far, view: int) -> RenderOutput:
-        out = self._render(origins, dirs, near, far, train=False, generator=None)["final"]
-        return RenderOutput(rgb=out["rgb"], depth=out["depth"], opacity=out["opacity"])
+    @torch.no_grad()
+    def render_rays(self, origins, dirs, near, far) -> RenderOutput:
+        background = torch.tensor(render_color(self.scene.background), device=origins.device)
+        out = self._render(origins, dirs, near, far, background, train=False, generator=None)["final"]
+        return RenderOutput(rgb=out["rgb"], depth=out["distance"], opacity=out["opacity"])
 
     def samples_per_ray(self) -> int:
         """Field evaluations per ray in training: the coarse pass, and the fine pass on all samples."""
-        cfg = self.config
-        return cfg.n_coarse + (cfg.n_coarse + cfg.n_fine if self.fine is not None else 0)
+        sampler = self.config.sampler
+        return sampler.n_coarse + (sampler.n_coarse + sampler.n_fine if self.fine is not None else 0)
 
     def rays_per_pass(self) -> int:
-        budget = self.config.pass_samples or ((1 << 21) if self.device.type == "cuda" else (1 << 18))
+        budget = self.config.sampler.pass_samples or ((1 << 21) if self.device.type == "cuda" else (1 << 18))
         return max(1, budget // self.samples_per_ray())
 
-    def _loss(self, batch, target: torch.Tensor, part: slice, generator: torch.Generator):
+    def targets(self, batch, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """(target colours, background colour per ray) of a training batch, by the scene's
+        background rule (ngpkit.data.background); NeRF never randomises a fixed background."""
+        bg = training_colors(self.scene.background, len(batch), generator, randomize=False, device=self.device)
+        return training_targets(batch.rgba, self.scene.background, bg), bg
+
+    def _loss(self, batch, target: torch.Tensor, bg: torch.Tensor, part: slice, generator: torch.Generator):
         """(coarse + fine MSE, fine MSE detached) on the rays `part` of the batch."""
         out = self._render(batch.origins[part], batch.directions[part], batch.near[part], batch.far[part],
-                           train=True, generator=generator)
+                           bg[part], train=True, generator=generator)
         mse_fine = torch.mean((out["final"]["rgb"] - target[part]) ** 2)
         loss = mse_fine + torch.mean((out["coarse"]["rgb"] - target[part]) ** 2) if self.fine is not None else mse_fine
         return loss, mse_fine.detach()
@@ -207,24 +249,22 @@ class NerfTask(RadianceTask):
         """Coarse + fine MSE on one batch of rays. A batch above `rays_per_pass` is rendered in
         passes; each pass's loss, weighted by its share of the rays, is backpropagated at once, so
         the summed gradient is the whole batch's while only one pass's activations are held."""
-        cfg = self.config
-        batch = self.sampler.sample(cfg.rays, generator).to(self.device)
-        target = batch.rgba[:, :3]
-        if self.scene.white_background:
-            target = target * batch.rgba[:, 3:4] + (1.0 - batch.rgba[:, 3:4])
+        rays = self.config.sampler.rays
+        batch = self.require_sampler().sample(rays, generator).to(self.device)
+        target, bg = self.targets(batch, generator)
         chunk = self.rays_per_pass()
-        split = chunk < cfg.rays
+        split = chunk < rays
         if not split:
-            loss, mse_fine = self._loss(batch, target, slice(None), generator)
+            loss, mse_fine = self._loss(batch, target, bg, slice(None), generator)
         else:
             loss_sum, mse_sum = 0.0, 0.0
-            for start in range(0, cfg.rays, chunk):
+            for start in range(0, rays, chunk):
                 part = slice(start, start + chunk)
-                loss, mse = self._loss(batch, target, part, generator)
-                share = target[part].shape[0] / cfg.rays
+                loss, mse = self._loss(batch, target, bg, part, generator)
+                share = target[part].shape[0] / rays
                 (loss * share).backward()
                 loss_sum += float(loss.detach()) * share
                 mse_sum += float(mse) * share
             loss, mse_fine = torch.tensor(loss_sum), mse_sum
-        return StepOutput(loss=loss, log={"psnr": float(-10.0 * math.log10(max(float(mse_fine), 1e-10)))},
-                          rays=cfg.rays, samples=cfg.rays * self.samples_per_ray(), backward_done=split)
+        return StepOutput(loss=loss, log={"psnr": mse_to_psnr(max(float(mse_fine), 1e-10))},
+                          rays=rays, samples=rays * self.samples_per_ray(), backward_done=split)

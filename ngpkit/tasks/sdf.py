@@ -1,6 +1,6 @@
 """SDF fitting (Instant-NGP §5.2): learn the signed distance of a mesh with a 3D hash-grid field.
 
-The mesh is normalised into [0, 1]^3 (centred, longest side 1 − 2·margin; `MeshNormalization`
+The mesh is normalised into [0, 1]^3 (centred, longest side 1 − 2·margin; the `MeshNormalization`
 is stored with the run). Every step draws `batch` training points: `uniform_fraction` of them
 uniform in the cube, the rest area-uniform surface samples perturbed by isotropic Gaussians with
 the standard deviations `near_sigmas` (in equal shares; the paper trains mostly near the surface),
@@ -8,58 +8,114 @@ takes their exact signed distance from `MeshSDF` (fresh every step), and minimis
 MAPE loss |pred − gt| / (|gt| + 0.01).
 
 Metrics (all in normalised-cube units): IoU of the inside sets (sdf < 0) of field and ground truth
-on fixed uniform points (`iou`) and on fixed near-surface points (σ = eval_sigma,
-`iou_near_surface`); the mean absolute error near the surface (`mae_near_surface`).
-`mesh_metrics` adds the symmetric Chamfer distance of a marching-cubes mesh of the field
-(mean point-to-mesh distance pred → GT plus GT → pred, over area-uniform samples).
+on fixed uniform points (`iou`) and on fixed near-surface points (σ = eval.sigma,
+`iou_near_surface`); the mean absolute error near the surface (`mae_near_surface`). After the
+fit, `finish` writes the marching-cubes mesh (RUN/mesh.ply, in the input mesh's coordinates) and
+adds its symmetric Chamfer distance, watertightness and piece count.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
 
+from ngpkit.cameras import OrbitBasis, all_pixel_rays, ray_aabb
+from ngpkit.cameras.paths import pinhole_cameras
+from ngpkit.errors import NgpError
 from ngpkit.fields.sdf import SdfField
-from ngpkit.mesh_sdf import MeshNormalization, MeshSDF
+from ngpkit.meshes.compare import chamfer_distance, mesh_report
+from ngpkit.meshes.marching import extract_mesh, write_mesh
+from ngpkit.meshes.sdf import MeshNormalization, MeshSDF
 from ngpkit.ops.mlp import resolve_precision
-from ngpkit.tasks.image import budget_decay
-from ngpkit.train import StepOutput
+from ngpkit.render.sphere_trace import sphere_trace
+from ngpkit.tasks.config import FitOptim, Loop, alias, budget_decay
+from ngpkit.tasks.protocol import StepOutput
+
+
+@dataclass
+class MeshData:
+    """The mesh to fit."""
+
+    path: str = ""
+    """Triangle mesh file (OBJ, PLY, STL, OFF, GLB)."""
+    margin: float = 0.05
+    """Space left on each side of the normalised cube."""
+    sign: Literal["auto", "pseudonormal", "winding"] = "auto"
+    """Ground-truth sign: pseudonormal, winding number, or auto (winding number near open edges)."""
+
+
+@dataclass
+class GridModel:
+    """A hash grid and a bias-free ReLU MLP."""
+
+    n_levels: int = 16
+    """Hash-grid levels L."""
+    n_features: int = 2
+    """Features per level F."""
+    log2_T: Annotated[int, alias("--log2-T")] = 19
+    """Hash-table size per level, 2^T entries (14..24)."""
+    n_min: int = 16
+    """Coarsest grid resolution."""
+    n_max: int = 2048
+    """Finest grid resolution."""
+    hidden: int = 64
+    """Width of the hidden layers."""
+    n_hidden: int = 2
+    """Hidden layers."""
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """MLP matrix products; auto: bf16 where the CPU has AMX, else fp32."""
+
+
+@dataclass
+class SdfSampler:
+    """Training points per step."""
+
+    batch: int = 1 << 16
+    """Points per step."""
+    uniform_fraction: float = 0.125
+    """Share of points uniform in the cube; the rest lie near the surface."""
+    near_sigmas: tuple[float, ...] = (0.01, 0.001)
+    """Standard deviations of the near-surface perturbations (equal shares)."""
+    mape_eps: float = 0.01
+    """MAPE loss |pred - gt| / (|gt| + eps)."""
+
+
+@dataclass
+class SdfEval:
+    """Validation points and the mesh written after the fit."""
+
+    points: int = 1 << 18
+    """Points per validation set (uniform, near surface)."""
+    sigma: float = 0.01
+    """Spread of the near-surface validation points."""
+    seed: int = 12345
+    """Seed of the validation points."""
+    chunk: int = 1 << 18
+    """Points per field evaluation."""
+    mesh_resolution: int = 256
+    """Marching-cubes grid of RUN/mesh.ply after the fit (0: none)."""
 
 
 @dataclass
 class SdfConfig:
-    """Model and sampling settings of an SDF fit (saved in the run's config.json)."""
+    """Signed-distance fitting of a mesh (Instant-NGP §5.2)."""
 
-    mesh: str = ""
-    margin: float = 0.05
-    sign: str = "auto"  # ground-truth sign: auto | pseudonormal | winding (see ngpkit.ops.mesh_sdf)
-    n_levels: int = 16
-    n_features: int = 2
-    log2_T: int = 19
-    n_min: int = 16
-    n_max: int = 2048
-    hidden: int = 64
-    n_hidden: int = 2
-    batch: int = 1 << 16
-    uniform_fraction: float = 0.125
-    near_sigmas: tuple[float, ...] = (0.01, 0.001)
-    mape_eps: float = 0.01
-    precision: str = "auto"
-    decay_start: float = 0.5
-    decay_final: float = 0.1
-    eval_points: int = 1 << 18
-    eval_sigma: float = 0.01
-    eval_seed: int = 12345
-    chunk: int = 1 << 18
+    data: MeshData = field(default_factory=MeshData)
+    model: GridModel = field(default_factory=GridModel)
+    sampler: SdfSampler = field(default_factory=SdfSampler)
+    optim: FitOptim = field(default_factory=FitOptim)
+    eval: SdfEval = field(default_factory=SdfEval)
+    loop: Loop = field(default_factory=lambda: Loop(steps=10000, val_every=0, val_minutes=0.5, checkpoint_every=0))
 
 
 def make_field(config: SdfConfig) -> SdfField:
-    return SdfField(config.n_levels, config.n_features, config.log2_T, config.n_min, config.n_max,
-                    config.hidden, config.n_hidden, resolve_precision(config.precision))
+    m = config.model
+    return SdfField(m.n_levels, m.n_features, m.log2_T, m.n_min, m.n_max, m.hidden, m.n_hidden,
+                    resolve_precision(m.precision))
 
 
 def sample_training_points(gt: MeshSDF, n: int, uniform_fraction: float, sigmas: tuple[float, ...],
@@ -80,36 +136,46 @@ def iou(pred_inside: torch.Tensor, gt_inside: torch.Tensor) -> float:
     return 1.0 if union == 0 else int((pred_inside & gt_inside).sum()) / union
 
 
-class SdfTask:
-    """Task protocol implementation for the generic Trainer."""
+def validation_points(gt: MeshSDF, n: int, sigma: float, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fixed uniform and near-surface point sets (in [0, 1]^3) for IoU."""
+    g = torch.Generator().manual_seed(seed)
+    uniform = torch.rand(n, 3, generator=g)
+    near = (gt.sample_surface(n, g) + sigma * torch.randn(n, 3, generator=g)).clamp_(0, 1)
+    return uniform, near
 
-    def __init__(self, config: SdfConfig, gt: MeshSDF | None = None, normalization: MeshNormalization | None = None,
+
+class SdfTask:
+    """An SDF fit; `gt` may be None for a run reopened to mesh or render without its mesh file."""
+
+    def __init__(self, config: SdfConfig, gt: MeshSDF | None, normalization: MeshNormalization,
                  device: str | torch.device = "cpu"):
         self.config = config
-        if gt is None:
-            gt, normalization = MeshSDF.from_file(config.mesh, config.margin, config.sign)
         self.gt = gt
         self.normalization = normalization
         self.device = torch.device(device)
         self.field = make_field(config).to(self.device)
-        g = torch.Generator().manual_seed(config.eval_seed)
-        self.eval_uniform = torch.rand(config.eval_points, 3, generator=g)
-        self.eval_near = (gt.sample_surface(config.eval_points, g)
-                          + config.eval_sigma * torch.randn(config.eval_points, 3, generator=g)).clamp_(0, 1)
-        self.eval_uniform_gt = gt(self.eval_uniform)
-        self.eval_near_gt = gt(self.eval_near)
+        if gt is not None:
+            self.eval_uniform, self.eval_near = validation_points(gt, config.eval.points, config.eval.sigma,
+                                                                  config.eval.seed)
+            self.eval_uniform_gt, self.eval_near_gt = gt(self.eval_uniform), gt(self.eval_near)
+
+    def _require_gt(self) -> MeshSDF:
+        if self.gt is None:
+            raise NgpError(f"{self.config.data.path}: this SDF run was opened without its mesh")
+        return self.gt
 
     # --- Task protocol -------------------------------------------------------------------
     def param_groups(self) -> list[dict]:
         return [{"params": list(self.field.encoding.parameters())}, {"params": list(self.field.mlp.parameters())}]
 
     def lr_factor(self, step: int, progress: float) -> float:
-        return budget_decay(progress, self.config.decay_start, self.config.decay_final)
+        return budget_decay(progress, self.config.optim.decay_start, self.config.optim.decay_final)
 
     def train_step(self, step: int, generator: torch.Generator) -> StepOutput:
-        c = self.config
-        pts = sample_training_points(self.gt, c.batch, c.uniform_fraction, tuple(c.near_sigmas), generator)
-        target = self.gt(pts).to(self.device)
+        c = self.config.sampler
+        gt = self._require_gt()
+        pts = sample_training_points(gt, c.batch, c.uniform_fraction, tuple(c.near_sigmas), generator)
+        target = gt(pts).to(self.device)
         pred = self.field(pts.to(self.device))
         loss = torch.mean(torch.abs(pred - target) / (target.abs() + c.mape_eps))
         return StepOutput(loss=loss, log={}, rays=pts.shape[0], samples=pts.shape[0])
@@ -119,6 +185,7 @@ class SdfTask:
 
     @torch.no_grad()
     def validate(self, step: int, out_dir: Path | None) -> dict[str, float]:
+        self._require_gt()
         pred_u = self.predict(self.eval_uniform)
         pred_n = self.predict(self.eval_near)
         return {
@@ -127,6 +194,18 @@ class SdfTask:
             "mae_near_surface": float((pred_n - self.eval_near_gt).abs().mean()),
         }
 
+    def finish(self, run_dir: Path) -> dict:
+        """After training: RUN/mesh.ply (input coordinates) and its Chamfer distance to the mesh."""
+        resolution = self.config.eval.mesh_resolution
+        if not resolution:
+            return {}
+        mesh = field_mesh(self.field, resolution, self.config.eval.chunk)
+        out = {**mesh_report(mesh), "chamfer": chamfer_distance(mesh, self._require_gt())}
+        world = mesh.copy()
+        world.vertices = self.normalization.from_unit(world.vertices)
+        write_mesh(Path(run_dir) / "mesh.ply", world)
+        return out
+
     def state_dict(self) -> dict:
         return {"field": self.field.state_dict()}
 
@@ -134,7 +213,7 @@ class SdfTask:
         self.field.load_state_dict(state["field"])
 
     def predict(self, points: torch.Tensor) -> torch.Tensor:
-        return predict(self.field, points, self.config.chunk)
+        return predict(self.field, points, self.config.eval.chunk)
 
 
 @torch.no_grad()
@@ -145,81 +224,20 @@ def predict(field: SdfField, points: torch.Tensor, chunk: int = 1 << 18) -> torc
     return torch.cat(out) if out else torch.zeros(0)
 
 
-# --- meshes and metrics ---------------------------------------------------------------------
-
-
 def field_mesh(field: SdfField, resolution: int = 256, chunk: int = 1 << 18):
     """Marching-cubes mesh (unit-cube coordinates) of the field's zero level set; the grid is
     padded with outside values, so the surface is closed even where it meets the cube."""
-    from ngpkit.export.marching import extract_mesh
-
     return extract_mesh(lambda p: predict(field, p, chunk), resolution, pad_value=1.0)
-
-
-def mesh_report(mesh) -> dict:
-    """Watertightness and connected components of a trimesh.Trimesh."""
-    components = mesh.split(only_watertight=False)
-    return {"vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces)),
-            "watertight": bool(mesh.is_watertight), "components": int(len(components))}
-
-
-def chamfer_distance(pred_mesh, gt: MeshSDF, samples: int = 100_000, seed: int = 0) -> float:
-    """Symmetric point-to-mesh Chamfer distance: mean over `samples` area-uniform points of each
-    mesh of the exact distance to the other mesh, summed over both directions."""
-    g = torch.Generator().manual_seed(seed)
-    faces = np.asarray(pred_mesh.faces)[pred_mesh.nondegenerate_faces()]  # marching cubes makes slivers
-    pred = MeshSDF(np.asarray(pred_mesh.vertices, dtype=np.float32), faces, sign="unsigned")
-    pred_pts = pred.sample_surface(samples, g)
-    gt_pts = gt.sample_surface(samples, g)
-    from ngpkit.ops.mesh_sdf import signed_distance
-
-    d_pg = signed_distance(pred_pts, gt.prepared, "unsigned")[0]
-    d_gp = signed_distance(gt_pts, pred.prepared, "unsigned")[0]
-    return float(d_pg.mean() + d_gp.mean())
-
-
-# --- sphere tracing ---------------------------------------------------------------------------
-
-
-@torch.no_grad()
-def sphere_trace(sdf, origins: torch.Tensor, dirs: torch.Tensor, t_near: torch.Tensor, t_far: torch.Tensor,
-                 active: torch.Tensor, iterations: int = 128, eps: float = 2e-4,
-                 step_scale: float = 0.9) -> tuple[torch.Tensor, torch.Tensor]:
-    """March each active ray by the field value until |sdf| < eps (hit) or t > t_far (miss).
-    `step_scale` < 1 guards against a learned field that overestimates distances. Returns t, hit."""
-    t = t_near.clone()
-    hit = torch.zeros_like(active)
-    idx = active.nonzero()[:, 0]
-    for _ in range(iterations):
-        if idx.numel() == 0:
-            break
-        d = sdf(origins[idx] + t[idx, None] * dirs[idx])
-        close = d.abs() < eps
-        hit[idx[close]] = True
-        t[idx] = t[idx] + torch.where(close, torch.zeros_like(d), d * step_scale)
-        alive = ~close & (t[idx] <= t_far[idx])
-        idx = idx[alive]
-    return t, hit
 
 
 def orbit_camera(resolution: int, azimuth: float, elevation: float, distance: float = 2.0, fov_deg: float = 35.0,
                  up: tuple[float, float, float] = (0.0, 1.0, 0.0)):
     """A pinhole camera looking at the cube centre from (azimuth, elevation) degrees about `up`."""
-    from ngpkit.data.scene import Cameras
-    from ngpkit.export.camera_path import look_at
+    import math
 
-    up_v = np.asarray(up, dtype=np.float64)
-    up_v = up_v / np.linalg.norm(up_v)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(up_v[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
-    e1 = np.cross(up_v, helper)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(up_v, e1)
-    az, el = math.radians(azimuth), math.radians(elevation)
-    direction = math.cos(el) * (math.cos(az) * e2 + math.sin(az) * e1) + math.sin(el) * up_v
-    centre = np.full(3, 0.5)
-    c2w = look_at(centre + distance * direction, centre, up_v)
+    basis = OrbitBasis.create(np.full(3, 0.5), up)
     focal = 0.5 * resolution / math.tan(math.radians(fov_deg) / 2)
-    return Cameras.create(c2w, focal, focal, resolution / 2, resolution / 2, resolution, resolution)
+    return pinhole_cameras(basis.pose(azimuth, elevation, distance)[None], resolution, resolution, focal, focal)
 
 
 @torch.no_grad()
@@ -227,8 +245,6 @@ def render_normals(field: SdfField, resolution: int = 512, azimuth: float = 30.0
                    up: tuple[float, float, float] = (0.0, 1.0, 0.0), chunk: int = 1 << 16) -> np.ndarray:
     """Sphere-traced image of the zero level set, coloured by the normal (0.5 + 0.5 n) and shaded
     by a light at the camera; white background. uint8 (R, R, 3)."""
-    from ngpkit.cameras import all_pixel_rays, ray_aabb
-
     cameras = orbit_camera(resolution, azimuth, elevation, up=up)
     origins, dirs = all_pixel_rays(cameras, 0)
     origins, dirs = origins.reshape(-1, 3), dirs.reshape(-1, 3)

@@ -33,8 +33,8 @@ from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
-from ngpkit.data.scene import Scene
-from ngpkit.export.camera_path import train_c2w, look_at, mean_up, path_bounds, pinhole_cameras, scene_center
+from ngpkit.cameras import CameraRig
+from ngpkit.cameras.paths import path_bounds, pinhole_cameras
 
 MAX_SIDE = 2048  # largest frame side the endpoint renders
 
@@ -66,7 +66,7 @@ class FairLock:
         with self._cond:
             return max(self._next - self._serving - 1, 0)
 
-    def __enter__(self) -> "FairLock":
+    def __enter__(self) -> FairLock:
         self.acquire()
         return self
 
@@ -79,45 +79,34 @@ class BadRequest(ValueError):
 
 
 class ViewerState:
-    """What the endpoint needs: the task, the scene (method frame) and the orbit basis."""
+    """What the endpoint needs: the task, the training-camera rig (method frame) and its orbit."""
 
-    def __init__(self, task, scene: Scene, lock=None, title: str = "", method: str = ""):
-        self.task, self.scene = task, scene
+    def __init__(self, task, rig: CameraRig, lock=None, title: str = "", method: str = ""):
+        self.task, self.rig = task, rig
         self.lock = lock if lock is not None else FairLock()
         self.title, self.method = title, method
-        self.center, self.up = scene_center(scene), mean_up(scene)
-        c2w = train_c2w(scene)
-        offsets = c2w[:, :3, 3] - self.center
-        first = offsets[0] - (offsets[0] @ self.up) * self.up
-        if np.linalg.norm(first) < 1e-9:
-            first = np.cross(self.up, [1.0, 0.0, 0.0] if abs(self.up[0]) < 0.9 else [0.0, 1.0, 0.0])
-        self.e1 = first / np.linalg.norm(first)
-        self.e2 = np.cross(self.up, self.e1)
-        self.radius = float(np.linalg.norm(offsets[0]))
-        self.elevation = math.degrees(math.asin(float(np.clip(offsets[0] @ self.up / self.radius, -1, 1))))
-        ref = int(scene.splits.get("train", np.arange(len(scene)))[0])
-        self.width, self.height = int(scene.cameras.width[ref]), int(scene.cameras.height[ref])
-        self.fov_y = 2.0 * math.degrees(math.atan(0.5 * self.height / float(scene.cameras.fy[ref])))
+        self.basis = rig.orbit()
+        _, self.elevation, self.radius = self.basis.spherical(rig.c2w()[0, :3, 3])
+        self.width, self.height = rig.reference_size()
+        self.fov_y = rig.reference_fov_y()
         self.frames = 0
 
     def info(self) -> dict:
-        return {"title": self.title, "method": self.method, "center": self.center.tolist(), "up": self.up.tolist(),
-                "e1": self.e1.tolist(), "e2": self.e2.tolist(), "azimuth": 0.0, "elevation": self.elevation,
+        b = self.basis
+        return {"title": self.title, "method": self.method, "center": b.center.tolist(), "up": b.up.tolist(),
+                "e1": b.e1.tolist(), "e2": b.e2.tolist(), "azimuth": 0.0, "elevation": self.elevation,
                 "radius": self.radius, "fov_y_deg": self.fov_y, "width": self.width, "height": self.height}
 
     def orbit_c2w(self, az_deg: float, el_deg: float, radius: float) -> np.ndarray:
-        az, el = math.radians(az_deg), math.radians(max(-89.0, min(89.0, el_deg)))
-        ring = math.cos(az) * self.e1 + math.sin(az) * self.e2
-        eye = self.center + radius * (math.cos(el) * ring + math.sin(el) * self.up)
-        return look_at(eye, self.center, self.up)
+        return self.basis.pose(az_deg, el_deg, radius)
 
     def render(self, c2w: np.ndarray, width: int, height: int, output: str = "rgb") -> np.ndarray:
         """Float RGB (H, W, 3) of one camera; the vertical field of view is the training cameras'."""
-        from ngpkit.export.video import DepthColors, frame_images
+        from ngpkit.imsave import DepthColors, frame_images
 
         fy = 0.5 * height / math.tan(math.radians(self.fov_y) / 2.0)
         cams = pinhole_cameras(c2w[None], width, height, fy, fy)
-        near, far = path_bounds(self.scene, cams)
+        near, far = path_bounds(self.rig, cams)
         with self.lock:
             out = self.task.render_camera(cams, 0, float(near[0]), float(far[0]))
         self.frames += 1

@@ -1,0 +1,245 @@
+"""The config sections every method shares, and the machinery that makes one config tree per
+method: dotted overrides (presets, ablations, `--set`), type checks, and JSON round trips.
+
+A method's config is a dataclass of sections (`data`, `model`, `sampler`, `optim`, `loop`); each
+field's docstring is its help text, so `ngp train --help` lists every field with its default
+(the CLI is generated from these classes by tyro). Presets and ablations are dicts of dotted
+overrides, e.g. {"model.depth": 4}: values of the same tree. See docs/design.md, "Configs".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import types
+import typing
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal
+
+import tyro
+
+from ngpkit.errors import NgpError
+
+SceneKind = Literal["auto", "object", "forward-facing", "unbounded"]
+Background = Literal["auto", "white", "black", "random", "none"]
+
+
+def alias(*names: str):
+    """A short CLI spelling of a config field (e.g. --steps for --loop.steps)."""
+    return tyro.conf.arg(aliases=names)
+
+
+@dataclass
+class SceneData:
+    """The posed images to train on and how to read them."""
+
+    path: str = ""
+    """Dataset folder (Blender, instant-ngp, LLFF or COLMAP), or a transforms json / poses_bounds.npy."""
+    downscale: Annotated[int, alias("--downscale")] = 1
+    """Downscale the images by this integer factor (intrinsics follow)."""
+    strict: Annotated[bool, alias("--strict")] = False
+    """A missing image is an error (by default such frames are skipped with one warning)."""
+    scene_kind: Annotated[SceneKind, alias("--scene-kind")] = "auto"
+    """What the scene is; auto: detected from the cameras (see `ngp data info`)."""
+    background: Annotated[Background, alias("--background")] = "auto"
+    """What transparent pixels mean; auto: the dataset's convention (white for Blender)."""
+    train_views: int | None = None
+    """Keep only this many evenly spaced training views (NeRF's 25 / 50 image ablations)."""
+
+
+@dataclass
+class Loop:
+    """When training stops, validates, logs and saves."""
+
+    steps: Annotated[int, alias("--steps")] = 20000
+    """Stop after this many optimizer steps (lifted when only --max-minutes is given)."""
+    max_minutes: Annotated[float | None, alias("--max-minutes")] = None
+    """Stop after this many minutes of training (validation excluded)."""
+    val_every: Annotated[int, alias("--val-every")] = 1000
+    """Validate every this many steps (0: only at the end)."""
+    val_minutes: Annotated[float | None, alias("--val-minutes")] = None
+    """Also validate every this many training minutes."""
+    val_views: int = 3
+    """Held-out views scored at each validation (radiance fields)."""
+    checkpoint_every: int = 2000
+    """Save a checkpoint every this many steps (0: only at the end)."""
+    log_every: int = 25
+    """Write a metrics line every this many steps."""
+    seed: Annotated[int, alias("--seed")] = 0
+    """Seed of the initial weights and of every random draw."""
+    progress: Annotated[bool, alias("--progress")] = True
+    """Show a progress bar."""
+    tensorboard: bool = True
+    """Write TensorBoard logs to RUN/tb."""
+
+
+@dataclass
+class Optim:
+    """Adam and its learning rate."""
+
+    lr: Annotated[float, alias("--lr")] = 1e-2
+    """Base learning rate."""
+    betas: tuple[float, float] = (0.9, 0.99)
+    """Adam's beta1, beta2."""
+    eps: float = 1e-15
+    """Adam's epsilon."""
+
+
+@dataclass
+class FitOptim(Optim):
+    """Adam with a constant learning rate, then an exponential decay over the end of the budget."""
+
+    decay_start: float = 0.5
+    """Fraction of the budget (steps or minutes) after which the learning rate decays."""
+    decay_final: float = 0.1
+    """Learning-rate factor reached at the end (1: constant)."""
+
+
+def budget_decay(progress: float, start: float, final: float) -> float:
+    """1 until `start` of the budget, then exponential down to `final` at its end."""
+    if progress <= start or final >= 1.0:
+        return 1.0
+    return final ** min(1.0, (progress - start) / max(1e-9, 1.0 - start))
+
+
+# --- dotted paths -----------------------------------------------------------------------------
+
+
+def field_paths(config: Any, prefix: str = "") -> dict[str, tuple[Any, dataclasses.Field]]:
+    """'section.field' -> (the section object, its Field) for every leaf of a config tree."""
+    out = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        path = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            out.update(field_paths(value, path + "."))
+        else:
+            out[path] = (config, f)
+    return out
+
+
+def resolve_key(config: Any, key: str) -> str:
+    """The dotted path `key` names: itself, or a bare field name that is unique in the tree."""
+    paths = field_paths(config)
+    key = key.replace("-", "_")
+    if key in paths:
+        return key
+    matches = [p for p in paths if p.split(".")[-1] == key]
+    if len(matches) == 1:
+        return matches[0]
+    if matches:
+        raise NgpError(f"'{key}' is ambiguous: say which of {', '.join(matches)}")
+    raise NgpError(f"{type(config).__name__} has no field '{key}' (fields: {', '.join(sorted(paths))})")
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp).replace("typing.", ""))
+
+
+def coerce(value: Any, tp: Any, where: str) -> Any:
+    """`value` checked against (and converted to) the annotated type `tp`; NgpError naming `where`."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin is Literal:
+        if value not in args:
+            raise NgpError(f"{where}: expected one of {', '.join(map(str, args))}, got {value!r}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for option in (a for a in args if a is not type(None)):
+            try:
+                return coerce(value, option, where)
+            except NgpError as exc:
+                errors.append(str(exc))
+        raise NgpError(errors[0] if errors else f"{where}: bad value {value!r}")
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise NgpError(f"{where}: expected a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(coerce(v, args[0], where) for v in value)
+        if len(value) != len(args):
+            raise NgpError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(coerce(v, a, where) for v, a in zip(value, args))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise NgpError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise NgpError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise NgpError(f"{where}: expected a finite number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise NgpError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise NgpError(f"{where}: unsupported field type {_type_name(tp)}")
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls, include_extras=False)
+
+
+def apply_overrides(config: Any, overrides: dict[str, Any], what: str = "--set") -> Any:
+    """A copy of `config` with each dotted (or unique bare) key set to its type-checked value."""
+    config = copy_config(config)
+    paths = field_paths(config)
+    for key, value in overrides.items():
+        path = resolve_key(config, key)
+        section, f = paths[path]
+        setattr(section, f.name, coerce(value, _hints(type(section))[f.name], f"{what} {path}"))
+    return config
+
+
+def parse_set(pairs: list[str]) -> dict[str, Any]:
+    """--set KEY=VALUE pairs -> {key: value}; values are JSON (1e-3, true, [0.9, 0.99]) or plain strings."""
+    out = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise NgpError(f"--set expects KEY=VALUE, got '{pair}'")
+        key, text = pair.split("=", 1)
+        try:
+            out[key.strip()] = json.loads(text)
+        except json.JSONDecodeError:
+            out[key.strip()] = text
+    return out
+
+
+# --- copies and JSON --------------------------------------------------------------------------
+
+
+def copy_config(config: Any) -> Any:
+    return from_dict(type(config), to_dict(config))
+
+
+def to_dict(config: Any) -> dict:
+    """A JSON-able nested dict of a config tree (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def from_dict(cls: type, values: dict, where: str = "config") -> Any:
+    """A config tree from `to_dict`'s output; missing fields take their defaults, unknown keys and
+    ill-typed values are errors naming the field."""
+    if not isinstance(values, dict):
+        raise NgpError(f"{where}: expected an object, got {type(values).__name__}")
+    hints = _hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise NgpError(f"{where}: unknown field '{unknown[0]}' for {cls.__name__} (a run from another version?)")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in values:
+            continue
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[f.name] = from_dict(tp, values[f.name], f"{where}.{f.name}")
+        else:
+            kwargs[f.name] = coerce(values[f.name], tp, f"{where}.{f.name}")
+    return cls(**kwargs)

@@ -1,0 +1,168 @@
+"""The registry of methods. A method is one config tree (a dataclass of sections; presets and
+ablations are dotted overrides of it) plus how to read its data, what to store about that data
+in the run (`frame`), and how to build its task. Commands are generic over this registry
+(docs/design.md, "Adding a method")."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+
+from ngpkit.errors import NgpError
+
+Family = Literal["radiance", "image", "sdf"]
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    summary: str
+    family: Family  # radiance methods can be rendered, evaluated on views, exported and viewed
+    config_cls: type
+    presets: dict[str, dict]
+    ablations: dict[str, dict]
+    load_data: Callable[[Any], Any]  # config -> the training data (Scene, image, mesh)
+    frame: Callable[[Any, Any], dict]  # (config, data) -> JSON the run keeps to reopen without recomputing
+    build: Callable[[Any, Any, dict, torch.device], Any]  # (config, data or None, frame, device) -> task
+
+    def default_config(self) -> Any:
+        return self.config_cls()
+
+
+# --- radiance fields --------------------------------------------------------------------------
+
+
+def load_radiance_scene(config) -> Any:
+    """The scene named by a radiance config's data section (kind / background overrides applied)."""
+    from ngpkit.data import load_scene
+    from ngpkit.data.splits import limit_train_views
+
+    d = config.data
+    if not d.path:
+        raise NgpError("no dataset given")
+    scene = load_scene(d.path, downscale=d.downscale, strict=d.strict,
+                       kind=None if d.scene_kind == "auto" else d.scene_kind,
+                       background=None if d.background == "auto" else d.background)
+    return limit_train_views(scene, d.train_views)
+
+
+def _radiance(name: str, summary: str, module: str, config_cls: str, task_cls: str,
+              normalization: Callable[[Any], Any]) -> Callable[[], Method]:
+    def factory() -> Method:
+        import importlib
+
+        mod = importlib.import_module(module)
+
+        def frame(config, scene) -> dict:
+            return {"normalization": normalization(scene).to_dict()}
+
+        def build(config, scene, frame_info: dict, device: torch.device):
+            from ngpkit.cameras import Normalization
+            from ngpkit.data.normalize import apply_normalization
+
+            if scene is None:
+                raise NgpError(f"method '{name}' needs its scene to build")
+            scene = apply_normalization(scene, Normalization.from_dict(frame_info["normalization"]))
+            return getattr(mod, task_cls)(scene, config, device)
+
+        return Method(name, summary, "radiance", getattr(mod, config_cls), mod.PRESETS,
+                      getattr(mod, "ABLATIONS", {}), load_radiance_scene, frame, build)
+
+    return factory
+
+
+def _nerf_normalization(scene):
+    from ngpkit.cameras import Normalization
+    from ngpkit.data.normalize import forward_facing_normalization
+
+    return forward_facing_normalization(scene) if scene.forward_facing else Normalization()
+
+
+def _ngp_normalization(scene):
+    from ngpkit.data.normalize import unit_cube_normalization
+
+    return unit_cube_normalization(scene)
+
+
+# --- image and SDF fitting --------------------------------------------------------------------
+
+
+def _image() -> Method:
+    from ngpkit.imageio_utils import read_image
+    from ngpkit.tasks.image import ImageConfig, ImageTask, source_info
+
+    def load(config):
+        if not config.data.path:
+            raise NgpError("no image given")
+        return read_image(config.data.path)
+
+    def build(config, image, frame_info: dict, device: torch.device):
+        return ImageTask(config, image, device, source=frame_info.get("source"))
+
+    return Method("image", "fit an image with a 2D hash grid (Instant-NGP §5.1)", "image", ImageConfig, {}, {},
+                  load, lambda config, image: {"source": source_info(image)}, build)
+
+
+def _sdf() -> Method:
+    from ngpkit.meshes.sdf import MeshNormalization, MeshSDF
+    from ngpkit.tasks.sdf import SdfConfig, SdfTask
+
+    def load(config):
+        if not config.data.path:
+            raise NgpError("no mesh given")
+        return MeshSDF.from_file(config.data.path, config.data.margin, config.data.sign)
+
+    def frame(config, data) -> dict:
+        gt, norm = data
+        return {"normalization": dataclasses.asdict(norm), "mesh_closed": gt.closed}
+
+    def build(config, data, frame_info: dict, device: torch.device):
+        n = frame_info["normalization"]
+        norm = MeshNormalization(center=tuple(n["center"]), scale=float(n["scale"]))
+        return SdfTask(config, None if data is None else data[0], norm, device)
+
+    return Method("sdf", "fit a mesh's signed distance with a 3D hash grid (Instant-NGP §5.2)", "sdf", SdfConfig,
+                  {}, {}, load, frame, build)
+
+
+_FACTORIES: dict[str, Callable[[], Method]] = {
+    "ngp": _radiance("ngp", "Instant-NGP radiance field (hash grid, occupancy-grid marching)", "ngpkit.tasks.ngp",
+                     "NgpConfig", "NgpTask", _ngp_normalization),
+    "nerf": _radiance("nerf", "NeRF as in Mildenhall et al. 2020 (frequency encoding, coarse + fine)",
+                      "ngpkit.tasks.nerf", "NerfConfig", "NerfTask", _nerf_normalization),
+    "image": _image,
+    "sdf": _sdf,
+}
+METHOD_NAMES = tuple(_FACTORIES)
+
+
+def get_method(name: str) -> Method:
+    if name not in _FACTORIES:
+        raise NgpError(f"unknown method '{name}' (choose from {', '.join(METHOD_NAMES)})")
+    return _FACTORIES[name]()
+
+
+def build_config(method: Method, preset: str | None = None, ablations: list[str] | None = None,
+                 overrides: dict | None = None, base: Any = None) -> Any:
+    """The method's config tree: `base` (default: the defaults) with the preset, then each
+    ablation, then the overrides applied (all dotted-key dicts, type-checked)."""
+    from ngpkit.tasks.config import apply_overrides
+
+    config = method.default_config() if base is None else base
+    if preset is not None:
+        if preset not in method.presets:
+            have = ", ".join(method.presets) or "none"
+            raise NgpError(f"method '{method.name}' has no preset '{preset}' (have: {have})")
+        config = apply_overrides(config, method.presets[preset], f"preset {preset}:")
+    for name in ablations or []:
+        if name not in method.ablations:
+            have = ", ".join(method.ablations) or "none"
+            raise NgpError(f"method '{method.name}' has no ablation '{name}' (have: {have})")
+        config = apply_overrides(config, method.ablations[name], f"ablation {name}:")
+    if overrides:
+        config = apply_overrides(config, overrides)
+    return config
