@@ -1,5 +1,5 @@
 """Camera paths: orbit, spiral, spline through key cameras, JSON files (round trip, keyframes,
-errors). Pure functions over scenes built here; no training."""
+errors). Pure functions over camera rigs of scenes built here; no training."""
 
 from __future__ import annotations
 
@@ -11,14 +11,13 @@ import numpy as np
 import pytest
 import torch
 
+from ngpkit.cameras import Cameras, Normalization, look_at
+from ngpkit.cameras.path_file import load_camera_path, save_camera_path
+from ngpkit.cameras.paths import catmull_rom, interp_path, make_path, orbit_path, output_size, path_bounds, spiral_path
 from ngpkit.data import load_scene
 from ngpkit.data.normalize import apply_normalization, unit_cube_normalization
-from ngpkit.data.scene import Cameras, Normalization
 from ngpkit.data.synthetic import generate
 from ngpkit.errors import NgpError
-from ngpkit.export.camera_path import (catmull_rom, interp_path, load_camera_path, look_at, make_path, mean_up,
-                                       orbit_path, output_size, path_bounds, save_camera_path, scene_center,
-                                       spiral_path, train_c2w)
 
 
 @pytest.fixture(scope="module")
@@ -26,6 +25,11 @@ def object_scene(tmp_path_factory):
     """The synthetic Blender scene moved into instant-ngp's unit cube (centre 0.5, scale 1/3)."""
     scene = load_scene(generate(tmp_path_factory.mktemp("cp") / "scene", res=16, views=12))
     return apply_normalization(scene, unit_cube_normalization(scene))
+
+
+@pytest.fixture(scope="module")
+def rig(object_scene):
+    return object_scene.rig()
 
 
 def rotated_norm() -> Normalization:
@@ -48,16 +52,16 @@ def cams_np(cams: Cameras) -> np.ndarray:
     return cams.c2w.double().numpy()
 
 
-def test_orbit_counts_looks_at_centre_keeps_radius_and_elevation(object_scene):
-    cams = orbit_path(object_scene, 17, 40, 30)
+def test_orbit_counts_looks_at_centre_keeps_radius_and_elevation(object_scene, rig):
+    cams = orbit_path(rig, 17, 40, 30)
     c2w = cams_np(cams)
-    center, up = scene_center(object_scene), mean_up(object_scene)
+    center, up = rig.center, rig.up()
     assert len(cams) == 17 and int(cams.width[0]) == 40 and int(cams.height[0]) == 30
     np.testing.assert_allclose(center, [0.5, 0.5, 0.5], atol=1e-6)  # the AABB centre after x / 3 + 0.5
     assert axis_distance(c2w, center).max() < 1e-5
     offsets = c2w[:, :3, 3] - center
     dist = np.linalg.norm(offsets, axis=1)
-    train = train_c2w(object_scene)[:, :3, 3] - center
+    train = rig.c2w()[:, :3, 3] - center
     np.testing.assert_allclose(dist, np.linalg.norm(train, axis=1).mean(), rtol=1e-5)
     elev = np.arcsin(offsets @ up / dist)
     want = np.clip(np.arcsin(train @ up / np.linalg.norm(train, axis=1)).mean(), -1.4, 1.4)
@@ -78,11 +82,11 @@ def test_scene_centre_is_least_squares_point_of_optical_axes(object_scene):
     rng = np.random.default_rng(0)
     poses = [look_at(target + 3 * v / np.linalg.norm(v), target, [0, 0, 1]) for v in rng.normal(size=(9, 3))]
     cams = Cameras.create(np.stack(poses), 20.0, 20.0, 8.0, 8.0, 16, 16)
-    scene = dataclasses.replace(object_scene, cameras=cams, white_background=False,
+    scene = dataclasses.replace(object_scene, cameras=cams, kind="unbounded", background="none",
                                 splits={"train": np.arange(9)}, near=np.full(9, 1.0), far=np.full(9, 5.0),
                                 names=[f"v{i}" for i in range(9)], images=[np.zeros((16, 16, 3), np.uint8)] * 9)
-    np.testing.assert_allclose(scene_center(scene), target, atol=1e-5)
-    assert axis_distance(cams_np(orbit_path(scene, 5, 16, 16)), target).max() < 1e-4
+    np.testing.assert_allclose(scene.center(), target, atol=1e-5)
+    assert axis_distance(cams_np(orbit_path(scene.rig(), 5, 16, 16)), target).max() < 1e-4
 
 
 def forward_scene(object_scene, n: int = 15):
@@ -91,19 +95,19 @@ def forward_scene(object_scene, n: int = 15):
     poses = np.tile(np.eye(4), (n, 1, 1))
     poses[:, :3, 3] = rng.uniform([-0.4, -0.2, -0.05], [0.4, 0.2, 0.05], size=(n, 3))
     cams = Cameras.create(poses, 30.0, 30.0, 12.0, 8.0, 24, 16)
-    return dataclasses.replace(object_scene, cameras=cams, white_background=False, forward_facing=True,
+    return dataclasses.replace(object_scene, cameras=cams, kind="forward-facing", background="none",
                                splits={"train": np.arange(n)}, near=np.full(n, 1.5), far=np.full(n, 8.0),
                                names=[f"v{i}" for i in range(n)], images=[np.zeros((16, 24, 3), np.uint8)] * n)
 
 
 def test_spiral_looks_at_focus_and_spans_percentile_radii(object_scene):
     scene = forward_scene(object_scene)
-    cams = spiral_path(scene, 40, 24, 16)
+    cams = spiral_path(scene.rig(), 40, 24, 16)
     c2w = cams_np(cams)
     assert len(cams) == 40
     close, inf = 1.5 * 0.9, 8.0 * 5.0
     focus = 1.0 / (0.25 / close + 0.75 / inf)
-    pos = train_c2w(scene)[:, :3, 3]
+    pos = scene.rig().c2w()[:, :3, 3]
     target = pos.mean(0) + np.array([0.0, 0.0, -focus])  # the average pose is the identity rotation here
     assert axis_distance(c2w, target).max() < 1e-5
     rads = np.percentile(np.abs(pos - pos.mean(0)), 90, axis=0)
@@ -113,9 +117,9 @@ def test_spiral_looks_at_focus_and_spans_percentile_radii(object_scene):
     np.testing.assert_allclose(local[0], [rads[0], 0.0, 0.0], atol=1e-6)  # theta = 0 starts on the x radius
 
 
-def test_spiral_refuses_cameras_looking_all_around(object_scene):
+def test_spiral_refuses_cameras_looking_all_around(rig):
     with pytest.raises(NgpError, match="forward-facing"):
-        spiral_path(object_scene, 10, 16, 16)
+        spiral_path(rig, 10, 16, 16)
 
 
 def test_catmull_rom_passes_keys_and_reproduces_linear_motion():
@@ -127,12 +131,12 @@ def test_catmull_rom_passes_keys_and_reproduces_linear_motion():
     np.testing.assert_allclose(catmull_rom(t, values, t), values, atol=1e-12)
 
 
-def test_interp_passes_through_key_cameras_and_is_smooth(object_scene):
+def test_interp_passes_through_key_cameras_and_is_smooth(rig):
     views = [0, 3, 5, 7]
     m = 6
-    cams = interp_path(object_scene, (len(views) - 1) * m + 1, 20, 20, views)
+    cams = interp_path(rig, (len(views) - 1) * m + 1, 20, 20, views)
     c2w = cams_np(cams)
-    keys = train_c2w(object_scene)[views]
+    keys = rig.c2w()[views]
     np.testing.assert_allclose(c2w[::m], keys, atol=1e-6)
     rot = c2w[:, :3, :3]
     np.testing.assert_allclose(rot.transpose(0, 2, 1) @ rot, np.broadcast_to(np.eye(3), rot.shape), atol=1e-6)
@@ -141,19 +145,19 @@ def test_interp_passes_through_key_cameras_and_is_smooth(object_scene):
     assert not np.allclose(c2w[1], keys[0]) and not np.allclose(c2w[1], keys[1])
 
 
-def test_interp_rejects_bad_views(object_scene):
+def test_interp_rejects_bad_views(rig):
     with pytest.raises(NgpError, match="out of range"):
-        interp_path(object_scene, 5, 16, 16, [0, 99])
+        interp_path(rig, 5, 16, 16, [0, 99])
     with pytest.raises(NgpError, match="at least two"):
-        interp_path(object_scene, 5, 16, 16, [2])
+        interp_path(rig, 5, 16, 16, [2])
 
 
 def test_file_round_trip_through_a_rotated_normalization(object_scene, tmp_path):
     scene = apply_normalization(object_scene, rotated_norm())
-    cams = orbit_path(scene, 9, 30, 20)
+    cams = orbit_path(scene.rig(), 9, 30, 20)
     path = tmp_path / "orbit.json"
-    save_camera_path(path, cams, scene, fps=12.0)
-    back, fps = load_camera_path(path, scene)
+    save_camera_path(path, cams, scene.rig(), fps=12.0)
+    back, fps = load_camera_path(path, scene.rig())
     assert fps == 12.0 and len(back) == 9
     np.testing.assert_allclose(cams_np(back), cams_np(cams), atol=2e-5)
     for name in ("fy", "cx", "cy", "width", "height"):
@@ -171,7 +175,7 @@ def test_file_keyframes_interpolate_by_time_in_world_frame(object_scene, tmp_pat
         "fps": 10, "width": 32, "height": 24, "up": [0, 0, 1],
         "frames": [{"position": [4, 0, 1], "look_at": [0, 0, 0], "fov_deg": 30, "time": 0.0},
                    {"position": [0, 4, 1], "look_at": [0, 0, 0], "fov_deg": 50, "time": 1.0}]}))
-    cams, fps = load_camera_path(path, scene)
+    cams, fps = load_camera_path(path, scene.rig())
     assert fps == 10 and len(cams) == 11 and int(cams.width[0]) == 32 and int(cams.height[0]) == 24
     m = scene.normalization.matrix().numpy()
     world_mid = np.array([2.0, 2.0, 1.0])  # two keys: the Catmull-Rom segment is the straight line
@@ -185,7 +189,7 @@ def test_file_keyframes_interpolate_by_time_in_world_frame(object_scene, tmp_pat
     np.testing.assert_allclose(c2w[5, :3, :3], rn @ rz45 @ rn.T @ c2w[0, :3, :3], atol=1e-5)
     fov = 2 * np.degrees(np.arctan(0.5 * 24 / cams.fy.double().numpy()))
     np.testing.assert_allclose(fov[[0, 5, 10]], [30.0, 40.0, 50.0], atol=1e-4)  # vertical FOV, linear here
-    resampled, _ = load_camera_path(path, scene, frames=4)
+    resampled, _ = load_camera_path(path, scene.rig(), frames=4)
     assert len(resampled) == 4
     np.testing.assert_allclose(cams_np(resampled)[-1], cams_np(cams)[-1], atol=1e-6)
 
@@ -194,7 +198,7 @@ def test_file_without_times_renders_frames_as_listed(object_scene, tmp_path):
     path = tmp_path / "plain.json"
     eye = [[3, 1, 1], [1, 3, 1], [-2, 2, 2]]
     path.write_text(json.dumps({"frames": [{"position": e, "look_at": [0, 0, 0]} for e in eye]}))
-    cams, fps = load_camera_path(path, object_scene, res=20)
+    cams, fps = load_camera_path(path, object_scene.rig(), res=20)
     m = object_scene.normalization.matrix().numpy()
     np.testing.assert_allclose(cams_np(cams)[:, :3, 3], np.array(eye) @ m[:3, :3].T + m[:3, 3], atol=1e-5)
     assert fps == 30.0 and int(cams.width[0]) == 20
@@ -221,37 +225,37 @@ def test_file_without_times_renders_frames_as_listed(object_scene, tmp_path):
     ('{"width": 10.5, "frames": [{"position": [4, 0, 0], "look_at": [0, 0, 0]}]}', "width must be a positive integer"),
     ('{"speed": 2, "frames": [{"position": [4, 0, 0], "look_at": [0, 0, 0]}]}', "unknown key 'speed'"),
 ])
-def test_malformed_camera_path_names_file_and_field(object_scene, tmp_path, content, message):
+def test_malformed_camera_path_names_file_and_field(rig, tmp_path, content, message):
     path = tmp_path / "bad.json"
     path.write_text(content)
     with pytest.raises(NgpError, match=message) as info:
-        load_camera_path(path, object_scene)
+        load_camera_path(path, rig)
     assert str(path) in str(info.value)
 
 
-def test_unknown_kind_and_missing_file_are_clear_errors(object_scene, tmp_path):
+def test_unknown_kind_and_missing_file_are_clear_errors(rig, tmp_path):
     with pytest.raises(NgpError, match="unknown camera path 'circle'.*orbit, spiral, interp, file"):
-        make_path("circle", object_scene)
+        make_path("circle", rig)
     with pytest.raises(NgpError, match="--camera-path"):
-        make_path("file", object_scene)
+        make_path("file", rig)
     with pytest.raises(NgpError, match="not found"):
-        make_path("file", object_scene, camera_path=tmp_path / "missing.json")
+        make_path("file", rig, camera_path=tmp_path / "missing.json")
 
 
-def test_output_size_and_bounds(object_scene):
-    assert output_size(object_scene) == (16, 16)
-    assert output_size(object_scene, res=41, even=True) == (42, 42)
-    assert output_size(object_scene, width=21, height=15, even=True) == (22, 16)
+def test_output_size_and_bounds(object_scene, rig):
+    assert output_size(rig) == (16, 16)
+    assert output_size(rig, res=41, even=True) == (42, 42)
+    assert output_size(rig, width=21, height=15, even=True) == (22, 16)
     with pytest.raises(NgpError, match="both --width and --height"):
-        output_size(object_scene, width=20)
-    cams = orbit_path(object_scene, 3, 16, 16)
-    near, far = path_bounds(object_scene, cams)
+        output_size(rig, width=20)
+    cams = orbit_path(rig, 3, 16, 16)
+    near, far = path_bounds(rig, cams)
     idx = object_scene.splits["train"]
     np.testing.assert_allclose(near, object_scene.near[idx].mean(), rtol=1e-5)  # at the training distance
     np.testing.assert_allclose(far, object_scene.far[idx].mean(), rtol=1e-5)
     closer = dataclasses.replace(cams, c2w=cams.c2w.clone())
-    center = torch.tensor(scene_center(object_scene), dtype=torch.float32)
+    center = torch.tensor(rig.center, dtype=torch.float32)
     closer.c2w[:, :3, 3] = center + 0.5 * (cams.c2w[:, :3, 3] - center)
-    near2, far2 = path_bounds(object_scene, closer)
-    shift = 0.5 * np.linalg.norm(cams_np(cams)[0, :3, 3] - scene_center(object_scene))
+    near2, far2 = path_bounds(rig, closer)
+    shift = 0.5 * np.linalg.norm(cams_np(cams)[0, :3, 3] - rig.center)
     np.testing.assert_allclose(far - far2, shift, rtol=1e-4)

@@ -18,7 +18,7 @@ from ngpkit.cameras import (
     project_points,
     ray_aabb,
 )
-from ngpkit.data.scene import OPENCV, OPENCV_FISHEYE, PINHOLE, Cameras
+from ngpkit.cameras import OPENCV, OPENCV_FISHEYE, PINHOLE, Cameras
 
 MODELS = {
     "pinhole": (PINHOLE, [0.0] * 6),

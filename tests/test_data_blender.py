@@ -11,7 +11,7 @@ from data_helpers import make_blender, pattern, write_png
 
 from ngpkit.data import detect_format, load_scene
 from ngpkit.data.images import downscale
-from ngpkit.data.scene import PINHOLE
+from ngpkit.cameras import PINHOLE
 from ngpkit.errors import DatasetError
 
 
@@ -39,7 +39,7 @@ def test_blender_views_poses_and_focal(tmp_path, with_extension):
         assert scene.images[view].dtype == np.uint8 and scene.images[view].shape == (6, 8, 4)
         assert scene.images[view].flags.writeable
         np.testing.assert_array_equal(scene.images[view], written[split]["images"][i])
-    assert scene.white_background and not scene.forward_facing
+    assert scene.background == "white" and scene.kind == "object" and scene.extent_scale == 1.0
     assert scene.near.tolist() == [2.0] * 7 and scene.far.tolist() == [6.0] * 7
     np.testing.assert_array_equal(scene.aabb, [[-1.5] * 3, [1.5] * 3])
 

@@ -12,7 +12,7 @@ from data_helpers import look_at, opengl_c2w_to_colmap, pattern, write_colmap, w
 from ngpkit.data import detect_format, load_scene
 from ngpkit.data.colmap import qvec_to_rotation
 from ngpkit.data.images import downscale
-from ngpkit.data.scene import OPENCV, OPENCV_FISHEYE, PINHOLE
+from ngpkit.cameras import OPENCV, OPENCV_FISHEYE, PINHOLE
 from ngpkit.errors import DatasetError
 
 W, H = 12, 10

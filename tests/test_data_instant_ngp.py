@@ -10,7 +10,7 @@ import pytest
 from data_helpers import orbit_poses, pattern, write_png
 
 from ngpkit.data import detect_format, load_scene
-from ngpkit.data.scene import OPENCV, OPENCV_FISHEYE, PINHOLE
+from ngpkit.cameras import OPENCV, OPENCV_FISHEYE, PINHOLE
 
 
 def write_ngp(root, frames_meta, size=(10, 8), channels=3, **globals_):
@@ -62,11 +62,13 @@ def test_scale_offset_aabb_and_bounds(tmp_path):
         expected[:3, 3] = pose[:3, 3] * 0.5 + np.array([0.1, 0.2, 0.3])
         np.testing.assert_allclose(scene.cameras.c2w[i].numpy(), expected, atol=1e-6)
     assert scene.normalization.scale == 0.5 and scene.normalization.offset == (0.1, 0.2, 0.3)
-    np.testing.assert_allclose(scene.aabb, [[-1.5] * 3, [2.5] * 3])
-    assert scene.meta["aabb_scale"] == 4
-    # Bounds enclose the box: from the camera to the box's nearest point, then its farthest corner.
+    # the region of interest is the unit cube; the scene reaches aabb_scale times it
+    np.testing.assert_allclose(scene.aabb, [[0.0] * 3, [1.0] * 3])
+    assert scene.extent_scale == 4 and scene.meta["aabb_scale"] == 4
+    # Bounds enclose the whole extent: from the camera to its nearest point, then its farthest corner.
+    extent = np.array([[-1.5] * 3, [2.5] * 3])
     centres = scene.cameras.c2w[:, :3, 3].double().numpy()
-    outside = np.maximum(np.maximum(scene.aabb[0] - centres, centres - scene.aabb[1]), 0)
+    outside = np.maximum(np.maximum(extent[0] - centres, centres - extent[1]), 0)
     np.testing.assert_allclose(scene.near, np.maximum(np.linalg.norm(outside, axis=1), 1e-3 * np.sqrt(3) * 4), rtol=1e-5)
     assert np.all(scene.far > np.linalg.norm(centres - 0.5, axis=1))
 
@@ -76,7 +78,8 @@ def test_defaults_are_instant_ngp_conventions(tmp_path):
     scene = load_scene(tmp_path)
     np.testing.assert_allclose(scene.cameras.c2w[0, :3, 3].numpy(), poses[0][:3, 3] * 0.33 + 0.5, atol=1e-6)
     np.testing.assert_allclose(scene.aabb, [[0.0] * 3, [1.0] * 3])
-    assert not scene.white_background
+    assert scene.extent_scale == 1.0
+    assert scene.background == "none"  # opaque images: nothing to composite
 
 
 def test_holdout_split_by_file_path_in_any_layout(tmp_path):
@@ -122,5 +125,6 @@ def test_split_files_with_ngp_keys(tmp_path):
     assert {k: v.tolist() for k, v in scene.splits.items()} == {"train": [0, 1], "test": [2]}
     assert scene.names == ["train/train_0", "train/train_1", "test/test_2"]
     assert scene.cameras.fx.tolist() == pytest.approx([7.0] * 3)
-    assert scene.white_background
-    np.testing.assert_allclose(scene.aabb, [[-0.5] * 3, [1.5] * 3])
+    assert scene.background == "white"  # white_transparent with RGBA images
+    np.testing.assert_allclose(scene.aabb, [[0.0] * 3, [1.0] * 3])
+    assert scene.extent_scale == 2

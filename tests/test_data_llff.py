@@ -12,7 +12,7 @@ from data_helpers import make_llff
 from ngpkit.data import detect_format, load_scene
 from ngpkit.data.images import downscale
 from ngpkit.data.llff import llff_to_opengl
-from ngpkit.data.scene import Normalization
+from ngpkit.cameras import Normalization
 from ngpkit.errors import DatasetError
 
 HWF = (24.0, 32.0, 40.0)  # full-resolution height, width, focal
@@ -28,7 +28,7 @@ def llff_pose(right, up, centre) -> np.ndarray:
 def poses(n: int) -> np.ndarray:
     out = []
     for i in range(n):
-        a = 0.1 * (i - n / 2)
+        a = 0.03 * (i - n / 2)  # viewing axes within a few degrees: a forward-facing capture
         right = [np.cos(a), 0.0, -np.sin(a)]
         out.append(llff_pose(right, [0.0, 1.0, 0.0], [0.2 * i, 0.1 * i, 0.0]))
     return np.stack(out)
@@ -52,7 +52,8 @@ def test_llff_scene_projection_bounds_and_splits(tmp_path):
     images = make_llff(tmp_path, p, bounds, HWF, {"images_4": (8, 6)})
     assert detect_format(tmp_path) == "llff"
     scene = load_scene(tmp_path, downscale=4)
-    assert scene.format == "llff" and scene.forward_facing and len(scene) == n
+    assert scene.format == "llff" and scene.kind == "forward-facing" and len(scene) == n
+    assert scene.background == "none" and scene.extent_scale == 1.0
     assert scene.splits["test"].tolist() == [0, 8]
     assert scene.splits["train"].tolist() == [1, 2, 3, 4, 5, 6, 7, 9]
     assert scene.names[0] == "IMG_0000"
@@ -62,7 +63,7 @@ def test_llff_scene_projection_bounds_and_splits(tmp_path):
     assert c.cx.tolist() == [4.0] * n and c.cy.tolist() == [3.0] * n
     np.testing.assert_allclose(scene.near, bounds[:, 0], rtol=1e-6)
     np.testing.assert_allclose(scene.far, bounds[:, 1], rtol=1e-6)
-    assert scene.meta["ndc"]["near"] == 1.0 and scene.meta["image_folder"] == "images_4"
+    assert scene.meta["image_folder"] == "images_4"
     # Semantics of the LLFF axes: a point d in front, a to the right and b below the centre of
     # camera 5 lands at pixel (cx + f a / d, cy + f b / d) with OpenGL camera conventions.
     d, a, b = 5.0, 0.7, -0.4

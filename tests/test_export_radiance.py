@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-
 from tiny_run import make_tiny_run
 
 from ngpkit.errors import NgpError

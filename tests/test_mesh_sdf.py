@@ -12,7 +12,13 @@ import trimesh
 from ngpkit.errors import DatasetError
 from ngpkit.mesh_sdf import MeshNormalization, MeshSDF, load_mesh
 from ngpkit.ops import set_backend
-from ngpkit.ops.mesh_sdf import prepare_mesh, signed_distance, signed_distance_torch, winding_number, winding_number_torch
+from ngpkit.ops.mesh_sdf import (
+    prepare_mesh,
+    signed_distance,
+    signed_distance_torch,
+    winding_number,
+    winding_number_torch,
+)
 
 
 @pytest.fixture(autouse=True)

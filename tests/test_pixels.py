@@ -10,7 +10,8 @@ import torch
 
 from ngpkit.cameras import generate_rays
 from ngpkit.data.pixels import PixelSampler
-from ngpkit.data.scene import Cameras, Scene
+from ngpkit.cameras import Cameras
+from ngpkit.data.scene import Scene
 from ngpkit.errors import DatasetError
 
 SIZES = [(6, 4), (5, 3), (2, 2), (3, 3)]  # (width, height) per view

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from ngpkit.render.dense import composite, render_weights
+from ngpkit.render.dense import composite_dense, render_weights
 
 f64 = torch.float64
 
@@ -15,7 +15,7 @@ def test_constant_density_opacity():
     t = (torch.arange(n, dtype=f64) * dt)[None]
     sigma = torch.full((1, n), sigma0, dtype=f64)
     rgb = torch.full((1, n, 3), 0.25, dtype=f64)
-    out = composite(sigma, rgb, t, far_delta=dt)
+    out = composite_dense(sigma, rgb, t, far_delta=dt)
     length = n * dt
     torch.testing.assert_close(out["opacity"], torch.tensor([1 - math.exp(-sigma0 * length)], dtype=f64), rtol=1e-8, atol=0)
     torch.testing.assert_close(out["rgb"], 0.25 * out["opacity"][:, None].expand(1, 3))
@@ -30,7 +30,7 @@ def test_single_opaque_sample_gives_its_colour():
     sigma[0, 3] = 1e4
     rgb = torch.rand(1, 8, 3, dtype=f64, generator=torch.Generator().manual_seed(0))
     for white in (False, True):
-        out = composite(sigma, rgb, t, white_background=white)
+        out = composite_dense(sigma, rgb, t, background=torch.ones(3) if white else None)
         torch.testing.assert_close(out["rgb"], rgb[:, 3], rtol=0, atol=1e-8)
         torch.testing.assert_close(out["depth"], t[:, 3], rtol=0, atol=1e-8)
         torch.testing.assert_close(out["opacity"], torch.ones(1, dtype=f64), rtol=0, atol=1e-8)
@@ -43,11 +43,11 @@ def test_background():
     sigma[1, 2] = math.log(2.0) / 0.25  # alpha = 1/2 over delta = 0.25
     rgb = torch.zeros(2, 5, 3, dtype=f64)
     rgb[1, 2] = torch.tensor([1.0, 0.0, 0.0])
-    out = composite(sigma, rgb, t, white_background=True)
+    out = composite_dense(sigma, rgb, t, background=torch.ones(3))
     torch.testing.assert_close(out["rgb"], torch.tensor([[1.0, 1.0, 1.0], [1.0, 0.5, 0.5]], dtype=f64))
-    black = composite(sigma, rgb, t)
+    black = composite_dense(sigma, rgb, t)
     torch.testing.assert_close(black["rgb"], torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]], dtype=f64))
-    green = composite(sigma, rgb, t, background=torch.tensor([0.0, 1.0, 0.0]))
+    green = composite_dense(sigma, rgb, t, background=torch.tensor([0.0, 1.0, 0.0]))
     torch.testing.assert_close(green["rgb"], torch.tensor([[0.0, 1.0, 0.0], [0.5, 0.5, 0.0]], dtype=f64))
 
 
@@ -55,7 +55,7 @@ def test_weights_are_a_sub_probability():
     g = torch.Generator().manual_seed(1)
     t = torch.sort(torch.rand(100, 32, generator=g, dtype=f64) * 4 + 2, dim=-1).values
     sigma = torch.rand(100, 32, generator=g, dtype=f64) * 5
-    out = composite(sigma, torch.rand(100, 32, 3, generator=g, dtype=f64), t, far_delta=0.01)
+    out = composite_dense(sigma, torch.rand(100, 32, 3, generator=g, dtype=f64), t, far_delta=0.01)
     w = out["weights"]
     assert (w >= 0).all() and (w.sum(-1) <= 1 + 1e-9).all()
     torch.testing.assert_close(out["opacity"], w.sum(-1))
@@ -66,7 +66,7 @@ def test_depth_of_a_step_density():
     t0, dt, n, sigma0 = 3.0, 0.01, 2000, 2.0
     t = (torch.arange(n, dtype=f64) * dt)[None]
     sigma = torch.where(t >= t0 - 1e-9, sigma0, 0.0)
-    out = composite(sigma, torch.zeros(1, n, 3, dtype=f64), t)
+    out = composite_dense(sigma, torch.zeros(1, n, 3, dtype=f64), t)
     a = 1 - math.exp(-sigma0 * dt)
     expected = t0 + dt * (1 - a) / a  # ~ t0 + 1/sigma0 - dt/2
     # the far-delta sample absorbs the tail (1-a)^1700 ~ e^-34 at t = 19.99; the 1e-10 added to
@@ -81,8 +81,8 @@ def test_direction_norm_scales_the_intervals():
     sigma = torch.rand(6, 10, generator=g, dtype=f64) * 3
     rgb = torch.rand(6, 10, 3, generator=g, dtype=f64)
     k = torch.rand(6, generator=g, dtype=f64) + 0.5
-    a = composite(sigma, rgb, t, dirs_norm=k, far_delta=0.1)
-    b = composite(sigma * k[:, None], rgb, t, far_delta=0.1)
+    a = composite_dense(sigma, rgb, t, dirs_norm=k, far_delta=0.1)
+    b = composite_dense(sigma * k[:, None], rgb, t, far_delta=0.1)
     for key in ("rgb", "opacity", "weights", "depth"):
         torch.testing.assert_close(a[key], b[key])
 
@@ -94,7 +94,7 @@ def test_gradients():
     rgb = torch.rand(3, 6, 3, generator=g, dtype=f64).requires_grad_(True)
 
     def f(s, c):
-        out = composite(s, c, t, far_delta=0.2, white_background=True)
+        out = composite_dense(s, c, t, far_delta=0.2, background=torch.ones(3))
         return out["rgb"], out["depth"]
 
     assert torch.autograd.gradcheck(f, (sigma, rgb))
@@ -102,6 +102,6 @@ def test_gradients():
 
 def test_shape_errors():
     with pytest.raises(ValueError, match="rgb"):
-        composite(torch.zeros(2, 4), torch.zeros(2, 4), torch.zeros(2, 4))
+        composite_dense(torch.zeros(2, 4), torch.zeros(2, 4), torch.zeros(2, 4))
     with pytest.raises(ValueError, match="dirs_norm"):
-        composite(torch.zeros(2, 4), torch.zeros(2, 4, 3), torch.zeros(2, 4), dirs_norm=torch.ones(3))
+        composite_dense(torch.zeros(2, 4), torch.zeros(2, 4, 3), torch.zeros(2, 4), dirs_norm=torch.ones(3))

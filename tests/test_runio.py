@@ -6,7 +6,6 @@ import os
 import stat
 
 import pytest
-import torch
 
 from ngpkit.runio import atomic_output, atomic_write_bytes, load_checkpoint, save_checkpoint, temp_sibling
 

@@ -18,25 +18,27 @@ import pytest
 import torch
 from PIL import Image
 
+from tiny_run import build_task, trainer, validator
+
+from ngpkit.cameras import Normalization
 from ngpkit.cli import main as ngp
-from ngpkit.commands.train import build_model_config
 from ngpkit.data import load_scene
-from ngpkit.data.normalize import apply_normalization
-from ngpkit.data.scene import Normalization
+from ngpkit.data.splits import limit_train_views
 from ngpkit.data.synthetic import CAMERA_ANGLE_X, generate, render_view
 from ngpkit.errors import RunError
 from ngpkit.fields.nerf import NeRFField
 from ngpkit.lpips import lpips_available
 from ngpkit.metrics import psnr
-from ngpkit.run import open_run, read_run_config
 from ngpkit.runio import load_checkpoint
-from ngpkit.tasks import get_method
-from ngpkit.tasks.nerf import ABLATIONS, PRESETS, NerfConfig, limit_train_views
-from ngpkit.train import TrainConfig, Trainer
+from ngpkit.runs import open_run, read_run
+from ngpkit.tasks import build_config, get_method
+from ngpkit.tasks.nerf import ABLATIONS, PRESETS, NerfConfig
+from ngpkit.train import Trainer
 
 # A tiny network and sampling budget: a step takes milliseconds on a CPU.
 TINY = dict(depth=3, width=48, skip_layer=0, n_coarse=12, n_fine=12, rays=192, val_views=2, pos_freqs=6)
 TINY_SET = [f"--set={k}={json.dumps(v)}" for k, v in TINY.items()]
+FAST_LR = dict(lr=5e-3, lr_final=5e-4)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -64,18 +66,12 @@ def trained_run(scene_dir, tmp_path_factory) -> Path:
 
 
 def _task(scene_dir: Path, **overrides):
-    method = get_method("nerf")
-    scene = load_scene(scene_dir)
-    scene = apply_normalization(scene, method.normalize(scene))
-    torch.manual_seed(0)  # the same initial weights for every build
-    return method.build(scene, NerfConfig(**{**TINY, **overrides}), torch.device("cpu"))
+    """A tiny NeRF with the same initial weights for every build (lr 5e-3 -> 5e-4 unless given)."""
+    return build_task("nerf", scene_dir, **{**TINY, **FAST_LR, **overrides})[0]
 
 
-def _train_config(steps: int, **kw) -> TrainConfig:
-    method = get_method("nerf")
-    values = {**method.train_defaults, "steps": steps, "val_every": 0, "lr": 5e-3, "progress": False,
-              "tensorboard": False, "checkpoint_every": 0, "log_every": 1, **kw}
-    return TrainConfig(**values)
+def _trainer(task, run_dir: Path, steps: int, **loop) -> Trainer:
+    return trainer(task, run_dir, steps, log_every=1, **loop)
 
 
 def _params(task) -> list[torch.Tensor]:
@@ -86,13 +82,13 @@ def _params(task) -> list[torch.Tensor]:
 
 
 def test_training_lowers_loss_and_beats_constant_colour(scene_dir, tmp_path):
-    task = _task(scene_dir, lr=5e-3, lr_final=5e-4)
-    before = task.validate(0, None)["psnr"]
+    task = _task(scene_dir)
+    before = validator(task)(0, None)["psnr"]
     # the best constant colour for the validation views: a floor that any real fit must beat
-    gts = [task.scene.image_float(i, task.background()) for i in task.val_indices]
+    gts = [task.scene.image_float(i) for i in validator(task).views.indices]
     mean = np.mean(np.concatenate([g.reshape(-1, 3) for g in gts]), axis=0)
     constant = float(np.mean([psnr(np.full(g.shape, mean, np.float32), g) for g in gts]))
-    summary = Trainer(task, _train_config(250), tmp_path / "run").fit()
+    summary = _trainer(task, tmp_path / "run", 250).fit()
     records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     losses = [r["loss"] for r in records if r["kind"] == "train"]
     assert len(losses) == 250
@@ -109,7 +105,7 @@ def test_batch_split_into_passes_gives_the_same_update(scene_dir, tmp_path):
     passes = _task(scene_dir, **fixed, pass_samples=37 * (2 * TINY["n_coarse"] + TINY["n_fine"]))
     assert whole.rays_per_pass() >= 100 and passes.rays_per_pass() == 37  # 37 + 37 + 26 rays
     for task in (whole, passes):
-        Trainer(task, _train_config(3), tmp_path / f"run{id(task)}").fit()
+        _trainer(task, tmp_path / f"run{id(task)}", 3).fit()
     for a, b in zip(_params(whole), _params(passes)):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
     logs = [[r for line in (tmp_path / f"run{id(t)}" / "metrics.jsonl").read_text().splitlines()
@@ -122,7 +118,7 @@ def test_batch_split_into_passes_gives_the_same_update(scene_dir, tmp_path):
 
 def test_learning_rate_decays_exponentially_to_lr_final(scene_dir, tmp_path):
     task = _task(scene_dir, lr=5e-4, lr_final=5e-5)
-    Trainer(task, _train_config(20, lr=5e-4), tmp_path / "run").fit()
+    _trainer(task, tmp_path / "run", 20).fit()
     records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     lrs = [r["lr"] for r in records if r["kind"] == "train"]
     # step k (0-based) uses 5e-4 * 0.1^(k / 20)
@@ -134,12 +130,12 @@ def test_train_command_uses_the_config_lr_and_records_tags(scene_dir, tmp_path):
     sets = [s for s in TINY_SET if not s.startswith("--set=pos_freqs")]  # --set would win over L5
     assert ngp(["train", str(scene_dir), "--method", "nerf", "--preset", "cpu-small", *sets,
                 "--ablation", "no-viewdirs,L5", "--steps", "2", "--out", str(run), "--no-progress"]) == 0
-    info = read_run_config(run)
-    assert info.train_config.lr == PRESETS["cpu-small"]["lr"] == info.model_config.lr
-    assert info.model_config.pos_freqs == 5 and not info.model_config.use_viewdirs
-    assert info.model_config.tags == ["preset:cpu-small", "ablation:no-viewdirs", "ablation:L5"]
+    info = read_run(run)
+    assert info.config.optim.lr == PRESETS["cpu-small"]["optim.lr"]
+    assert info.config.model.pos_freqs == 5 and not info.config.model.use_viewdirs
+    assert info.preset == "cpu-small" and info.ablations == ["no-viewdirs", "L5"]
     first = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
-    assert first["lr"] == pytest.approx(PRESETS["cpu-small"]["lr"])
+    assert first["lr"] == pytest.approx(PRESETS["cpu-small"]["optim.lr"])
 
 
 def test_bf16_field_matches_fp32_and_trains_fp32_weights():
@@ -164,7 +160,7 @@ def test_bf16_field_matches_fp32_and_trains_fp32_weights():
 def test_sigint_then_resume_equals_a_straight_run(scene_dir, tmp_path):
     """Ctrl-C at step 6 of 12 (SIGINT raised in-process), resume, finish == 12 steps straight."""
     straight = _task(scene_dir)
-    Trainer(straight, _train_config(12), tmp_path / "a").fit()
+    _trainer(straight, tmp_path / "a", 12).fit()
 
     task = _task(scene_dir)
     original = task.after_step
@@ -175,16 +171,16 @@ def test_sigint_then_resume_equals_a_straight_run(scene_dir, tmp_path):
             signal.raise_signal(signal.SIGINT)
 
     task.after_step = after_step
-    assert Trainer(task, _train_config(12), tmp_path / "b").fit() == {}
+    assert _trainer(task, tmp_path / "b", 12).fit() == {}
     assert load_checkpoint(tmp_path / "b")["step"] == 6
     assert not (tmp_path / "b" / "metrics.json").exists()  # interrupted runs are not "done"
 
     resumed = _task(scene_dir)
-    trainer = Trainer(resumed, _train_config(12), tmp_path / "b")
-    trainer.resume()
-    assert trainer.step == 6
-    trainer.fit()
-    assert trainer.step == 12
+    again = _trainer(resumed, tmp_path / "b", 12)
+    again.resume()
+    assert again.step == 6
+    again.fit()
+    assert again.step == 12
     for a, b in zip(_params(straight), _params(resumed)):
         assert torch.equal(a, b)
     # the previous SIGINT handler is back in place
@@ -215,28 +211,32 @@ def test_resume_command_continues_exactly(scene_dir, tmp_path):
 def test_every_ablation_builds_and_runs(ablations, scene_dir, tmp_path):
     method = get_method("nerf")
     small = {k: v for k, v in TINY.items() if k not in ("pos_freqs", "n_coarse", "n_fine")}
-    config = build_model_config(method, "cpu-small", ablations, small)
+    config = build_config(method, "cpu-small", ablations, {**small, "data.path": str(scene_dir)})
     for name in ablations:
         for key, value in ABLATIONS[name].items():
-            assert getattr(config, key) == value
+            section, field = key.split(".")
+            assert getattr(getattr(config, section), field) == value
     if "no-hierarchical" in ablations:
-        config.n_coarse = 32  # keep the test fast; the switch itself sets 256 (checked above)
-    scene = load_scene(scene_dir)
-    task = method.build(apply_normalization(scene, method.normalize(scene)), config, torch.device("cpu"))
-    assert task.coarse.pos_encoding.n_freqs == config.pos_freqs
-    assert task.coarse.use_viewdirs == config.use_viewdirs
-    assert (task.fine is None) == (config.n_fine == 0)
-    if config.train_views:
-        assert len(task.sampler) == min(config.train_views, len(scene.splits["train"]))
-    Trainer(task, _train_config(2, val_every=0), tmp_path / "run").fit()
+        config.sampler.n_coarse = 32  # keep the test fast; the switch itself sets 256 (checked above)
+    scene = method.load_data(config)
+    task = method.build(config, scene, method.frame(config, scene), torch.device("cpu"))
+    assert task.coarse.pos_encoding.n_freqs == config.model.pos_freqs
+    assert task.coarse.use_viewdirs == config.model.use_viewdirs
+    assert (task.fine is None) == (config.sampler.n_fine == 0)
+    if config.data.train_views:
+        full = load_scene(scene_dir)
+        assert len(task.sampler) == min(config.data.train_views, len(full.splits["train"]))
+    _trainer(task, tmp_path / "run", 2).fit()
     assert load_checkpoint(tmp_path / "run")["step"] == 2
 
 
 def test_presets_and_fewer_images(scene_dir):
-    assert NerfConfig(**PRESETS["paper"]) == NerfConfig()
+    assert build_config(get_method("nerf"), "paper") == NerfConfig()
     paper = NerfConfig()
-    assert (paper.rays, paper.n_coarse, paper.n_fine, paper.depth, paper.width) == (4096, 64, 128, 8, 256)
-    assert (paper.pos_freqs, paper.dir_freqs, paper.lr, paper.lr_final) == (10, 4, 5e-4, 5e-5)
+    assert (paper.sampler.rays, paper.sampler.n_coarse, paper.sampler.n_fine) == (4096, 64, 128)
+    assert (paper.model.depth, paper.model.width, paper.model.skip_layer) == (8, 256, 4)
+    assert (paper.model.pos_freqs, paper.model.dir_freqs, paper.optim.lr, paper.optim.lr_final) == (10, 4, 5e-4, 5e-5)
+    assert (paper.optim.betas, paper.optim.eps) == ((0.9, 0.999), 1e-7)
     scene = load_scene(scene_dir)
     fewer = limit_train_views(scene, 4)
     train = scene.splits["train"]
@@ -253,7 +253,8 @@ def test_eval_json_schema_and_values(trained_run, tmp_path):
     assert ngp(["eval", str(trained_run), "--split", "test", "--json", str(out_json)]) == 0
     result = json.loads(out_json.read_text())
     assert set(result["mean"]) == {"psnr", "ssim", "lpips"}
-    _, task, scene = open_run(trained_run)
+    opened = open_run(trained_run)
+    scene = opened.scene
     test = scene.splits["test"]
     assert [v["name"] for v in result["views"]] == [scene.names[i] for i in test]
     for view, index in zip(result["views"], test):
@@ -261,7 +262,7 @@ def test_eval_json_schema_and_values(trained_run, tmp_path):
         stem = view["name"].replace("/", "_")
         render = np.asarray(Image.open(trained_run / "eval_test" / f"{stem}.png"), np.float32) / 255
         gt = np.asarray(Image.open(trained_run / "eval_test" / f"{stem}_gt.png"), np.float32) / 255
-        np.testing.assert_allclose(gt, scene.image_float(int(index), (1.0, 1.0, 1.0)), atol=0.5 / 255 + 1e-6)
+        np.testing.assert_allclose(gt, scene.image_float(int(index)), atol=0.5 / 255 + 1e-6)  # over white
         assert view["psnr"] == pytest.approx(psnr(render, gt), abs=0.05)  # saved renders are 8-bit
         assert 0.0 < view["ssim"] < 1.0
         assert (view["lpips"] is None) == (not lpips_available())
@@ -280,7 +281,8 @@ def test_eval_json_schema_and_values(trained_run, tmp_path):
 def test_render_writes_rgb_depth_opacity(trained_run, tmp_path):
     out = tmp_path / "render"
     assert ngp(["render", str(trained_run), "--split", "test", "--out", str(out)]) == 0
-    _, task, scene = open_run(trained_run)
+    opened = open_run(trained_run)
+    task, scene = opened.task, opened.scene
     for index in scene.splits["test"]:
         stem = scene.names[index].replace("/", "_")
         rgb = np.asarray(Image.open(out / f"{stem}.png"))
@@ -298,7 +300,7 @@ def test_render_writes_rgb_depth_opacity(trained_run, tmp_path):
 def test_render_selected_views_of_a_split(trained_run, tmp_path, capsys):
     out = tmp_path / "some"
     assert ngp(["render", str(trained_run), "--split", "test", "--views", "1", "--out", str(out), "--no-progress"]) == 0
-    _, _, scene = open_run(trained_run)
+    scene = open_run(trained_run).scene
     stem = scene.names[int(scene.splits["test"][1])].replace("/", "_")
     assert sorted(p.name for p in out.iterdir()) == sorted(f"{stem}{s}.png" for s in ("", "_depth", "_opacity"))
     n_test = len(scene.splits["test"])
@@ -307,7 +309,8 @@ def test_render_selected_views_of_a_split(trained_run, tmp_path, capsys):
 
 
 def test_render_chunks_match_one_pass(trained_run):
-    _, task, scene = open_run(trained_run)
+    opened = open_run(trained_run)
+    task, scene = opened.task, opened.scene
     index = int(scene.splits["test"][0])
     whole = task.render_view(scene, index)
     task.chunk = 37  # does not divide the 1024 pixels
@@ -319,7 +322,7 @@ def test_render_chunks_match_one_pass(trained_run):
 def test_run_without_checkpoint_is_a_clear_error(trained_run, tmp_path, capsys):
     bare = tmp_path / "bare"
     bare.mkdir()
-    for name in ("config.json", "normalization.json"):
+    for name in ("config.json", "frame.json"):
         shutil.copy(trained_run / name, bare / name)
     with pytest.raises(RunError, match=r"no checkpoint\.pt"):
         open_run(bare)
@@ -361,8 +364,8 @@ def test_ndc_scene_trains_and_eval_reuses_the_stored_normalisation(tmp_path):
     run = tmp_path / "run"
     assert ngp(["train", str(data), "--method", "nerf", *TINY_SET, "--set=lr=0.005", "--set=lr_final=0.0005", "--steps", "250",
                 "--val-every", "0", "--out", str(run), "--no-progress"]) == 0
-    info = read_run_config(run)
-    assert info.normalization != Normalization()  # recentred and rescaled for NDC
+    stored = Normalization.from_dict(read_run(run).frame["normalization"])
+    assert stored != Normalization()  # recentred and rescaled for NDC
     # a copy of the scene whose bounds differ: recomputing the normalisation would move the frame
     copy = tmp_path / "copy"
     shutil.copytree(data, copy)
@@ -370,7 +373,9 @@ def test_ndc_scene_trains_and_eval_reuses_the_stored_normalisation(tmp_path):
     rows[3, 15] = 1.5
     np.save(copy / "poses_bounds.npy", rows)
     method = get_method("nerf")
-    assert method.normalize(load_scene(copy)).scale != pytest.approx(info.normalization.scale)
+    copy_config = build_config(method, overrides={"data.path": str(copy)})
+    recomputed = method.frame(copy_config, method.load_data(copy_config))["normalization"]
+    assert recomputed["scale"] != pytest.approx(stored.scale)
     a, b = tmp_path / "a.json", tmp_path / "b.json"
     assert ngp(["eval", str(run), "--split", "test", "--no-lpips", "--json", str(a)]) == 0
     assert ngp(["eval", str(run), "--data", str(copy), "--split", "test", "--no-lpips", "--json", str(b),
@@ -378,7 +383,9 @@ def test_ndc_scene_trains_and_eval_reuses_the_stored_normalisation(tmp_path):
     ra, rb = json.loads(a.read_text()), json.loads(b.read_text())
     assert [v["psnr"] for v in ra["views"]] == pytest.approx([v["psnr"] for v in rb["views"]], abs=1e-9)
     # and the NDC fit is a real one: the test views' objects are reproduced
-    _, task, scene = open_run(run)
+    opened = open_run(run)
+    task, scene = opened.task, opened.scene
+    assert scene.kind == "forward-facing" and task.ndc
     view = task.render_view(scene, int(scene.splits["test"][0]))
     gt = scene.image_float(int(scene.splits["test"][0]))
     assert psnr(view["rgb"], gt) > psnr(np.zeros_like(gt), gt) + 3.0
@@ -404,10 +411,9 @@ def test_sigint_to_ngp_train_leaves_a_loadable_checkpoint(scene_dir, tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, output
+    assert proc.returncode == 130, output  # interrupted (after saving), so scripts can tell
     assert "checkpoint saved" in output
     state = load_checkpoint(run)
     assert state["step"] >= 25
-    info, task, _ = open_run(run)
-    assert info.method.name == "nerf"
+    assert open_run(run).info.method.name == "nerf"
     assert set(state["task"]) == {"coarse", "fine"}
