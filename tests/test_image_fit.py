@@ -14,8 +14,11 @@ from PIL import Image
 from ngpkit.cli import main
 from ngpkit.errors import DatasetError
 from ngpkit.imageio_utils import StoredImage, read_image, srgb_encode, to_display, write_exr
-from ngpkit.tasks.image import ImageConfig, ImageTask, bilinear_sample, pack_rgb, pixel_centres, psnr_from_mse
-from ngpkit.train import TrainConfig, Trainer
+from ngpkit.metrics import mse_to_psnr
+from ngpkit.runio import load_checkpoint
+from ngpkit.tasks import build_config, get_method
+from ngpkit.tasks.image import ImageTask, bilinear_sample, pack_rgb, pixel_centres
+from ngpkit.train import Trainer
 
 
 def synthetic_rgb(n: int = 64) -> np.ndarray:
@@ -160,18 +163,25 @@ def test_display_mapping():
 
 # --- fitting ------------------------------------------------------------------------------------
 
-TINY = dict(n_levels=4, log2_T=12, n_min=4, hidden=32, batch=4096)
+TINY = dict(n_levels=4, log2_T=12, n_min=4, hidden=32, batch=4096, precision="fp32")
+
+
+def tiny_config(**loop):
+    config = build_config(get_method("image"), overrides=TINY)
+    for key, value in loop.items():
+        setattr(config.loop, key, value)
+    return config
 
 
 def test_fit_reduces_loss_and_raises_psnr(tmp_path):
     rgb = synthetic_rgb(64)
     img = StoredImage(rgb, tmp_path / "synthetic.png", linear=False)
-    task = ImageTask(ImageConfig(**TINY, precision="fp32"), img)
+    config = tiny_config(steps=150, val_every=0, checkpoint_every=0, progress=False, tensorboard=False)
+    task = ImageTask(config, img)
     psnr_start = task.psnr()
     gen = torch.Generator().manual_seed(0)
     loss_start = float(task.train_step(0, gen).loss.detach())
-    train = TrainConfig(steps=150, val_every=0, checkpoint_every=0, progress=False, tensorboard=False, lr=1e-2)
-    summary = Trainer(task, train, tmp_path / "run").fit()
+    summary = Trainer(task, config.loop, config.optim, tmp_path / "run").fit()
     loss_end = float(task.train_step(0, gen).loss.detach())
     assert loss_end < 0.2 * loss_start
     assert summary["psnr"] > psnr_start + 10
@@ -179,33 +189,37 @@ def test_fit_reduces_loss_and_raises_psnr(tmp_path):
     # The reported PSNR is the PSNR of the rendering at the pixel centres against the image.
     pred = task.predict(pixel_centres(64, 64)).clamp(0, 1).numpy().reshape(64, 64, 3)
     mse = float(np.mean((pred - rgb / 255.0) ** 2))
-    assert summary["psnr"] == pytest.approx(psnr_from_mse(mse), abs=1e-3)
+    assert summary["psnr"] == pytest.approx(mse_to_psnr(mse), abs=1e-3)
 
 
 def test_psnr_metrics_of_a_linear_image():
     rng = np.random.default_rng(3)
     linear = (rng.random((20, 24, 3)) ** 2 * 1.2).astype(np.float16)  # some values above 1
-    task = ImageTask(ImageConfig(**TINY, precision="fp32"), StoredImage(linear, None, linear=True))
+    task = ImageTask(tiny_config(), StoredImage(linear, None, linear=True))
     metrics = task.psnr_metrics()
     pred = task.predict(pixel_centres(24, 20)).clamp(0, 1).numpy().reshape(20, 24, 3)
     target = np.clip(linear.astype(np.float32), 0, 1)
-    assert metrics["psnr"] == pytest.approx(psnr_from_mse(float(np.mean((pred - target) ** 2))), abs=1e-3)
+    assert metrics["psnr"] == pytest.approx(mse_to_psnr(float(np.mean((pred - target) ** 2))), abs=1e-3)
     display = float(np.mean((srgb_encode(pred) - srgb_encode(target)) ** 2))
-    assert metrics["psnr_display"] == pytest.approx(psnr_from_mse(display), abs=1e-3)
+    assert metrics["psnr_display"] == pytest.approx(mse_to_psnr(display), abs=1e-3)
 
 
 def test_cli_fit_and_render(tmp_path, capsys):
     src = tmp_path / "tiny.png"
     Image.fromarray(synthetic_rgb(32)).save(src)
     run = tmp_path / "run"
-    argv = ["image", "fit", str(src), "--out", str(run), "--steps", "40", "--levels", "4", "--log2-T", "12",
-            "--n-min", "4", "--batch", "2048", "--no-progress", "--val-every", "20", "--precision", "fp32"]
+    argv = ["image", "fit", str(src), "--out", str(run), "--steps", "40", "--model.n-levels", "4", "--log2-T", "12",
+            "--model.n-min", "4", "--sampler.batch", "2048", "--no-progress", "--val-every", "20",
+            "--model.precision", "fp32"]
     assert main(argv) == 0
     metrics = json.loads((run / "metrics.json").read_text())
-    assert metrics["psnr"] == pytest.approx(metrics["final"]["psnr"])
-    assert len(metrics["history"]) >= 2 and metrics["samples_per_s"] > 0
+    rgb = synthetic_rgb(32) / 255.0
+    constant = mse_to_psnr(float(np.mean((rgb - rgb.mean((0, 1))) ** 2)))  # the best single colour
+    assert metrics["final"]["psnr"] > constant + 1.0 and metrics["final"]["samples_per_s"] > 0
+    assert len(metrics["history"]) >= 2 and metrics["history"][-1]["psnr"] == pytest.approx(metrics["final"]["psnr"])
     config = json.loads((run / "config.json").read_text())
-    assert config["kind"] == "image" and config["image"]["log2_T"] == 12 and config["train"]["steps"] == 40
+    assert config["method"] == "image" and config["config"]["model"]["log2_T"] == 12
+    assert config["config"]["loop"]["steps"] == 40 and config["config"]["data"]["path"] == str(src.resolve())
     assert Image.open(run / "reconstruction.png").size == (32, 32)
     crop = Image.open(run / "crop_comparison.png")
     assert crop.size[0] > 2 * crop.size[1]
@@ -224,3 +238,17 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "corrupt.jpg" in err and err.count("\n") == 1
     assert main(["image", "render", str(tmp_path / "nothing"), "--out", str(tmp_path / "x.png")]) == 2
+
+
+def test_image_fit_resumes_exactly(tmp_path):
+    src = tmp_path / "tiny.png"
+    Image.fromarray(synthetic_rgb(32)).save(src)
+    common = ["--model.n-levels", "4", "--log2-T", "12", "--model.n-min", "4", "--sampler.batch", "1024",
+              "--no-progress", "--val-every", "0", "--model.precision", "fp32", "--optim.decay-final", "1.0"]
+    assert main(["image", "fit", str(src), "--out", str(tmp_path / "a"), "--steps", "30", *common]) == 0
+    assert main(["image", "fit", str(src), "--out", str(tmp_path / "b"), "--steps", "15", *common]) == 0
+    assert main(["image", "fit", "--resume", str(tmp_path / "b"), "--steps", "30", "--no-progress"]) == 0
+    a, b = load_checkpoint(tmp_path / "a"), load_checkpoint(tmp_path / "b")
+    assert a["step"] == b["step"] == 30
+    for key, value in a["task"]["field"].items():
+        assert torch.equal(value, b["task"]["field"][key]), key

@@ -10,7 +10,7 @@ import torch
 import trimesh
 
 from ngpkit.errors import DatasetError
-from ngpkit.mesh_sdf import MeshNormalization, MeshSDF, load_mesh
+from ngpkit.meshes.sdf import MeshNormalization, MeshSDF, load_mesh
 from ngpkit.ops import set_backend
 from ngpkit.ops.mesh_sdf import (
     prepare_mesh,

@@ -13,18 +13,14 @@ from PIL import Image
 
 from ngpkit.cli import main
 from ngpkit.errors import NgpError
-from ngpkit.export.marching import extract_mesh, marching_cubes, sample_grid, write_mesh
-from ngpkit.mesh_sdf import MeshSDF
-from ngpkit.tasks.sdf import (
-    SdfConfig,
-    SdfTask,
-    chamfer_distance,
-    iou,
-    mesh_report,
-    sample_training_points,
-    sphere_trace,
-)
-from ngpkit.train import TrainConfig, Trainer
+from ngpkit.meshes.compare import chamfer_distance, mesh_report
+from ngpkit.meshes.marching import extract_mesh, marching_cubes, sample_grid, write_mesh
+from ngpkit.meshes.sdf import MeshSDF
+from ngpkit.render.sphere_trace import sphere_trace
+from ngpkit.runio import load_checkpoint
+from ngpkit.tasks import build_config, get_method
+from ngpkit.tasks.sdf import SdfTask, iou, sample_training_points
+from ngpkit.train import Trainer
 
 
 def sphere_field(centre=(0.5, 0.5, 0.5), radius=0.3):
@@ -120,7 +116,10 @@ def test_training_points_mix():
 
 # --- fitting --------------------------------------------------------------------------------------
 
-TINY = dict(n_levels=6, log2_T=14, n_min=8, n_max=64, hidden=32, batch=4096, eval_points=8192, precision="fp32")
+TINY = {"n_levels": 6, "log2_T": 14, "n_min": 8, "n_max": 64, "hidden": 32, "batch": 4096, "eval.points": 8192,
+        "precision": "fp32"}
+TINY_ARGS = ["--model.n-levels", "6", "--log2-T", "14", "--model.n-min", "8", "--model.n-max", "64",
+             "--sampler.batch", "4096", "--model.precision", "fp32", "--no-progress"]
 
 
 def sphere_mesh_file(tmp_path):
@@ -131,10 +130,11 @@ def sphere_mesh_file(tmp_path):
 
 def test_fit_raises_iou(tmp_path):
     gt, norm = MeshSDF.from_file(sphere_mesh_file(tmp_path))
-    task = SdfTask(SdfConfig(**TINY), gt, norm)
+    config = build_config(get_method("sdf"), overrides={**TINY, "loop.steps": 40, "loop.val_every": 0,
+                                                        "loop.progress": False, "loop.tensorboard": False})
+    task = SdfTask(config, gt, norm)
     start = task.validate(0, None)
-    train = TrainConfig(steps=40, val_every=0, checkpoint_every=0, progress=False, tensorboard=False)
-    summary = Trainer(task, train, tmp_path / "run").fit()
+    summary = Trainer(task, config.loop, config.optim, tmp_path / "run").fit()
     assert summary["iou"] > 0.8 and summary["iou"] > start["iou"] + 0.1
     assert summary["iou_near_surface"] > 0.8
     assert summary["mae_near_surface"] < start["mae_near_surface"]
@@ -143,22 +143,22 @@ def test_fit_raises_iou(tmp_path):
 def test_cli_fit_eval_render_mesh(tmp_path, capsys):
     src = sphere_mesh_file(tmp_path)
     run = tmp_path / "run"
-    argv = ["sdf", "fit", str(src), "--out", str(run), "--steps", "30", "--levels", "6", "--log2-T", "14",
-            "--n-min", "8", "--n-max", "64", "--batch", "4096", "--mesh-resolution", "32", "--no-progress",
-            "--precision", "fp32"]
+    argv = ["sdf", "fit", str(src), "--out", str(run), "--steps", "30", *TINY_ARGS, "--eval.mesh-resolution", "32"]
     assert main(argv) == 0
-    metrics = json.loads((run / "metrics.json").read_text())
-    for key in ("iou", "iou_near_surface", "chamfer", "watertight", "components", "final", "history"):
-        assert key in metrics
+    final = json.loads((run / "metrics.json").read_text())["final"]
+    assert final["iou"] > 0.8 and final["iou_near_surface"] > 0.6
+    assert final["watertight"] and final["components"] >= 1 and final["chamfer"] < 0.05  # 30 steps: floaters remain
     config = json.loads((run / "config.json").read_text())
-    assert config["kind"] == "sdf" and config["normalization"]["scale"] == pytest.approx(0.9 / 2, rel=1e-3)
+    frame = json.loads((run / "frame.json").read_text())
+    assert config["method"] == "sdf" and frame["normalization"]["scale"] == pytest.approx(0.9 / 2, rel=1e-3)
     exported = trimesh.load(run / "mesh.ply", force="mesh")
     assert np.abs(np.linalg.norm(exported.vertices, axis=1).mean() - 1.0) < 0.15  # input-mesh coordinates
 
     out_json = tmp_path / "eval.json"
     assert main(["sdf", "eval", str(run), "--json", str(out_json), "--points", "20000", "--resolution", "32"]) == 0
     result = json.loads(out_json.read_text())
-    assert result["iou"] > 0.5 and 0 <= result["iou_near_surface"] <= 1 and result["chamfer"] > 0
+    assert result["iou"] > 0.8 and result["iou_near_surface"] > 0.6 and result["chamfer"] < 0.05
+    assert result["iou"] == pytest.approx(final["iou"], abs=0.02)  # fresh points, the same field
 
     png = tmp_path / "render.png"
     assert main(["sdf", "render", str(run), "--out", str(png), "--res", "48"]) == 0
@@ -179,3 +179,15 @@ def test_cli_mesh_errors(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "empty.obj" in err and err.count("\n") == 1
     assert main(["sdf", "render", str(tmp_path / "norun"), "--out", str(tmp_path / "x.png")]) == 2
+
+
+def test_sdf_fit_resumes_exactly(tmp_path):
+    src = sphere_mesh_file(tmp_path)
+    common = [*TINY_ARGS, "--eval.mesh-resolution", "0", "--val-every", "0", "--optim.decay-final", "1.0"]
+    assert main(["sdf", "fit", str(src), "--out", str(tmp_path / "a"), "--steps", "20", *common]) == 0
+    assert main(["sdf", "fit", str(src), "--out", str(tmp_path / "b"), "--steps", "10", *common]) == 0
+    assert main(["train", "--resume", str(tmp_path / "b"), "--steps", "20", "--no-progress"]) == 0
+    a, b = load_checkpoint(tmp_path / "a"), load_checkpoint(tmp_path / "b")
+    assert a["step"] == b["step"] == 20
+    for key, value in a["task"]["field"].items():
+        assert torch.equal(value, b["task"]["field"][key]), key

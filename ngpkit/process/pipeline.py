@@ -1,0 +1,172 @@
+"""`ngp process` end to end: photos, a video or an existing COLMAP model -> an instant-ngp scene.
+
+Everything is written into a temporary folder beside --out that is renamed into place at the
+end, so a failed or interrupted run never leaves a scene that looks complete; an existing
+non-empty --out is replaced only with force=True (and only once the new scene is complete).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import time
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from ngpkit.errors import DatasetError, NgpError
+from ngpkit.process.images import MIN_IMAGES, list_images, prepare_images
+from ngpkit.process.report import build_report
+from ngpkit.process.sfm import ADVICE, SfmOptions, run_sfm
+from ngpkit.process.writer import IMAGES_DIR, write_scene
+from ngpkit.runio import temp_sibling, write_json
+
+WORK_DIR = ".work"  # scratch inside the temporary scene (COLMAP database), removed before the rename
+
+
+def check_out(out: Path, force: bool, inputs: list[Path]) -> None:
+    """Refuse an --out that is a file, is non-empty without force, or holds or is an input."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise NgpError(f"{out}: exists and is not a folder")
+    resolved = out.resolve()
+    for src in inputs:
+        src = Path(src).resolve()
+        if src == resolved or resolved in src.parents:
+            raise NgpError(f"{out}: would replace the input {src}; choose another --out")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise NgpError(f"{out}: exists and is not empty; pass --force to replace it")
+
+
+@contextmanager
+def staged_scene(out: Path) -> Iterator[Path]:
+    """Yield a temporary folder beside `out`; on success it replaces `out`, on error it is removed."""
+    out = Path(out)
+    tmp = temp_sibling(out, suffix=".tmp", directory=True)
+    try:
+        yield tmp
+        old = None
+        if out.exists():
+            old = temp_sibling(out, suffix=".old", directory=True)
+            os.replace(out, old / "scene")
+        os.replace(tmp, out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def check_registered(source: Path, names: list[str], rec, min_registered: float) -> None:
+    """Too few registered images is an error naming them and what to try; some missing, a warning."""
+    registered = {rec.image(i).name for i in rec.reg_image_ids()}
+    missing = [n for n in names if n not in registered]
+    if not missing:
+        return
+    listed = ", ".join(missing[:8]) + (f" and {len(missing) - 8} more" if len(missing) > 8 else "")
+    need = max(MIN_IMAGES, math.ceil(min_registered * len(names)))
+    text = f"{source}: {len(registered)} of {len(names)} images registered; not registered: {listed}"
+    if len(registered) < need:
+        raise DatasetError(f"{text}; {ADVICE} (or lower --min-registered, now {min_registered:g})")
+    warnings.warn(f"{text}; they are left out of transforms.json", stacklevel=2)
+
+
+def _timed(seconds: dict, stage: str):
+    class _Timer:
+        def __enter__(self):
+            self.start = time.perf_counter()
+
+        def __exit__(self, *exc):
+            seconds[stage] = seconds.get(stage, 0.0) + time.perf_counter() - self.start
+
+    return _Timer()
+
+
+@contextmanager
+def _collect_warnings() -> Iterator[list]:
+    """Record warnings (the yielded list fills as they come, for process.json) and re-issue them
+    once the run is over."""
+    caught: list = []
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            yield caught
+    finally:
+        for w in caught:
+            warnings.warn(str(w.message), stacklevel=3)
+
+
+def _messages(caught: list) -> list[str]:
+    return [str(w.message) for w in caught]
+
+
+def _finish(command, source, out, tmp, given, result, seconds, found, **extra) -> dict:
+    with _timed(seconds, "write"):
+        written = write_scene(result.reconstruction, tmp)
+        shutil.rmtree(tmp / WORK_DIR, ignore_errors=True)
+    seconds.update({k: v for k, v in result.seconds.items()})
+    order = ("frames", "images", "features", "matching", "mapping", "write")
+    seconds = {k: seconds[k] for k in order if k in seconds}
+    report = build_report(
+        command, source, out, given, result.reconstruction, seconds,
+        matcher=result.matcher, camera_model=result.camera_model, pairs=result.pairs,
+        verified_pairs=result.verified_pairs, mean_keypoints=round(result.mean_keypoints, 1),
+        model_sizes=result.model_sizes, aabb_scale=written["transforms"]["aabb_scale"],
+        world_from_colmap=written["world_from_colmap"].tolist(), warnings=_messages(found), **extra,
+    )  # fmt: skip
+    write_json(tmp / "process.json", report)
+    return report
+
+
+def process_images(
+    source: Path, out: Path, options: SfmOptions | None = None, force: bool = False,
+    min_registered: float = 0.5, progress: bool = True,
+) -> dict:  # fmt: skip
+    """Photos in the folder `source` -> an instant-ngp scene in `out`; returns the report."""
+    options = options or SfmOptions()
+    source, out = Path(source), Path(out)
+    paths = list_images(source)
+    check_out(out, force, [source])
+    seconds: dict[str, float] = {}
+    with _collect_warnings() as found, staged_scene(out) as tmp:
+        with _timed(seconds, "images"):
+            images = prepare_images(paths, tmp / IMAGES_DIR, options.single_camera, progress)
+        names = [im.name for im in images]
+        result = run_sfm(tmp / IMAGES_DIR, names, tmp / WORK_DIR, options, ordered=False, progress=progress)
+        check_registered(source, names, result.reconstruction, min_registered)
+        report = _finish("images", source, out, tmp, names, result, seconds, found, options=options, min_registered=min_registered)
+    report["warnings"] = _messages(found)
+    return report
+
+
+def process_video(
+    video: Path, out: Path, frames: int | None = 100, fps: float | None = None, max_side: int = 1600,
+    options: SfmOptions | None = None, force: bool = False, min_registered: float = 0.5, progress: bool = True,
+) -> dict:  # fmt: skip
+    """A video -> its sharpest frame per window -> an instant-ngp scene in `out` (one camera,
+    sequential matching unless options say otherwise); returns the report."""
+    from ngpkit.process.frames import extract_frames
+
+    options = dataclasses.replace(options or SfmOptions(), single_camera=True, max_side=max_side)
+    video, out = Path(video), Path(out)
+    if not video.is_file():
+        raise DatasetError(f"{video}: no such video file")
+    check_out(out, force, [video])
+    seconds: dict[str, float] = {}
+    with _collect_warnings() as found, staged_scene(out) as tmp:
+        with _timed(seconds, "frames"):
+            kept = extract_frames(video, tmp / IMAGES_DIR, frames=frames, fps=fps, max_side=max_side, progress=progress)
+        if len(kept) < MIN_IMAGES:
+            raise DatasetError(f"{video}: only {len(kept)} frame(s) kept; need {MIN_IMAGES} or more (raise --frames or --fps)")
+        names = [f.name for f in kept]
+        result = run_sfm(tmp / IMAGES_DIR, names, tmp / WORK_DIR, options, ordered=True, progress=progress)
+        check_registered(video, names, result.reconstruction, min_registered)
+        report = _finish(
+            "video", video, out, tmp, names, result, seconds, found, options=options, min_registered=min_registered,
+            frames=[dataclasses.asdict(f) for f in kept],
+        )  # fmt: skip
+    report["warnings"] = _messages(found)
+    return report
