@@ -24,17 +24,19 @@ KEEP_MODES = {"L", "RGB", "RGBA", "I;16"}
 INPUT_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
 MIN_IMAGES = 3
 EXIF_ORIENTATION = 0x0112
+EXIF_MAKE, EXIF_MODEL, EXIF_IFD, EXIF_FOCAL = 0x010F, 0x0110, 0x8769, 0x920A
 
 
 @dataclass(frozen=True)
 class InputImage:
     """One photo as written into the scene: its name in SCENE/images, where it came from, its
-    upright size in pixels."""
+    upright size in pixels, and the EXIF (make, model, focal length) that says which camera took it."""
 
     name: str
     source: Path
     width: int
     height: int
+    exif_camera: tuple[str, str, str] = ("", "", "")
 
 
 def list_images(folder: Path) -> list[Path]:
@@ -56,6 +58,15 @@ def _orientation(img: Image.Image) -> int:
         return int(img.getexif().get(EXIF_ORIENTATION, 1))
     except Exception:  # a malformed EXIF block: treat the pixels as upright
         return 1
+
+
+def _exif_camera(img: Image.Image) -> tuple[str, str, str]:
+    try:
+        exif = img.getexif()
+        focal = exif.get_ifd(EXIF_IFD).get(EXIF_FOCAL, "")
+        return (str(exif.get(EXIF_MAKE, "")).strip(), str(exif.get(EXIF_MODEL, "")).strip(), str(focal))
+    except Exception:
+        return ("", "", "")
 
 
 def _write_one(path: Path, dest: Path) -> InputImage:
@@ -81,9 +92,21 @@ def _write_one(path: Path, dest: Path) -> InputImage:
                 else:
                     name = path.stem + ".png"
                     upright.save(dest / name, "PNG")
+            camera = _exif_camera(img)
     except (OSError, ValueError, SyntaxError, UnidentifiedImageError) as exc:
         raise DatasetError(f"{path}: unreadable image ({exc}); fix or remove it") from None
-    return InputImage(name=name, source=path, width=int(size[0]), height=int(size[1]))
+    return InputImage(name=name, source=path, width=int(size[0]), height=int(size[1]), exif_camera=camera)
+
+
+def camera_groups(images: list[InputImage], single_camera: bool) -> list[list[str]]:
+    """Names of the images that share one camera: all of them, or one group per image size and
+    EXIF camera (make, model, focal length), in order of first appearance."""
+    if single_camera:
+        return [[im.name for im in images]]
+    groups: dict[tuple, list[str]] = {}
+    for im in images:
+        groups.setdefault((im.width, im.height, im.exif_camera), []).append(im.name)
+    return list(groups.values())
 
 
 def check_sizes(images: list[InputImage], single_camera: bool) -> None:

@@ -18,7 +18,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from ngpkit.errors import DatasetError, NgpError
-from ngpkit.process.images import MIN_IMAGES, list_images, prepare_images
+from ngpkit.process.images import MIN_IMAGES, camera_groups, list_images, prepare_images
 from ngpkit.process.report import build_report
 from ngpkit.process.sfm import ADVICE, SfmOptions, run_sfm
 from ngpkit.process.writer import IMAGES_DIR, write_scene
@@ -135,7 +135,8 @@ def process_images(
         with _timed(seconds, "images"):
             images = prepare_images(paths, tmp / IMAGES_DIR, options.single_camera, progress)
         names = [im.name for im in images]
-        result = run_sfm(tmp / IMAGES_DIR, names, tmp / WORK_DIR, options, ordered=False, progress=progress)
+        groups = camera_groups(images, options.single_camera)
+        result = run_sfm(tmp / IMAGES_DIR, groups, tmp / WORK_DIR, options, ordered=False, progress=progress)
         check_registered(source, names, result.reconstruction, min_registered)
         report = _finish("images", source, out, tmp, names, result, seconds, found, options=options, min_registered=min_registered)
     report["warnings"] = _messages(found)
@@ -162,11 +163,73 @@ def process_video(
         if len(kept) < MIN_IMAGES:
             raise DatasetError(f"{video}: only {len(kept)} frame(s) kept; need {MIN_IMAGES} or more (raise --frames or --fps)")
         names = [f.name for f in kept]
-        result = run_sfm(tmp / IMAGES_DIR, names, tmp / WORK_DIR, options, ordered=True, progress=progress)
+        result = run_sfm(tmp / IMAGES_DIR, [names], tmp / WORK_DIR, options, ordered=True, progress=progress)
         check_registered(video, names, result.reconstruction, min_registered)
         report = _finish(
             "video", video, out, tmp, names, result, seconds, found, options=options, min_registered=min_registered,
             frames=[dataclasses.asdict(f) for f in kept],
         )  # fmt: skip
+    report["warnings"] = _messages(found)
+    return report
+
+
+def read_model(model_dir: Path):
+    """A pycolmap Reconstruction from a COLMAP model folder (.bin or .txt; sparse/0 below it is
+    found too)."""
+    import pycolmap
+
+    model_dir = Path(model_dir)
+    if not model_dir.is_dir():
+        raise DatasetError(f"{model_dir}: no such COLMAP model folder")
+    for folder in (model_dir, model_dir / "sparse" / "0", model_dir / "0"):
+        if any((folder / f"cameras{ext}").is_file() for ext in (".bin", ".txt")):
+            try:
+                return folder, pycolmap.Reconstruction(folder)
+            except (ValueError, RuntimeError) as exc:
+                raise DatasetError(f"{folder}: unreadable COLMAP model ({exc})") from None
+    raise DatasetError(f"{model_dir}: no COLMAP model (cameras, images, points3D as .bin or .txt)")
+
+
+def _copy_model_images(rec, images_dir: Path, dest: Path) -> list[str]:
+    """Copy the registered images of `rec` from `images_dir` into `dest` as they are (COLMAP saw
+    them unrotated), checking that each exists and has its camera's size."""
+    from ngpkit.data.images import image_size
+
+    names = sorted(rec.image(i).name for i in rec.reg_image_ids())
+    for name in names:
+        src = Path(images_dir) / name
+        if not src.is_file():
+            raise DatasetError(f"{src}: missing (the COLMAP model registers {name})")
+        cam = rec.camera(rec.find_image_with_name(name).camera_id)
+        size = image_size(src)
+        if size != (cam.width, cam.height):
+            raise DatasetError(f"{src}: is {size[0]}x{size[1]} but its COLMAP camera {cam.camera_id} is {cam.width}x{cam.height}")
+        (dest / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, dest / name)
+    return names
+
+
+def process_colmap(model_dir: Path, images_dir: Path, out: Path, force: bool = False) -> dict:
+    """An existing COLMAP model and its images -> the same scene `process images` writes."""
+    folder, rec = read_model(model_dir)
+    if not Path(images_dir).is_dir():
+        raise DatasetError(f"{images_dir}: no such images folder")
+    if rec.num_reg_images() < MIN_IMAGES:
+        raise DatasetError(f"{folder}: the model registers {rec.num_reg_images()} images; need {MIN_IMAGES} or more")
+    out = Path(out)
+    check_out(out, force, [Path(images_dir), folder])
+    seconds: dict[str, float] = {}
+    with _collect_warnings() as found, staged_scene(out) as tmp:
+        with _timed(seconds, "images"):
+            _copy_model_images(rec, Path(images_dir), tmp / IMAGES_DIR)
+        with _timed(seconds, "write"):
+            written = write_scene(rec, tmp)
+        given = sorted(rec.image(i).name for i in rec.images)
+        report = build_report(
+            "colmap", folder, out, given, rec, seconds, images=str(images_dir), camera_model="from the model",
+            aabb_scale=written["transforms"]["aabb_scale"],
+            world_from_colmap=written["world_from_colmap"].tolist(), warnings=_messages(found),
+        )  # fmt: skip
+        write_json(tmp / "process.json", report)
     report["warnings"] = _messages(found)
     return report

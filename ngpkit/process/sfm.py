@@ -29,7 +29,7 @@ class SfmOptions:
 
     matcher: str = "auto"
     camera_model: str = "auto"
-    single_camera: bool = False
+    single_camera: bool = False  # one camera for all images (else one per size and EXIF camera)
     max_side: int = 1600  # longest image side that features are extracted at
     max_features: int = 4096  # SIFT features per image (largest scales kept)
     overlap: int = 10  # sequential matcher: neighbours each frame is matched with
@@ -67,17 +67,19 @@ def _bar(total: int, desc: str, unit: str, progress: bool):
     return tqdm(total=total, desc=desc, unit=unit, disable=not progress, dynamic_ncols=True)
 
 
-def _extract(pycolmap, db: Path, image_dir: Path, names: list[str], opt: SfmOptions, progress: bool) -> float:
-    mode = pycolmap.CameraMode.SINGLE if opt.single_camera else pycolmap.CameraMode.AUTO
+def _extract(pycolmap, db: Path, image_dir: Path, groups: list[list[str]], opt: SfmOptions, progress: bool) -> float:
+    mode = pycolmap.CameraMode.SINGLE
+    names = [n for group in groups for n in group]
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = CAMERA_MODELS[opt.camera_model]
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = int(opt.max_side)
     extraction.num_threads = opt.threads
     extraction.sift.max_num_features = int(opt.max_features)
-    # Import every image first so cameras are shared as the camera mode says, then extract in
-    # chunks (COLMAP reuses the images already in the database).
-    pycolmap.import_images(db, image_dir, mode, names, reader)
+    # Import each camera group (one camera each), then extract in chunks: COLMAP reuses the
+    # images and cameras already in the database.
+    for group in groups:
+        pycolmap.import_images(db, image_dir, mode, group, reader)
     chunk = 8
     with _bar(len(names), "features", "img", progress) as bar:
         for i in range(0, len(names), chunk):
@@ -156,9 +158,12 @@ def _map(pycolmap, db: Path, image_dir: Path, work: Path, count: int, opt: SfmOp
     return sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
 
 
-def run_sfm(image_dir: Path, names: list[str], work: Path, opt: SfmOptions, ordered: bool = False, progress: bool = True) -> SfmResult:
-    """Features, matches and the largest incremental model of the images `names` in `image_dir`.
+def run_sfm(
+    image_dir: Path, groups: list[list[str]], work: Path, opt: SfmOptions, ordered: bool = False, progress: bool = True
+) -> SfmResult:
+    """Features, matches and the largest incremental model of the images in `image_dir`.
 
+    groups: image names, one list per camera (the images of a list share their intrinsics).
     work: a scratch folder (the COLMAP database and pair lists go there). ordered: the names are
     in capture order (video frames), which the auto matcher uses. Raises DatasetError when no
     model of MIN_MODEL_SIZE images could be built.
@@ -169,13 +174,14 @@ def run_sfm(image_dir: Path, names: list[str], work: Path, opt: SfmOptions, orde
         raise DatasetError(f"unknown camera model '{opt.camera_model}' (have {', '.join(CAMERA_MODELS)})")
     pycolmap.logging.minloglevel = 2  # errors only: stages report through the progress bars
     pycolmap.set_random_seed(int(opt.seed))
+    names = [n for group in groups for n in group]
     matcher = resolve_matcher(opt.matcher, len(names), ordered)
     work.mkdir(parents=True, exist_ok=True)
     db = work / "database.db"
     pycolmap.Database.open(db).close()
     seconds: dict[str, float] = {}
     start = time.perf_counter()
-    mean_kp = _extract(pycolmap, db, image_dir, names, opt, progress)
+    mean_kp = _extract(pycolmap, db, image_dir, groups, opt, progress)
     seconds["features"] = time.perf_counter() - start
     start = time.perf_counter()
     pairs = _pairs(pycolmap, db, matcher, opt)
