@@ -1,4 +1,4 @@
-"""Image metrics of the evaluation protocol (DESIGN.md section 3): images in [0, 1], per view.
+"""Image metrics of the evaluation protocol (docs/design.md, "Evaluation protocol"): images in [0, 1], per view.
 
 PSNR = -10 log10(MSE). SSIM (Wang et al. 2004) with an 11x11 Gaussian window, sigma = 1.5,
 K = (0.01, 0.03), data range 1, population (not sample) covariance, computed per channel and

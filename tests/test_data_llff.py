@@ -74,11 +74,12 @@ def test_llff_scene_projection_bounds_and_splits(tmp_path):
     u = c.cx[5].item() + c.fx[5].item() * x_cam[0] / -x_cam[2]
     v = c.cy[5].item() - c.fy[5].item() * x_cam[1] / -x_cam[2]
     assert (u, v) == pytest.approx((4.0 + 10.0 * a / d, 3.0 + 10.0 * b / d), abs=1e-5)
-    # The aabb is the box of the frusta between near and far: the image corners (pixel edges of
-    # the 8x6 images, focal 10) at both depths of every view, along the camera's -z.
+    # The aabb is the box of the cameras and their frusta between near and far: the camera centres
+    # and the image corners (pixel edges of the 8x6 images, focal 10) at both depths of every view.
     points = []
     for i in range(n):
         m = c.c2w[i].double().numpy()
+        points.append(m[:3, 3])
         for depth in bounds[i]:
             for px, py in ((0, 0), (8, 0), (0, 6), (8, 6)):
                 d_cam = np.array([(px - 4.0) / 10.0, -(py - 3.0) / 10.0, -1.0])

@@ -19,7 +19,7 @@ def test_constant_density_opacity():
     length = n * dt
     torch.testing.assert_close(out["opacity"], torch.tensor([1 - math.exp(-sigma0 * length)], dtype=f64), rtol=1e-8, atol=0)
     torch.testing.assert_close(out["rgb"], 0.25 * out["opacity"][:, None].expand(1, 3))
-    # T_i = exp(-sum_{j<i} sigma_j delta_j) (DESIGN.md section 2)
+    # T_i = exp(-sum_{j<i} sigma_j delta_j) (docs/design.md, "NeRF")
     _, trans, _ = render_weights(sigma, t, far_delta=dt)
     torch.testing.assert_close(trans[0], torch.exp(-sigma0 * dt * torch.arange(n, dtype=f64)), rtol=1e-8, atol=0)
 

@@ -35,8 +35,9 @@ def test_report_holds_config_metrics_protocol_and_plots(run_dir):
     assert report["method"] == "nerf" and report["steps"] == metrics["final"]["step"] == 30
     assert report["final"]["psnr"] == metrics["final"]["psnr"]
     assert report["train_seconds"] == metrics["final"]["train_seconds"]
-    assert report["config"]["model"] == config["model"] and report["config"]["train"] == config["train"]
-    assert report["dataset"]["path"] == config["data"]
+    assert report["config"] == config["config"]  # the whole config tree
+    assert report["dataset"]["path"] == config["config"]["data"]["path"]
+    assert report["final"]["split"] == "val"  # the synthetic scene has a val split
     assert [h["step"] for h in report["history"]] == [15, 30]
     for key in ("psnr_vs_time", "loss", "val_grid"):
         w, h = png_size(run_dir / report["plots"][key])
@@ -72,7 +73,7 @@ def test_report_without_val_images_or_data_notes_it(run_dir, tmp_path):
     shutil.copytree(run_dir, copy)
     shutil.rmtree(copy / "val")
     config = json.loads((copy / "config.json").read_text())
-    config["data"] = str(tmp_path / "moved-away")
+    config["config"]["data"]["path"] = str(tmp_path / "moved-away")
     (copy / "config.json").write_text(json.dumps(config))
     write_report(copy)
     report = json.loads((copy / "report.json").read_text())
@@ -86,8 +87,8 @@ def test_ngp_train_writes_the_report(run_dir, tmp_path):
     data = run_dir.parent / "scene"
     out = tmp_path / "trained"
     sets = []
-    for key in ("depth", "width", "skip_layer", "n_coarse", "n_fine", "rays", "val_views"):
-        sets += ["--set", f"{key}={TINY_NERF[key]}"]
+    for key, value in TINY_NERF.items():
+        sets += ["--set", f"{key}={value}"]
     assert main(["train", str(data), "--method", "nerf", *sets, "--steps", "4", "--out", str(out),
                  "--no-progress"]) == 0
     report = json.loads((out / "report.json").read_text())
@@ -110,7 +111,7 @@ def test_ngp_runs_lists_runs_with_metrics(run_dir, tmp_path, capsys):
     table = capsys.readouterr().out.splitlines()
     assert table[0].split()[:6] == ["run", "method", "data", "steps", "minutes", "val"]
     done = next(line for line in table if line.startswith("done"))
-    assert "nerf" in done and "scene" in done and f"{psnr:.2f}" in done
+    assert "nerf" in done and "scene" in done and f"{psnr:.2f}" in done and " val " in done
     assert any(line.startswith("group/unfinished") and "30*" in line for line in table)
     assert main(["runs", str(root), "--json"]) == 0
     assert {r["name"] for r in json.loads(capsys.readouterr().out)} == {"done", "group/unfinished"}

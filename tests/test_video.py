@@ -12,9 +12,11 @@ from tiny_run import make_tiny_run
 
 from ngpkit.cli import main
 from ngpkit.errors import NgpError, RunError
-from ngpkit.export.camera_path import load_camera_path, make_path, path_bounds
-from ngpkit.export.video import DepthColors, Mp4Writer, parse_outputs
-from ngpkit.run import open_run
+from ngpkit.cameras.path_file import load_camera_path
+from ngpkit.cameras.paths import make_path, path_bounds
+from ngpkit.export.video import Mp4Writer, parse_outputs
+from ngpkit.imsave import DepthColors
+from ngpkit.runs import open_run
 
 
 @pytest.fixture(scope="module")
@@ -34,9 +36,10 @@ def test_orbit_mp4_for_each_output_matches_direct_renders(run_dir, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["orbit.cameras.json", "orbit.mp4", "orbit_depth.mp4",
                                                           "orbit_opacity.mp4"]  # no temporary files left
     # the video holds what the model renders from those cameras (up to H.264 loss)
-    _, task, scene = open_run(run_dir)
-    cams, _ = make_path("orbit", scene, 6, res=20, even=True)
-    near, far = path_bounds(scene, cams)
+    opened = open_run(run_dir)
+    task, rig = opened.task, opened.scene.rig()
+    cams, _ = make_path("orbit", rig, 6, res=20, even=True)
+    near, far = path_bounds(rig, cams)
     video = iio.imread(out).astype(np.float64) / 255.0
     for k in (0, 3):
         direct = task.render_camera(cams, k, float(near[k]), float(far[k]))["rgb"]
@@ -70,8 +73,8 @@ def test_saved_camera_path_re_renders_as_file_path(run_dir, tmp_path):
     a, b = iio.imread(first), iio.imread(second)
     assert a.shape == b.shape == (4, 16, 16, 3)
     assert iio.immeta(second)["fps"] == pytest.approx(12.0)
-    _, _, scene = open_run(run_dir)
-    cams, fps = load_camera_path(tmp_path / "a.cameras.json", scene)
+    rig = open_run(run_dir).scene.rig()
+    cams, fps = load_camera_path(tmp_path / "a.cameras.json", rig)
     assert fps == 12.0 and len(cams) == 4
 
 

@@ -22,7 +22,7 @@ import pytest
 from PIL import Image
 from tiny_run import TINY_NERF, make_tiny_run
 
-from ngpkit.run import open_run
+from ngpkit.runs import open_run
 from ngpkit.viewer.server import FairLock, ViewerState, make_server, start_in_thread, url_of
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,8 +35,9 @@ def run_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(run_dir):
-    info, task, scene = open_run(run_dir)
-    srv = make_server(ViewerState(task, scene, title="tiny", method=info.method.name), "127.0.0.1", 0)
+    opened = open_run(run_dir)
+    srv = make_server(ViewerState(opened.task, opened.scene.rig(), title="tiny", method=opened.info.method.name),
+                      "127.0.0.1", 0)
     start_in_thread(srv)
     yield srv
     srv.shutdown()
@@ -76,8 +77,9 @@ def test_render_endpoint_over_http(server):
 
 def test_render_endpoint_accepts_c2w_and_rejects_bad_queries(server, run_dir):
     base = url_of(server)
-    _, task, scene = open_run(run_dir)
-    state = ViewerState(task, scene)
+    opened = open_run(run_dir)
+    task, scene = opened.task, opened.scene
+    state = ViewerState(task, scene.rig())
     c2w = state.orbit_c2w(40.0, 10.0, state.radius)
     query = ",".join(f"{v:.9g}" for v in c2w.reshape(-1))
     status, _, by_matrix = get(base + f"api/render?c2w={query}&w=16&h=16")
@@ -165,7 +167,7 @@ def test_fair_lock_hands_over_in_arrival_order():
 def test_trainer_holds_the_step_lock_during_each_step(run_dir):
     import torch
 
-    from ngpkit.train import TrainConfig, Trainer
+    from tiny_run import trainer
 
     class CountingLock:
         def __init__(self):
@@ -180,7 +182,7 @@ def test_trainer_holds_the_step_lock_during_each_step(run_dir):
         def __exit__(self, *exc):
             self.held = False
 
-    _, task, _ = open_run(run_dir)
+    task = open_run(run_dir).task
     held_during_step = []
     original = task.train_step
 
@@ -190,8 +192,9 @@ def test_trainer_holds_the_step_lock_during_each_step(run_dir):
 
     task.train_step = step
     lock = CountingLock()
-    config = TrainConfig(steps=5, lr=1e-3, val_every=0, progress=False, tensorboard=False, checkpoint_every=0)
-    Trainer(task, config, run_dir.parent / "locked", step_lock=lock).fit()
+    locked = trainer(task, run_dir.parent / "locked", 5)
+    locked.step_lock = lock
+    locked.fit()
     assert held_during_step == [True] * 5
     assert lock.entered == 6  # five steps and the final validation
     assert torch.is_grad_enabled()
@@ -200,8 +203,8 @@ def test_trainer_holds_the_step_lock_during_each_step(run_dir):
 def test_train_with_live_viewer(run_dir, tmp_path):
     data = run_dir.parent / "scene"
     sets = []
-    for key in ("depth", "width", "skip_layer", "n_coarse", "n_fine", "rays", "val_views"):
-        sets += ["--set", f"{key}={TINY_NERF[key]}"]
+    for key, value in TINY_NERF.items():
+        sets += ["--set", f"{key}={value}"]
     cmd = [sys.executable, "-m", "ngpkit.cli", "train", str(data), "--method", "nerf", *sets, "--steps", "100000",
            "--out", str(tmp_path / "live"), "--no-progress", "--view", "--port", "0"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -234,7 +237,7 @@ def test_train_with_live_viewer(run_dir, tmp_path):
         assert "interrupted at step" in rest and "press Ctrl-C" in rest, rest
         assert get(url + "api/render?az=10&el=20&w=8&h=8")[0] == 200  # still serving the trained model
         proc.send_signal(signal.SIGINT)  # ... and the viewer
-        assert proc.wait(timeout=30) == 0
+        assert proc.wait(timeout=30) == 130  # the training was interrupted (its checkpoint saved)
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -174,18 +174,17 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
     train_views = f"  views: {len(session.scene.train_indices())} train" if session.scene is not None else ""
     print(f"run: {session.run_dir}  method: {method.name}{train_views}", flush=True)
     summary = session.fit()
-    if not summary:
-        return 130
-    shown = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items())
-    print(f"done: {shown}")
-    from ngpkit.report import write_report
+    if summary:
+        shown = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items())
+        print(f"done: {shown}")
+        from ngpkit.report import write_report
 
-    print(f"report: {write_report(session.run_dir)}")
+        print(f"report: {write_report(session.run_dir)}")
     if server is not None:
         from ngpkit.commands.view import wait_until_interrupted
 
-        wait_until_interrupted(server)
-    return 0
+        wait_until_interrupted(server)  # keeps serving the trained (or interrupted) model
+    return 0 if summary else 130  # an interrupted run exits 130, after its checkpoint is saved
 
 
 def _leaf_values(config: Any) -> dict[str, Any]:

@@ -2,7 +2,7 @@
 
     gamma(p) = (p, sin(2^0 s p), cos(2^0 s p), ..., sin(2^(L-1) s p), cos(2^(L-1) s p))
 
-with s = pi as written in the paper (DESIGN.md section 2). The original NeRF code omits pi
+with s = pi as written in the paper (docs/design.md, "NeRF"). The original NeRF code omits pi
 (s = 1) and feeds raw world coordinates; pass ``scale=1.0`` to reproduce that. With s = pi the
 lowest band has period 2, so inputs are expected roughly in [-1, 1] (the task normalises points).
 

@@ -116,7 +116,7 @@ class NeRFField(nn.Module):
         """Density and colour at ``points``.
 
         ``sigma_noise_std`` adds N(0, std^2) noise to the raw density before the activation, the
-        regulariser the original code uses during training on real (LLFF) scenes.
+        regulariser the original code uses during training on real forward-facing scenes.
         """
         if points.shape[-1] != 3:
             raise ValueError(f"NeRFField: points must be (..., 3), got {tuple(points.shape)}")

@@ -1,4 +1,4 @@
-"""The Instant-NGP radiance field (Müller et al. 2022, §5.4 / DESIGN.md §2).
+"""The Instant-NGP radiance field (Müller et al. 2022, §5.4; docs/design.md, "Instant-NGP").
 
 Points in the unit cube [0, 1]^3 -> position encoding (hash grid by default) -> density MLP
 (one hidden layer of 64, 16 outputs; the first is log-density, activated with a truncated exp)
@@ -20,7 +20,7 @@ from ngpkit.ops.mlp import fused_mlp
 
 
 class TruncExp(torch.autograd.Function):
-    """exp(x) whose gradient is clamped at exp(15), as instant-ngp, so one bad step cannot explode."""
+    """exp(x) whose gradient is clamped at exp(15), as the official Instant-NGP code, so one bad step cannot explode."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor) -> torch.Tensor:

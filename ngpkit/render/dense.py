@@ -6,7 +6,7 @@ the original code:
     T_i     = prod_{j<i} (1 - alpha_j + 1e-10)       (exclusive cumulative product)
     w_i     = T_i alpha_i,   C = sum_i w_i c_i,   depth = sum_i w_i t_i,   opacity = sum_i w_i
 
-and a background colour b composited as C + (1 - opacity) b (white for Blender scenes).
+and a background colour b composited as C + (1 - opacity) b (e.g. white for objects rendered on white).
 This is NeRF's dense path ((R, S) samples per ray); packed samples of marching samplers go
 through `ngpkit.render.packed` (both implement the same quadrature).
 ``depth`` is the expected termination depth without renormalisation (as in the original code);

@@ -35,7 +35,7 @@ class SceneData:
     """The posed images to train on and how to read them."""
 
     path: str = ""
-    """Dataset folder (Blender, instant-ngp, LLFF or COLMAP), or a transforms json / poses_bounds.npy."""
+    """Dataset folder or file, in any registered format (`ngp data info` says which)."""
     downscale: Annotated[int, alias("--downscale")] = 1
     """Downscale the images by this integer factor (intrinsics follow)."""
     strict: Annotated[bool, alias("--strict")] = False
@@ -43,7 +43,7 @@ class SceneData:
     scene_kind: Annotated[SceneKind, alias("--scene-kind")] = "auto"
     """What the scene is; auto: detected from the cameras (see `ngp data info`)."""
     background: Annotated[Background, alias("--background")] = "auto"
-    """What transparent pixels mean; auto: the dataset's convention (white for Blender)."""
+    """What transparent pixels mean; auto: the dataset's own convention."""
     train_views: int | None = None
     """Keep only this many evenly spaced training views (NeRF's 25 / 50 image ablations)."""
 

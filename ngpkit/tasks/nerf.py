@@ -64,7 +64,7 @@ class NerfSampler:
     perturb: bool = True
     """Jitter the stratified samples in training."""
     raw_noise_std: float | None = None
-    """N(0, std^2) on raw density in training; None: 1 in NDC (the original code's LLFF setting), else 0."""
+    """N(0, std^2) on raw density in training; None: 1 in NDC (the original code's forward-facing setting), else 0."""
     pass_samples: int | None = None
     """Samples per forward/backward pass (a larger batch is split, gradients summed); None: 2^18 CPU, 2^21 CUDA."""
 
@@ -125,7 +125,7 @@ class NerfTask(RadianceTask):
         kwargs = dict(pos_freqs=model.pos_freqs, dir_freqs=model.dir_freqs, depth=model.depth, width=model.width,
                       skip=() if model.skip_layer < 0 else (model.skip_layer,), use_viewdirs=model.use_viewdirs,
                       compute_dtype=torch.bfloat16 if model.precision == "bf16" else torch.float32)
-        # the original code's regulariser for real (LLFF) scenes
+        # the original code's regulariser for real forward-facing scenes
         self.raw_noise_std = (1.0 if self.ndc else 0.0) if sampler.raw_noise_std is None else sampler.raw_noise_std
         # rays per rendering chunk: about 2^18 samples, so a chunk of the 8x256 MLP's activations
         # stays near a gigabyte whatever the image size

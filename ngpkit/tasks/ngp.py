@@ -1,7 +1,7 @@
 """Instant-NGP for radiance fields (Müller et al. 2022; docs/design.md, "Instant-NGP").
 
 The scene is normalised into the unit cube (`ngpkit.data.normalize.unit_cube_normalization`:
-Blender x / 3 + 0.5 as instant-ngp; scenes that state a larger extent get one occupancy cascade
+an object in [-1.5, 1.5]^3 becomes x / 3 + 0.5; scenes that state a larger extent get one occupancy cascade
 per power of two of it). Each step marches a batch of rays through the cascaded occupancy grid
 into packed samples, renders them with the packed renderer, and takes an L2 loss against the
 pixels under the scene's background rule (a random colour per ray for RGBA data by default). The
@@ -125,8 +125,8 @@ PRESETS: dict[str, dict] = {
 
 
 def n_cascades_for(scene: Scene) -> int:
-    """One cascade per power of two of the scene's stated extent (instant-ngp's aabb_scale;
-    cascade 0 is the unit cube), else 1."""
+    """One cascade per power of two of the scene's stated extent (`Scene.extent_scale`; cascade 0
+    is the unit cube), else 1."""
     return max(1, int(math.ceil(math.log2(max(scene.extent_scale or 1.0, 1.0)))) + 1)
 
 
@@ -225,7 +225,7 @@ class NgpTask(RadianceTask):
                             background=bg)
         loss = torch.mean((out.rgb - target) ** 2)
         n_samples = samples.n_samples
-        # Adapt the ray count toward the target sample count (instant-ngp's batch-size rule).
+        # Adapt the ray count toward the target sample count (the paper's batch-size rule).
         per_ray = max(n_samples / max(origins.shape[0], 1), 1.0)
         self.n_rays = int(min(max(self.target_samples / per_ray, sampler.min_rays), sampler.max_rays))
         mse = float(loss.detach())
