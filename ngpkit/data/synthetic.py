@@ -13,6 +13,11 @@ camera_angle_x and per-frame file_path ("./train/r_0", no extension) and transfo
 float32 depth map per view (`depth_path`, .npy, H x W): the distance along the unit ray through
 the pixel centre to the first surface, 0 where that ray misses (json key depth_type
 "ray_distance").
+
+`textured=True` (for structure-from-motion tests such as `ngp process`) multiplies every albedo
+by a strong multi-octave colour value noise in world coordinates and puts the scene inside an
+opaque, noise-textured backdrop sphere of radius BACKDROP_RADIUS, so SIFT finds features
+everywhere and every pixel is opaque; the default (untextured) output is unchanged.
 """
 
 from __future__ import annotations
@@ -36,6 +41,9 @@ AMBIENT, DIFFUSE = 0.3, 0.7
 _EPS = 1e-6  # smallest accepted hit distance
 _SHADOW_OFFSET = 1e-4  # shadow rays start this far off the surface
 _CHUNK = 1 << 16  # rays traced at once (keeps temporaries in cache)
+BACKDROP_RADIUS = 6.0  # textured scenes: an opaque sphere around everything, cameras inside
+_NOISE_CELLS = ((0.2, 0.45), (0.08, 0.33), (0.04, 0.22))  # (cell size, weight) of the octaves
+_BACKDROP_CELL_SCALE = 2.0  # the backdrop is seen from about twice as far as the primitives
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -148,6 +156,43 @@ def _albedo(material: int, p: np.ndarray) -> np.ndarray:
     return np.broadcast_to(np.asarray(_PLAIN[material]), p.shape)
 
 
+def _lattice_hash(i: np.ndarray) -> np.ndarray:
+    """Three values in [0, 1] per integer lattice point i [..., 3] (bits of one integer hash)."""
+    n = (i[..., 0] * 73856093) ^ (i[..., 1] * 19349663) ^ (i[..., 2] * 83492791)
+    n = (n ^ (n >> 13)) * 1274126177
+    n = n ^ (n >> 16)
+    return np.stack([(n >> s) & 0xFFFF for s in (0, 16, 32)], axis=-1).astype(np.float64) / 65535.0
+
+
+def _value_noise(p: np.ndarray, cell: float) -> np.ndarray:
+    """Smoothly interpolated colour lattice noise [N, 3] in [0, 1] at points p [N, 3]."""
+    q = p / cell
+    base = np.floor(q).astype(np.int64)
+    f = q - base
+    f = f * f * (3.0 - 2.0 * f)
+    out = np.zeros((len(p), 3))
+    for corner in np.ndindex(2, 2, 2):
+        c = np.asarray(corner)
+        w = np.prod(np.where(c == 1, f, 1.0 - f), axis=-1)
+        out += w[:, None] * _lattice_hash(base + c)
+    return out
+
+
+def texture(p: np.ndarray, cell_scale: float = 1.0) -> np.ndarray:
+    """Multi-octave colour noise [N, 3] in [0, 1] at world points p [N, 3] (textured scenes)."""
+    rgb = sum(weight * _value_noise(p, cell * cell_scale) for cell, weight in _NOISE_CELLS)
+    return np.clip((rgb - 0.5) * 2.5 + 0.5, 0.0, 1.0)  # octave sums cluster about 0.5: stretch
+
+
+def _backdrop(o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance to and colour of the textured backdrop sphere for rays starting inside it."""
+    b = np.einsum("ij,ij->i", o, d)
+    c = np.einsum("ij,ij->i", o, o) - BACKDROP_RADIUS**2
+    t = -b + np.sqrt(np.maximum(b * b - c, 0.0))
+    rgb = 0.1 + 0.85 * texture(o + t[:, None] * d, _BACKDROP_CELL_SCALE)
+    return t, rgb
+
+
 def _normals(p: np.ndarray, prim: np.ndarray) -> np.ndarray:
     n = np.zeros_like(p)
     for k, (c, r, _) in enumerate(SPHERES):
@@ -168,7 +213,7 @@ def _material_of(prim: np.ndarray) -> np.ndarray:
     return table[prim]  # prim -1 picks the trailing -1
 
 
-def _trace_chunk(o: np.ndarray, d: np.ndarray):
+def _trace_chunk(o: np.ndarray, d: np.ndarray, textured: bool = False):
     t, prim = _first_hit(o, d)
     hit = prim >= 0
     normal = np.zeros_like(o)
@@ -191,6 +236,8 @@ def _trace_chunk(o: np.ndarray, d: np.ndarray):
             sel = mat == m
             if sel.any():
                 albedo = _albedo(m, p[sel])
+                if textured:
+                    albedo = np.clip(albedo * (0.25 + 1.1 * texture(p[sel])), 0.0, 1.0)
                 spec = ks * n_dot_h[sel] ** shininess * (n_dot_l[sel] > 0)
                 colour[sel] = albedo * (AMBIENT + DIFFUSE * n_dot_l[sel, None]) + spec[:, None]
         normal[hit] = n
@@ -207,8 +254,9 @@ def _bounding_radius() -> float:
 _BOUND = _bounding_radius()  # every primitive lies inside this sphere around the origin
 
 
-def _trace_culled(o: np.ndarray, d: np.ndarray):
-    """`_trace_chunk` on only the rays that reach the scene's bounding sphere."""
+def _trace_culled(o: np.ndarray, d: np.ndarray, textured: bool = False):
+    """`_trace_chunk` on only the rays that reach the scene's bounding sphere (textured: the
+    other rays, and those that miss, end on the backdrop)."""
     b = np.einsum("ij,ij->i", o, d)
     reach = (b * b - np.einsum("ij,ij->i", o, o) + _BOUND * _BOUND >= 0.0) & (
         (b < 0.0) | (np.einsum("ij,ij->i", o, o) <= _BOUND * _BOUND)
@@ -216,24 +264,33 @@ def _trace_culled(o: np.ndarray, d: np.ndarray):
     t = np.full(len(o), np.inf)
     normal, rgb, alpha = np.zeros_like(o), np.zeros_like(o), np.zeros(len(o))
     if reach.any():
-        t[reach], normal[reach], rgb[reach], alpha[reach] = _trace_chunk(o[reach], d[reach])
+        t[reach], normal[reach], rgb[reach], alpha[reach] = _trace_chunk(o[reach], d[reach], textured)
+    if textured:
+        miss = alpha == 0
+        if miss.any():
+            t[miss], rgb[miss] = _backdrop(o[miss], d[miss])
+            normal[miss] = -d[miss]
+            alpha[miss] = 1.0
     return t, normal, rgb, alpha
 
 
-def trace(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def trace(
+    origins: np.ndarray, dirs: np.ndarray, textured: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Ray-trace the scene: for rays [..., 3] return the distance t [...] to the first surface
     along the *normalized* direction (inf on a miss), the outward unit normal [..., 3], the
     shaded colour rgb [..., 3] in [0, 1] and alpha [...] (1 on a hit, 0 on a miss; normal and
-    rgb are 0 there)."""
+    rgb are 0 there). textured: the noise-textured variant, where every ray ends on a surface
+    (the backdrop when it misses the primitives), so alpha is 1."""
     o = np.asarray(origins, dtype=np.float64)
     d = np.asarray(dirs, dtype=np.float64)
     o, d = np.broadcast_arrays(o, d)
     shape = o.shape[:-1]
     o, d = o.reshape(-1, 3), d.reshape(-1, 3)
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    outs = [_trace_culled(o[s : s + _CHUNK], d[s : s + _CHUNK]) for s in range(0, len(o), _CHUNK)]
+    outs = [_trace_culled(o[s : s + _CHUNK], d[s : s + _CHUNK], textured) for s in range(0, len(o), _CHUNK)]
     if not outs:
-        outs = [_trace_culled(o, d)]
+        outs = [_trace_culled(o, d, textured)]
     t, n, rgb, a = (np.concatenate(parts) for parts in zip(*outs))
     return t.reshape(shape), n.reshape(*shape, 3), rgb.reshape(*shape, 3), a.reshape(shape)
 
@@ -272,7 +329,7 @@ def _camera_dirs(res: int, focal: float, offsets: list[tuple[float, float]]) -> 
     return np.stack(out)
 
 
-def render_view(c2w: np.ndarray, res: int, supersample: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def render_view(c2w: np.ndarray, res: int, supersample: int = 2, textured: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """RGBA uint8 [res, res, 4] (straight alpha, supersample^2 rays per pixel) and float32 depth
     [res, res] (ray distance through the pixel centre, 0 on a miss) of one view."""
     focal = 0.5 * res / math.tan(0.5 * CAMERA_ANGLE_X)
@@ -280,7 +337,7 @@ def render_view(c2w: np.ndarray, res: int, supersample: int = 2) -> tuple[np.nda
     offsets = [(ox, oy) for oy in grid for ox in grid] + [(0.5, 0.5)]
     d_cam = _camera_dirs(res, focal, offsets)
     dirs = d_cam.reshape(-1, 3) @ c2w[:3, :3].T
-    t, _, rgb, alpha = trace(np.broadcast_to(c2w[:3, 3], dirs.shape), dirs)
+    t, _, rgb, alpha = trace(np.broadcast_to(c2w[:3, 3], dirs.shape), dirs, textured)
     s = len(offsets) - 1
     t = t.reshape(s + 1, res, res)
     rgb = rgb.reshape(s + 1, res, res, 3)[:s]
@@ -311,8 +368,11 @@ def _is_replaceable(path: Path) -> bool:
     return path.is_dir() and (not any(path.iterdir()) or (path / "transforms_train.json").is_file())
 
 
-def generate(out: Path, res: int = 64, views: int = 24, seed: int = 0) -> Path:
+def generate(out: Path, res: int = 64, views: int = 24, seed: int = 0, textured: bool = False) -> Path:
     """Write the dataset to `out` (replacing an earlier dataset there) and return `out`.
+
+    textured: the noise-textured scene inside a backdrop (see the module docstring), for tests
+    of structure from motion.
 
     Everything is written into a temporary sibling directory that is renamed into place at the
     end, so an interrupted run never leaves a partial dataset. Same arguments, same bytes.
@@ -331,7 +391,7 @@ def generate(out: Path, res: int = 64, views: int = 24, seed: int = 0) -> Path:
             (tmp / split).mkdir()
             frames = []
             for k, view in enumerate(indices):
-                rgba, depth = render_view(poses[view], res)
+                rgba, depth = render_view(poses[view], res, textured=textured)
                 Image.fromarray(rgba, "RGBA").save(tmp / split / f"r_{k}.png")
                 np.save(tmp / split / f"r_{k}_depth.npy", depth)
                 frames.append(

@@ -93,7 +93,9 @@ def _write_one(path: Path, dest: Path) -> InputImage:
                     name = path.stem + ".png"
                     upright.save(dest / name, "PNG")
             camera = _exif_camera(img)
-    except (OSError, ValueError, SyntaxError, UnidentifiedImageError) as exc:
+    except UnidentifiedImageError:
+        raise DatasetError(f"{path}: unreadable image (not a format PIL decodes); fix or remove it") from None
+    except (OSError, ValueError, SyntaxError) as exc:
         raise DatasetError(f"{path}: unreadable image ({exc}); fix or remove it") from None
     return InputImage(name=name, source=path, width=int(size[0]), height=int(size[1]), exif_camera=camera)
 

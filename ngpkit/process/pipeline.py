@@ -136,7 +136,7 @@ def process_images(
             images = prepare_images(paths, tmp / IMAGES_DIR, options.single_camera, progress)
         names = [im.name for im in images]
         groups = camera_groups(images, options.single_camera)
-        result = run_sfm(tmp / IMAGES_DIR, groups, tmp / WORK_DIR, options, ordered=False, progress=progress)
+        result = run_sfm(tmp / IMAGES_DIR, groups, tmp / WORK_DIR, options, False, progress, source)
         check_registered(source, names, result.reconstruction, min_registered)
         report = _finish("images", source, out, tmp, names, result, seconds, found, options=options, min_registered=min_registered)
     report["warnings"] = _messages(found)
@@ -163,7 +163,7 @@ def process_video(
         if len(kept) < MIN_IMAGES:
             raise DatasetError(f"{video}: only {len(kept)} frame(s) kept; need {MIN_IMAGES} or more (raise --frames or --fps)")
         names = [f.name for f in kept]
-        result = run_sfm(tmp / IMAGES_DIR, [names], tmp / WORK_DIR, options, ordered=True, progress=progress)
+        result = run_sfm(tmp / IMAGES_DIR, [names], tmp / WORK_DIR, options, True, progress, video)
         check_registered(video, names, result.reconstruction, min_registered)
         report = _finish(
             "video", video, out, tmp, names, result, seconds, found, options=options, min_registered=min_registered,

@@ -67,7 +67,9 @@ def _bar(total: int, desc: str, unit: str, progress: bool):
     return tqdm(total=total, desc=desc, unit=unit, disable=not progress, dynamic_ncols=True)
 
 
-def _extract(pycolmap, db: Path, image_dir: Path, groups: list[list[str]], opt: SfmOptions, progress: bool) -> float:
+def _extract(
+    pycolmap, db: Path, image_dir: Path, source: Path, groups: list[list[str]], opt: SfmOptions, progress: bool
+) -> float:
     mode = pycolmap.CameraMode.SINGLE
     names = [n for group in groups for n in group]
     reader = pycolmap.ImageReaderOptions()
@@ -94,7 +96,7 @@ def _extract(pycolmap, db: Path, image_dir: Path, groups: list[list[str]], opt: 
         mean = database.num_keypoints() / max(database.num_images(), 1)
     if missing:
         raise DatasetError(
-            f"{image_dir / missing[0]}: no SIFT features found" + (f" (and in {len(missing) - 1} more)" if len(missing) > 1 else "")
+            f"{source}: {missing[0]}: no SIFT features found" + (f" (and in {len(missing) - 1} more)" if len(missing) > 1 else "")
             + "; is it blank or out of focus?"
         )  # fmt: skip
     return mean
@@ -133,7 +135,8 @@ def _match(pycolmap, db: Path, work: Path, pairs: list[tuple[str, str]], opt: Sf
             )  # fmt: skip
             bar.update(len(part))
     with pycolmap.Database.open(db) as database:
-        return int(database.num_verified_image_pairs())
+        _, geometries = database.read_two_view_geometries()
+        return sum(1 for g in geometries if len(g.inlier_matches) > 0)
 
 
 def _map(pycolmap, db: Path, image_dir: Path, work: Path, count: int, opt: SfmOptions, progress: bool) -> list:
@@ -159,14 +162,21 @@ def _map(pycolmap, db: Path, image_dir: Path, work: Path, count: int, opt: SfmOp
 
 
 def run_sfm(
-    image_dir: Path, groups: list[list[str]], work: Path, opt: SfmOptions, ordered: bool = False, progress: bool = True
+    image_dir: Path,
+    groups: list[list[str]],
+    work: Path,
+    opt: SfmOptions,
+    ordered: bool = False,
+    progress: bool = True,
+    source: Path | None = None,
 ) -> SfmResult:
     """Features, matches and the largest incremental model of the images in `image_dir`.
 
     groups: image names, one list per camera (the images of a list share their intrinsics).
     work: a scratch folder (the COLMAP database and pair lists go there). ordered: the names are
-    in capture order (video frames), which the auto matcher uses. Raises DatasetError when no
-    model of MIN_MODEL_SIZE images could be built.
+    in capture order (video frames), which the auto matcher uses. source: what errors name (the
+    user's folder or video; default image_dir). Raises DatasetError when no model of
+    MIN_MODEL_SIZE images could be built.
     """
     import pycolmap
 
@@ -174,6 +184,7 @@ def run_sfm(
         raise DatasetError(f"unknown camera model '{opt.camera_model}' (have {', '.join(CAMERA_MODELS)})")
     pycolmap.logging.minloglevel = 2  # errors only: stages report through the progress bars
     pycolmap.set_random_seed(int(opt.seed))
+    source = image_dir if source is None else source
     names = [n for group in groups for n in group]
     matcher = resolve_matcher(opt.matcher, len(names), ordered)
     work.mkdir(parents=True, exist_ok=True)
@@ -181,7 +192,7 @@ def run_sfm(
     pycolmap.Database.open(db).close()
     seconds: dict[str, float] = {}
     start = time.perf_counter()
-    mean_kp = _extract(pycolmap, db, image_dir, groups, opt, progress)
+    mean_kp = _extract(pycolmap, db, image_dir, source, groups, opt, progress)
     seconds["features"] = time.perf_counter() - start
     start = time.perf_counter()
     pairs = _pairs(pycolmap, db, matcher, opt)
@@ -192,7 +203,7 @@ def run_sfm(
     seconds["mapping"] = time.perf_counter() - start
     if not models:
         raise DatasetError(
-            f"{image_dir}: structure from motion found no model of {MIN_MODEL_SIZE} or more images "
+            f"{source}: structure from motion found no model of {MIN_MODEL_SIZE} or more images "
             f"({verified} of {len(pairs)} image pairs matched with {matcher} matching); "
             + ADVICE
         )
