@@ -86,14 +86,15 @@ def check(run_dir: Path, timeout: float = 60.0) -> list[str]:
     from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.common.action_chains import ActionChains
 
-    from ngpkit.run import open_run
+    from ngpkit.runs import open_run
     from ngpkit.viewer.server import ViewerState, make_server, start_in_thread, url_of
 
     found = find_browser()
     if found is None:
         raise AssertionError("chromium and chromedriver are not installed")
-    info, task, scene = open_run(run_dir)
-    server = make_server(ViewerState(task, scene, title=run_dir.name, method=info.method.name), "127.0.0.1", 0)
+    opened = open_run(run_dir)
+    state = ViewerState(opened.task, opened.scene.rig(), title=run_dir.name, method=opened.info.method.name)
+    server = make_server(state, "127.0.0.1", 0)
     start_in_thread(server)
     log = [f"viewer at {url_of(server)}"]
     scratch = tempfile.TemporaryDirectory(prefix="ngp-chromium-")  # profile and temp files, removed after

@@ -27,8 +27,8 @@ from ngpkit.data.splits import limit_train_views
 from ngpkit.data.synthetic import CAMERA_ANGLE_X, generate, render_view
 from ngpkit.errors import RunError
 from ngpkit.fields.nerf import NeRFField
-from ngpkit.lpips import lpips_available
-from ngpkit.metrics import psnr
+from ngpkit.lpips import lpips_alex, lpips_available
+from ngpkit.metrics import psnr, ssim
 from ngpkit.runio import load_checkpoint
 from ngpkit.runs import open_run, read_run
 from ngpkit.tasks import build_config, get_method
@@ -264,9 +264,10 @@ def test_eval_json_schema_and_values(trained_run, tmp_path):
         gt = np.asarray(Image.open(trained_run / "eval_test" / f"{stem}_gt.png"), np.float32) / 255
         np.testing.assert_allclose(gt, scene.image_float(int(index)), atol=0.5 / 255 + 1e-6)  # over white
         assert view["psnr"] == pytest.approx(psnr(render, gt), abs=0.05)  # saved renders are 8-bit
-        assert 0.0 < view["ssim"] < 1.0
+        flat = np.full(gt.shape, gt.mean((0, 1)), np.float32)  # the best single colour: a floor to beat
+        assert view["ssim"] == pytest.approx(ssim(render, gt), abs=0.01) and view["ssim"] > ssim(flat, gt) + 0.1
         assert (view["lpips"] is None) == (not lpips_available())
-        assert view["lpips"] is None or 0.0 < view["lpips"] < 1.0
+        assert view["lpips"] is None or view["lpips"] < lpips_alex(flat, gt) - 0.05
         assert (trained_run / "eval_test" / f"{stem}_depth.png").is_file()
     assert result["mean"]["psnr"] == pytest.approx(np.mean([v["psnr"] for v in result["views"]]))
     assert result["mean"]["ssim"] == pytest.approx(np.mean([v["ssim"] for v in result["views"]]))

@@ -111,6 +111,8 @@ def browser_missing_reason() -> str | None:
 
 def test_viewer_in_headless_browser(run_dir):
     reason = browser_missing_reason()
+    if reason and os.environ.get("NGPKIT_REQUIRE_BROWSER"):
+        pytest.fail(f"NGPKIT_REQUIRE_BROWSER is set but {reason}")
     if reason:
         pytest.skip(reason)
     out = subprocess.run([sys.executable, str(ROOT / "scripts" / "viewer_browser_check.py"), str(run_dir)],

@@ -52,12 +52,16 @@ def run(args: argparse.Namespace) -> int:
     out_dir = args.out or args.run / f"eval_{views.split}"
     with_lpips = not args.no_lpips and lpips_available()
     result = evaluate_views(opened.task, scene, views, out_dir, with_lpips=with_lpips)
+    def shown(value, missing: str = "n/a") -> str:
+        return missing if value is None else f"{value:.4f}"
+
     for v in result["views"]:
-        lp = "n/a" if v["lpips"] is None else f"{v['lpips']:.4f}"
-        print(f"{v['name']:<32} PSNR {v['psnr']:6.2f}  SSIM {v['ssim']:.4f}  LPIPS {lp}")
+        print(f"{v['name']:<32} PSNR {v['psnr']:6.2f}  SSIM {shown(v['ssim'])}  LPIPS {shown(v['lpips'])}")
     m = result["mean"]
-    lp = "unavailable" if m["lpips"] is None else f"{m['lpips']:.4f}"
-    print(f"mean over {len(views.indices)} views ({views.label}): PSNR {m['psnr']:.2f}  SSIM {m['ssim']:.4f}  LPIPS {lp}")
+    print(f"mean over {len(views.indices)} views ({views.label}): PSNR {m['psnr']:.2f}  SSIM {shown(m['ssim'])}  "
+          f"LPIPS {shown(m['lpips'], 'unavailable')}")
+    if m["ssim"] is None:
+        print("SSIM skipped: its 11x11 window needs views of at least 11 pixels on each side.")
     if not with_lpips and not args.no_lpips:
         print("LPIPS unavailable: its AlexNet weights were not found (see README, 'LPIPS').")
     elif with_lpips and m["lpips"] is None:

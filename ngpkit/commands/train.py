@@ -1,9 +1,11 @@
 """`ngp train`: train any method (Instant-NGP by default, NeRF, image or SDF fitting).
 
-The options are generated from the method's config tree by tyro (`ngp train --method M --help`
-lists every field with its default, after `--preset`); `--set KEY=VALUE` sets any field by its
-dotted (or unique bare) name, for scripts. `ngp image fit` and `ngp sdf fit` are this command
-with the method fixed.
+Options: the general ones, then every field of the method's config tree with its default (the
+defaults include --preset; `ngp train --method M --help` shows method M's). `--set KEY=VALUE` sets
+any field by its dotted or bare name, for scripts. `ngp image fit` and `ngp sdf fit` are this
+command with the method fixed.
+
+The options are generated from the config dataclasses by tyro.
 """
 
 from __future__ import annotations

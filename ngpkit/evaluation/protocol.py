@@ -12,6 +12,8 @@ from ngpkit.evaluation.views import HeldOut
 from ngpkit.imsave import save_depth_png, save_png
 from ngpkit.metrics import psnr, ssim
 
+SSIM_WINDOW = 11
+
 PROTOCOL = ("Held-out views (the dataset's val or test split; figures on training views are labelled so), "
             "rendered images in [0, 1] against the ground truth composited by the scene's background rule "
             "(white for Blender data); PSNR = -10 log10(MSE) per view, averaged over views; SSIM with an 11x11 "
@@ -22,8 +24,8 @@ PROTOCOL = ("Held-out views (the dataset's val or test split; figures on trainin
 
 def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips: bool = True) -> dict:
     """Render each view with `task.render_view`, write it (and its ground truth and depth) to
-    `out_dir`, score it. LPIPS is None without its weights or for views smaller than AlexNet's
-    31-pixel minimum."""
+    `out_dir`, score it. SSIM is None for views smaller than its 11x11 window, LPIPS without its
+    weights or for views smaller than AlexNet's 31-pixel minimum."""
     from ngpkit.lpips import MIN_SIZE, lpips_alex
 
     scored = []
@@ -35,7 +37,8 @@ def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips
         save_png(out_dir / f"{stem}.png", out["rgb"])
         save_png(out_dir / f"{stem}_gt.png", gt)
         save_depth_png(out_dir / f"{stem}_depth.png", out["depth"], out["opacity"])
-        entry = {"name": name, "psnr": psnr(out["rgb"], gt), "ssim": ssim(out["rgb"], gt)}
+        small = min(gt.shape[:2]) < SSIM_WINDOW
+        entry = {"name": name, "psnr": psnr(out["rgb"], gt), "ssim": None if small else ssim(out["rgb"], gt)}
         entry["lpips"] = lpips_alex(out["rgb"], gt) if with_lpips and min(gt.shape[:2]) >= MIN_SIZE else None
         scored.append(entry)
     mean = {}
