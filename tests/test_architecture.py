@@ -68,7 +68,7 @@ def test_every_config_field_is_a_documented_cli_option(method, capsys):
     with pytest.raises(SystemExit):
         ngp(["train", "--method", method, "--help"])
     help_text = re.sub(r"[\s│]+", " ", capsys.readouterr().out)
-    for path, (section, field) in field_paths(config).items():
+    for path in field_paths(config):
         option = "--" + path.replace("_", "-")
         assert option in help_text, option
     for section in dataclasses.fields(config):

@@ -9,6 +9,10 @@ import pytest
 import torch
 
 from ngpkit.cameras import (
+    OPENCV,
+    OPENCV_FISHEYE,
+    PINHOLE,
+    Cameras,
     all_pixel_rays,
     focal_from_fov,
     fov_from_focal,
@@ -18,7 +22,6 @@ from ngpkit.cameras import (
     project_points,
     ray_aabb,
 )
-from ngpkit.cameras import OPENCV, OPENCV_FISHEYE, PINHOLE, Cameras
 
 MODELS = {
     "pinhole": (PINHOLE, [0.0] * 6),

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from data_helpers import make_blender, pattern, write_png
 
+from ngpkit.cameras import PINHOLE
 from ngpkit.data import detect_format, load_scene
 from ngpkit.data.images import downscale
-from ngpkit.cameras import PINHOLE
 from ngpkit.errors import DatasetError
 
 

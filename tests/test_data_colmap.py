@@ -9,10 +9,10 @@ import pytest
 import torch
 from data_helpers import look_at, opengl_c2w_to_colmap, pattern, write_colmap, write_png
 
+from ngpkit.cameras import OPENCV, OPENCV_FISHEYE, PINHOLE
 from ngpkit.data import detect_format, load_scene
 from ngpkit.data.colmap import qvec_to_rotation
 from ngpkit.data.images import downscale
-from ngpkit.cameras import OPENCV, OPENCV_FISHEYE, PINHOLE
 from ngpkit.errors import DatasetError
 
 W, H = 12, 10

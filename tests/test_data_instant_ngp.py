@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from data_helpers import orbit_poses, pattern, write_png
 
-from ngpkit.data import detect_format, load_scene
 from ngpkit.cameras import OPENCV, OPENCV_FISHEYE, PINHOLE
+from ngpkit.data import detect_format, load_scene
 
 
 def write_ngp(root, frames_meta, size=(10, 8), channels=3, **globals_):

@@ -9,10 +9,10 @@ import pytest
 import torch
 from data_helpers import make_llff
 
+from ngpkit.cameras import Normalization
 from ngpkit.data import detect_format, load_scene
 from ngpkit.data.images import downscale
 from ngpkit.data.llff import llff_to_opengl
-from ngpkit.cameras import Normalization
 from ngpkit.errors import DatasetError
 
 HWF = (24.0, 32.0, 40.0)  # full-resolution height, width, focal

@@ -15,7 +15,7 @@ import torch
 import trimesh
 from tiny_run import make_tiny_run
 
-from ngpkit.cameras import Cameras, CameraRig, Normalization, generate_rays, image_pixels, look_at
+from ngpkit.cameras import CameraRig, Cameras, Normalization, generate_rays, image_pixels, look_at
 from ngpkit.cli import main as ngp
 from ngpkit.data.synthetic import AABB, scene_sdf, trace
 from ngpkit.errors import NgpError

@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from ngpkit.cameras import generate_rays
+from ngpkit.cameras import Cameras, generate_rays
 from ngpkit.data.pixels import PixelSampler
-from ngpkit.cameras import Cameras
 from ngpkit.data.scene import Scene
 from ngpkit.errors import DatasetError
 

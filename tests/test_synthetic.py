@@ -13,9 +13,8 @@ import torch
 from PIL import Image
 from scipy.spatial import cKDTree
 
-from ngpkit.cameras import focal_from_fov, generate_rays
+from ngpkit.cameras import Cameras, focal_from_fov, generate_rays
 from ngpkit.data import synthetic
-from ngpkit.cameras import Cameras
 from ngpkit.data.synthetic import BOXES, SPHERES, box_sdf, scene_sdf, sphere_sdf, trace
 from ngpkit.errors import NgpError
 

@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
-
 from tiny_run import build_task, trainer, validator
 
 from ngpkit.cameras import Normalization

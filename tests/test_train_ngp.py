@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tiny_run import build_task, trainer, validator
 
 from ngpkit.cli import main as ngp
 from ngpkit.data.synthetic import generate
@@ -17,7 +18,6 @@ from ngpkit.metrics import psnr
 from ngpkit.ops.mlp import bf16_uses_amx
 from ngpkit.render.packed import render_packed
 from ngpkit.runio import load_checkpoint
-from tiny_run import build_task, trainer, validator
 
 TINY = dict(n_levels=8, log2_T=14, n_max=256, target_samples=1 << 13, grid_resolution=32, grid_warmup=32,
             grid_every=8, val_views=2)

@@ -10,10 +10,10 @@ import pytest
 from PIL import Image
 from tiny_run import make_tiny_run
 
-from ngpkit.cli import main
-from ngpkit.errors import NgpError, RunError
 from ngpkit.cameras.path_file import load_camera_path
 from ngpkit.cameras.paths import make_path, path_bounds
+from ngpkit.cli import main
+from ngpkit.errors import NgpError, RunError
 from ngpkit.export.video import Mp4Writer, parse_outputs
 from ngpkit.imsave import DepthColors
 from ngpkit.runs import open_run

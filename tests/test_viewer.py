@@ -168,7 +168,6 @@ def test_fair_lock_hands_over_in_arrival_order():
 
 def test_trainer_holds_the_step_lock_during_each_step(run_dir):
     import torch
-
     from tiny_run import trainer
 
     class CountingLock:

@@ -137,7 +137,7 @@ def _text(d: dict, seconds: float) -> str:
         + ("  (first view; they vary)" if d["intrinsics_vary"] else ""),
         f"camera      {d['camera_model']}, distortion: {dist}",
         "aabb        [" + ", ".join(f"{v:.4g}" for v in lo) + "] .. [" + ", ".join(f"{v:.4g}" for v in hi) + "]",
-        f"extent      " + ("unknown beyond the aabb" if d["extent_scale"] is None
+        "extent      " + ("unknown beyond the aabb" if d["extent_scale"] is None
                              else f"{d['extent_scale']:g} x the aabb about its centre"),
         "centre      [" + ", ".join(f"{v:.4g}" for v in d["center"]) + "] (what the cameras look at)",
         f"near/far    near {d['near'][0]:.4g}..{d['near'][1]:.4g}, far {d['far'][0]:.4g}..{d['far'][1]:.4g}",
