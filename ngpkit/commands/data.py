@@ -60,6 +60,9 @@ def register(subparsers) -> None:
     synth.add_argument("--res", type=positive_int, default=64, help="image width and height (default 64)")
     synth.add_argument("--views", type=positive_int, default=24, help="number of views (default 24)")
     synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    synth.add_argument("--textured", action="store_true",
+                       help="high-frequency texture on every surface and an opaque textured backdrop "
+                            "(enough features for structure from motion: `ngp process`)")
     synth.set_defaults(func=synth_handler)
 
 
@@ -167,6 +170,6 @@ def info_handler(args: argparse.Namespace) -> int:
 def synth_handler(args: argparse.Namespace) -> int:
     from ngpkit.data.synthetic import generate
 
-    path = generate(args.out, res=args.res, views=args.views, seed=args.seed)
+    path = generate(args.out, res=args.res, views=args.views, seed=args.seed, textured=args.textured)
     print(f"wrote a synthetic scene ({args.views} views, {args.res}x{args.res}) to {path}")
     return 0
