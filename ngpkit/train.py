@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ngpkit.progress import TrainProgress
 from ngpkit.runio import CHECKPOINT, load_checkpoint, save_checkpoint, write_json
 from ngpkit.tasks.config import Loop, Optim
 from ngpkit.tasks.protocol import Task, Validator
@@ -157,14 +158,6 @@ class Trainer:
             return True
         return cfg.max_minutes is not None and self.train_seconds >= cfg.max_minutes * 60.0
 
-    def _eta(self) -> str:
-        """Remaining training time from the budget used so far (steps or minutes)."""
-        used = self.budget_used()
-        if used <= 0.0 or self.train_seconds <= 0.0:
-            return "?"
-        left = int(self.train_seconds * (1.0 - used) / used)
-        return f"{left // 3600}:{left // 60 % 60:02d}:{left % 60:02d}" if left >= 3600 else f"{left // 60}:{left % 60:02d}"
-
     def fit(self) -> dict:
         """Train until the step or time limit; returns the final metrics (empty after Ctrl-C).
 
@@ -172,13 +165,7 @@ class Trainer:
         checkpoint and returns; a second Ctrl-C aborts at once, saving only when no step was
         half done (the last periodic checkpoint stands otherwise)."""
         cfg = self.config
-        bar = None
-        if cfg.progress:
-            from tqdm import tqdm
-
-            # tqdm's own ETA assumes the step limit; the postfix shows one from the whole budget
-            bar = tqdm(total=cfg.steps, initial=self.step, dynamic_ncols=True, desc="train",
-                       bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+        progress = TrainProgress(cfg.steps, self.step, cfg.progress, cfg.max_minutes)
         last_val_time = self.train_seconds
         stop = _StopFlag()
         in_step = False
@@ -210,14 +197,9 @@ class Trainer:
                                       "loss": float(out.loss.detach()), "lr": lr, "rays_per_s": rays_per_s,
                                       "samples": out.samples, **out.log}
                             self._log(record)
-                            if bar is not None:
-                                shown = {"loss": f"{record['loss']:.4f}"}
-                                shown.update({k: f"{v:.2f}" for k, v in out.log.items() if k == "psnr"})
-                                shown.update({"rays/s": f"{rays_per_s:,.0f}", "eta": self._eta()})
-                                bar.set_postfix(shown, refresh=False)
+                            progress.logged(record, self.budget_used(), self.train_seconds)
                             window_rays, window_seconds = 0, 0.0
-                        if bar is not None:
-                            bar.update(1)
+                        progress.stepped()
                         if stop.requested:
                             break
                         due_steps = cfg.val_every and self.step % cfg.val_every == 0
@@ -230,8 +212,7 @@ class Trainer:
         except KeyboardInterrupt:
             stop.requested = True
         finally:
-            if bar is not None:
-                bar.close()
+            progress.close()
         if stop.requested:
             if in_step:
                 print(f"aborted during step {self.step + 1}; not saved (the last periodic checkpoint stands)")
