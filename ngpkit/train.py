@@ -55,6 +55,7 @@ class Trainer:
         between steps without races."""
         self.task = task
         self.step_lock = step_lock
+        self.pause: threading.Event | None = None  # while set, the loop waits between steps (the viewer's pause)
         self.config = loop
         self.optim_config = optim
         self.validator = validator if validator is not None else task.validate
@@ -165,7 +166,7 @@ class Trainer:
         checkpoint and returns; a second Ctrl-C aborts at once, saving only when no step was
         half done (the last periodic checkpoint stands otherwise)."""
         cfg = self.config
-        progress = TrainProgress(cfg.steps, self.step, cfg.progress, cfg.max_minutes)
+        progress = TrainProgress(cfg.steps, self.step, cfg.progress, cfg.max_minutes, cfg.log_seconds, self.history)
         last_val_time = self.train_seconds
         stop = _StopFlag()
         in_step = False
@@ -173,6 +174,10 @@ class Trainer:
         try:
             with stop:
                 while not self._limit_reached() and not stop.requested:
+                    while self.pause is not None and self.pause.is_set() and not stop.requested:
+                        time.sleep(0.05)  # paused: no step, no training time counted; Ctrl-C still stops
+                    if stop.requested:
+                        break
                     with self.step_lock or contextlib.nullcontext():
                         in_step = True
                         t0 = time.perf_counter()
@@ -199,7 +204,7 @@ class Trainer:
                             self._log(record)
                             progress.logged(record, self.budget_used(), self.train_seconds)
                             window_rays, window_seconds = 0, 0.0
-                        progress.stepped()
+                        progress.stepped(self.train_seconds, self.budget_used())
                         if stop.requested:
                             break
                         due_steps = cfg.val_every and self.step % cfg.val_every == 0
