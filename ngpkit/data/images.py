@@ -2,18 +2,22 @@
 
 Images stay uint8 (H, W, 3 or 4) so that a large scene fits in memory; every reader goes through
 `load_images`, which reads and downscales each file in a worker thread (PIL decoding releases the
-GIL) and reports the original size so that size checks see the files as they are on disk.
+GIL) and reports the original size so that size checks see the files as they are on disk. Large
+captures (or any, with --cache-dir) are decoded once into the on-disk cache of
+`ngpkit.data.image_store` instead of RAM; `load_images` then returns its `CachedImages`.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
+from ngpkit.data.image_store import build_cache, current_storage, storage_for
 from ngpkit.errors import DatasetError
 
 # Extensions tried, in order, for a file_path written without one (nerf_synthetic style).
@@ -138,15 +142,20 @@ def _load_one(path: Path, factor: int) -> tuple[np.ndarray, tuple[int, int]]:
     return downscale(img, factor), size
 
 
-def load_images(paths: list[Path], factor: int = 1, workers: int | None = None) -> tuple[list[np.ndarray], list[tuple[int, int]]]:
+def load_images(paths: list[Path], factor: int = 1, workers: int | None = None
+                ) -> tuple[Sequence[np.ndarray], list[tuple[int, int]]]:
     """Read and downscale every path in a thread pool.
 
-    Returns the (downscaled) uint8 images and each file's original (width, height).
+    Returns the (downscaled) uint8 images, a list or, where the current `image_storage` says so,
+    the on-disk `CachedImages`, and each file's original (width, height).
     """
     if not paths:
         return [], []
     if workers is None:
         workers = min(len(paths), max(2, min(8, (os.cpu_count() or 2) * 2)))
+    if storage_for(paths, factor) == "cache":
+        store = build_cache(paths, factor, _load_one, current_storage().folder(), workers)
+        return store, list(store.sizes)
     if workers <= 1:
         results = [_load_one(p, factor) for p in paths]
     else:

@@ -1,8 +1,11 @@
 """Random ray batches over the pixels of one split, and whole-image rays for evaluation.
 
-The split's images are stacked once into a single uint8 tensor on the target device (padded to
-the largest size when sizes differ); a batch gathers only its own pixels and converts those to
-float, so a large dataset never exists as float32.
+Images in memory (a list) are stacked once into a single uint8 tensor on the target device
+(padded to the largest size when sizes differ); a batch gathers only its own pixels and converts
+those to float, so a large dataset never exists as float32. Images in the on-disk cache
+(`ngpkit.data.image_store.CachedImages`) are not copied at all: each batch reads its pixels from
+the cache, so memory does not grow with the capture. Both give the same batches for the same
+random draws.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import numpy as np
 import torch
 
 from ngpkit.cameras import generate_rays
+from ngpkit.data.image_store import CachedImages
 from ngpkit.data.scene import Scene
 from ngpkit.errors import DatasetError
 
@@ -82,20 +86,11 @@ class PixelSampler:
                     f"but its camera says {cam_w}x{cam_h}"
                 )
         self.has_alpha = any(img.shape[-1] == 4 for img in images)
-        channels = 4 if self.has_alpha else 3
         heights = np.array([img.shape[0] for img in images], dtype=np.int64)
         widths = np.array([img.shape[1] for img in images], dtype=np.int64)
-        h_max, w_max = int(heights.max()), int(widths.max())
-        if (heights == h_max).all() and (widths == w_max).all() and all(img.shape[-1] == channels for img in images):
-            stacked = torch.from_numpy(np.stack(images))
-        else:
-            stacked = torch.zeros((len(images), h_max, w_max, channels), dtype=torch.uint8)
-            for k, img in enumerate(images):
-                h, w = img.shape[:2]
-                stacked[k, :h, :w, : img.shape[-1]] = torch.from_numpy(img)
-                if img.shape[-1] == 3 and channels == 4:
-                    stacked[k, :h, :w, 3] = 255
-        self.images = stacked.to(self.device)  # (V, H_max, W_max, C) uint8
+        # The on-disk cache is read per batch; images in memory are stacked on the device.
+        self.store = scene.images if isinstance(scene.images, CachedImages) else None
+        self.images = None if self.store is not None else self._stack(images, heights, widths)
         self.heights = torch.from_numpy(heights).to(self.device)
         self.widths = torch.from_numpy(widths).to(self.device)
         counts = torch.from_numpy(heights * widths)
@@ -106,16 +101,46 @@ class PixelSampler:
         self._near = torch.as_tensor(np.asarray(scene.near, dtype=np.float32)).to(self.device)
         self._far = torch.as_tensor(np.asarray(scene.far, dtype=np.float32)).to(self.device)
 
+    def _stack(self, images: list[np.ndarray], heights: np.ndarray, widths: np.ndarray) -> torch.Tensor:
+        """(V, H_max, W_max, C) uint8 on the device: the images, zero-padded where smaller, with
+        alpha 255 added to RGB views of a scene that has RGBA ones."""
+        channels = 4 if self.has_alpha else 3
+        h_max, w_max = int(heights.max()), int(widths.max())
+        if (heights == h_max).all() and (widths == w_max).all() and all(img.shape[-1] == channels for img in images):
+            stacked = torch.from_numpy(np.stack(images))
+        else:
+            stacked = torch.zeros((len(images), h_max, w_max, channels), dtype=torch.uint8)
+            for k, img in enumerate(images):
+                h, w = img.shape[:2]
+                stacked[k, :h, :w, : img.shape[-1]] = torch.from_numpy(np.asarray(img))
+                if img.shape[-1] == 3 and channels == 4:
+                    stacked[k, :h, :w, 3] = 255
+        return stacked.to(self.device)
+
     def __len__(self) -> int:
         """Number of views in the split."""
         return int(self.indices.size)
 
+    def _pixels(self, local: torch.Tensor, row: torch.Tensor, col: torch.Tensor) -> torch.Tensor:
+        """float32 RGBA in [0, 1] of pixels (row, col) of the split's views `local` (alpha 1 for RGB)."""
+        if self.store is not None:
+            if local.ndim == 2:  # a whole view: one sequential read of its image
+                img = np.asarray(self.store[int(self.indices[int(local[0, 0])])])
+                rgba = np.full(img.shape[:2] + (4,), 255, dtype=np.uint8)
+                rgba[..., : img.shape[2]] = img
+                pix = torch.from_numpy(rgba)
+            else:
+                pix = torch.from_numpy(self.store.gather(self.indices[local.cpu().numpy()], row.cpu().numpy(),
+                                                         col.cpu().numpy()))
+            return pix.to(self.device).float() / 255.0
+        pix = self.images[local, row, col].float() / 255.0
+        if self.images.shape[-1] == 3:
+            pix = torch.cat([pix, torch.ones_like(pix[..., :1])], dim=-1)
+        return pix
+
     def _batch(self, local: torch.Tensor, row: torch.Tensor, col: torch.Tensor) -> RayBatch:
         """Rays and colours of pixels (row, col) of the split's views `local` (0..V-1)."""
-        c = self.images.shape[-1]
-        pix = self.images[local, row, col].float() / 255.0
-        if c == 3:
-            pix = torch.cat([pix, torch.ones_like(pix[..., :1])], dim=-1)
+        pix = self._pixels(local, row, col)
         view = self._view_ids[local]
         px = col.float() + 0.5
         py = row.float() + 0.5

@@ -16,11 +16,14 @@ fields, so no method ever asks which file format a scene came from (docs/design.
 - `normalization`: the map from the dataset's world frame into the scene frame.
 
 Images stay uint8 (H, W, 3 or 4) until a batch needs them, so a 200-view 800x800 scene costs
-about 0.5 GB.
+about 0.5 GB. `images` is a list of arrays, or the read-only on-disk cache of
+`ngpkit.data.image_store` (a sequence of memory-mapped arrays) for captures larger than memory;
+both index and iterate alike, so methods never ask which.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,7 +43,7 @@ class Scene:
     format: str  # the reader that made it (for messages and `ngp data info` only)
     root: Path
     names: list[str]  # per view, e.g. "train/r_0"
-    images: list[np.ndarray]  # per view, uint8 (H, W, 3) or (H, W, 4)
+    images: Sequence[np.ndarray]  # per view, uint8 (H, W, 3) or (H, W, 4): a list, or CachedImages
     cameras: Cameras
     splits: dict[str, np.ndarray]  # split name -> view indices (int64)
     aabb: np.ndarray  # (2, 3) [[min xyz], [max xyz]]: the region of interest, scene frame

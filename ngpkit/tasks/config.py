@@ -46,6 +46,12 @@ class SceneData:
     """What transparent pixels mean; auto: the dataset's own convention."""
     train_views: int | None = None
     """Keep only this many evenly spaced training views (NeRF's 25 / 50 image ablations)."""
+    cache_dir: Annotated[str, alias("--cache-dir")] = ""
+    """Decode the images once into a memory-mapped uint8 cache in this folder and train from it, so
+    memory does not grow with the capture (reused by later runs); default: only images above 2 GiB
+    decoded are cached, in $NGP_CACHE_DIR or ~/.cache/ngpkit/images."""
+    in_memory: Annotated[bool, alias("--in-memory")] = False
+    """Decode every image into RAM whatever its size (no cache)."""
 
 
 @dataclass

@@ -44,9 +44,12 @@ def load_radiance_scene(config) -> Any:
     d = config.data
     if not d.path:
         raise NgpError("no dataset given")
-    scene = load_scene(d.path, downscale=d.downscale, strict=d.strict,
-                       kind=None if d.scene_kind == "auto" else d.scene_kind,
-                       background=None if d.background == "auto" else d.background)
+    from ngpkit.data.image_store import image_storage
+
+    with image_storage(d.cache_dir, d.in_memory):  # where the decoded images go (RAM or the cache)
+        scene = load_scene(d.path, downscale=d.downscale, strict=d.strict,
+                           kind=None if d.scene_kind == "auto" else d.scene_kind,
+                           background=None if d.background == "auto" else d.background)
     return limit_train_views(scene, d.train_views)
 
 
