@@ -1,8 +1,26 @@
-"""What a training run shows while it runs: a progress bar with the latest logged figures and the
-time left in the run's budget. The Trainer reports each step and each logged record here and
-prints its messages through `note`, so nothing it says breaks the bar."""
+"""What long work shows while it runs, in a terminal and in a log file alike.
+
+In a terminal (stderr is a TTY) progress is a tqdm bar; otherwise (a file, a pipe, a cluster job)
+it is one plain line every few seconds, never carriage-return updates that pile up into one huge
+line. Three shapes:
+
+- `phase(what)`: a stretch of work with no steps of its own (compiling, loading images,
+  validating): announced when it starts, kept alive while it lasts, timed when it ends;
+- `bar(iterable, desc)`: a loop over known items (rendering views or frames);
+- `TrainProgress`: the Trainer's display: step, the time budget (with `--max-minutes`), loss, the
+  training-batch PSNR, rays/s, the last validation PSNR and the time left.
+
+Everything goes to stderr, so a command's results (and its --json) on stdout stay clean.
+"""
 
 from __future__ import annotations
+
+import contextlib
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any, TextIO
 
 
 def format_duration(seconds: float) -> str:
@@ -10,35 +28,218 @@ def format_duration(seconds: float) -> str:
     return f"{left // 3600}:{left // 60 % 60:02d}:{left % 60:02d}" if left >= 3600 else f"{left // 60}:{left % 60:02d}"
 
 
-class TrainProgress:
-    """A tqdm bar over the step limit whose postfix shows the loss, the training-batch PSNR,
-    rays/s and the time left in the whole budget (steps or minutes); silent when disabled."""
+def is_terminal(stream: TextIO | None = None) -> bool:
+    stream = sys.stderr if stream is None else stream
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):
+        return False
 
-    def __init__(self, total_steps: int, initial_step: int, enabled: bool = True, max_minutes: float | None = None):
-        self.max_minutes = max_minutes
+
+def write_line(text: str, stream: TextIO | None = None) -> None:
+    """One line to `stream` (stderr), without breaking any tqdm bar that is showing."""
+    from tqdm import tqdm
+
+    tqdm.write(text, file=sys.stderr if stream is None else stream)
+    with contextlib.suppress(AttributeError, ValueError):
+        (sys.stderr if stream is None else stream).flush()
+
+
+class _Ticker:
+    """Calls `fn` every `interval` seconds from a daemon thread until stopped."""
+
+    def __init__(self, interval: float, fn: Callable[[], None]):
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(interval, fn), daemon=True)
+        self._thread.start()
+
+    def _run(self, interval: float, fn: Callable[[], None]) -> None:
+        while not self._stop.wait(interval):
+            fn()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+@contextlib.contextmanager
+def phase(what: str, total: int | None = None, count: Callable[[], int] | None = None, unit: str = "",
+          every: float = 30.0, stream: TextIO | None = None) -> Iterator[None]:
+    """Say that `what` is being done while the body runs. A terminal shows a live line with the
+    elapsed time (and `count()` of `total` when given); a log gets "what ...", a line every
+    `every` seconds while it lasts, and "what: done in M:SS" (or "failed") when it took a second
+    or more."""
+    stream = sys.stderr if stream is None else stream
+    start = time.perf_counter()
+    progress = (lambda: f"{count()}/{total} {unit}".rstrip()) if count is not None and total else (lambda: "")
+    if is_terminal(stream):
+        from tqdm import tqdm
+
+        live = tqdm(total=total, desc=what, file=stream, leave=True, dynamic_ncols=True,
+                    bar_format="{desc}: {n}/{total} " + unit + " [{elapsed}]" if total else "{desc} [{elapsed}]")
+
+        def tick() -> None:
+            if count is not None:
+                live.n = count()
+            live.refresh()
+
+        ticker = _Ticker(0.5, tick)
+    else:
+        write_line(f"{what} ...", stream)
+
+        def tick() -> None:
+            shown = progress()
+            write_line(f"{what}: {shown + ', ' if shown else ''}{format_duration(time.perf_counter() - start)} so far",
+                       stream)
+
+        ticker = _Ticker(every, tick)
+    ok = False
+    try:
+        yield
+        ok = True
+    finally:
+        ticker.stop()
+        seconds = time.perf_counter() - start
+        if is_terminal(stream):
+            if count is not None:
+                live.n = count()
+            live.close()
+            if not ok:
+                write_line(f"{what}: failed after {format_duration(seconds)}", stream)
+        elif seconds >= 1.0 or not ok:
+            write_line(f"{what}: {'done in' if ok else 'failed after'} {format_duration(seconds)}", stream)
+
+
+class _LineBar:
+    """bar()'s log-file form: "desc: i/n unit, M:SS" at most every `every` seconds, and at the end."""
+
+    def __init__(self, iterable: Iterable | None, total: int | None, desc: str, unit: str, every: float,
+                 stream: TextIO):
+        self.iterable, self.total, self.desc, self.unit = iterable, total, desc, unit
+        self.every, self.stream = every, stream
+        self.n, self.start, self.last = 0, time.perf_counter(), time.perf_counter()
+
+    def _line(self) -> None:
+        of = f"/{self.total}" if self.total is not None else ""
+        write_line(f"{self.desc}: {self.n}{of} {self.unit}, {format_duration(time.perf_counter() - self.start)}",
+                   self.stream)
+        self.last = time.perf_counter()
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        if time.perf_counter() - self.last >= self.every:
+            self._line()
+
+    def __iter__(self):
+        for item in self.iterable or ():
+            yield item
+            self.update()
+        self.close()
+
+    def close(self) -> None:
+        if self.n:
+            self._line()
+            self.n = 0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def bar(iterable: Iterable | None = None, total: int | None = None, desc: str = "", unit: str = "it",
+        enabled: bool = True, every: float = 30.0, stream: TextIO | None = None) -> Any:
+    """A tqdm bar in a terminal, plain lines every `every` seconds elsewhere, nothing when disabled."""
+    stream = sys.stderr if stream is None else stream
+    if total is None and iterable is not None and hasattr(iterable, "__len__"):
+        total = len(iterable)
+    if not enabled:
+        from tqdm import tqdm
+
+        return tqdm(iterable, total=total, disable=True)
+    if is_terminal(stream):
+        from tqdm import tqdm
+
+        return tqdm(iterable, total=total, desc=desc, unit=unit, file=stream, dynamic_ncols=True)
+    return _LineBar(iterable, total, desc, unit, every, stream)
+
+
+class TrainProgress:
+    """The Trainer's display of a run: step, budget, loss, training-batch PSNR, rays/s, the last
+    validation PSNR (from `history`, the Trainer's validation list, read as it grows) and the time
+    left in the whole budget (steps or minutes). A bar in a terminal (over the time budget when
+    `max_minutes` is set, else over the steps); elsewhere a plain line every `log_seconds`."""
+
+    def __init__(self, total_steps: int, initial_step: int, enabled: bool = True, max_minutes: float | None = None,
+                 log_seconds: float = 30.0, history: list[dict] | None = None, stream: TextIO | None = None):
+        self.total_steps, self.step, self.max_minutes = total_steps, initial_step, max_minutes
+        self.log_seconds = max(float(log_seconds), 0.0)
+        self.history = history if history is not None else []
+        self.stream = sys.stderr if stream is None else stream
+        self.enabled = enabled
+        self.record: dict = {}
+        self.train_seconds, self.budget_used = 0.0, 0.0
         self.bar = None
-        if enabled:
+        self.lines = enabled and not is_terminal(self.stream)
+        self._last_line: float | None = None
+        self._line_step = initial_step
+        if enabled and not self.lines:
             from tqdm import tqdm
 
-            # tqdm's own ETA assumes the step limit; the postfix shows one from the whole budget
-            self.bar = tqdm(total=total_steps, initial=initial_step, dynamic_ncols=True, desc="train",
-                            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+            total = 1000 if max_minutes else total_steps
+            self.bar = tqdm(total=total, initial=0 if max_minutes else initial_step, dynamic_ncols=True, desc="train",
+                            file=self.stream, bar_format="{desc} {percentage:3.0f}%|{bar}| {postfix}")
 
+    # --- what the Trainer reports ---------------------------------------------------------------
     def logged(self, record: dict, budget_used: float, train_seconds: float) -> None:
         """A metrics record was written (train kind: loss, rays_per_s, psnr, ...)."""
-        if self.bar is None:
-            return
-        shown = {"loss": f"{record['loss']:.4f}"}
-        if "psnr" in record:
-            shown["psnr"] = f"{record['psnr']:.2f}"
-        eta = "?" if budget_used <= 0.0 or train_seconds <= 0.0 else format_duration(
-            train_seconds * (1.0 - budget_used) / budget_used)
-        shown.update({"rays/s": f"{record['rays_per_s']:,.0f}", "eta": eta})
-        self.bar.set_postfix(shown, refresh=False)
+        self.record, self.budget_used, self.train_seconds = record, budget_used, train_seconds
 
-    def stepped(self) -> None:
+    def stepped(self, train_seconds: float | None = None, budget_used: float | None = None) -> None:
+        """One optimizer step is done (with the training clock and the fraction of the budget used)."""
+        self.step += 1
+        if train_seconds is not None:
+            self.train_seconds = train_seconds
+        if budget_used is not None:
+            self.budget_used = budget_used
         if self.bar is not None:
-            self.bar.update(1)
+            self.bar.set_postfix_str(self.status(), refresh=False)
+            if self.max_minutes:
+                self.bar.update(int(self.budget_used * 1000) - self.bar.n)
+            else:
+                self.bar.update(1)
+        elif self.lines:
+            now = time.perf_counter()
+            if self._last_line is None or now - self._last_line >= self.log_seconds:
+                self._print_line(now)
+
+    def _print_line(self, now: float) -> None:
+        write_line(self.status(plain=True), self.stream)
+        self._last_line, self._line_step = now, self.step
+
+    def status(self, plain: bool = False) -> str:
+        """The figures as one line: step, budget, loss, batch PSNR, rays/s, last validation, ETA."""
+        parts = [f"step {self.step:,}" + (f"/{self.total_steps:,}" if not self.max_minutes else "")]
+        if self.max_minutes:
+            parts.append(f"{format_duration(self.train_seconds)} of {format_duration(self.max_minutes * 60)}")
+        elif plain:
+            parts.append(f"{format_duration(self.train_seconds)} training")
+        r = self.record
+        if "loss" in r:
+            parts.append(f"loss {r['loss']:.4g}")
+        if r.get("psnr") is not None:
+            parts.append(f"batch PSNR {r['psnr']:.2f}")
+        if "rays_per_s" in r:
+            parts.append(f"{r['rays_per_s']:,.0f} rays/s")
+        val = next((h for h in reversed(self.history) if h.get("psnr") is not None), None)
+        if val is not None:
+            parts.append(f"val PSNR {val['psnr']:.2f} ({val.get('split', 'val')}, step {val.get('step', '?')})")
+        used = self.budget_used
+        eta = "?" if used <= 0.0 or self.train_seconds <= 0.0 else format_duration(
+            self.train_seconds * (1.0 - used) / used)
+        parts.append(f"{used * 100:.0f}% of budget, eta {eta}" if plain else f"eta {eta}")
+        return " | ".join(parts) if plain else " · ".join(parts)
 
     def note(self, text: str) -> None:
         """A message from the run (validation, checkpoint, interruption)."""
@@ -49,5 +250,8 @@ class TrainProgress:
 
     def close(self) -> None:
         if self.bar is not None:
+            self.bar.set_postfix_str(self.status(), refresh=False)
             self.bar.close()
             self.bar = None
+        elif self.lines and self.step != self._line_step:
+            self._print_line(time.perf_counter())
