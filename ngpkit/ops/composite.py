@@ -64,6 +64,25 @@ def _check(sigmas, rgbs, deltas, t_mids, ray_indices, n_rays) -> None:
         raise NgpError("composite: ray_indices must be sorted (samples of a ray contiguous)")
 
 
+def exclusive_optical_depth(x: torch.Tensor, ray_indices: torch.Tensor, packed_info: torch.Tensor) -> torch.Tensor:
+    """sum_{j<i} x_j over the earlier samples of each sample's ray: a global cumulative sum minus
+    the ray's start value (in float64, so subtracting the offset loses nothing)."""
+    if x.numel() == 0:
+        return x
+    acc = torch.cumsum(x.double(), 0)
+    excl = torch.cat([acc.new_zeros(1), acc[:-1]])
+    first = packed_info[:, 0][ray_indices]
+    return (excl - excl[first]).to(x.dtype)
+
+
+@torch.no_grad()
+def transmittance(sigmas: torch.Tensor, deltas: torch.Tensor, ray_indices: torch.Tensor,
+                  packed_info: torch.Tensor) -> torch.Tensor:
+    """T_i = exp(-sum_{j<i} sigma_j delta_j) per packed sample (no gradients): the transmittance up
+    to each sample, as `composite` uses it."""
+    return torch.exp(-exclusive_optical_depth(sigmas * deltas, ray_indices, packed_info))
+
+
 def composite_torch(
     sigmas: torch.Tensor,
     rgbs: torch.Tensor,
@@ -81,12 +100,7 @@ def composite_torch(
         return Composited(
             rgbs.new_zeros(n_rays, 3) + zero, sigmas.new_zeros(n_rays) + zero, sigmas.new_zeros(n_rays) + zero, x
         )
-    info = packed_info_from_indices(ray_indices, n_rays)
-    acc = torch.cumsum(x.double(), 0)  # float64 so that subtracting the ray's offset loses nothing
-    excl = torch.cat([acc.new_zeros(1), acc[:-1]])
-    first = info[:, 0][ray_indices]
-    tau = (excl - excl[first]).to(x.dtype)
-    trans = torch.exp(-tau)
+    trans = torch.exp(-exclusive_optical_depth(x, ray_indices, packed_info_from_indices(ray_indices, n_rays)))
     alpha = -torch.expm1(-x)
     keep = (trans >= transmittance_threshold).to(x.dtype).detach()
     w = trans * alpha * keep

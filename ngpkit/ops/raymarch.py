@@ -98,6 +98,14 @@ class PackedSamples:
     def t_mids(self) -> torch.Tensor:
         return (self.t0 + self.t1) * 0.5
 
+    def select(self, keep: torch.Tensor) -> PackedSamples:
+        """The samples where `keep` (bool [S]) is set, still packed and ordered; every ray stays (with
+        fewer or no samples) and keeps its t_resume."""
+        ray_indices = self.ray_indices[keep]
+        counts = torch.bincount(ray_indices, minlength=self.n_rays)
+        packed_info = torch.stack([torch.cumsum(counts, 0) - counts, counts], dim=1)
+        return PackedSamples(ray_indices, self.t0[keep], self.t1[keep], packed_info, self.t_resume)
+
     def to(self, device: torch.device | str) -> PackedSamples:
         return PackedSamples(*(t.to(device) for t in (self.ray_indices, self.t0, self.t1, self.packed_info, self.t_resume)))
 

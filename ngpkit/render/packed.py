@@ -17,10 +17,11 @@ from dataclasses import dataclass
 import torch
 
 from ngpkit.errors import NgpError
-from ngpkit.ops.composite import composite
+from ngpkit.ops.composite import composite, transmittance
 from ngpkit.ops.raymarch import PackedSamples
 
 FieldFn = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+DensityFn = Callable[[torch.Tensor], torch.Tensor]  # points [S,3] -> sigma [S]
 # (origins, dirs, t_near, t_far, max_samples_per_ray) -> PackedSamples
 MarchFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int], PackedSamples]
 
@@ -63,6 +64,27 @@ def _evaluate(field_fn: FieldFn, points: torch.Tensor, dirs: torch.Tensor) -> tu
     return sigma, rgb
 
 
+@torch.no_grad()
+def visible_samples(density_fn: DensityFn, origins: torch.Tensor, dirs: torch.Tensor, samples: PackedSamples, *,
+                    alpha_threshold: float = 1e-2, transmittance_threshold: float = 1e-4,
+                    transmittance_in: torch.Tensor | None = None) -> PackedSamples:
+    """The samples that matter (nerfacc's two-pass estimator): densities of every candidate without
+    gradients, then only the samples whose alpha is at least `alpha_threshold` and that lie before
+    the ray's transmittance (times `transmittance_in` per ray, for rays already partly opaque) falls
+    below `transmittance_threshold`. Rendering the survivors changes a pixel by at most the dropped
+    weight: the low-alpha samples and the < threshold remainder behind an opaque point."""
+    if samples.n_samples == 0:
+        return samples
+    points, _ = sample_points(origins, dirs, samples)
+    sigma = density_fn(points).reshape(-1).to(samples.t0.dtype)
+    deltas = samples.deltas
+    trans = transmittance(sigma, deltas, samples.ray_indices, samples.packed_info)
+    if transmittance_in is not None:
+        trans = trans * transmittance_in.to(trans.dtype)[samples.ray_indices]
+    alpha = -torch.expm1(-sigma * deltas)
+    return samples.select((alpha >= alpha_threshold) & (trans >= transmittance_threshold))
+
+
 def render_packed(
     field_fn: FieldFn,
     origins: torch.Tensor,
@@ -97,6 +119,8 @@ def render_rounds(
     max_steps_per_round: int = 64,
     max_samples_per_ray: int = 1024,
     transmittance_threshold: float = 1e-4,
+    density_fn: DensityFn | None = None,
+    alpha_threshold: float = 0.0,
 ) -> Rendered:
     """Inference render that marches in rounds and drops finished rays (no gradients).
 
@@ -105,6 +129,10 @@ def render_rounds(
     ray's colour with the transmittance so far. A ray stops when its marching ends, its transmittance falls
     below `transmittance_threshold` (tested after each round, so the rest of that round still adds at most
     the threshold's worth of weight), or it has `max_samples_per_ray` samples (never more).
+
+    With `density_fn`, each round first finds the visible samples (`visible_samples`: densities without
+    colour, then only samples with alpha >= `alpha_threshold` before the transmittance, carried over from
+    earlier rounds, falls below the threshold) and evaluates the full field on those only.
     """
     n_rays = origins.shape[0]
     t_cur = torch.as_tensor(t_near, dtype=torch.float32).expand(n_rays).clone()
@@ -120,13 +148,17 @@ def render_rounds(
         o, d = origins[alive], dirs[alive]
         samples = march_fn(o, d, t_cur[alive], t_far[alive], k)
         counts = samples.packed_info[:, 1]
-        if samples.n_samples:
-            out = render_packed(field_fn, o, d, samples, transmittance_threshold=0.0)
+        shaded = samples
+        if density_fn is not None and samples.n_samples:
+            shaded = visible_samples(density_fn, o, d, samples, alpha_threshold=alpha_threshold,
+                                     transmittance_threshold=transmittance_threshold, transmittance_in=trans[alive])
+        if shaded.n_samples:
+            out = render_packed(field_fn, o, d, shaded, transmittance_threshold=0.0)
             t_alive = trans[alive]
             rgb[alive] += t_alive[:, None] * out.rgb
             depth[alive] += t_alive * out.depth
             trans[alive] = t_alive * (1.0 - out.opacity)
-            total += samples.n_samples
+            total += shaded.n_samples
         t_cur[alive] = samples.t_resume
         used += k
         keep = (counts == k) & (trans[alive] >= transmittance_threshold)

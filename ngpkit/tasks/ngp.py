@@ -23,7 +23,7 @@ from ngpkit.data.scene import Scene
 from ngpkit.fields.ngp import NgpField
 from ngpkit.metrics import mse_to_psnr
 from ngpkit.ops.mlp import resolve_precision
-from ngpkit.render.packed import render_packed, render_rounds
+from ngpkit.render.packed import render_packed, render_rounds, visible_samples
 from ngpkit.samplers.occupancy import OccupancyGrid
 from ngpkit.tasks.config import Loop, Optim, SceneData, alias
 from ngpkit.tasks.protocol import RenderOutput, StepOutput
@@ -63,7 +63,17 @@ class NgpSampler:
     """Training rays, the occupancy grid and marching."""
 
     target_samples: int | None = None
-    """Samples per step; the ray count adapts toward it. None: 2^18 on a GPU, 2^16 on a CPU."""
+    """Samples per step that the differentiable pass sees (after compaction); the ray count adapts
+    toward it. None: 2^18 on a GPU, 2^16 on a CPU."""
+    compact: bool = True
+    """Two-pass training march: densities of every marched sample without gradients, then the
+    differentiable pass on the samples that matter only (alpha and transmittance thresholds)."""
+    alpha_threshold: float = 1e-2
+    """Training: drop samples whose alpha is below this (with compact), from the end of the grid's
+    warm-up on (at initialisation every alpha is about 2e-3)."""
+    render_alpha_threshold: float = 0.0
+    """Rendering: drop samples whose alpha is below this before shading (0: only those behind an
+    opaque point, which changes no pixel by more than 1e-4)."""
     initial_rays: int | None = None
     """Rays in the first step; None: target_samples / 512 (the grid starts fully occupied)."""
     min_rays: int = 64
@@ -181,6 +191,9 @@ class NgpTask(RadianceTask):
     def _field_fn(self, points: torch.Tensor, dirs: torch.Tensor):
         return self.field(points.to(self.device), dirs.to(self.device))
 
+    def _density_fn(self, points: torch.Tensor) -> torch.Tensor:
+        return self.field.density(points.to(self.device)).float().cpu()
+
     @torch.no_grad()
     def query(self, points: torch.Tensor, dirs: torch.Tensor):
         sigma, rgb = self._field_fn(points, dirs)
@@ -201,9 +214,11 @@ class NgpTask(RadianceTask):
         def march_fn(o, d, tn, tf, k):
             return self._march(o, d, max_samples_per_ray=k, t_near=tn, t_far=tf)
 
+        sampler = self.config.sampler
         out = render_rounds(self._field_fn, march_fn, origins, dirs, t_near, t_far,
                             background=torch.tensor(render_color(self.scene.background)),
-                            max_samples_per_ray=self.config.sampler.max_samples_per_ray)
+                            max_samples_per_ray=sampler.max_samples_per_ray, density_fn=self._density_fn,
+                            alpha_threshold=sampler.render_alpha_threshold)
         return RenderOutput(rgb=out.rgb, depth=out.depth, opacity=out.opacity)
 
     def targets(self, batch, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
@@ -220,6 +235,10 @@ class NgpTask(RadianceTask):
         origins, dirs = batch.origins, batch.directions
         jitter = torch.rand(origins.shape[0], generator=generator)
         samples = self._march(origins, dirs, jitter)
+        marched = samples.n_samples
+        if sampler.compact:
+            alpha_threshold = sampler.alpha_threshold if step >= sampler.grid_warmup else 0.0
+            samples = visible_samples(self._density_fn, origins, dirs, samples, alpha_threshold=alpha_threshold)
         target, bg = self.targets(batch, generator)
         out = render_packed(self._field_fn, origins.to(self.device), dirs.to(self.device), samples.to(self.device),
                             background=bg)
@@ -230,5 +249,6 @@ class NgpTask(RadianceTask):
         self.n_rays = int(min(max(self.target_samples / per_ray, sampler.min_rays), sampler.max_rays))
         mse = float(loss.detach())
         return StepOutput(loss=loss, log={"psnr": mse_to_psnr(max(mse, 1e-10)), "rays": origins.shape[0],
-                                          "samples_per_ray": per_ray},
+                                          "samples_per_ray": per_ray,
+                                          "marched_per_ray": marched / max(origins.shape[0], 1)},
                           rays=origins.shape[0], samples=n_samples)

@@ -1,0 +1,96 @@
+"""The two-pass march: transmittance per packed sample against its closed form, sample selection,
+which samples survive compaction, and renders with compaction against renders of every sample."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ngpkit.ops.composite import composite_torch, packed_info_from_indices, transmittance
+from ngpkit.ops.raymarch import PackedSamples
+from ngpkit.render.packed import render_packed, render_rounds, visible_samples
+from ngpkit.samplers import OccupancyGrid
+
+
+def packed(counts: list[int], generator: torch.Generator, step: float = 0.05) -> PackedSamples:
+    ray_indices = torch.repeat_interleave(torch.arange(len(counts)), torch.tensor(counts))
+    t0 = torch.cat([torch.arange(c, dtype=torch.float32) * step for c in counts])
+    info = packed_info_from_indices(ray_indices, len(counts))
+    return PackedSamples(ray_indices, t0, t0 + step, info, torch.zeros(len(counts)))
+
+
+def test_transmittance_is_the_exclusive_product_per_ray():
+    g = torch.Generator().manual_seed(0)
+    samples = packed([5, 0, 3, 7], g)
+    sigma = torch.rand(samples.n_samples, generator=g) * 20
+    trans = transmittance(sigma, samples.deltas, samples.ray_indices, samples.packed_info)
+    for start, count in samples.packed_info.tolist():
+        tau = 0.0
+        for s in range(start, start + count):
+            assert math.isclose(float(trans[s]), math.exp(-tau), rel_tol=1e-5)
+            tau += float(sigma[s] * samples.deltas[s])
+    # the same transmittance the compositing reference weights with
+    w = composite_torch(sigma, torch.zeros(samples.n_samples, 3), samples.deltas, samples.t_mids,
+                        samples.ray_indices, 4, 0.0).weights
+    torch.testing.assert_close(w, trans * -torch.expm1(-sigma * samples.deltas))
+
+
+def test_select_keeps_rays_and_repacks():
+    g = torch.Generator().manual_seed(1)
+    samples = packed([4, 2, 5], g)
+    keep = torch.tensor([1, 0, 1, 1, 0, 0, 1, 0, 0, 1, 1], dtype=torch.bool)
+    picked = samples.select(keep)
+    assert picked.n_rays == 3 and picked.n_samples == 6
+    assert picked.packed_info.tolist() == [[0, 3], [3, 0], [3, 3]]
+    torch.testing.assert_close(picked.t0, samples.t0[keep])
+    assert torch.equal(picked.t_resume, samples.t_resume)
+
+
+def test_visible_samples_drop_low_alpha_and_occluded_ones():
+    samples = packed([6], torch.Generator(), step=0.1)
+    # free space, a faint sample, a wall, then samples behind the wall
+    sigma = torch.tensor([0.0, 0.05, 1000.0, 5.0, 5.0, 5.0])
+    origins, dirs = torch.zeros(1, 3), torch.tensor([[1.0, 0.0, 0.0]])
+
+    def density(points):  # the density of the sample each point is the midpoint of
+        return sigma[torch.round(points[:, 0] / 0.1 - 0.5).long()]
+
+    kept = visible_samples(density, origins, dirs, samples, alpha_threshold=1e-2)
+    torch.testing.assert_close(kept.t0, torch.tensor([0.2]))  # alpha(0.05 * 0.1) = 0.005 < 1e-2; T after the wall ~0
+    everything = visible_samples(density, origins, dirs, samples, alpha_threshold=0.0, transmittance_threshold=0.0)
+    assert everything.n_samples == 6
+    half_opaque = visible_samples(density, origins, dirs, samples, alpha_threshold=0.0,
+                                  transmittance_in=torch.tensor([1e-5]))
+    assert half_opaque.n_samples == 0  # the ray was already opaque before this round
+
+
+def ball(radius: float = 0.3, value: float = 400.0):
+    def field(points, dirs):
+        inside = (points - 0.5).norm(dim=1) < radius
+        sigma = torch.where(inside, torch.full_like(points[:, 0], value), torch.zeros_like(points[:, 0]))
+        return sigma, torch.sigmoid(points * 3.0)
+
+    return field
+
+
+def test_rounds_with_compaction_match_the_full_render():
+    grid = OccupancyGrid(torch.tensor([[0.0] * 3, [1.0] * 3]), resolution=32, warmup_steps=0)
+    field = ball()
+    grid.update(0, lambda p: field(p, p)[0], force=True)
+    g = torch.Generator().manual_seed(2)
+    origins = torch.tensor([0.5, 0.5, -1.0]) + (torch.rand(300, 3, generator=g) - 0.5) * torch.tensor([0.8, 0.8, 0.0])
+    dirs = torch.nn.functional.normalize(torch.tensor([0.0, 0.0, 1.0]) + 0.1 * torch.randn(300, 3, generator=g), dim=1)
+    march = lambda o, d, tn, tf, k: grid.march(o, d, tn, tf, max_samples_per_ray=k)  # noqa: E731
+    white = torch.ones(3)
+    full = render_rounds(field, march, origins, dirs, 0.0, 3.0, background=white, transmittance_threshold=0.0)
+    compacted = render_rounds(field, march, origins, dirs, 0.0, 3.0, background=white,
+                              density_fn=lambda p: field(p, p)[0])
+    torch.testing.assert_close(compacted.rgb, full.rgb, atol=2e-4, rtol=0)
+    torch.testing.assert_close(compacted.opacity, full.opacity, atol=2e-4, rtol=0)
+    assert compacted.n_samples < 0.5 * full.n_samples  # the samples behind the ball's front are not shaded
+    # a differentiable render of only the visible samples of one pass gives the same colours too
+    samples = grid.march(origins, dirs, torch.zeros(300), torch.full((300,), 3.0), max_samples_per_ray=1024)
+    visible = visible_samples(lambda p: field(p, p)[0], origins, dirs, samples, alpha_threshold=0.0)
+    torch.testing.assert_close(render_packed(field, origins, dirs, visible, background=white).rgb, full.rgb,
+                               atol=2e-4, rtol=0)
