@@ -17,8 +17,12 @@ def register(subparsers) -> None:
                                           "the same batch, peak memory, and PSNR after fixed training budgets.")
     p.add_argument("method", choices=["ngp"], help="method to benchmark")
     p.add_argument("data", type=Path, help="dataset folder")
-    p.add_argument("--max-minutes", default="1,2,5,10",
+    p.add_argument("--max-minutes", default=None,
                    help="comma-separated training budgets in minutes for the PSNR curve (default 1,2,5,10)")
+    p.add_argument("--steps", default=None,
+                   help="comma-separated step counts for the curve instead, e.g. 500,2000 (compare with the paper "
+                        "per step: use --set sampler.target_samples=262144 for its batch)")
+    p.add_argument("--profile", action="store_true", help="also print where the time of a training step goes")
     p.add_argument("--sweep", help="a config field to sweep, e.g. model.log2_T or model.encoding")
     p.add_argument("--values", help="sweep values, e.g. 14,16,19 or hash,dense,frequency")
     p.add_argument("--downscale", type=int, default=1, help="image downscale factor (default 1)")
@@ -43,10 +47,14 @@ def run(args: argparse.Namespace) -> int:
     from ngpkit.tasks.config import parse_set, resolve_key
 
     method = get_method(args.method)
+    if args.steps is not None and args.max_minutes is not None:
+        raise NgpError("give --max-minutes or --steps, not both")
+    by, text = ("steps", args.steps) if args.steps is not None else ("minutes", args.max_minutes or "1,2,5,10")
     try:
-        budgets = sorted(float(v) for v in args.max_minutes.split(","))
+        budgets = sorted(float(v) for v in text.split(","))
     except ValueError:
-        raise NgpError(f"--max-minutes expects comma-separated numbers, got '{args.max_minutes}'") from None
+        raise NgpError(f"--{'steps' if by == 'steps' else 'max-minutes'} expects comma-separated numbers, "
+                       f"got '{text}'") from None
     if (args.sweep is None) != (args.values is None):
         raise NgpError("--sweep and --values go together")
     overrides = {"data.downscale": args.downscale, **parse_set(args.set)}
@@ -55,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
         sweep = resolve_key(method.default_config(), args.sweep)
         values = [_value(v) for v in args.values.split(",")]
     results = bench_ngp(method, args.data, budgets, overrides, sweep, values, args.val_views, args.repeats,
-                        args.skip_reference)
+                        args.skip_reference, by=by, profile=args.profile)
     if args.json:
         from ngpkit.runio import write_json
 

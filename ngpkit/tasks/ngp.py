@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
 import torch
+from torch.profiler import record_function
 
 from ngpkit.cameras import ray_aabb
 from ngpkit.data.background import render_color, training_colors, training_targets
@@ -230,19 +231,26 @@ class NgpTask(RadianceTask):
         return training_targets(batch.rgba.to(self.device), self.scene.background, bg), bg
 
     def train_step(self, step: int, generator: torch.Generator) -> StepOutput:
+        # The named ranges mark the stages for `ngp bench ngp DATA --profile` (free without a profiler).
         sampler = self.config.sampler
-        batch = self.require_sampler().sample(self.n_rays, generator)
+        with record_function("sample rays"):
+            batch = self.require_sampler().sample(self.n_rays, generator)
         origins, dirs = batch.origins, batch.directions
-        jitter = torch.rand(origins.shape[0], generator=generator)
-        samples = self._march(origins, dirs, jitter)
+        with record_function("march"):
+            jitter = torch.rand(origins.shape[0], generator=generator)
+            samples = self._march(origins, dirs, jitter)
         marched = samples.n_samples
         if sampler.compact:
-            alpha_threshold = sampler.alpha_threshold if step >= sampler.grid_warmup else 0.0
-            samples = visible_samples(self._density_fn, origins, dirs, samples, alpha_threshold=alpha_threshold)
-        target, bg = self.targets(batch, generator)
-        out = render_packed(self._field_fn, origins.to(self.device), dirs.to(self.device), samples.to(self.device),
-                            background=bg)
-        loss = torch.mean((out.rgb - target) ** 2)
+            with record_function("density pass"):
+                alpha_threshold = sampler.alpha_threshold if step >= sampler.grid_warmup else 0.0
+                samples = visible_samples(self._density_fn, origins, dirs, samples, alpha_threshold=alpha_threshold)
+        with record_function("targets"):
+            target, bg = self.targets(batch, generator)
+        with record_function("render"):
+            out = render_packed(self._field_fn, origins.to(self.device), dirs.to(self.device),
+                                samples.to(self.device), background=bg)
+        with record_function("loss"):
+            loss = torch.mean((out.rgb - target) ** 2)
         n_samples = samples.n_samples
         # Adapt the ray count toward the target sample count (the paper's batch-size rule).
         per_ray = max(n_samples / max(origins.shape[0], 1), 1.0)
