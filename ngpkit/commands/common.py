@@ -21,7 +21,7 @@ def open_radiance_run(run: Path, data: Path | None, device: str, command: str):
 
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise NgpError(f"--device {device}: no CUDA GPU is available here (use --device cpu)")
-    opened = open_run(run, data, device)
+    opened = open_run(run, data, device, images=False)  # cameras from RUN/scene.json: no pixels needed
     if opened.info.method.family != "radiance":
         name = opened.info.method.name
         raise NgpError(f"{run}: `ngp {command}` works on radiance fields; this is a {name} run (see `ngp {name} --help`)")

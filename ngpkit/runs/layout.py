@@ -1,0 +1,77 @@
+"""The files of a run directory and their reading and writing."""
+
+from __future__ import annotations
+
+import platform
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import ngpkit
+from ngpkit.errors import NgpError, RunError
+from ngpkit.runio import read_json, write_json
+from ngpkit.tasks import Method, get_method
+from ngpkit.tasks.config import from_dict, to_dict
+
+CONFIG = "config.json"
+FRAME = "frame.json"
+FORMAT_VERSION = 2  # the layout of config.json
+
+
+@dataclass
+class RunInfo:
+    method: Method
+    config: Any  # the method's config tree
+    frame: dict  # the method's frame (see Method.frame)
+    preset: str | None = None
+    ablations: list[str] = field(default_factory=list)
+
+
+def environment(details: dict | None = None) -> dict:
+    """Versions and threads that produced a run (kept beside its config), with `details` (the
+    resolved backend and precision, the image resolution, dates: see runs.pipeline.run_details)."""
+    return {"ngpkit": ngpkit.__version__, "torch": torch.__version__, "python": platform.python_version(),
+            "threads": torch.get_num_threads(), "machine": platform.machine(), **(details or {})}
+
+
+def write_run(run_dir: Path, info: RunInfo, details: dict | None = None) -> None:
+    run_dir = Path(run_dir)
+    write_json(run_dir / CONFIG, {"format": FORMAT_VERSION, "method": info.method.name, "preset": info.preset,
+                                  "ablations": list(info.ablations), "config": to_dict(info.config),
+                                  "environment": environment(details)})
+    write_json(run_dir / FRAME, info.frame)
+
+
+def read_environment(run_dir: Path) -> dict:
+    """The environment a run recorded in config.json ({} when there is none)."""
+    try:
+        env = read_json(Path(run_dir) / CONFIG).get("environment", {})
+    except (NgpError, AttributeError):
+        return {}
+    return env if isinstance(env, dict) else {}
+
+
+def is_run(path: Path) -> bool:
+    """Whether `path` holds a run's config.json and frame.json."""
+    return (Path(path) / CONFIG).is_file() and (Path(path) / FRAME).is_file()
+
+
+def read_run(run_dir: Path) -> RunInfo:
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunError(f"{run_dir}: no such run directory")
+    cfg = read_json(run_dir / CONFIG)
+    if not isinstance(cfg, dict) or cfg.get("format") != FORMAT_VERSION:
+        raise RunError(f"{run_dir / CONFIG}: not a run of this ngpkit version (config format "
+                       f"{cfg.get('format') if isinstance(cfg, dict) else '?'}, expected {FORMAT_VERSION})")
+    try:
+        method = get_method(cfg["method"])
+        config = from_dict(method.config_cls, cfg["config"], f"{run_dir / CONFIG}: config")
+        frame = read_json(run_dir / FRAME)
+        return RunInfo(method, config, frame, cfg.get("preset"), list(cfg.get("ablations") or []))
+    except KeyError as exc:
+        raise RunError(f"{run_dir / CONFIG}: missing key {exc}") from exc
+    except NgpError as exc:
+        raise RunError(str(exc)) from exc

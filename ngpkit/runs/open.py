@@ -1,0 +1,69 @@
+"""Reopening a run: its config, its task with the trained weights, and its data."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ngpkit.errors import RunError
+from ngpkit.progress import phase
+from ngpkit.runio import load_checkpoint
+from ngpkit.runs.layout import RunInfo, read_run
+from ngpkit.runs.scene_file import read_scene
+from ngpkit.tasks import Method
+
+
+@dataclass
+class OpenRun:
+    info: RunInfo
+    task: Any
+    data: Any  # radiance: the Scene in the method's frame; image / SDF: None unless loaded
+
+    @property
+    def scene(self):
+        return self.data
+
+
+def open_run(run_dir: Path, data: Path | None = None, device: str = "cpu", with_data: bool | None = None,
+             downscale: int | None = None, images: bool = True) -> OpenRun:
+    """The run's task with its trained weights. Radiance runs load their scene (from `data`, another
+    copy of the same dataset, or the path in the config) and reuse the stored normalisation; with
+    `images=False` and no `data`, from RUN/scene.json instead (cameras, splits and semantics, no
+    pixels: enough to render, export and view, even after the dataset moved). Image and SDF runs
+    load their data only when `with_data` (e.g. to score against the mesh)."""
+    info = read_run(run_dir)
+    state = load_checkpoint(run_dir)
+    config = info.config
+    if data is not None or downscale is not None:
+        section = dataclasses.replace(config.data, path=str(data) if data is not None else config.data.path)
+        if downscale is not None:
+            section = dataclasses.replace(section, downscale=downscale)
+        config = dataclasses.replace(config, data=section)
+    radiance = info.method.family == "radiance"
+    loaded = None
+    if radiance and not images and data is None and downscale is None:
+        loaded = read_scene(run_dir)
+    if loaded is None and (radiance if with_data is None else with_data):
+        loaded = _load_data(info, config, Path(run_dir), data is None)
+    task = info.method.build(config, loaded, info.frame, torch.device(device))
+    task.load_state_dict(state["task"])
+    return OpenRun(info, task, task.scene if radiance else loaded)
+
+
+def _load_data(info: RunInfo, config: Any, run_dir: Path, stored_path: bool) -> Any:
+    """The method's data from the config's path; a run whose dataset moved says how to point at it."""
+    path = Path(config.data.path)
+    if stored_path and config.data.path and not path.exists():
+        raise RunError(f"{run_dir}: its data {path} is not there any more (moved?); pass --data NEW_PATH")
+    return load_method_data(info.method, config)
+
+
+def load_method_data(method: Method, config: Any) -> Any:
+    """`method.load_data(config)`, saying what it loads (a large capture takes a while)."""
+    what = {"radiance": "the scene's images", "image": "the image", "sdf": "the mesh"}[method.family]
+    with phase(f"loading {what} from {config.data.path}"):
+        return method.load_data(config)

@@ -1,0 +1,149 @@
+"""Training a run of any method: read its data, write the run's files, build the task, its
+validator and the Trainer; resume one exactly where it stopped."""
+
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ngpkit.progress import phase
+from ngpkit.runio import read_json, write_json
+from ngpkit.runs.layout import RunInfo, read_environment, read_run, write_run
+from ngpkit.runs.open import load_method_data
+from ngpkit.runs.scene_file import write_scene
+from ngpkit.tasks import Method
+from ngpkit.tasks.config import apply_overrides
+from ngpkit.tasks.memory import check_training_memory
+from ngpkit.tasks.validation import validate_config
+from ngpkit.train import Trainer
+
+
+def new_run_dir(data_path: str, method: str, root: Path = Path("runs")) -> Path:
+    """runs/<data name>-<method>-<time>."""
+    return Path(root) / f"{Path(data_path).resolve().stem or 'run'}-{method}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+@dataclass
+class TrainSession:
+    info: RunInfo
+    run_dir: Path
+    task: Any
+    data: Any  # what method.load_data returned
+    trainer: Trainer
+
+    @property
+    def scene(self):
+        """Radiance methods: the scene in the method's frame."""
+        return getattr(self.task, "scene", None)
+
+    def fit(self) -> dict:
+        """Train to the run's limits; on completion the task's final outputs (mesh, image...) are
+        written and their figures added to metrics.json. Returns the final metrics ({} when
+        interrupted)."""
+        summary = self.trainer.fit()
+        if not summary:
+            return {}
+        finish = getattr(self.task, "finish", None)
+        extra = finish(self.run_dir) if finish is not None else {}
+        if extra:
+            summary = {**summary, **extra}
+            metrics = read_json(self.run_dir / "metrics.json")
+            metrics["final"] = summary
+            write_json(self.run_dir / "metrics.json", metrics)
+        return summary
+
+
+def _validator(method: Method, task, config):
+    """The run's validation (held-out views for radiance fields, else the task's own), announced
+    while it runs: the final validation of a large capture can take minutes."""
+    if method.family == "radiance":
+        from ngpkit.evaluation import ViewValidator
+
+        validate = ViewValidator(task, task.scene, config.loop.val_views)
+    else:
+        validate = task.validate
+
+    def announced(step: int, out_dir: Path | None) -> dict:
+        with phase(f"validating at step {step:,}"):
+            return validate(step, out_dir)
+
+    return announced
+
+
+def run_details(method: Method, config: Any, data: Any, device: torch.device) -> dict:
+    """What a run records beside its config about how it ran: the resolved kernel backend and
+    MLP precision, and the resolution of its images."""
+    from ngpkit.ops import get_backend
+    from ngpkit.ops.native import load
+
+    backend = get_backend()
+    if backend == "auto":
+        backend = "native" if device.type == "cpu" and load("composite") is not None else "torch"
+    details: dict = {"backend": backend, "device": str(device)}
+    precision = getattr(getattr(config, "model", None), "precision", None)
+    if isinstance(precision, str):
+        from ngpkit.ops.mlp import resolve_precision
+
+        details["precision"] = resolve_precision(precision, device)
+    if method.family == "radiance":
+        cams = data.cameras
+        sizes = sorted({(int(w), int(h)) for w, h in zip(cams.width.tolist(), cams.height.tolist())})
+        details["resolution"] = ", ".join(f"{w}x{h}" for w, h in sizes)
+    elif method.family == "image":
+        details["resolution"] = f"{data.width}x{data.height}"
+    return details
+
+
+def start_session(method: Method, config: Any, run_dir: Path, device: torch.device | str = "cpu",
+                  preset: str | None = None, ablations: list[str] | None = None,
+                  step_lock: threading.Lock | None = None) -> TrainSession:
+    """A new run in `run_dir`: config.json and frame.json written, task built with the initial
+    weights drawn from the config's seed."""
+    device = torch.device(device)
+    validate_config(config)
+    data = load_method_data(method, config)
+    check_training_memory(method.name, config, data, device)  # before anything is allocated or written
+    info = RunInfo(method, config, method.frame(config, data), preset, list(ablations or []))
+    run_dir = Path(run_dir)
+    created = not run_dir.exists()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        if method.family == "radiance":
+            write_scene(run_dir, data)  # render / export / view reopen the run from it, without the images
+        write_run(run_dir, info, {**run_details(method, config, data, device),
+                                  "started": time.strftime("%Y-%m-%d %H:%M:%S")})
+        torch.manual_seed(config.loop.seed)  # the initial weights follow the seed
+        task = method.build(config, data, info.frame, device)
+        trainer = Trainer(task, config.loop, config.optim, run_dir, _validator(method, task, config),
+                          step_lock=step_lock)
+    except BaseException:
+        if created:  # a run that never started (a full disk, a failed build) leaves no directory behind
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+    return TrainSession(info, run_dir, task, data, trainer)
+
+
+def resume_session(run_dir: Path, device: torch.device | str = "cpu", overrides: dict | None = None,
+                   step_lock: threading.Lock | None = None) -> TrainSession:
+    """Reopen a run and restore its step, weights, optimizer and RNG from the checkpoint;
+    `overrides` (dotted keys, e.g. {"loop.steps": 5000}) change its limits."""
+    device = torch.device(device)
+    info = read_run(run_dir)
+    if overrides:
+        info.config = apply_overrides(info.config, overrides)
+    data = load_method_data(info.method, info.config)
+    torch.manual_seed(info.config.loop.seed)
+    task = info.method.build(info.config, data, info.frame, device)
+    trainer = Trainer(task, info.config.loop, info.config.optim, Path(run_dir), _validator(info.method, task, info.config),
+                      step_lock=step_lock)
+    trainer.resume()
+    started = read_environment(Path(run_dir)).get("started")
+    write_run(Path(run_dir), info, {**run_details(info.method, info.config, data, device), "started": started,
+                                    "resumed": time.strftime("%Y-%m-%d %H:%M:%S")})
+    return TrainSession(info, Path(run_dir), task, data, trainer)
