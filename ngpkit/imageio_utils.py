@@ -69,7 +69,30 @@ def read_image(path: str | Path) -> StoredImage:
         return StoredImage(_read_exr(path), path, linear=True)
     if suffix in PIL_SUFFIXES:
         return StoredImage(_read_pil(path), path, linear=False)
-    raise DatasetError(f"{path}: unsupported image format '{path.suffix}' (use .exr or {', '.join(PIL_SUFFIXES)})")
+    if suffix == ".npy":
+        return StoredImage(_read_npy(path), path, linear=False)
+    raise DatasetError(f"{path}: unsupported image format '{path.suffix}' (use .exr, .npy or {', '.join(PIL_SUFFIXES)})")
+
+
+def _read_npy(path: Path) -> np.ndarray:
+    """An H x W[ x C] .npy array: uint8 as it is, uint16 / float as float16 values in [0, 1]."""
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{path}: not a readable .npy array ({exc})") from None
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    if arr.ndim != 3 or arr.shape[2] not in (1, 2, 3, 4) or arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise DatasetError(f"{path}: need an H x W or H x W x 1..4 array, got shape {arr.shape}")
+    if arr.dtype == np.uint8:
+        return np.ascontiguousarray(arr)
+    if arr.dtype == np.uint16:
+        return (arr.astype(np.float32) / 65535.0).astype(np.float16)
+    if arr.dtype in (np.float16, np.float32, np.float64):
+        if not np.isfinite(arr).all():
+            raise DatasetError(f"{path}: the array holds non-finite values")
+        return arr.astype(np.float16)
+    raise DatasetError(f"{path}: unsupported pixel type {arr.dtype} (use uint8, uint16, float16 or float32)")
 
 
 def _read_pil(path: Path) -> np.ndarray:
@@ -170,6 +193,27 @@ def write_exr(path: str | Path, rgb: np.ndarray, half: bool = True) -> Path:
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_output(path, suffix=".exr") as tmp, OpenEXR.File(header, channels) as f:
         f.write(str(tmp))
+    return path
+
+
+def write_tiled_tiff(path: str | Path, width: int, height: int, dtype, tile_fn, tile: int = 256) -> Path:
+    """Write a width × height RGB TIFF tile by tile (tiled, deflate-compressed), atomically:
+    `tile_fn(left, top, w, h)` gives each (h, w, 3) tile, so the image is never whole in memory."""
+    import tifffile
+
+    path = Path(path)
+
+    def tiles():
+        for top in range(0, height, tile):
+            for left in range(0, width, tile):
+                w, h = min(tile, width - left), min(tile, height - top)
+                block = np.zeros((tile, tile, 3), dtype=dtype)
+                block[:h, :w] = tile_fn(left, top, w, h)
+                yield block
+
+    with atomic_output(path, suffix=path.suffix) as tmp:
+        tifffile.imwrite(tmp, tiles(), shape=(height, width, 3), dtype=dtype, tile=(tile, tile),
+                         photometric="rgb", compression="zlib", bigtiff=height * width * 3 * np.dtype(dtype).itemsize > 2**31)
     return path
 
 

@@ -5,11 +5,17 @@ interpolated targets (the four neighbouring pixels are gathered from the compact
 image, only the batch is converted to float), and minimises the L2 loss of an `ImageField`.
 The RGB channels are fitted; alpha, where present, is ignored (the paper fits RGB).
 
+Images above `data.stream_pixels` (and .npy / TIFF files of any size with `data.stream` always)
+are not held in memory: they are decoded once into the tiled on-disk cache of
+`ngpkit.data.tiled_image`, and each step draws `sampler.tiles_per_step` tiles (area-weighted, so
+coordinates stay uniform over the image), reads them and draws its coordinates inside them.
+
 Metrics: PSNR = −10 log10(MSE) over pixel centres and RGB channels, with prediction and target
 clipped to [0, 1]. 8-bit images are compared in their stored (sRGB-encoded) values / 255; EXR
 images on their linear values clipped to [0, 1] (`psnr`); their PNG outputs are tone mapped with
 the sRGB curve, and `psnr_display` reports the PSNR of those encoded values as well. Images above
-`val_max_pixels` are scored on a fixed random subset of pixel centres.
+`val_max_pixels` are scored on a fixed random subset of pixel centres, streamed images on
+`val_crops` fixed random crops.
 """
 
 from __future__ import annotations
@@ -21,9 +27,10 @@ from typing import Annotated, Literal
 import numpy as np
 import torch
 
+from ngpkit.data.tiled_image import TiledImage, check_decodable, open_tiled, source_size
 from ngpkit.errors import NgpError
 from ngpkit.fields.image import ImageField
-from ngpkit.imageio_utils import StoredImage, to_display, write_png
+from ngpkit.imageio_utils import PIL_SUFFIXES, StoredImage, read_image, to_display, write_png
 from ngpkit.metrics import mse_to_psnr
 from ngpkit.ops.mlp import resolve_precision
 from ngpkit.tasks.config import FitOptim, Loop, alias, budget_decay
@@ -35,7 +42,16 @@ class ImageData:
     """The image to fit."""
 
     path: str = ""
-    """Image file (PNG, JPEG, TIFF, EXR, ...)."""
+    """Image file (PNG, JPEG, TIFF, EXR, .npy, ...)."""
+    stream: Literal["auto", "always", "never"] = "auto"
+    """Decode the image once into a tiled on-disk cache and train tile by tile (memory does not grow
+    with the image); auto: images above stream_pixels."""
+    stream_pixels: int = 1 << 27
+    """Images with more pixels than this are streamed (stream auto)."""
+    tile: int = 256
+    """Side of the cache's tiles in pixels (streamed images)."""
+    cache_dir: Annotated[str, alias("--cache-dir")] = ""
+    """Folder of the tile cache; empty: $NGP_CACHE_DIR or ~/.cache/ngpkit/images."""
 
 
 @dataclass
@@ -66,6 +82,8 @@ class ImageSampler:
 
     batch: int = 1 << 16
     """Coordinates per step, uniform in the image."""
+    tiles_per_step: int = 16
+    """Streamed images: tiles each step draws its coordinates from."""
 
 
 @dataclass
@@ -76,6 +94,12 @@ class ImageEval:
     """Zoom crop: left, top, size as fractions of the image."""
     crop_zoom: int = 4
     """Magnification of the crop comparison."""
+    crop_max: int = 512
+    """Largest side of the zoom crop in source pixels (a fraction of a gigapixel image is huge)."""
+    val_crops: int = 16
+    """Streamed images: fixed random crops scored at each validation."""
+    val_crop_size: int = 256
+    """Side of those crops in pixels."""
     val_max_pixels: int = 1 << 22
     """Images above this are scored on a fixed random subset of pixel centres."""
     render_chunk: int = 1 << 18
@@ -92,6 +116,30 @@ class ImageConfig:
     optim: FitOptim = field(default_factory=FitOptim)
     eval: ImageEval = field(default_factory=ImageEval)
     loop: Loop = field(default_factory=lambda: Loop(steps=20000, val_every=0, val_minutes=0.25, checkpoint_every=0))
+
+
+FULL_RECONSTRUCTION_PIXELS = 1 << 26  # larger fits write a preview (ngp image render writes any size)
+PREVIEW_SIDE = 4096
+
+
+def load_image(data: ImageData) -> StoredImage | TiledImage:
+    """The image of a fit: in memory, or its tiled cache when it is streamed (see the module docstring)."""
+    if not data.path:
+        raise NgpError("no image given")
+    path = Path(data.path)
+    if not path.is_file():
+        raise NgpError(f"{path}: image file not found")
+    if data.stream_pixels < 1:
+        raise NgpError(f"stream_pixels must be positive, got {data.stream_pixels}")
+    suffix = path.suffix.lower()
+    if data.stream == "always" or (data.stream == "auto" and suffix != ".exr"
+                                    and int(np.prod(source_size(path))) > data.stream_pixels):
+        if suffix == ".exr":
+            raise NgpError(f"{path}: EXR images are read whole; stream a TIFF or .npy instead")
+        return open_tiled(path, data.tile, data.cache_dir or None)
+    if suffix in PIL_SUFFIXES:
+        check_decodable(path)
+    return read_image(path)
 
 
 def make_field(config: ImageConfig, width: int, height: int) -> ImageField:
@@ -154,6 +202,13 @@ def pack_rgb(image: StoredImage) -> torch.Tensor:
     return torch.from_numpy(out)
 
 
+def region_centres(width: int, height: int, left: int, top: int, w: int, h: int) -> torch.Tensor:
+    """uv of the pixel centres of the w × h region at (left, top) of a width × height raster, row-major."""
+    ys = (torch.arange(top, top + h, dtype=torch.float32) + 0.5) / height
+    xs = (torch.arange(left, left + w, dtype=torch.float32) + 0.5) / width
+    return torch.stack([xs.repeat(h), ys.repeat_interleave(w)], dim=1)
+
+
 def pixel_centres(width: int, height: int, rows: slice | None = None) -> torch.Tensor:
     """uv of the pixel centres of a width × height raster (optionally only some rows), row-major."""
     r = range(height)[rows] if rows is not None else range(height)
@@ -167,18 +222,26 @@ def _srgb(x: torch.Tensor) -> torch.Tensor:
     return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp_min(0.0031308) ** (1 / 2.4) - 0.055)
 
 
-def source_info(image: StoredImage) -> dict:
+def source_info(image: StoredImage | TiledImage) -> dict:
     """What a reopened run needs to know of the image it was fitted to (stored in RUN/frame.json)."""
+    dtype = image.dtype if isinstance(image, TiledImage) else image.pixels.dtype
     return {"width": image.width, "height": image.height, "channels": image.channels,
-            "dtype": str(image.pixels.dtype), "linear": image.linear}
+            "dtype": str(dtype), "linear": image.linear, "streamed": isinstance(image, TiledImage)}
+
+
+def pack_tile(tile: np.ndarray) -> torch.Tensor:
+    """(S, S, 4) tensor of an (S, S, 3) tile: RGB and an unused 4th channel (one word per pixel)."""
+    out = np.zeros(tile.shape[:2] + (4,), dtype=tile.dtype)
+    out[..., :3] = tile
+    return torch.from_numpy(out)
 
 
 class ImageTask:
     """An image fit; `image` may be None for a run reopened to render (`source` then gives the
     size and whether the values are linear)."""
 
-    def __init__(self, config: ImageConfig, image: StoredImage | None, device: str | torch.device = "cpu",
-                 source: dict | None = None):
+    def __init__(self, config: ImageConfig, image: StoredImage | TiledImage | None,
+                 device: str | torch.device = "cpu", source: dict | None = None):
         self.config = config
         self.image = image
         self.source = source_info(image) if image is not None else dict(source or {})
@@ -187,12 +250,16 @@ class ImageTask:
         self.width, self.height = int(self.source["width"]), int(self.source["height"])
         self.linear = bool(self.source["linear"])
         self.device = torch.device(device)
-        if image is not None:
+        self.tiled = isinstance(image, TiledImage)
+        if self.tiled:
+            self.tile_weights = torch.from_numpy(image.tile_areas())
+            self.scale = image.scale
+        elif image is not None:
             self.pixels = pack_rgb(image).to(self.device)  # compact dtype, (H, W, 4): RGB + unused
             self.scale = image.scale
         self.field = make_field(config, self.width, self.height).to(self.device)
 
-    def _require_image(self) -> StoredImage:
+    def _require_image(self) -> StoredImage | TiledImage:
         if self.image is None:
             raise NgpError(f"{self.config.data.path}: this image run was opened without its image")
         return self.image
@@ -206,8 +273,11 @@ class ImageTask:
 
     def train_step(self, step: int, generator: torch.Generator) -> StepOutput:
         self._require_image()
-        uv = torch.rand(self.config.sampler.batch, 2, generator=generator).to(self.device)
-        target = bilinear_sample(self.pixels, uv, self.scale)[:, :3]
+        if self.tiled:
+            uv, target = self.tile_batch(self.config.sampler.batch, generator)
+        else:
+            uv = torch.rand(self.config.sampler.batch, 2, generator=generator).to(self.device)
+            target = bilinear_sample(self.pixels, uv, self.scale)[:, :3]
         pred = self.field(uv)
         loss = torch.mean((pred - target) ** 2)
         with torch.no_grad():
@@ -216,6 +286,26 @@ class ImageTask:
 
     def after_step(self, step: int, generator: torch.Generator) -> None:
         return None
+
+    def tile_batch(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """`n` coordinates uniform over a streamed image, drawn inside `tiles_per_step` tiles picked
+        with probability proportional to their area, and their bilinear targets (uv, RGB) on the device."""
+        image = self.image
+        k = max(1, min(self.config.sampler.tiles_per_step, n))
+        picks = torch.multinomial(self.tile_weights, k, replacement=True, generator=generator).tolist()
+        counts = [n // k + (1 if j < n % k else 0) for j in range(k)]
+        side, t = image.tile + 2, image.tile
+        uvs, targets = [], []
+        for index, count in zip(picks, counts):
+            ty, tx = divmod(index, image.tiles_x)
+            tw, th = image.tile_extent(ty, tx)
+            r = torch.rand(count, 2, generator=generator)
+            x, y = tx * t + r[:, 0] * tw, ty * t + r[:, 1] * th  # source pixel coordinates
+            local = torch.stack([(x - tx * t + 1) / side, (y - ty * t + 1) / side], dim=1)
+            tile = pack_tile(image.read_tile(index)).to(self.device)
+            targets.append(bilinear_sample(tile, local.to(self.device), self.scale)[:, :3])
+            uvs.append(torch.stack([x / image.width, y / image.height], dim=1))
+        return torch.cat(uvs).to(self.device), torch.cat(targets)
 
     @torch.no_grad()
     def validate(self, step: int, out_dir: Path | None) -> dict[str, float]:
@@ -226,8 +316,15 @@ class ImageTask:
         return metrics
 
     def finish(self, run_dir: Path) -> dict:
-        """After training: RUN/reconstruction.png (full resolution) and RUN/crop_comparison.png."""
-        write_png(Path(run_dir) / "reconstruction.png", self.render(self.width, self.height))
+        """After training: RUN/crop_comparison.png and RUN/reconstruction.png at full resolution, or
+        for images above FULL_RECONSTRUCTION_PIXELS RUN/reconstruction_preview.png (longer side
+        PREVIEW_SIDE; `ngp image render RUN --out FILE.tif` writes the full size, tiled)."""
+        if self.width * self.height <= FULL_RECONSTRUCTION_PIXELS:
+            write_png(Path(run_dir) / "reconstruction.png", self.render(self.width, self.height))
+        else:
+            s = PREVIEW_SIDE / max(self.width, self.height)
+            write_png(Path(run_dir) / "reconstruction_preview.png",
+                      self.render(max(1, round(self.width * s)), max(1, round(self.height * s))))
         write_png(Path(run_dir) / "crop_comparison.png", self.crop_comparison())
         return {}
 
@@ -254,7 +351,6 @@ class ImageTask:
         """
         self._require_image()
         h, w = self.height, self.width
-        flat = self.pixels.reshape(h * w, 4)[:, :3]
         linear = self.linear
         sums = {"psnr": 0.0, "psnr_display": 0.0}
         count = 0
@@ -266,7 +362,13 @@ class ImageTask:
                 sums["psnr_display"] += float(((_srgb(pred) - _srgb(target)) ** 2).sum(dtype=torch.float64))
             count += target.numel()
 
-        if h * w <= self.config.eval.val_max_pixels:
+        if self.tiled:
+            for left, top, size in self.val_crop_boxes():
+                pred = self.predict(region_centres(w, h, left, top, size, size)).clamp(0, 1)
+                target = torch.from_numpy(self.image.read_region(left, top, size, size).reshape(-1, 3)).float()
+                accumulate(pred, (target * self.scale).clamp(0, 1))
+        elif h * w <= self.config.eval.val_max_pixels:
+            flat = self.pixels.reshape(h * w, 4)[:, :3]
             rows_per_chunk = max(1, self.config.eval.render_chunk // w)
             for r0 in range(0, h, rows_per_chunk):
                 rows = slice(r0, min(h, r0 + rows_per_chunk))
@@ -274,6 +376,7 @@ class ImageTask:
                 target = (flat[rows.start * w : rows.stop * w].float().cpu() * self.scale).clamp(0, 1)
                 accumulate(pred, target)
         else:
+            flat = self.pixels.reshape(h * w, 4)[:, :3]
             g = torch.Generator().manual_seed(1234)
             idx = torch.randint(0, h * w, (self.config.eval.val_max_pixels,), generator=g)
             uv = torch.stack([((idx % w).float() + 0.5) / w, ((idx // w).float() + 0.5) / h], dim=1)
@@ -288,11 +391,19 @@ class ImageTask:
     def render(self, width: int, height: int, dtype=np.uint8) -> np.ndarray:
         return render_image(self.field, width, height, self.linear, self.config.eval.render_chunk, dtype)
 
+    def val_crop_boxes(self) -> list[tuple[int, int, int]]:
+        """The fixed random crops (left, top, size) a streamed image is scored on."""
+        size = max(1, min(self.config.eval.val_crop_size, self.width, self.height))
+        g = torch.Generator().manual_seed(1234)
+        lefts = torch.randint(0, self.width - size + 1, (self.config.eval.val_crops,), generator=g).tolist()
+        tops = torch.randint(0, self.height - size + 1, (self.config.eval.val_crops,), generator=g).tolist()
+        return [(x, y, size) for x, y in zip(lefts, tops)]
+
     def crop_box(self) -> tuple[int, int, int]:
-        """The zoom crop in source pixels: left, top, size (clamped into the image)."""
+        """The zoom crop in source pixels: left, top, size (clamped into the image and to crop_max)."""
         h, w = self.height, self.width
         fx, fy, fs = self.config.eval.crop
-        size = max(1, min(int(round(fs * min(w, h))), w, h))
+        size = max(1, min(int(round(fs * min(w, h))), w, h, self.config.eval.crop_max))
         left = min(max(0, int(round(fx * w))), w - size)
         top = min(max(0, int(round(fy * h))), h - size)
         return left, top, size
@@ -310,7 +421,10 @@ class ImageTask:
         ys = (top + t) / h
         uv = torch.stack([xs.repeat(n), ys.repeat_interleave(n)], dim=1)
         recon = to_display(self.predict(uv).reshape(n, n, 3).numpy(), self.linear)
-        src = self.pixels[top : top + size, left : left + size, :3].float().cpu().numpy() * self.scale
+        if self.tiled:
+            src = self.image.read_region(left, top, size, size).astype(np.float32) * self.scale
+        else:
+            src = self.pixels[top : top + size, left : left + size, :3].float().cpu().numpy() * self.scale
         orig = to_display(np.repeat(np.repeat(src, zoom, axis=0), zoom, axis=1), self.linear)
         gap = np.full((n, max(2, n // 64), 3), 255, dtype=np.uint8)
         return np.concatenate([recon, gap, orig], axis=1)
@@ -322,6 +436,15 @@ def predict(field: ImageField, uv: torch.Tensor, chunk: int = 1 << 18) -> torch.
     device = next(field.parameters()).device
     out = [field(part.to(device)).cpu() for part in uv.split(chunk)]
     return torch.cat(out) if out else torch.zeros(0, 3)
+
+
+@torch.no_grad()
+def render_region(field: ImageField, width: int, height: int, left: int, top: int, w: int, h: int, linear: bool,
+                  chunk: int = 1 << 18, dtype=np.uint8) -> np.ndarray:
+    """The w × h region at (left, top) of a width × height rendering (a crop, or one output tile),
+    as `render_image` gives it."""
+    values = predict(field, region_centres(width, height, left, top, w, h), chunk).reshape(h, w, 3).numpy()
+    return to_display(values, linear) if dtype == np.uint8 else values.astype(dtype)
 
 
 @torch.no_grad()

@@ -95,13 +95,10 @@ def _ngp_normalization(scene):
 
 
 def _image() -> Method:
-    from ngpkit.imageio_utils import read_image
-    from ngpkit.tasks.image import ImageConfig, ImageTask, source_info
+    from ngpkit.tasks.image import ImageConfig, ImageTask, load_image, source_info
 
     def load(config):
-        if not config.data.path:
-            raise NgpError("no image given")
-        return read_image(config.data.path)
+        return load_image(config.data)  # in memory, or streamed from a tiled cache when large
 
     def build(config, image, frame_info: dict, device: torch.device):
         return ImageTask(config, image, device, source=frame_info.get("source"))
