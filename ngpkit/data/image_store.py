@@ -217,13 +217,19 @@ def build_cache(paths: Sequence[Path], factor: int, decode: Callable[[Path, int]
         index = {"version": CACHE_VERSION, "downscale": factor, "files": [str(Path(p).resolve()) for p in paths],
                  "shapes": shapes, "offsets": offsets, "sizes": sizes}
         (tmp / INDEX).write_text(json.dumps(index))
-        try:
-            os.rename(tmp, folder)
-        except OSError:  # another process finished the same cache first: use theirs
-            if not (folder / INDEX).is_file():
-                raise
-            shutil.rmtree(tmp, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    publish_folder(tmp, folder)
     return CachedImages(folder)
+
+
+def publish_folder(tmp: Path, folder: Path, index: str = INDEX) -> None:
+    """Rename the completed cache `tmp` to `folder`; when another process published the same
+    cache first (its `index` file exists), keep theirs and remove ours."""
+    try:
+        os.rename(tmp, folder)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not (folder / index).is_file():
+            raise

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ngpkit.data.image_store import default_cache_dir
+from ngpkit.data.image_store import default_cache_dir, publish_folder
 from ngpkit.errors import DatasetError
 from ngpkit.runio import temp_sibling
 
@@ -332,15 +332,10 @@ def open_tiled(path: str | Path, tile: int = 256, cache_dir: str | Path | None =
             _write_tiles(source, tile, tmp)
         finally:
             source.cleanup()
-        try:
-            os.rename(tmp, folder)
-        except OSError:  # another process built the same cache first
-            if not (folder / INDEX).is_file():
-                raise
-            shutil.rmtree(tmp, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    publish_folder(tmp, folder, INDEX)
     return TiledImage(folder)
 
 
