@@ -21,8 +21,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Neural graphics primitives: NeRF, Instant-NGP, image and SDF fitting, mesh export.",
     )
     parser.add_argument("--version", action="version", version=f"ngpkit {ngpkit.__version__}")
-    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     import ngpkit.commands as commands
+    from ngpkit.commands.common import ArgumentParser
+
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=ArgumentParser)  # defaults in --help
 
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         module = importlib.import_module(f"ngpkit.commands.{info.name}")

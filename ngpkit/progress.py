@@ -62,52 +62,67 @@ class _Ticker:
         self._thread.join()
 
 
+ANNOUNCE_AFTER = 2.0  # seconds a phase runs before it is announced (quick ones stay silent)
+
+
 @contextlib.contextmanager
 def phase(what: str, total: int | None = None, count: Callable[[], int] | None = None, unit: str = "",
-          every: float = 30.0, stream: TextIO | None = None) -> Iterator[None]:
-    """Say that `what` is being done while the body runs. A terminal shows a live line with the
-    elapsed time (and `count()` of `total` when given); a log gets "what ...", a line every
-    `every` seconds while it lasts, and "what: done in M:SS" (or "failed") when it took a second
-    or more."""
+          every: float = 30.0, delay: float | None = None, stream: TextIO | None = None) -> Iterator[None]:
+    """Say that `what` is being done once the body has run for `delay` seconds (default
+    ANNOUNCE_AFTER; 0: at once). A terminal then shows a live line with the elapsed time (and
+    `count()` of `total` when given); a log gets "what ...", a line every `every` seconds while it
+    lasts, and "what: done in M:SS" (or "failed after") at the end."""
     stream = sys.stderr if stream is None else stream
+    delay = ANNOUNCE_AFTER if delay is None else delay
     start = time.perf_counter()
-    progress = (lambda: f"{count()}/{total} {unit}".rstrip()) if count is not None and total else (lambda: "")
-    if is_terminal(stream):
-        from tqdm import tqdm
+    terminal = is_terminal(stream)
+    state: dict[str, Any] = {"announced": False, "live": None, "last": 0.0}
+    lock = threading.Lock()
 
-        live = tqdm(total=total, desc=what, file=stream, leave=True, dynamic_ncols=True,
-                    bar_format="{desc}: {n}/{total} " + unit + " [{elapsed}]" if total else "{desc} [{elapsed}]")
+    def shown() -> str:
+        return f"{count()}/{total} {unit}".rstrip() if count is not None and total else ""
 
-        def tick() -> None:
-            if count is not None:
-                live.n = count()
-            live.refresh()
+    def tick() -> None:
+        with lock:
+            now = time.perf_counter()
+            if not state["announced"]:
+                if now - start < delay:
+                    return
+                state["announced"], state["last"] = True, now
+                if terminal:
+                    from tqdm import tqdm
 
-        ticker = _Ticker(0.5, tick)
-    else:
-        write_line(f"{what} ...", stream)
+                    fmt = "{desc}: {n}/{total} " + unit + " [{elapsed}]" if total else "{desc} [{elapsed}]"
+                    state["live"] = tqdm(total=total, desc=what, file=stream, leave=True, dynamic_ncols=True,
+                                         bar_format=fmt, initial=count() if count is not None else 0)
+                else:
+                    write_line(f"{what} ...", stream)
+            elif terminal:
+                if count is not None:
+                    state["live"].n = count()
+                state["live"].refresh()
+            elif now - state["last"] >= every:
+                state["last"] = now
+                progress = shown()
+                write_line(f"{what}: {progress + ', ' if progress else ''}{format_duration(now - start)} so far",
+                           stream)
 
-        def tick() -> None:
-            shown = progress()
-            write_line(f"{what}: {shown + ', ' if shown else ''}{format_duration(time.perf_counter() - start)} so far",
-                       stream)
-
-        ticker = _Ticker(every, tick)
+    tick()
+    ticker = _Ticker(min(0.5, every) if delay <= 0 else min(0.5, every, delay), tick)
     ok = False
     try:
         yield
         ok = True
     finally:
         ticker.stop()
-        seconds = time.perf_counter() - start
-        if is_terminal(stream):
-            if count is not None:
-                live.n = count()
-            live.close()
-            if not ok:
-                write_line(f"{what}: failed after {format_duration(seconds)}", stream)
-        elif seconds >= 1.0 or not ok:
-            write_line(f"{what}: {'done in' if ok else 'failed after'} {format_duration(seconds)}", stream)
+        with lock:
+            seconds = time.perf_counter() - start
+            if state["live"] is not None:
+                if count is not None:
+                    state["live"].n = count()
+                state["live"].close()
+            if state["announced"] and (not terminal or not ok):
+                write_line(f"{what}: {'done in' if ok else 'failed after'} {format_duration(seconds)}", stream)
 
 
 class _LineBar:

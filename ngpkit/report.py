@@ -10,6 +10,7 @@ with the trained model instead of reusing the images the Trainer wrote.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -34,9 +35,32 @@ def read_metrics_lines(run_dir: Path) -> list[dict]:
     return records
 
 
+EVALUATIONS = "evaluations.json"  # what `ngp eval` measured, one entry per split (the latest)
+
+
+def record_evaluation(run_dir: Path, result: dict, out_dir: Path, data: str | None, every: int) -> dict:
+    """Add an `ngp eval` result to RUN/evaluations.json (replacing an earlier one of that split);
+    returns the entry: split, label, views, every, mean, the data and folder, the date."""
+    import time
+
+    entry = {"split": result["split"], "label": result["label"], "held_out": result["held_out"],
+             "views": len(result["views"]), "every": every, "mean": result["mean"], "data": data,
+             "out": str(out_dir), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    path = Path(run_dir) / EVALUATIONS
+    try:
+        recorded = read_json(path) if path.is_file() else {}
+    except RunError:
+        recorded = {}
+    recorded = recorded if isinstance(recorded, dict) else {}
+    recorded[result["split"]] = entry
+    write_json(path, recorded)
+    return entry
+
+
 def read_evaluations(run_dir: Path) -> dict[str, dict]:
-    """split -> {"mean": {...}, "views": n} from RUN/eval_<split>/metrics.json written by `ngp eval`."""
-    out = {}
+    """split -> {"mean", "views", "label", ...} of `ngp eval`: RUN/evaluations.json, and for older
+    runs RUN/eval_<split>/metrics.json."""
+    out: dict[str, dict] = {}
     for path in sorted(Path(run_dir).glob("eval_*/metrics.json")):
         try:
             data = json.loads(path.read_text())
@@ -44,6 +68,12 @@ def read_evaluations(run_dir: Path) -> dict[str, dict]:
             out[split] = {"mean": data["mean"], "views": len(data.get("views", [])), "label": data.get("label", split)}
         except (json.JSONDecodeError, KeyError, TypeError):
             continue
+    try:
+        recorded = read_json(Path(run_dir) / EVALUATIONS) if (Path(run_dir) / EVALUATIONS).is_file() else {}
+    except RunError:
+        recorded = {}
+    if isinstance(recorded, dict):
+        out.update({k: v for k, v in recorded.items() if isinstance(v, dict) and "mean" in v})
     return out
 
 
@@ -54,7 +84,7 @@ def run_summary(run_dir: Path) -> dict:
     if not isinstance(config, dict) or "method" not in config or not isinstance(config.get("config"), dict):
         raise RunError(f"{run_dir / 'config.json'}: not a run config (no 'method' and 'config')")
     data = config["config"].get("data", {})
-    final, finished = {}, False
+    final, finished, started = {}, False, True
     if (run_dir / "metrics.json").is_file():
         final = dict(read_json(run_dir / "metrics.json").get("final", {}))
         finished = True
@@ -65,13 +95,20 @@ def run_summary(run_dir: Path) -> dict:
             vals = [r for r in lines if r.get("kind") == "val"]
             final = {"step": last.get("step"), "train_seconds": last.get("train_seconds")}
             if vals:
-                final["psnr"] = vals[-1].get("psnr")
+                final.update({k: v for k, v in vals[-1].items() if k not in ("kind", "step", "train_seconds")})
+        started = bool(lines) or (run_dir / "checkpoint.pt").is_file()
+    env = config.get("environment") if isinstance(config.get("environment"), dict) else {}
+    date = env.get("started") or time.strftime("%Y-%m-%d %H:%M:%S", time.localtime((run_dir / "config.json").stat().st_mtime))
     return {
         "run": str(run_dir),
         "method": config["method"],
         "preset": config.get("preset"),
         "data": data.get("path"),
         "downscale": data.get("downscale", 1),
+        "date": date,
+        "resolution": env.get("resolution"),
+        "environment": env,
+        "status": "finished" if finished else ("stopped" if started else "failed start"),
         "finished": finished,
         "final": final,
         "evaluations": read_evaluations(run_dir),
@@ -186,10 +223,10 @@ def _val_grid(images: list[tuple[str, np.ndarray, np.ndarray]], path: Path) -> N
 
     fig, axes = plt.subplots(len(images), 2, figsize=(6, 3 * len(images)), dpi=100, squeeze=False)
     for row, (label, render, gt) in enumerate(images):
-        axes[row, 0].imshow(np.clip(render, 0, 1), interpolation="nearest")
-        axes[row, 0].set_title(f"{label}: render, {psnr(render, gt):.2f} dB", fontsize=8)
-        axes[row, 1].imshow(np.clip(gt, 0, 1), interpolation="nearest")
-        axes[row, 1].set_title("ground truth", fontsize=8)
+        axes[row, 0].imshow(np.clip(gt, 0, 1), interpolation="nearest")
+        axes[row, 0].set_title(f"ground truth: {label}", fontsize=8)
+        axes[row, 1].imshow(np.clip(render, 0, 1), interpolation="nearest")
+        axes[row, 1].set_title(f"ours, {psnr(render, gt):.2f} dB", fontsize=8)
         for ax in axes[row]:
             ax.axis("off")
     fig.tight_layout()
@@ -207,11 +244,12 @@ def _fmt(value, digits: int = 4) -> str:
     return str(value)
 
 
-def write_report(run_dir: Path, render_views: int = 0, device: str = "cpu") -> Path:
+def write_report(run_dir: Path, render_views: int = 0, device: str = "cpu", fresh: bool = True) -> Path:
     """Write RUN/report.md, RUN/report.json and RUN/report/*.png; returns the report.md path.
 
     Validation renders: `render_views` > 0 renders that many val views with the trained model;
-    otherwise the Trainer's RUN/val/ images are reused (rendering 3 views if there are none)."""
+    otherwise the Trainer's RUN/val/ images are reused (rendering 3 views if there are none,
+    unless not `fresh`: `ngp eval` refreshes the report without rendering again)."""
     run_dir = Path(run_dir)
     summary = run_summary(run_dir)
     config = read_json(run_dir / "config.json")
@@ -232,9 +270,11 @@ def write_report(run_dir: Path, render_views: int = 0, device: str = "cpu") -> P
     try:
         if render_views <= 0:
             images, source = _trainer_val_images(run_dir, rows=4), "the Trainer's validation renders (RUN/val/)"
-        if not images:
+        if not images and fresh:
             images = _fresh_val_images(run_dir, render_views if render_views > 0 else 3, device)
             source = "validation views rendered for this report"
+        elif not images:
+            notes.append("no validation renders in RUN/val/ (`ngpkit.report.write_report(RUN)` renders some)")
     except (NgpError, OSError) as exc:  # a missing dataset or checkpoint must not lose the rest of the report
         notes.append(f"validation renders unavailable: {exc}")
     if images:
@@ -251,6 +291,9 @@ def write_report(run_dir: Path, render_views: int = 0, device: str = "cpu") -> P
         "config": config["config"],
         "environment": config.get("environment", {}),
         "finished": summary["finished"],
+        "status": summary["status"],
+        "date": summary["date"],
+        "resolution": summary["resolution"],
         "steps": final.get("step"),
         "train_seconds": final.get("train_seconds"),
         "final": final,
@@ -268,6 +311,10 @@ def write_report(run_dir: Path, render_views: int = 0, device: str = "cpu") -> P
     return run_dir / "report.md"
 
 
+_STATUS = {"finished": "finished", "stopped": "not finished (interrupted or still training)",
+           "failed start": "no step recorded (the start failed, or it is still loading)"}
+
+
 def _markdown(r: dict) -> str:
     final = r["final"]
     seconds = r["train_seconds"]
@@ -277,17 +324,28 @@ def _markdown(r: dict) -> str:
              f"| method | {r['method']} |",
              f"| steps | {_fmt(r['steps'])} |",
              f"| training time | {_fmt(seconds)} s" + (f" ({seconds / 60:.1f} min)" if seconds else "") + " |",
-             f"| status | {'finished' if r['finished'] else 'not finished (interrupted or still training)'} |"]
+             f"| status | {_STATUS.get(r['status'], r['status'])} |",
+             f"| started | {r['date']} |",
+             f"| image resolution | {r['resolution'] or 'n/a'} |"]
+    env = r["environment"]
+    run_on = [f"{k} {env[k]}" for k in ("device", "backend", "precision", "threads") if env.get(k) is not None]
+    versions = [f"{k} {env[k]}" for k in ("ngpkit", "torch", "python") if env.get(k)]
+    if run_on:
+        lines.append(f"| ran with | {', '.join(run_on)} |")
+    if versions:
+        lines.append(f"| versions | {', '.join(versions)} |")
     for key, value in final.items():
         if key not in ("step", "train_seconds"):
             lines.append(f"| final validation {key} | {_fmt(value)} |")
     lines.append("")
     if r["evaluations"]:
-        lines += ["## Evaluation (`ngp eval`)", "", "| split | views | PSNR | SSIM | LPIPS |", "|---|---|---|---|---|"]
+        lines += ["## Evaluation (`ngp eval`)", "", "| split | views | PSNR | SSIM | LPIPS | date |",
+                  "|---|---|---|---|---|---|"]
         for split, ev in r["evaluations"].items():
             m = ev["mean"]
-            lines.append(f"| {ev.get('label', split)} | {ev['views']} | {_fmt(m.get('psnr'))} | {_fmt(m.get('ssim'))} | "
-                         f"{_fmt(m.get('lpips'))} |")
+            views = f"{ev['views']}" + (f" (every {ev['every']})" if ev.get("every", 1) > 1 else "")
+            lines.append(f"| {ev.get('label', split)} | {views} | {_fmt(m.get('psnr'))} | {_fmt(m.get('ssim'))} | "
+                         f"{_fmt(m.get('lpips'))} | {ev.get('date', 'n/a')} |")
         lines.append("")
     lines += ["## Evaluation protocol", "", r["protocol"], ""]
     plots = r["plots"]
@@ -298,7 +356,7 @@ def _markdown(r: dict) -> str:
         if "loss" in plots:
             lines += [f"![training loss]({plots['loss']})", ""]
     if "val_grid" in plots:
-        lines += ["## Validation renders (left) beside ground truth (right)", "", f"From {r['val_renders']}.", "",
+        lines += ["## Validation views: ground truth (left) and ours (right)", "", f"From {r['val_renders']}.", "",
                   f"![validation renders]({plots['val_grid']})", ""]
     if r["history"]:
         lines += ["## Validation history", "", "| step | time (s) | PSNR |", "|---|---|---|"]

@@ -167,7 +167,7 @@ def test_threshold_outside_the_density_range_is_a_clear_error(trained, tmp_path,
     with pytest.raises(NgpError, match="outside the density range"):
         export_mesh(opened.task, tmp_path / "mesh.ply", resolution=16, threshold=hi * 10 + 1e6)
     assert not (tmp_path / "mesh.ply").exists()
-    assert ngp(["export", "mesh", str(run_dir), "--out", str(tmp_path / "m.ply"), "--resolution", "16",
+    assert ngp(["export", "mesh", str(run_dir), "--out", str(tmp_path / "m.ply"), "--res", "16",
                 "--threshold", str(hi * 10 + 1e6)]) == 2
     assert "outside the density range" in capsys.readouterr().err
 

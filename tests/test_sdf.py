@@ -154,9 +154,9 @@ def test_cli_fit_eval_render_mesh(tmp_path, capsys):
     exported = trimesh.load(run / "mesh.ply", force="mesh")
     assert np.abs(np.linalg.norm(exported.vertices, axis=1).mean() - 1.0) < 0.15  # input-mesh coordinates
 
-    out_json = tmp_path / "eval.json"
-    assert main(["sdf", "eval", str(run), "--json", str(out_json), "--points", "20000", "--resolution", "32"]) == 0
-    result = json.loads(out_json.read_text())
+    capsys.readouterr()
+    assert main(["sdf", "eval", str(run), "--json", "--points", "20000", "--res", "32"]) == 0
+    result = json.loads(capsys.readouterr().out)
     assert result["iou"] > 0.8 and result["iou_near_surface"] > 0.6 and result["chamfer"] < 0.05
     assert result["iou"] == pytest.approx(final["iou"], abs=0.02)  # fresh points, the same field
 
@@ -167,7 +167,7 @@ def test_cli_fit_eval_render_mesh(tmp_path, capsys):
     assert (image[24, 24] < 250).any() and (image[0, 0] == 255).all()  # object in the middle, white corner
 
     obj = tmp_path / "surface.obj"
-    assert main(["sdf", "mesh", str(run), "--out", str(obj), "--resolution", "24", "--unit"]) == 0
+    assert main(["sdf", "mesh", str(run), "--out", str(obj), "--res", "24", "--unit"]) == 0
     unit = trimesh.load(obj, force="mesh")
     assert unit.vertices.min() >= -0.05 and unit.vertices.max() <= 1.05
 

@@ -248,9 +248,8 @@ def test_presets_and_fewer_images(scene_dir):
 
 
 def test_eval_json_schema_and_values(trained_run, tmp_path):
-    out_json = tmp_path / "eval.json"
-    assert ngp(["eval", str(trained_run), "--split", "test", "--json", str(out_json)]) == 0
-    result = json.loads(out_json.read_text())
+    assert ngp(["eval", str(trained_run), "--split", "test"]) == 0
+    result = json.loads((trained_run / "eval_test" / "metrics.json").read_text())
     assert set(result["mean"]) == {"psnr", "ssim", "lpips"}
     opened = open_run(trained_run)
     scene = opened.scene
@@ -271,9 +270,9 @@ def test_eval_json_schema_and_values(trained_run, tmp_path):
     assert result["mean"]["psnr"] == pytest.approx(np.mean([v["psnr"] for v in result["views"]]))
     assert result["mean"]["ssim"] == pytest.approx(np.mean([v["ssim"] for v in result["views"]]))
     assert result["mean"]["psnr"] > 15.0  # far above an untrained network (about 8 dB here)
-    every = tmp_path / "every.json"
-    assert ngp(["eval", str(trained_run), "--split", "val", "--every", "2", "--no-lpips", "--json", str(every)]) == 0
-    views = json.loads(every.read_text())["views"]
+    every = tmp_path / "every"
+    assert ngp(["eval", str(trained_run), "--split", "val", "--every", "2", "--no-lpips", "--out", str(every)]) == 0
+    views = json.loads((every / "metrics.json").read_text())["views"]
     assert [v["name"] for v in views] == [scene.names[i] for i in scene.splits["val"][::2]]
     assert all(v["lpips"] is None for v in views)
 
@@ -376,9 +375,9 @@ def test_ndc_scene_trains_and_eval_reuses_the_stored_normalisation(tmp_path):
     copy_config = build_config(method, overrides={"data.path": str(copy)})
     recomputed = method.frame(copy_config, method.load_data(copy_config))["normalization"]
     assert recomputed["scale"] != pytest.approx(stored.scale)
-    a, b = tmp_path / "a.json", tmp_path / "b.json"
-    assert ngp(["eval", str(run), "--split", "test", "--no-lpips", "--json", str(a)]) == 0
-    assert ngp(["eval", str(run), "--data", str(copy), "--split", "test", "--no-lpips", "--json", str(b),
+    a, b = run / "eval_test" / "metrics.json", tmp_path / "eval_copy" / "metrics.json"
+    assert ngp(["eval", str(run), "--split", "test", "--no-lpips"]) == 0
+    assert ngp(["eval", str(run), "--data", str(copy), "--split", "test", "--no-lpips",
                 "--out", str(tmp_path / "eval_copy")]) == 0
     ra, rb = json.loads(a.read_text()), json.loads(b.read_text())
     assert [v["psnr"] for v in ra["views"]] == pytest.approx([v["psnr"] for v in rb["views"]], abs=1e-9)

@@ -8,6 +8,7 @@ import argparse
 import json
 from pathlib import Path
 
+from ngpkit.commands.common import add_json, json_or_text, print_json
 from ngpkit.errors import NgpError
 
 
@@ -17,9 +18,9 @@ def register(subparsers) -> None:
                                           "the same batch, peak memory, and PSNR after fixed training budgets.")
     p.add_argument("method", choices=["ngp"], help="method to benchmark")
     p.add_argument("data", type=Path, help="dataset folder")
-    p.add_argument("--max-minutes", default=None,
+    p.add_argument("--max-minutes", default=None, metavar="M,M,...",
                    help="comma-separated training budgets in minutes for the PSNR curve (default 1,2,5,10)")
-    p.add_argument("--steps", default=None,
+    p.add_argument("--steps", default=None, metavar="N,N,...",
                    help="comma-separated step counts for the curve instead, e.g. 500,2000 (compare with the paper "
                         "per step: use --set sampler.target_samples=262144 for its batch)")
     p.add_argument("--profile", action="store_true", help="also print where the time of a training step goes")
@@ -29,7 +30,7 @@ def register(subparsers) -> None:
     p.add_argument("--val-views", type=int, default=3, help="validation views per PSNR point (default 3)")
     p.add_argument("--repeats", type=int, default=3, help="timed repetitions of each path (default 3)")
     p.add_argument("--skip-reference", action="store_true", help="time only the native path")
-    p.add_argument("--json", type=Path, help="also write all figures to this JSON file")
+    add_json(p)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     p.set_defaults(func=run)
 
@@ -62,12 +63,9 @@ def run(args: argparse.Namespace) -> int:
     if args.sweep:
         sweep = resolve_key(method.default_config(), args.sweep)
         values = [_value(v) for v in args.values.split(",")]
-    results = bench_ngp(method, args.data, budgets, overrides, sweep, values, args.val_views, args.repeats,
-                        args.skip_reference, by=by, profile=args.profile)
+    with json_or_text(args.json):  # the figures as text as they come; with --json on stderr
+        results = bench_ngp(method, args.data, budgets, overrides, sweep, values, args.val_views, args.repeats,
+                            args.skip_reference, by=by, profile=args.profile)
     if args.json:
-        from ngpkit.runio import write_json
-
-        write_json(args.json, results)
-    else:
-        print(json.dumps(results, indent=2))
+        print_json(results)
     return 0

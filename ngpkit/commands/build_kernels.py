@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from ngpkit.commands.common import add_json
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("build-kernels", help="compile the native CPU kernels now instead of on first use",
@@ -14,7 +16,7 @@ def register(subparsers) -> None:
                                           "confirm that this exact build is already there. Without them ngpkit "
                                           "runs the PyTorch reference of every kernel.")
     p.add_argument("--force", action="store_true", help="compile again even if this build is cached")
-    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout instead of text")
+    add_json(p)
     p.set_defaults(func=run)
 
 

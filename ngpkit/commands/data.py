@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ngpkit.cameras import DIST_NAMES, MODEL_NAMES, OPENCV, OPENCV_FISHEYE
+from ngpkit.commands.common import add_json
 from ngpkit.data.background import BACKGROUNDS
 from ngpkit.data.scene import SCENE_KINDS, Scene
 
@@ -46,7 +47,7 @@ def register(subparsers) -> None:
 
     info = actions.add_parser("info", help="format, views per split, resolution, intrinsics and bounds of a dataset")
     info.add_argument("path", type=Path, help="dataset folder (or transforms.json / poses_bounds.npy)")
-    info.add_argument("--json", action="store_true", help="print JSON instead of text")
+    add_json(info)
     info.add_argument("--downscale", type=positive_int, default=1, help="integer image downscale factor (default 1)")
     info.add_argument("--strict", action="store_true", help="a missing image is an error instead of a skipped frame")
     info.add_argument("--format", help="skip format detection: one of the registered formats "

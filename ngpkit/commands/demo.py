@@ -17,11 +17,13 @@ import torch
 def register(subparsers) -> None:
     p = subparsers.add_parser("demo", help="synthesise a scene, train Instant-NGP on it, render novel views",
                               description="End-to-end demo: synthetic scene -> Instant-NGP -> novel views and PSNR.")
-    p.add_argument("--out", type=Path, default=Path("ngp-demo"), help="folder for the scene and the run")
-    p.add_argument("--minutes", type=float, default=2.8, help="total wall-clock budget, including kernel builds")
-    p.add_argument("--res", type=int, default=80, help="image resolution of the synthetic scene")
-    p.add_argument("--views", type=int, default=60, help="number of synthetic views")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--out", type=Path, default=Path("ngp-demo"),
+                   help="folder for the synthetic scene (OUT/scene) and the run (OUT/run) (default ngp-demo)")
+    p.add_argument("--max-minutes", type=float, default=2.8,
+                   help="wall-clock budget of the whole demo, a kernel build included (default 2.8)")
+    p.add_argument("--res", type=int, default=80, help="image width and height of the synthetic scene (default 80)")
+    p.add_argument("--views", type=int, default=60, help="number of synthetic views (default 60)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (or progress lines in a log)")
     p.set_defaults(func=run)
 
 
@@ -39,11 +41,10 @@ def run(args: argparse.Namespace) -> int:
     if not (data_dir / "transforms_train.json").is_file():
         print(f"generating a {args.res}x{args.res} synthetic scene with {args.views} views in {data_dir} ...")
         generate(data_dir, res=args.res, views=args.views, seed=0)
-    print("loading the native kernels (compiled once on first use) ...", flush=True)
-    load("hashgrid")  # all kernels live in one module: build it before the training clock starts
+    load("hashgrid")  # all kernels live in one module: build it (saying so) before the training clock starts
     method = get_method("ngp")
     render_budget = 15.0
-    minutes = max((args.minutes * 60.0 - (time.perf_counter() - start) - render_budget) / 60.0, 0.25)
+    minutes = max((args.max_minutes * 60.0 - (time.perf_counter() - start) - render_budget) / 60.0, 0.25)
     config = build_config(method, "cpu", overrides={
         "data.path": str(data_dir.resolve()), "model.log2_T": 17, "model.n_max": 512,
         "sampler.target_samples": 2**15, "loop.steps": 100000, "loop.val_every": 0, "loop.max_minutes": minutes,

@@ -1,44 +1,63 @@
 """`ngp eval`: score a trained radiance run on held-out views (PSNR, SSIM, LPIPS) by the
-evaluation protocol (docs/design.md, "Evaluation protocol")."""
+evaluation protocol (docs/design.md, "Evaluation protocol"), and add the result to the run's
+records (RUN/evaluations.json, report.md, report.json)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-import torch
-
+from ngpkit.commands.common import add_device, add_json, check_device, json_or_text, print_json, reject
 from ngpkit.runio import write_json
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("eval", help="evaluate a run on held-out views",
-                              description="Render a split's views, write them beside ground truth, report "
-                                          "per-view and mean PSNR, SSIM and LPIPS (AlexNet).")
+                              description="Render a split's views, write them beside ground truth (and a labelled "
+                                          "ground truth / ours / depth comparison per view), report per-view and "
+                                          "mean PSNR, SSIM and LPIPS (AlexNet), and add the result to the run's "
+                                          "report.md and report.json.")
     p.add_argument("run", type=Path, help="run directory")
-    p.add_argument("--data", type=Path, help="another copy of the same scene (reuses the run's normalisation)")
+    p.add_argument("--data", type=Path, help="another copy of the same scene, e.g. after the dataset moved (reuses "
+                                             "the run's normalisation; default: the run's dataset)")
     p.add_argument("--split", default="auto",
                    help="split to evaluate (default auto: test, else val; without either the training views, "
                         "labelled so)")
-    p.add_argument("--strict", action="store_true", help="fail instead of scoring training views when the scene "
-                                                         "has no held-out split")
+    p.add_argument("--strict", action="store_true", help="with --split auto: fail instead of scoring training "
+                                                         "views when the scene has no held-out split")
     p.add_argument("--every", type=int, default=1, help="evaluate every K-th view of the split (default 1)")
-    p.add_argument("--json", type=Path, help="also write the results to this JSON file")
-    p.add_argument("--out", type=Path, help="folder for renders and metrics.json (default RUN/eval_<split>)")
+    p.add_argument("--out", type=Path, help="folder for the renders, comparisons and metrics.json "
+                                            "(default RUN/eval_<split>)")
     p.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
-                   help="torch device (default: cuda when available, else cpu)")
+    add_json(p)
+    add_device(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from ngpkit.errors import NgpError
-    from ngpkit.evaluation import HeldOut, evaluate_views, held_out
-    from ngpkit.lpips import lpips_available
-    from ngpkit.runs import open_run
 
     if args.every < 1:
         raise NgpError(f"--every must be at least 1, got {args.every}")
+    if args.split != "auto":
+        reject(args, ["strict"], f"only applies to --split auto (--split {args.split} never falls back to training "
+                                 "views)")
+    check_device(args.device)
+    with json_or_text(args.json):
+        result = _evaluate(args)
+    if args.json:
+        print_json(result)
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> dict:
+    from ngpkit.errors import NgpError
+    from ngpkit.evaluation import HeldOut, evaluate_views, held_out
+    from ngpkit.lpips import lpips_available
+    from ngpkit.progress import phase
+    from ngpkit.report import record_evaluation, write_report
+    from ngpkit.runs import open_run
+
     opened = open_run(args.run, args.data, args.device)
     if opened.info.method.family != "radiance":
         raise NgpError(f"{args.run}: `ngp eval` scores radiance fields; this is a {opened.info.method.name} run "
@@ -51,7 +70,9 @@ def run(args: argparse.Namespace) -> int:
     views = HeldOut(views.split, views.indices[:: args.every])
     out_dir = args.out or args.run / f"eval_{views.split}"
     with_lpips = not args.no_lpips and lpips_available()
-    result = evaluate_views(opened.task, scene, views, out_dir, with_lpips=with_lpips)
+    with phase(f"rendering and scoring {len(views.indices)} {views.label} views", every=30.0):
+        result = evaluate_views(opened.task, scene, views, out_dir, with_lpips=with_lpips)
+
     def shown(value, missing: str = "n/a") -> str:
         return missing if value is None else f"{value:.4f}"
 
@@ -67,6 +88,6 @@ def run(args: argparse.Namespace) -> int:
     elif with_lpips and m["lpips"] is None:
         print("LPIPS skipped: AlexNet needs views of at least 31 pixels on each side.")
     write_json(out_dir / "metrics.json", result)
-    if args.json:
-        write_json(args.json, result)
-    return 0
+    record_evaluation(args.run, result, out_dir, str(scene.root), args.every)
+    print(f"renders and comparisons: {out_dir}; report: {write_report(args.run, fresh=False)}")
+    return result

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ngpkit.commands.common import DEVICE_HELP, default_device, open_radiance_run
+from ngpkit.commands.common import add_device, open_radiance_run
 
 
 def register(subparsers) -> None:
@@ -13,45 +13,56 @@ def register(subparsers) -> None:
     sub = p.add_subparsers(dest="export_kind", metavar="KIND", required=True)
     m = sub.add_parser("mesh", help="marching-cubes mesh with vertex colours (PLY or OBJ)")
     m.add_argument("run", type=Path, help="run directory of a NeRF or Instant-NGP run")
-    m.add_argument("--data", type=Path, help="another copy of the scene (default: the run's)")
-    m.add_argument("--out", type=Path, required=True, help="FILE.ply or FILE.obj")
-    m.add_argument("--resolution", type=int, default=256, help="grid points per axis (default 256)")
+    m.add_argument("--data", type=Path, help="another copy of the scene (default: the cameras kept in the run)")
+    m.add_argument("--out", type=Path, required=True, help="FILE.ply or FILE.obj (required), in the dataset's frame")
+    m.add_argument("--res", type=int, default=256, help="marching-cubes grid points per axis (default 256)")
     m.add_argument("--threshold", type=float, default=10.0, help="density iso-level (default 10)")
     m.add_argument("--min-piece", type=float, default=0.01,
-                   help="drop pieces with fewer faces than this fraction of the largest (default 0.01; 0 keeps all)")
-    m.add_argument("--device", default=default_device(), help=DEVICE_HELP)
+                   help="drop floaters: pieces with fewer faces than this fraction of the largest (default 0.01; "
+                        "0 keeps all)")
+    add_device(m)
     m.set_defaults(func=run_mesh)
     c = sub.add_parser("pointcloud", help="coloured points from rendered depth of training views (PLY)")
     c.add_argument("run", type=Path, help="run directory of a NeRF or Instant-NGP run")
-    c.add_argument("--data", type=Path, help="another copy of the scene (default: the run's)")
-    c.add_argument("--out", type=Path, required=True, help="FILE.ply")
+    c.add_argument("--data", type=Path, help="another copy of the scene (default: the cameras kept in the run)")
+    c.add_argument("--out", type=Path, required=True, help="FILE.ply (required), in the dataset's frame")
     c.add_argument("--every", type=int, default=10, help="use every K-th training view (default 10)")
     c.add_argument("--min-opacity", type=float, default=0.9, help="keep pixels rendered at least this opaque (default 0.9)")
-    c.add_argument("--device", default=default_device(), help=DEVICE_HELP)
+    add_device(c)
     c.set_defaults(func=run_pointcloud)
 
 
 def run_mesh(args: argparse.Namespace) -> int:
     from ngpkit.errors import NgpError
     from ngpkit.export.geometry import export_mesh
+    from ngpkit.progress import phase
 
     if args.out.suffix.lower() not in (".ply", ".obj"):
         raise NgpError(f"{args.out}: mesh output must be .ply or .obj")
+    if args.res < 2:
+        raise NgpError(f"--res must be at least 2, got {args.res}")
+    if not 0.0 <= args.min_piece <= 1.0:
+        raise NgpError(f"--min-piece is a fraction of the largest piece, in [0, 1]; got {args.min_piece}")
     task, _ = open_radiance_run(args.run, args.data, args.device, "export")
-    path, dropped = export_mesh(task, args.out, args.resolution, args.threshold, args.min_piece)
+    with phase(f"extracting a {args.res}^3 marching-cubes mesh"):
+        path, dropped = export_mesh(task, args.out, args.res, args.threshold, args.min_piece)
     import trimesh
 
-    mesh = trimesh.load(path, process=False)
-    print(f"wrote {path}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces "
-          f"({dropped} small piece(s) dropped)")
+    from ngpkit.meshes.compare import mesh_report
+
+    report = mesh_report(trimesh.load(path, process=False))
+    print(f"wrote {path}: {report['vertices']:,} vertices, {report['faces']:,} faces, {report['components']} "
+          f"piece(s) kept; {dropped} piece(s) smaller than {args.min_piece:g} of the largest dropped (--min-piece)")
     return 0
 
 
 def run_pointcloud(args: argparse.Namespace) -> int:
     from ngpkit.export.geometry import export_pointcloud
+    from ngpkit.progress import phase
 
     task, scene = open_radiance_run(args.run, args.data, args.device, "export")
-    n = export_pointcloud(task, scene.rig(), args.out, args.every, args.min_opacity)
+    with phase(f"rendering the depth of every {args.every}th training view"):
+        n = export_pointcloud(task, scene.rig(), args.out, args.every, args.min_opacity)
     print(f"wrote {args.out}: {n} points")
     return 0
 

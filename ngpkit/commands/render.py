@@ -7,53 +7,86 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
-from tqdm import tqdm
-
-from ngpkit.commands.common import DEVICE_HELP, default_device, open_radiance_run
+from ngpkit.commands.common import add_device, open_radiance_run, reject
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("render", help="render views or a camera-path video of a trained run",
                               description="Render RGB, depth (colour-mapped) and opacity images for a split, or "
                                           "with --path a camera path to MP4 (H.264) or PNG frames.")
-    p.add_argument("run", type=Path, help="run directory")
-    p.add_argument("--split", default="test", help="split whose cameras to render (without --path)")
-    p.add_argument("--data", type=Path, help="another copy of the same scene")
-    p.add_argument("--every", type=int, default=1, help="render every K-th view (without --path)")
-    p.add_argument("--out", type=Path, help="output folder (default RUN/render_<split>); with --path a .mp4 file "
-                                            "or a folder for PNG frames (default RUN/render_<path>.mp4)")
-    p.add_argument("--device", default=default_device(), help=DEVICE_HELP)
+    p.add_argument("run", type=Path, help="run directory (its cameras are kept in RUN/scene.json: the dataset is "
+                                          "not read)")
+    p.add_argument("--data", type=Path, help="another copy of the same scene, to render its cameras (default: the "
+                                             "run's)")
+    p.add_argument("--out", type=Path, help="without --path: the folder for the images (default RUN/render_<split>); "
+                                            "with --path: a .mp4 file, or a folder for PNG frames (default "
+                                            "RUN/render_<path>.mp4)")
+    add_device(p)
+    p.add_argument("--outputs", help="comma-separated: rgb,depth,opacity (default rgb with --path, all three "
+                                     "without)")
+    p.add_argument("--views", help="without --path: positions in the split to render, e.g. 0,3,5; "
+                                   "--path interp: training views to pass through")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (or progress lines in a log)")
+    s = p.add_argument_group("views of a split (without --path)")
+    s.add_argument("--split", help="split whose cameras to render (default test)")
+    s.add_argument("--every", type=int, help="render every K-th view of the split (default 1)")
     g = p.add_argument_group("camera paths")
     g.add_argument("--path", help="orbit | spiral (forward-facing scenes) | interp | file")
     g.add_argument("--camera-path", type=Path, help="camera-path JSON for --path file (format: README)")
     g.add_argument("--frames", type=int, help="number of frames (default 120; file: as the file's keyframes)")
-    g.add_argument("--width", type=int, help="frame width (with --height)")
+    g.add_argument("--width", type=int, help="frame width (with --height; default: the training resolution)")
     g.add_argument("--height", type=int, help="frame height (with --width)")
-    g.add_argument("--res", type=int, help="longer side of the frame, keeping the training aspect")
+    g.add_argument("--res", type=int, help="longer side of the frame, keeping the training aspect (default: the "
+                                           "training resolution)")
     g.add_argument("--fps", type=float, help="frames per second (default 30 or the file's)")
-    g.add_argument("--outputs", default="rgb", help="comma-separated: rgb,depth,opacity (default rgb)")
-    g.add_argument("--views", help="without --path: positions in the split to render, e.g. 0,3,5; "
-                                   "--path interp: training views to pass through")
-    g.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.path is not None:
-        return run_path(args)
-    from ngpkit.imsave import save_depth_png, save_png
+PATH_ONLY = ["camera_path", "frames", "width", "height", "res", "fps"]
 
+
+def check_options(args: argparse.Namespace) -> None:
+    """Options the chosen mode would ignore are errors, before anything is loaded."""
+    if args.path is None:
+        reject(args, PATH_ONLY, "camera-path options: they apply only with --path (a split is rendered with its "
+                                "own cameras at the training resolution)")
+        return
+    reject(args, ["split", "every"], f"choose views of a split; with --path {args.path} the cameras come from the "
+                                     "path")
+    if args.path != "file":
+        reject(args, ["camera_path"], f"is read only with --path file, not --path {args.path}")
+    if args.path in ("orbit", "spiral"):
+        reject(args, ["views"], f"picks the training views of --path interp; --path {args.path} does not use it")
+
+
+def run(args: argparse.Namespace) -> int:
+    check_options(args)
+    if args.path is not None:
+        args.outputs = args.outputs or "rgb"
+        return run_path(args)
+    from ngpkit.errors import NgpError
+    from ngpkit.export.video import parse_outputs
+    from ngpkit.imsave import save_depth_png, save_png
+    from ngpkit.progress import bar
+
+    split, every = args.split or "test", 1 if args.every is None else args.every
+    if every < 1:
+        raise NgpError(f"--every must be at least 1, got {every}")
+    outputs = parse_outputs(args.outputs or "rgb,depth,opacity")
     views = parse_views(args.views)
     task, scene = open_radiance_run(args.run, args.data, args.device, "render")
-    indices = select_views(scene.split_indices(args.split), args.split, views, args.every)
-    out_dir = args.out or args.run / f"render_{args.split}"
-    for index in tqdm(indices, desc="render", disable=args.no_progress):
+    indices = select_views(scene.split_indices(split), split, views, every)
+    out_dir = args.out or args.run / f"render_{split}"
+    for index in bar(indices, desc="render", unit="view", enabled=not args.no_progress):
         out = task.render_view(scene, index)
         stem = scene.names[index].replace("/", "_")
-        save_png(out_dir / f"{stem}.png", out["rgb"])
-        save_depth_png(out_dir / f"{stem}_depth.png", out["depth"], out["opacity"])
-        save_png(out_dir / f"{stem}_opacity.png", out["opacity"])
-    print(f"rendered {len(indices)} views to {out_dir}")
+        if "rgb" in outputs:
+            save_png(out_dir / f"{stem}.png", out["rgb"])
+        if "depth" in outputs:
+            save_depth_png(out_dir / f"{stem}_depth.png", out["depth"], out["opacity"])
+        if "opacity" in outputs:
+            save_png(out_dir / f"{stem}_opacity.png", out["opacity"])
+    print(f"rendered {len(indices)} views ({', '.join(outputs)}) to {out_dir}")
     return 0
 
 

@@ -16,9 +16,9 @@ import sys
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-import torch
 import tyro
 
+from ngpkit.commands.common import DEVICE_HELP, check_device, default_device
 from ngpkit.errors import NgpError
 from ngpkit.tasks import METHOD_NAMES, Method, build_config, get_method
 from ngpkit.tasks.config import apply_overrides, copy_config, field_paths, parse_set
@@ -72,8 +72,7 @@ def _command_type(config_cls: type, default: Any, fixed_method: str | None) -> t
             metavar="RUN", help="continue RUN exactly where it stopped (only loop limits may change)")], None),
         ("backend", Annotated[Literal["auto", "torch", "native"], tyro.conf.arg(
             help="kernel backend: native C++ where it builds, the PyTorch reference, or auto")], "auto"),
-        ("device", Annotated[str, tyro.conf.arg(help="torch device (cpu, cuda, cuda:1)")],
-         "cuda" if torch.cuda.is_available() else "cpu"),
+        ("device", Annotated[str, tyro.conf.arg(help=DEVICE_HELP)], default_device()),
         ("view", Annotated[bool, tyro.conf.arg(help="serve a live viewer of the model while it trains "
                                                     "(radiance fields)")], False),
         ("port", Annotated[int, tyro.conf.arg(help="viewer port (0 picks a free one)")], 8000),
@@ -144,8 +143,9 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
 
     request = parse(argv, prog, fixed_method)
     args, method = request.args, request.method
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        raise NgpError(f"--device {args.device}: no CUDA GPU is available here (use --device cpu)")
+    check_device(args.device)
+    if not args.view and _explicit(argv, "--port", "--host"):
+        raise NgpError("--port, --host: they set the live viewer's address; add --view (or use `ngp view RUN`)")
     if args.view and method.family != "radiance":
         raise NgpError(f"--view shows radiance fields; method '{method.name}' has no viewer")
     set_backend(args.backend)
@@ -159,10 +159,8 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
         if args.out is not None:
             raise NgpError("--resume writes into RUN itself; --out does not apply")
         overrides = {p: v for p, v in _leaf_values(request.config).items() if p in RESUMABLE}
+        check_resume_limits(request.resume, request.config.loop)  # before the data is loaded
         session = resume_session(request.resume, args.device, overrides, step_lock=lock)
-        if session.trainer.step >= session.info.config.loop.steps:
-            raise NgpError(f"{request.resume}: already at step {session.trainer.step}; give --steps above it to "
-                           "train on")
     else:
         run_dir = Path(args.out) if args.out else new_run_dir(request.config.data.path, method.name)
         session = start_session(method, request.config, run_dir, args.device, request.preset, request.ablations,
@@ -187,6 +185,20 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
 
         wait_until_interrupted(server)  # keeps serving the trained (or interrupted) model
     return 0 if summary else 130  # an interrupted run exits 130, after its checkpoint is saved
+
+
+def check_resume_limits(run: Path, loop: Any) -> None:
+    """--resume trains on only up to a limit beyond what the run has done: more steps, more minutes."""
+    from ngpkit.runio import load_checkpoint
+
+    state = load_checkpoint(run)
+    step, minutes = int(state["step"]), float(state.get("train_seconds", 0.0)) / 60.0
+    if step >= loop.steps:
+        raise NgpError(f"{run}: already at step {step:,} (--steps {loop.steps:,}); give --steps above {step:,} to "
+                       "train on")
+    if loop.max_minutes is not None and minutes >= loop.max_minutes:
+        raise NgpError(f"{run}: already trained {minutes:.2f} minutes (--max-minutes {loop.max_minutes:g}); give "
+                       f"--max-minutes above {minutes:.2f} to train on")
 
 
 def _leaf_values(config: Any) -> dict[str, Any]:

@@ -9,7 +9,7 @@ import numpy as np
 
 from ngpkit.data.scene import Scene
 from ngpkit.evaluation.views import HeldOut
-from ngpkit.imsave import save_depth_png, save_png
+from ngpkit.imsave import save_comparison, save_depth_png, save_png
 from ngpkit.metrics import psnr, ssim
 
 SSIM_WINDOW = 11
@@ -23,9 +23,10 @@ PROTOCOL = ("Held-out views (the dataset's val or test split; figures on trainin
 
 
 def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips: bool = True) -> dict:
-    """Render each view with `task.render_view`, write it (and its ground truth and depth) to
-    `out_dir`, score it. SSIM is None for views smaller than its 11x11 window, LPIPS without its
-    weights or for views smaller than AlexNet's 31-pixel minimum."""
+    """Render each view with `task.render_view`, write it (and its ground truth, depth, and the
+    labelled comparison of all three with a depth colour bar) to `out_dir`, score it. SSIM is None
+    for views smaller than its 11x11 window, LPIPS without its weights or for views smaller than
+    AlexNet's 31-pixel minimum."""
     from ngpkit.lpips import MIN_SIZE, lpips_alex
 
     scored = []
@@ -39,6 +40,8 @@ def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips
         save_depth_png(out_dir / f"{stem}_depth.png", out["depth"], out["opacity"])
         small = min(gt.shape[:2]) < SSIM_WINDOW
         entry = {"name": name, "psnr": psnr(out["rgb"], gt), "ssim": None if small else ssim(out["rgb"], gt)}
+        save_comparison(out_dir / f"{stem}_compare.png", gt, out["rgb"], out["depth"], out["opacity"],
+                        f"ours, {entry['psnr']:.2f} dB")
         entry["lpips"] = lpips_alex(out["rgb"], gt) if with_lpips and min(gt.shape[:2]) >= MIN_SIZE else None
         scored.append(entry)
     mean = {}

@@ -31,4 +31,4 @@ class ViewValidator:
             values.append(psnr(out["rgb"], gt))
             if out_dir is not None and k == 0:
                 save_png(Path(out_dir) / f"{Path(self.scene.names[index]).name}.png", np.concatenate([out["rgb"], gt], 1))
-        return {"psnr": float(np.mean(values)), "split": self.views.label}
+        return {"psnr": float(np.mean(values)), "split": self.views.label, "views": len(values)}

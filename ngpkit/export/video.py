@@ -108,14 +108,14 @@ def render_path(task: Renderer, cameras: Cameras, near: np.ndarray, far: np.ndar
                 outputs: list[str], fps: float, progress: bool = True) -> dict[str, Path]:
     """Render every camera of `cameras` and write each output as an MP4 (out ends in .mp4) or as
     PNG frames (out is a folder). Returns the path written per output."""
-    from tqdm import tqdm
+    from ngpkit.progress import bar
 
     targets = output_paths(out, outputs)
     video = Path(out).suffix.lower() == ".mp4"
     writers = {name: Mp4Writer(p, fps) for name, p in targets.items()} if video else {}
     depth_colors = DepthColors()
     try:
-        for k in tqdm(range(len(cameras)), desc="render", unit="frame", disable=not progress, dynamic_ncols=True):
+        for k in bar(range(len(cameras)), desc="render", unit="frame", enabled=progress):  # lines in a log file
             rendered = task.render_camera(cameras, k, float(near[k]), float(far[k]))
             images = frame_images(rendered, outputs, depth_colors)
             for name, img in images.items():

@@ -137,7 +137,7 @@ def _build_lock(path: Path, what: str) -> Iterator[bool]:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             waited = True
-            with phase(f"waiting for another process building {what} (lock {path})"):
+            with phase(f"waiting for another process building {what} (lock {path})", delay=0.0):
                 fcntl.flock(handle, fcntl.LOCK_EX)
         try:
             yield waited
@@ -201,7 +201,7 @@ def ensure_built(spec: ExtensionSpec, force: bool = False, verbose: bool | None 
         units = _object_counter(directory, len(copies), start)
         try:
             with phase(f"compiling {what}, once per kernel version (about a minute or two; cache {directory})",
-                       total=len(copies), count=units, unit="files", every=10.0):
+                       total=len(copies), count=units, unit="files", every=10.0, delay=0.0):
                 module = _compile(spec, copies, directory, verbose)
         except Exception as exc:
             raise NativeBuildError(f"the native kernels could not be built: {_diagnosis(exc, directory)} (set "

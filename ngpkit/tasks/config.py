@@ -71,11 +71,13 @@ class Loop:
     checkpoint_every: int = 2000
     """Save a checkpoint every this many steps (0: only at the end)."""
     log_every: int = 25
-    """Write a metrics line every this many steps."""
+    """Write a record to RUN/metrics.jsonl (and TensorBoard) every this many steps."""
+    log_seconds: Annotated[float, alias("--log-every")] = 30.0
+    """Seconds between plain progress lines when stderr is not a terminal (a log file, a cluster job)."""
     seed: Annotated[int, alias("--seed")] = 0
     """Seed of the initial weights and of every random draw."""
     progress: Annotated[bool, alias("--progress")] = True
-    """Show a progress bar."""
+    """Show progress: a bar in a terminal, else a plain line every log_seconds."""
     tensorboard: bool = True
     """Write TensorBoard logs to RUN/tb."""
 
