@@ -1,11 +1,11 @@
-"""The live viewer: its HTTP render endpoint (always), a real headless browser (when chromium is
-installed), the fair lock, the Trainer's step lock and `ngp train --view`."""
+"""The live viewer end to end: a real headless browser (required in CI), `ngp view` and
+`ngp train --view` as subprocesses driven over the websocket, their start-up errors, the fair step
+lock and the Trainer holding it."""
 
 from __future__ import annotations
 
 import importlib.util
-import io
-import json
+import math
 import os
 import re
 import signal
@@ -13,17 +13,16 @@ import subprocess
 import sys
 import threading
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
-from PIL import Image
 from tiny_run import TINY_NERF, make_tiny_run
+from viewer_support import ViserClient
 
 from ngpkit.runs import open_run
-from ngpkit.viewer.server import FairLock, ViewerState, make_server, start_in_thread, url_of
+from ngpkit.viewer.camera import viser_pose
+from ngpkit.viewer.lock import FairLock
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,69 +30,6 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     return make_tiny_run(tmp_path_factory.mktemp("viewer"))
-
-
-@pytest.fixture(scope="module")
-def server(run_dir):
-    opened = open_run(run_dir)
-    srv = make_server(ViewerState(opened.task, opened.scene.rig(), title="tiny", method=opened.info.method.name),
-                      "127.0.0.1", 0)
-    start_in_thread(srv)
-    yield srv
-    srv.shutdown()
-    srv.server_close()
-
-
-def get(url: str) -> tuple[int, dict, bytes]:
-    try:
-        with urllib.request.urlopen(url, timeout=60) as res:
-            return res.status, dict(res.headers), res.read()
-    except urllib.error.HTTPError as err:
-        return err.code, dict(err.headers), err.read()
-
-
-def jpeg(body: bytes) -> np.ndarray:
-    return np.asarray(Image.open(io.BytesIO(body)).convert("RGB"), dtype=np.float64)
-
-
-def test_render_endpoint_over_http(server):
-    base = url_of(server)
-    assert server.server_address[0] == "127.0.0.1"
-    status, headers, page = get(base)
-    assert status == 200 and headers["Content-Type"].startswith("text/html") and b"ngpViewer" in page
-    status, _, body = get(base + "api/info")
-    info = json.loads(body)
-    assert status == 200 and info["method"] == "nerf" and info["width"] == 24 and info["radius"] > 0
-    frames = []
-    for az in (0.0, 120.0):
-        status, headers, body = get(base + f"api/render?az={az}&el=25&r={info['radius']}&w=32&h=24")
-        assert status == 200 and headers["Content-Type"] == "image/jpeg" and float(headers["X-Render-Ms"]) > 0
-        frames.append(jpeg(body))
-    assert frames[0].shape == (24, 32, 3)
-    assert np.abs(frames[0] - frames[1]).mean() > 1.0  # two poses, two different pictures
-    status, _, again = get(base + f"api/render?az=0&el=25&r={info['radius']}&w=32&h=24")
-    np.testing.assert_allclose(jpeg(again), frames[0], atol=1)  # renders are deterministic
-
-
-def test_render_endpoint_accepts_c2w_and_rejects_bad_queries(server, run_dir):
-    base = url_of(server)
-    opened = open_run(run_dir)
-    task, scene = opened.task, opened.scene
-    state = ViewerState(task, scene.rig())
-    c2w = state.orbit_c2w(40.0, 10.0, state.radius)
-    query = ",".join(f"{v:.9g}" for v in c2w.reshape(-1))
-    status, _, by_matrix = get(base + f"api/render?c2w={query}&w=16&h=16")
-    _, _, by_orbit = get(base + f"api/render?az=40&el=10&r={state.radius}&w=16&h=16")
-    assert status == 200
-    np.testing.assert_allclose(jpeg(by_matrix), jpeg(by_orbit), atol=2)
-    status, _, depth = get(base + "api/render?az=40&el=10&w=16&h=16&output=depth")
-    assert status == 200 and np.abs(jpeg(depth) - jpeg(by_orbit)).mean() > 1.0
-    for bad, message in (("az=x", b"'az' must be a number"), ("w=0", b"w and h must lie"),
-                         ("w=99999", b"w and h must lie"), ("output=normals", b"output must be"),
-                         ("c2w=1,2,3", b"c2w must be 16"), ("r=-1", b"r must be positive")):
-        status, _, body = get(base + "api/render?" + bad)
-        assert status == 400 and message in body, bad
-    assert get(base + "nothing-here")[0] == 404
 
 
 def browser_missing_reason() -> str | None:
@@ -116,10 +52,132 @@ def test_viewer_in_headless_browser(run_dir):
     if reason:
         pytest.skip(reason)
     out = subprocess.run([sys.executable, str(ROOT / "scripts" / "viewer_browser_check.py"), str(run_dir)],
-                         capture_output=True, text=True, timeout=300)
+                         capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "viewer browser check passed" in out.stdout
-    assert re.search(r"\d+ coarse while dragging", out.stdout)
+    assert re.search(r"\d+% of the canvas shows it", out.stdout)  # the page shows the rendered frame
+    assert re.search(r"[1-9]\d* coarse while dragging", out.stdout)  # moving the camera renders new views
+    assert "Traceback" not in out.stdout + out.stderr
+
+
+def start(cmd: list[str]) -> tuple[subprocess.Popen, str, list[str]]:
+    """Start an `ngp` subprocess that serves the viewer; (process, viewer URL, output lines so far)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "ngpkit.cli", *cmd], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, cwd=ROOT, env=env)
+    lines, url = [], None
+    deadline = time.monotonic() + 180
+    while url is None and time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        m = re.match(r"viewer: (http://127\.0\.0\.1:\d+/)", line)
+        url = m.group(1) if m else None
+    if url is None:
+        proc.kill()
+        raise AssertionError("no viewer address in:\n" + "".join(lines))
+    return proc, url, lines
+
+
+def read_until(proc: subprocess.Popen, text: str, timeout: float = 120.0) -> str:
+    """Output of `proc` up to and including the line holding `text` (or up to its end)."""
+    found = threading.Event()
+    out: list[str] = []
+
+    def reader() -> None:
+        for line in proc.stdout:
+            out.append(line)
+            if text in line:
+                found.set()
+                return
+        found.set()
+
+    threading.Thread(target=reader, daemon=True).start()
+    found.wait(timeout)
+    return "".join(out)
+
+
+def first_camera(run_dir: Path):
+    rig = open_run(run_dir).scene.rig()
+    wxyz, position = viser_pose(rig.c2w()[0])
+    return wxyz, position, math.radians(rig.reference_fov_y())
+
+
+def test_view_command_serves_the_run(run_dir):
+    wxyz, position, fov = first_camera(run_dir)
+    proc, url, _ = start(["view", str(run_dir), "--port", "0"])
+    try:
+        import urllib.request
+
+        with urllib.request.urlopen(url, timeout=30) as res:
+            assert res.status == 200 and b"<html" in res.read().lower()  # viser's page
+        client = ViserClient(url)
+        client.send_camera(wxyz, position, fov, 48, 32)
+        assert client.wait_frames(1).shape == (64, 96, 3)  # a preview at once (a quarter of 384 px) ...
+        assert client.wait_frames(2).shape == (256, 384, 3)  # ... then the full frame
+        client.set_value("Resolution", 64)
+        assert client.wait_frames(3).shape == (43, 64, 3)
+        client.close()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=60) == 0
+        rest = proc.stdout.read()
+        assert "Traceback" not in rest, rest
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_view_command_start_up_errors(run_dir):
+    import socket
+
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    try:
+        for extra, message in ((["--host", "203.0.113.9"], "cannot listen on 203.0.113.9"),
+                               (["--port", "70000"], "port 70000 is not in 0..65535"),
+                               (["--port", str(busy.getsockname()[1])], "cannot listen on 127.0.0.1"),
+                               (["--host", "no-such-host.invalid"], "cannot resolve --host")):
+            out = subprocess.run([sys.executable, "-m", "ngpkit.cli", "view", str(run_dir), *extra],
+                                 capture_output=True, text=True, timeout=180, cwd=ROOT)
+            assert out.returncode == 2 and message in out.stderr, (extra, out.stderr)
+            assert "Traceback" not in out.stderr
+    finally:
+        busy.close()
+
+
+def test_train_with_live_viewer(run_dir, tmp_path):
+    data = run_dir.parent / "scene"
+    wxyz, position, fov = first_camera(run_dir)
+    sets = []
+    for key, value in TINY_NERF.items():
+        sets += ["--set", f"{key}={value}"]
+    proc, url, _ = start(["train", str(data), "--method", "nerf", *sets, "--steps", "100000",
+                          "--out", str(tmp_path / "live"), "--no-progress", "--view", "--port", "0"])
+    try:
+        client = ViserClient(url)
+        client.set_value("Resolution", 32)  # small frames: the test is about training and serving
+        client.send_camera(wxyz, position, fov, 32, 24)
+        first = client.wait_frames(2)  # preview and full frame
+        second = client.wait_frames(4)  # re-rendered while training: same pose, newer weights
+        assert first.shape == second.shape and np.abs(first.astype(float) - second).mean() > 0.0
+        proc.send_signal(signal.SIGINT)  # stops training (checkpoint) ...
+        rest = read_until(proc, "press Ctrl-C")
+        assert "checkpoint saved" in rest and "press Ctrl-C" in rest, rest
+        shown = len(client.frames)
+        client.send_camera(wxyz, [p * 1.1 for p in position], fov, 32, 24)
+        client.wait_frames(shown + 1)  # still serving the trained model
+        client.close()
+        proc.send_signal(signal.SIGINT)  # ... and the viewer
+        assert proc.wait(timeout=60) == 130  # the training was interrupted (its checkpoint saved)
+        assert "Traceback" not in rest + proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert (tmp_path / "live" / "checkpoint.pt").is_file()
 
 
 def test_fair_lock_serves_waiters_in_order():
@@ -137,12 +195,12 @@ def test_fair_lock_serves_waiters_in_order():
     t.start()
     while len(done) < 5:
         time.sleep(0.001)
-    start = len(done)
+    start_at = len(done)
     with lock:
         got_at = len(done)
     stop.set()
     t.join()
-    assert got_at - start <= 2  # served at the trainer's next release, not when its loop ends (300)
+    assert got_at - start_at <= 2  # served at the trainer's next release, not when its loop ends (300)
 
 
 def test_fair_lock_hands_over_in_arrival_order():
@@ -164,6 +222,33 @@ def test_fair_lock_hands_over_in_arrival_order():
     for t in threads:
         t.join(timeout=10)
     assert order == ["C", "A", "B"]
+
+
+def test_fair_lock_survives_an_interrupted_waiter():
+    """Ctrl-C in a thread queued for the lock (KeyboardInterrupt in the main thread) must not
+    leave its ticket behind: the next waiter still gets the lock."""
+    lock = FairLock()
+    lock.acquire()
+    timer = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            lock.acquire()  # queued behind the holder, interrupted
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        timer.join()
+    got = threading.Event()
+
+    def waiter():
+        with lock:
+            got.set()
+
+    t = threading.Thread(target=waiter)
+    t.start()
+    lock.release()
+    t.join(timeout=10)
+    assert got.is_set() and lock.waiting == 0
 
 
 def test_trainer_holds_the_step_lock_during_each_step(run_dir):
@@ -199,48 +284,3 @@ def test_trainer_holds_the_step_lock_during_each_step(run_dir):
     assert held_during_step == [True] * 5
     assert lock.entered == 6  # five steps and the final validation
     assert torch.is_grad_enabled()
-
-
-def test_train_with_live_viewer(run_dir, tmp_path):
-    data = run_dir.parent / "scene"
-    sets = []
-    for key, value in TINY_NERF.items():
-        sets += ["--set", f"{key}={value}"]
-    cmd = [sys.executable, "-m", "ngpkit.cli", "train", str(data), "--method", "nerf", *sets, "--steps", "100000",
-           "--out", str(tmp_path / "live"), "--no-progress", "--view", "--port", "0"]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, env=env)
-    try:
-        url = None
-        lines = []
-        deadline = time.monotonic() + 120
-        while url is None and time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            m = re.match(r"viewer: (http://127\.0\.0\.1:\d+/)", line)
-            url = m.group(1) if m else None
-        assert url, "".join(lines)
-        status, _, first = get(url + "api/render?az=10&el=20&w=16&h=16")
-        time.sleep(1.0)  # training goes on between the two frames
-        status2, _, second = get(url + "api/render?az=10&el=20&w=16&h=16")
-        assert status == status2 == 200 and jpeg(first).shape == (16, 16, 3)
-        assert np.abs(jpeg(first) - jpeg(second)).mean() > 0.0  # same pose, newer weights
-        proc.send_signal(signal.SIGINT)  # stops training (checkpoint) ...
-        rest = ""
-        deadline = time.monotonic() + 60
-        while "press Ctrl-C" not in rest and time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            rest += line
-        assert "interrupted at step" in rest and "press Ctrl-C" in rest, rest
-        assert get(url + "api/render?az=10&el=20&w=8&h=8")[0] == 200  # still serving the trained model
-        proc.send_signal(signal.SIGINT)  # ... and the viewer
-        assert proc.wait(timeout=30) == 130  # the training was interrupted (its checkpoint saved)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert (tmp_path / "live" / "checkpoint.pt").is_file()

@@ -152,7 +152,7 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
     retain_freed_memory()  # steps reuse their activation memory instead of page-faulting it
     lock = None
     if args.view:
-        from ngpkit.viewer.server import FairLock
+        from ngpkit.viewer.lock import FairLock
 
         lock = FairLock()  # the viewer renders between steps
     if request.resume is not None:
@@ -169,8 +169,8 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
     if args.view:
         from ngpkit.commands.view import start_viewer
 
-        server = start_viewer(session.task, session.scene, args.host, args.port, lock, session.run_dir.resolve().name,
-                              method.name)
+        server = start_viewer(session.task, session.scene, args.host, args.port, session.run_dir, lock,
+                              session.trainer, session.run_dir.resolve().name, method.name)
     train_views = f"  views: {len(session.scene.train_indices())} train" if session.scene is not None else ""
     print(f"run: {session.run_dir}  method: {method.name}{train_views}", flush=True)
     summary = session.fit()
@@ -183,7 +183,7 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
     if server is not None:
         from ngpkit.commands.view import wait_until_interrupted
 
-        wait_until_interrupted(server)  # keeps serving the trained (or interrupted) model
+        wait_until_interrupted(server, "finished" if summary else "interrupted")  # keeps serving the model
     return 0 if summary else 130  # an interrupted run exits 130, after its checkpoint is saved
 
 

@@ -1,4 +1,5 @@
-"""`ngp view RUN`: a live viewer in the browser (drag to orbit) for a trained run."""
+"""`ngp view RUN`: the live viewer (viser) of a trained run in the browser; `ngp train --view` starts
+the same viewer on the model while it trains."""
 
 from __future__ import annotations
 
@@ -6,7 +7,6 @@ import argparse
 from pathlib import Path
 
 from ngpkit.commands.common import DEVICE_HELP, default_device
-from ngpkit.errors import NgpError
 
 
 def add_server_args(p: argparse.ArgumentParser, with_flag: bool = False) -> None:
@@ -19,8 +19,10 @@ def add_server_args(p: argparse.ArgumentParser, with_flag: bool = False) -> None
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("view", help="live viewer of a trained run in the browser",
-                              description="Serve a page that renders the run from a camera you drag (orbit), "
-                                          "coarse while moving and refined when still.")
+                              description="Serve a 3D viewer (viser) of the run: the training cameras, the scene "
+                                          "box and sparse points, the model rendered from the camera you drag "
+                                          "(rgb, depth or opacity), and a keyframe editor that saves camera paths "
+                                          "for `ngp render RUN --path file`.")
     p.add_argument("run", type=Path, help="run directory")
     p.add_argument("--data", type=Path, help="another copy of the same scene")
     p.add_argument("--device", default=default_device(), help=DEVICE_HELP)
@@ -28,32 +30,31 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def start_viewer(task, scene, host: str, port: int, lock=None, title: str = "", method: str = ""):
-    """Build the viewer for `task` and serve it from a daemon thread; returns the server."""
-    from ngpkit.viewer.server import ViewerState, make_server, start_in_thread, url_of
+def start_viewer(task, scene, host: str, port: int, run_dir: Path, lock=None, trainer=None, title: str = "",
+                 method: str = ""):
+    """Start the viewer of `task` (with `trainer`'s stats and pause button while training) and
+    print its address; returns the Viewer."""
+    from ngpkit.viewer.app import Viewer
 
-    state = ViewerState(task, scene.rig(), lock=lock, title=title, method=method)
-    try:
-        server = make_server(state, host, port)
-    except OSError as exc:
-        raise NgpError(f"viewer: cannot listen on {host}:{port} ({exc.strerror or exc})") from exc
-    start_in_thread(server)
-    print(f"viewer: {url_of(server)}")
-    return server
+    viewer = Viewer(task, scene, run_dir, host, port, lock=lock, trainer=trainer, title=title, method=method).start()
+    print(f"viewer: {viewer.url}", flush=True)
+    return viewer
 
 
-def wait_until_interrupted(server) -> None:
+def wait_until_interrupted(viewer, training: str | None = None) -> None:
+    """Serve until Ctrl-C; `training` ("finished" / "interrupted") is shown in the panel."""
     import time
 
-    print("viewer running; press Ctrl-C to stop")
+    if training is not None:
+        viewer.training_done(training)
+    print("viewer running; press Ctrl-C to stop", flush=True)
     try:
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
         pass
     finally:
-        server.shutdown()
-        server.server_close()
+        viewer.stop()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -61,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     from ngpkit.runs import read_run
 
     task, scene = open_radiance_run(args.run, args.data, args.device, "view")
-    server = start_viewer(task, scene, args.host, args.port, title=Path(args.run).resolve().name,
+    viewer = start_viewer(task, scene, args.host, args.port, Path(args.run), title=Path(args.run).resolve().name,
                           method=read_run(args.run).method.name)
-    wait_until_interrupted(server)
+    wait_until_interrupted(viewer)
     return 0

@@ -1,0 +1,189 @@
+"""`Viewer`: the live viewer of a radiance run on viser (the library nerfstudio's viewer uses).
+
+The 3D view is the method's frame: the training cameras as frustums with thumbnails, the scene box,
+the sparse points of `ngp process` scenes, and behind them the model rendered from the browser's
+camera (worker.py). The panel has the render controls, the training stats with pause / resume
+(`ngp train --view`), and the keyframe camera-path editor. The server binds 127.0.0.1 unless told
+otherwise and applies guard.py's limits.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import math
+import socket
+import sys
+from pathlib import Path
+
+from ngpkit.cameras import CameraRig
+from ngpkit.errors import NgpError
+from ngpkit.viewer.controls import TrainingPanel, add_render_controls, notify
+from ngpkit.viewer.editor import PathEditor, client_view
+from ngpkit.viewer.guard import Guard, Limits, OneLine, loop_exception_handler
+from ngpkit.viewer.scene_objects import add_scene_box, add_sparse_points, add_training_cameras, frustum_scale
+from ngpkit.viewer.worker import RenderWorker
+
+log = logging.getLogger("ngpkit.viewer")
+# Server-side message handlers the viewer does not use: a share URL would open a public tunnel to
+# this machine, and file uploads would buffer whatever a client sends.
+UNUSED_HANDLERS = ("ShareUrlRequest", "ShareUrlDisconnect", "FileTransferStartUpload", "FileTransferPart")
+
+
+def check_listen(host: str, port: int) -> None:
+    """NgpError unless this machine can listen on host:port (viser would otherwise retry forever
+    on an address it cannot bind, or move to another port silently)."""
+    if not 0 <= port <= 65535:
+        raise NgpError(f"viewer: port {port} is not in 0..65535")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise NgpError(f"viewer: cannot resolve --host {host} ({exc})") from exc
+    family, kind, proto, _, address = infos[0]
+    try:
+        with socket.socket(family, kind, proto) as probe:
+            probe.bind(address)
+    except OSError as exc:
+        raise NgpError(f"viewer: cannot listen on {host}:{port} ({exc.strerror or exc})") from exc
+
+
+def _log_to_stderr() -> None:
+    """Viewer messages as 'viewer: ...' lines on stderr (once per process), rate limited."""
+    if any(getattr(h, "_ngp_viewer", False) for h in log.handlers):
+        return
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("viewer: %(message)s"))
+    handler.addFilter(OneLine())
+    handler._ngp_viewer = True
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+
+
+class Viewer:
+    """Serve a viewer of `task` (a radiance task) with `scene`'s cameras; `trainer` while training.
+
+    `lock` is the Trainer's step lock (renders take it band by band); `run_dir` is where camera
+    paths are saved (RUN/camera_paths/)."""
+
+    def __init__(self, task, scene, run_dir: Path, host: str = "127.0.0.1", port: int = 8000, lock=None,
+                 trainer=None, title: str = "", method: str = "", limits: Limits | None = None):
+        self.task, self.scene, self.run_dir = task, scene, Path(run_dir)
+        self.rig: CameraRig = scene.rig()
+        self.host, self.port, self.lock, self.trainer = host, port, lock, trainer
+        self.title, self.method, self.limits = title, method, limits or Limits()
+        self.server = None
+        self.worker: RenderWorker | None = None
+        self.training: TrainingPanel | None = None
+        self.editor: PathEditor | None = None
+        self.guard: Guard | None = None
+
+    @property
+    def url(self) -> str:
+        host = self.host if ":" not in self.host else f"[{self.host}]"
+        return f"http://{host}:{self.server.get_port()}/"
+
+    def start(self) -> Viewer:
+        import viser
+
+        _log_to_stderr()
+        check_listen(self.host, self.port)
+        self.guard = Guard(self.host, self.limits)
+        with self.guard.hardened_serve(), contextlib.redirect_stdout(io.StringIO()):  # viser's banner
+            server = viser.ViserServer(host=self.host, port=self.port, label=self.title or "ngp viewer",
+                                       verbose=False)
+        self.server = server
+        if not self.guard.applied:
+            self.stop()
+            raise NgpError("viewer: the server's request checks could not be installed (viser is not the pinned "
+                           "version 1.1.1?); refusing to serve without them")
+        loop = server.get_event_loop()
+        loop.call_soon_threadsafe(loop.set_exception_handler, loop_exception_handler)
+        self._drop_unused_handlers()
+        server.gui.configure_theme(show_share_button=False, control_width="medium")
+        self._build_scene()
+        self.worker = RenderWorker(self.task, self.rig, self.lock,
+                                   model_step=(lambda: self.trainer.step) if self.trainer is not None else (lambda: 0))
+        self._build_panel()
+        self.worker.start()
+        server.on_client_connect(self._connected)
+        server.on_client_disconnect(self._disconnected)
+        return self
+
+    def _drop_unused_handlers(self) -> None:
+        from viser import _messages
+
+        handlers = self.server._websock_server._incoming_handlers
+        for name in UNUSED_HANDLERS:
+            handlers.pop(getattr(_messages, name), None)
+
+    def _build_scene(self) -> None:
+        server, rig = self.server, self.rig
+        up = rig.up()
+        server.scene.set_up_direction(tuple(float(v) for v in up))
+        first = rig.c2w()[0, :3, 3]  # start behind the first training camera, looking at the centre
+        server.initial_camera.position = tuple(float(v) for v in rig.center + 1.25 * (first - rig.center))
+        server.initial_camera.look_at = tuple(float(v) for v in rig.center)
+        server.initial_camera.up = tuple(float(v) for v in up)
+        server.initial_camera.fov = math.radians(rig.reference_fov_y())
+        server.scene.world_axes.visible = False
+        add_training_cameras(server, self.scene, rig, on_click=self._go_to)
+        add_scene_box(server, self.scene.aabb)
+        scale = frustum_scale(rig)
+        add_sparse_points(server, self.scene, point_size=0.1 * scale)
+
+    def _build_panel(self) -> None:
+        server = self.server
+        what = " · ".join(p for p in (self.title, self.method) if p)
+        server.gui.add_markdown(f"**{what}**  \ndrag to orbit · click a camera to look through it" if what else
+                                "drag to orbit · click a camera to look through it")
+        add_render_controls(server, self.worker)
+        if self.trainer is not None:
+            self.training = TrainingPanel(server, self.trainer, self.run_dir, self.worker)
+        self.editor = PathEditor(server, self.rig, self.run_dir, frustum_scale(self.rig))
+
+    # --- clients -----------------------------------------------------------------------------
+    async def _connected(self, client) -> None:
+        """Runs on the event loop before the client's first camera message is handed on, so the
+        camera callback below sees that message too."""
+        self.worker.add_client(client.client_id, client)
+
+        async def moved(camera) -> None:
+            self.worker.camera_moved(client.client_id, camera.wxyz, camera.position, camera.fov, camera.image_width,
+                                     camera.image_height)
+
+        client.camera.on_update(moved)
+
+    async def _disconnected(self, client) -> None:
+        self.worker.remove_client(client.client_id)
+
+    def _go_to(self, event, c2w, fov_deg: float) -> None:
+        """A training frustum was clicked: look through that camera."""
+        from ngpkit.viewer.camera import viser_pose
+
+        client = event.client
+        try:
+            client_view(client)  # the client's camera must be known before it is moved
+            wxyz, position = viser_pose(c2w)
+            with client.atomic():
+                client.camera.fov = math.radians(fov_deg)
+                client.camera.position = position
+                client.camera.wxyz = wxyz
+        except Exception as exc:
+            log.warning("could not move a client's camera: %s", exc)
+            notify(client, f"could not move the camera: {exc}")
+
+    # --- life ---------------------------------------------------------------------------------
+    def training_done(self, how: str) -> None:
+        """Training returned (`how`: finished / interrupted); the viewer keeps serving the model."""
+        if self.training is not None:
+            self.training.done(how)
+
+    def stop(self) -> None:
+        if self.training is not None:
+            self.training.close()
+        if self.worker is not None:
+            self.worker.stop()
+        if self.server is not None:
+            with contextlib.redirect_stdout(io.StringIO()):
+                self.server.stop()

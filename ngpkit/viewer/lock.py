@@ -1,0 +1,59 @@
+"""`FairLock`: the step lock shared by the Trainer and the viewer's render thread.
+
+A ticket lock: waiters acquire in arrival order (threading.Lock promises no order, and a training
+loop that releases and re-acquires at once could keep it for ever), so a frame tile is rendered at
+the training loop's next release. A waiter interrupted while queued (Ctrl-C raising
+KeyboardInterrupt in the main thread) withdraws its ticket, so the lock keeps working after it.
+"""
+
+from __future__ import annotations
+
+import threading
+
+
+class FairLock:
+    """A first-come, first-served lock (a context manager, like threading.Lock)."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._next = 0  # the next ticket to hand out
+        self._serving = 0  # the ticket that holds (or may take) the lock
+        self._withdrawn: set[int] = set()  # tickets whose waiter gave up before its turn
+
+    def acquire(self) -> None:
+        with self._cond:
+            ticket = self._next
+            self._next += 1
+            try:
+                while ticket != self._serving:
+                    self._cond.wait()
+            except BaseException:
+                if ticket == self._serving:  # our turn came as we were interrupted: pass it on
+                    self._advance()
+                else:
+                    self._withdrawn.add(ticket)
+                raise
+
+    def release(self) -> None:
+        with self._cond:
+            self._advance()
+
+    def _advance(self) -> None:
+        self._serving += 1
+        while self._serving in self._withdrawn:
+            self._withdrawn.discard(self._serving)
+            self._serving += 1
+        self._cond.notify_all()
+
+    @property
+    def waiting(self) -> int:
+        """Threads queued behind the holder."""
+        with self._cond:
+            return max(self._next - self._serving - 1 - len(self._withdrawn), 0)
+
+    def __enter__(self) -> FairLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
