@@ -62,7 +62,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(command) -> int:
-    """Run a command; user-facing errors print as one line (exit 2), Ctrl-C exits 130."""
+    """Run a command; user-facing errors print as one line (exit 2), and so do system errors the
+    command did not name itself (a full disk, a permission, a missing file: OSError), with the
+    file; Ctrl-C exits 130 (an interrupted training run saves its checkpoint first)."""
     try:
         result = command()
     except NgpError as exc:
@@ -71,7 +73,17 @@ def _run(command) -> int:
     except KeyboardInterrupt:
         print("ngp: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:
+        print(f"ngp: error: {os_error_line(exc)}", file=sys.stderr)
+        return 2
     return int(result or 0)
+
+
+def os_error_line(exc: OSError) -> str:
+    """'PATH: No space left on device' (or the message alone when no file is named)."""
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    files = [str(f) for f in (exc.filename, exc.filename2) if f is not None]
+    return f"{' -> '.join(files)}: {reason}" if files else reason
 
 
 if __name__ == "__main__":

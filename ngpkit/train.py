@@ -3,45 +3,76 @@
 A task owns its model and data and answers a small protocol (`ngpkit.tasks.protocol.Task`); the
 loop owns the optimizer (Adam, from the config's `optim` section), learning-rate schedule,
 progress bar, logging, validation cadence, wall-clock and step limits (the `loop` section),
-checkpoints (atomic), exact resume (same step, optimizer state and RNG) and Ctrl-C.
+checkpoints (atomic), exact resume (same step, optimizer state and RNG) and interruptions.
 `max_minutes` counts training time only: validation and checkpointing are excluded, and both
 clocks are logged. Validation is the task's own `validate` unless a validator is given (radiance
 fields are scored by `ngpkit.evaluation`).
+
+What an interruption costs (README, "Reliability"): checkpoints are written every
+`checkpoint_every` steps and every `checkpoint_minutes` of training, atomically, so a crash or
+`kill -9` loses at most that much training. Ctrl-C and SIGTERM stop at the next step boundary
+and save; a save is never interrupted (signals during it wait until it is written); a second
+signal does not abort, a third abandons the step in progress without saving. On start and
+resume, temporaries of a killed save are removed and metrics.jsonl is cut back to the
+checkpoint's step, so no step is logged twice.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import os
 import random
 import signal
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ngpkit.errors import NgpError, RunError
 from ngpkit.progress import TrainProgress
-from ngpkit.runio import CHECKPOINT, load_checkpoint, save_checkpoint, write_json
+from ngpkit.runio import (
+    CHECKPOINT,
+    load_checkpoint,
+    remove_stale_temporaries,
+    save_checkpoint,
+    to_jsonable,
+    truncate_jsonl,
+    write_json,
+)
 from ngpkit.tasks.config import Loop, Optim
 from ngpkit.tasks.protocol import Task, Validator
 
+METRICS_LOG = "metrics.jsonl"
+
 
 def _rng_state(generator: torch.Generator) -> dict:
+    """Every random state the loop depends on, as tensors, numbers, lists and dicts only (so the
+    checkpoint loads with weights_only=True): numpy's MT19937 keys as an int64 tensor, Python's
+    state as a list."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    version, internal, gauss_next = random.getstate()
     return {
         "torch": torch.get_rng_state(),
         "generator": generator.get_state(),
-        "numpy": np.random.get_state(),
-        "python": random.getstate(),
+        "numpy": {"kind": str(kind), "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "python": {"version": int(version), "state": [int(v) for v in internal],
+                   "gauss_next": None if gauss_next is None else float(gauss_next)},
     }
 
 
 def _set_rng_state(generator: torch.Generator, state: dict) -> None:
     torch.set_rng_state(state["torch"])
     generator.set_state(state["generator"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(p["state"]), p["gauss_next"]))
 
 
 class Trainer:
@@ -83,6 +114,15 @@ class Trainer:
         self.samples_seen = 0  # field samples (rays x samples, or points) trained on, for samples/s
         self.history: list[dict] = []  # validation results with step and time
         self._writer = None
+        self._purge_step: int | None = None  # TensorBoard: hide events logged after the checkpoint
+        self.interrupted_by: str | None = None  # set when fit() stopped for a signal ("Ctrl-C", "SIGTERM")
+        self._last_save = 0.0  # training seconds at the last checkpoint
+        self._saved_step: int | None = None  # the step the checkpoint on disk holds
+        removed = remove_stale_temporaries(self.run_dir)  # left by a process killed while saving
+        if removed:
+            names = ", ".join(p.name for p in removed[:3]) + (", ..." if len(removed) > 3 else "")
+            print(f"removed {len(removed)} temporary file(s) of an interrupted save from {self.run_dir}: {names}",
+                  flush=True)
 
     # --- state -----------------------------------------------------------------------------
     def checkpoint_state(self) -> dict:
@@ -93,36 +133,55 @@ class Trainer:
             "task": self.task.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "rng": _rng_state(self.generator),
-            "history": self.history,
+            "history": json.loads(json.dumps(to_jsonable(self.history))),  # plain numbers (no numpy scalars)
             **self.extra_state,
         }
 
-    def save(self) -> Path:
+    def save(self, signals: _Signals | None = None) -> Path:
+        """Write the checkpoint atomically; while `signals` is given, Ctrl-C / SIGTERM wait until it is done."""
         path = self.run_dir / CHECKPOINT
-        save_checkpoint(path, self.checkpoint_state())
+        with signals.deferred() if signals is not None else contextlib.nullcontext():
+            save_checkpoint(path, self.checkpoint_state())
+        self._last_save, self._saved_step = self.train_seconds, self.step
         return path
 
     def resume(self) -> None:
-        """Restore step, task, optimizer and RNG state from the run's checkpoint."""
+        """Restore step, task, optimizer and RNG state from the run's checkpoint, and cut
+        metrics.jsonl back to its step (records of steps after it were lost with the process)."""
         state = load_checkpoint(self.run_dir)
-        self.task.load_state_dict(state["task"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        _set_rng_state(self.generator, state["rng"])
-        self.step = int(state["step"])
-        self.train_seconds = float(state["train_seconds"])
+        try:
+            self.task.load_state_dict(state["task"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            _set_rng_state(self.generator, state["rng"])
+            self.step = int(state["step"])
+            self.train_seconds = float(state["train_seconds"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise RunError(f"{self.run_dir / CHECKPOINT}: does not match this run ({type(exc).__name__}: "
+                           f"{str(exc).splitlines()[0][:200] if str(exc) else exc!r})") from None
         self.samples_seen = int(state.get("samples_seen", 0))
         self.history = list(state.get("history", []))
+        dropped = truncate_jsonl(self.run_dir / METRICS_LOG, self.step)
+        if dropped:
+            print(f"{self.run_dir / METRICS_LOG}: dropped {dropped} record(s) logged after the checkpoint's step "
+                  f"{self.step}", flush=True)
+        self._purge_step = self.step + 1
+        self._saved_step = self.step
 
     # --- logging ---------------------------------------------------------------------------
     def _log(self, record: dict) -> None:
-        with open(self.run_dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(record) + "\n")
+        path = self.run_dir / METRICS_LOG
+        try:
+            with open(path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+        except OSError as exc:  # a full disk: stop here, the last checkpoint stands
+            standing = "no checkpoint yet" if self._saved_step is None else f"the checkpoint of step {self._saved_step} stands"
+            raise NgpError(f"{path}: cannot write: {exc.strerror or exc}; training stopped ({standing})") from exc
         if self.config.tensorboard:
             if self._writer is None:
                 try:
                     from torch.utils.tensorboard import SummaryWriter
 
-                    self._writer = SummaryWriter(str(self.run_dir / "tb"))
+                    self._writer = SummaryWriter(str(self.run_dir / "tb"), purge_step=self._purge_step)
                 except ImportError:
                     self.config.tensorboard = False
                     return
@@ -159,20 +218,32 @@ class Trainer:
             return True
         return cfg.max_minutes is not None and self.train_seconds >= cfg.max_minutes * 60.0
 
-    def fit(self) -> dict:
-        """Train until the step or time limit; returns the final metrics (empty after Ctrl-C).
+    def _checkpoint_due(self) -> bool:
+        cfg = self.config
+        if self._limit_reached():
+            return False  # the final save follows
+        by_steps = cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0
+        by_time = cfg.checkpoint_minutes and self.train_seconds - self._last_save >= cfg.checkpoint_minutes * 60.0
+        return bool(by_steps or by_time)
 
-        Ctrl-C (SIGINT, when run in the main thread) stops at the next step boundary, saves a
-        checkpoint and returns; a second Ctrl-C aborts at once, saving only when no step was
-        half done (the last periodic checkpoint stands otherwise)."""
+    def fit(self) -> dict:
+        """Train until the step or time limit; returns the final metrics, or {} when interrupted
+        (then `interrupted_by` says by what, and the checkpoint holds the last finished step).
+
+        In the main thread, Ctrl-C (SIGINT) and SIGTERM stop at the next step boundary and save; a
+        validation in progress is abandoned (it changes nothing); signals during a save wait until
+        it is written; a third signal abandons the step in progress without saving (the last
+        checkpoint stands)."""
         cfg = self.config
         progress = TrainProgress(cfg.steps, self.step, cfg.progress, cfg.max_minutes, cfg.log_seconds, self.history)
         last_val_time = self.train_seconds
-        stop = _StopFlag()
+        self._last_save = self.train_seconds
+        self.interrupted_by = None
+        stop = _Signals()
         in_step = False
         window_rays, window_seconds = 0, 0.0
-        try:
-            with stop:
+        with stop, self._writer_closed():
+            try:
                 while not self._limit_reached() and not stop.requested:
                     while self.pause is not None and self.pause.is_set() and not stop.requested:
                         time.sleep(0.05)  # paused: no step, no training time counted; Ctrl-C still stops
@@ -210,58 +281,135 @@ class Trainer:
                         due_steps = cfg.val_every and self.step % cfg.val_every == 0
                         due_time = cfg.val_minutes and self.train_seconds - last_val_time >= cfg.val_minutes * 60.0
                         if (due_steps or due_time) and not self._limit_reached():
-                            self.validate()
+                            with stop.abandoning():
+                                self.validate()
                             last_val_time = self.train_seconds
-                        if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
-                            self.save()
-        except KeyboardInterrupt:
-            stop.requested = True
-        finally:
-            progress.close()
-        if stop.requested:
-            if in_step:
-                print(f"aborted during step {self.step + 1}; not saved (the last periodic checkpoint stands)")
-            else:
-                self.save()
-                print(f"interrupted at step {self.step}; checkpoint saved to {self.run_dir / CHECKPOINT}")
-            self._close_writer()
+                        if self._checkpoint_due():
+                            self.save(stop)
+            except KeyboardInterrupt:
+                stop.requested = stop.requested or "Ctrl-C"
+            finally:
+                progress.close()
+            if stop.requested:
+                return self._stopped(stop, in_step)
+            self.save(stop)
+            if stop.requested:  # arrived during the final save, which finished first
+                return self._stopped(stop, False, saved=True)
+            try:
+                with self.step_lock or contextlib.nullcontext(), stop.abandoning():
+                    final = self.validate()
+            except KeyboardInterrupt:
+                stop.requested = stop.requested or "Ctrl-C"
+                return self._stopped(stop, False, saved=True)
+            summary = {"step": self.step, "train_seconds": self.train_seconds,
+                       "samples_per_s": self.samples_seen / max(self.train_seconds, 1e-9), **final}
+            with stop.deferred():
+                write_json(self.run_dir / "metrics.json", {"final": summary, "history": self.history})
+            return summary
+
+    def _stopped(self, stop: _Signals, in_step: bool, saved: bool = False) -> dict:
+        """After a signal: save (unless a step was abandoned half done) and say what happened."""
+        self.interrupted_by = stop.requested
+        checkpoint = self.run_dir / CHECKPOINT
+        if in_step:
+            standing = "no checkpoint was saved" if self._saved_step is None else \
+                f"the checkpoint of step {self._saved_step} stands"
+            print(f"{stop.requested}: abandoned step {self.step + 1} without saving ({standing})", flush=True)
             return {}
-        self.save()
-        with self.step_lock or contextlib.nullcontext():
-            final = self.validate()
-        summary = {"step": self.step, "train_seconds": self.train_seconds,
-                   "samples_per_s": self.samples_seen / max(self.train_seconds, 1e-9), **final}
-        write_json(self.run_dir / "metrics.json", {"final": summary, "history": self.history})
-        self._close_writer()
-        return summary
+        if not saved:
+            self.save(stop)
+        print(f"{stop.requested}: stopped at step {self.step}; checkpoint saved to {checkpoint} "
+              f"(continue with: ngp train --resume {self.run_dir})", flush=True)
+        return {}
 
     def _close_writer(self) -> None:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
 
+    @contextlib.contextmanager
+    def _writer_closed(self) -> Iterator[None]:
+        """The TensorBoard writer is closed however fit() ends."""
+        try:
+            yield
+        finally:
+            self._close_writer()
 
-class _StopFlag:
-    """While entered (in the main thread), the first SIGINT sets `requested` and the second raises
-    KeyboardInterrupt; the previous handler is restored on exit. Elsewhere it does nothing, and a
-    KeyboardInterrupt raised by other means still stops the loop."""
+
+_SIGNAL_NAMES = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM"}
+ABORT_AFTER = 3  # the signal that abandons a step in progress (the first two only stop and save)
+
+
+def _say(text: str) -> None:
+    """Write to stderr's file descriptor directly: safe inside a signal handler (print could
+    re-enter a buffered stream the interrupted code was writing to)."""
+    try:
+        os.write(2, (text + "\n").encode())
+    except OSError:
+        pass
+
+
+class _Signals:
+    """While entered in the main thread, SIGINT and SIGTERM set `requested` (to "Ctrl-C" or
+    "SIGTERM") instead of killing the process; the previous handlers come back on exit. What a
+    signal does then depends on what the loop is doing:
+
+    - in a step (the default): nothing more until the step ends; the `ABORT_AFTER`-th signal
+      raises KeyboardInterrupt, abandoning the step;
+    - inside `deferred()` (a save): nothing, whatever the count: the save always finishes;
+    - inside `abandoning()` (a validation, which changes no training state): KeyboardInterrupt
+      at once.
+
+    Outside the main thread it installs nothing (Python delivers signals to the main thread)."""
 
     def __init__(self) -> None:
-        self.requested = False
-        self._previous = None
+        self.requested: str | None = None
+        self.count = 0
+        self._mode = "step"
+        self._previous: dict[int, Callable | int | None] = {}
 
-    def _handle(self, signum, frame) -> None:
-        if self.requested:
+    def _handle(self, signum: int, frame) -> None:
+        name = _SIGNAL_NAMES.get(signum, f"signal {signum}")
+        self.count += 1
+        first = self.requested is None
+        if first:
+            self.requested = name
+        if self._mode == "save":
+            _say(f"\n{name}: writing the checkpoint; stopping as soon as it is saved")
+            return
+        if self._mode == "abandon":
+            _say(f"\n{name}: abandoning the validation, saving a checkpoint and stopping")
             raise KeyboardInterrupt
-        self.requested = True
-        print("\nCtrl-C: stopping after this step and saving a checkpoint (Ctrl-C again to abort)", flush=True)
+        if self.count >= ABORT_AFTER:
+            _say(f"\n{name} again: abandoning the step in progress without saving")
+            raise KeyboardInterrupt
+        left = ABORT_AFTER - self.count
+        _say(f"\n{name}: {'stopping' if first else 'still stopping'} after this step and saving a checkpoint "
+             f"({left} more to abandon the step without saving)")
 
-    def __enter__(self) -> _StopFlag:
+    @contextlib.contextmanager
+    def _in(self, mode: str) -> Iterator[None]:
+        previous, self._mode = self._mode, mode
+        try:
+            yield
+        finally:
+            self._mode = previous
+
+    def deferred(self):
+        """Signals wait until the block is done (it always finishes)."""
+        return self._in("save")
+
+    def abandoning(self):
+        """A signal raises KeyboardInterrupt in the block (for work that changes no state)."""
+        return self._in("abandon")
+
+    def __enter__(self) -> _Signals:
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            for signum in _SIGNAL_NAMES:
+                self._previous[signum] = signal.signal(signum, self._handle)
         return self
 
     def __exit__(self, *exc) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-            self._previous = None
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
+        self._previous = {}

@@ -35,7 +35,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ngpkit.cameras.paths import DEFAULT_FPS, catmull_rom, check_frames, interpolate_poses, output_size, pinhole_cameras
+from ngpkit.cameras.paths import (
+    DEFAULT_FPS,
+    catmull_rom,
+    check_frames,
+    check_path_size,
+    interpolate_poses,
+    output_size,
+    pinhole_cameras,
+)
 from ngpkit.cameras.poses import look_at
 from ngpkit.cameras.rig import CameraRig
 from ngpkit.cameras.types import Cameras
@@ -163,23 +171,21 @@ def load_camera_path(path: Path, rig: CameraRig, frames: int | None = None, widt
         missing = next(k for k, f in enumerate(keyframes) if "time" not in f)
         raise NgpError(f"{path}: frames[{missing}]: 'time' is given on some frames but not this one")
     poses_w, fovs = np.stack(poses), np.asarray(fovs)
+    if frames is not None:
+        check_frames(frames)
     if times:
         t = np.asarray(times)
         bad = np.nonzero(np.diff(t) <= 0)[0]
         if len(bad):
             raise NgpError(f"{path}: frames[{bad[0] + 1}].time: times must increase strictly")
-        if frames is not None:
-            check_frames(frames)
-            query = np.linspace(t[0], t[-1], frames)
-        else:
-            query = t[0] + np.arange(int(round((t[-1] - t[0]) * fps)) + 1) / fps
+        count = frames if frames is not None else round((t[-1] - t[0]) * fps) + 1
+        where = f"{path}" if frames is not None else f"{path}: {t[-1] - t[0]:g} s of keyframes at fps {fps:g}"
+        check_path_size(count, w, h, even, where)  # before anything is sampled
+        query = np.linspace(t[0], t[-1], frames) if frames is not None else t[0] + np.arange(count) / fps
     else:
         t = np.arange(len(keyframes), dtype=np.float64)
-        if frames is None:
-            query = t
-        else:
-            check_frames(frames)
-            query = np.linspace(0.0, t[-1], frames)
+        check_path_size(len(keyframes) if frames is None else frames, w, h, even, f"{path}")
+        query = t if frames is None else np.linspace(0.0, t[-1], frames)
     poses_w = interpolate_poses(t, poses_w, query)
     fov = np.clip(catmull_rom(t, fovs, query), 1e-3, 179.0)
     fy = 0.5 * h / np.tan(np.radians(fov) / 2.0)

@@ -12,6 +12,9 @@ camera a near/far. Camera-path files (the `file` kind) are read by `ngpkit.camer
   at a focus depth 1 / ((1 - 0.75) / (0.9 near) + 0.75 / (5 far)).
 - interp: a Catmull-Rom spline on the positions of chosen training cameras and a cubic
   rotation spline (scipy's RotationSpline) on their orientations; it passes through every key.
+
+Sizes are checked before any pose is sampled (`check_path_size`): H.264 frames at most 16384
+pixels a side, and the poses plus one frame's buffers within the memory available.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ngpkit.budget import Need, check_needs
 from ngpkit.cameras.poses import average_pose, focus_depth, unit
 from ngpkit.cameras.rig import CameraRig
 from ngpkit.cameras.types import Cameras
@@ -30,6 +34,22 @@ PATH_KINDS = ("orbit", "spiral", "interp", "file")
 DEFAULT_FPS = 30.0
 DEFAULT_FRAMES = 120
 MAX_ELEVATION_DEG = 80.0  # keep orbits away from the up axis, where look-at degenerates
+H264_MAX_SIDE = 16384  # libx264 refuses larger frames (and ffmpeg then writes an empty file)
+PATH_FRAME_BYTES = 1024  # a path frame while sampling: its float64 4x4 poses (several copies) and Cameras
+PIXEL_BYTES = 64  # a rendered pixel: its coordinates, rgb / depth / opacity chunks, their concatenation, uint8
+
+
+def check_path_size(frames: float, width: int, height: int, video: bool, where: str = "camera path",
+                    available: int | None = None) -> None:
+    """Refuse, before any pose is sampled, a path that cannot be rendered: H.264 frames above
+    `H264_MAX_SIDE` a side, or poses plus one frame's buffers above the memory available."""
+    if video and (width > H264_MAX_SIDE or height > H264_MAX_SIDE):
+        raise NgpError(f"{where}: {width}x{height} frames exceed H.264's {H264_MAX_SIDE} pixels a side; lower "
+                       "the width / height (--width, --height, --res) or write PNG frames (--out DIR)")
+    needs = [Need("camera-path poses", float(frames) * PATH_FRAME_BYTES, f"{float(frames):,.0f} frames"),
+             Need("one frame's buffers", float(width) * float(height) * PIXEL_BYTES, f"{width}x{height}")]
+    check_needs(needs, where, "cpu", available, "lower the frame count (fps, --frames, the keyframes' times) "
+                "or the frame size")
 
 
 def output_size(rig: CameraRig, width: int | None = None, height: int | None = None, res: int | None = None,
@@ -201,6 +221,8 @@ def make_path(kind: str, rig: CameraRig, frames: int | None = None, width: int |
     if fps <= 0:
         raise NgpError(f"--fps must be positive, got {fps}")
     n = DEFAULT_FRAMES if frames is None else frames
+    check_frames(n)
+    check_path_size(n, w, h, even, f"--path {kind}")
     if kind == "orbit":
         return orbit_path(rig, n, w, h), fps
     if kind == "spiral":

@@ -4,6 +4,7 @@ camera path (orbit, spiral, spline through training views, JSON file) to MP4 / P
 from __future__ import annotations
 
 import argparse
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -133,14 +134,37 @@ def run_path(args: argparse.Namespace) -> int:
                              args.camera_path, args.fps, even=video)
     near, far = path_bounds(rig, cameras)
     w, h = int(cameras.width[0]), int(cameras.height[0])
+    cams_file = saved_path_file(Path(out), video, args.camera_path if args.path == "file" else None)
     print(f"rendering {len(cameras)} frames of {w}x{h} ({args.path}) to {out}")
     start = time.perf_counter()
     written = render_path(task, cameras, near, far, Path(out), outputs, fps, progress=not args.no_progress)
     seconds = time.perf_counter() - start
-    cams_file = (Path(out).with_suffix(".cameras.json") if video else Path(out) / "cameras.json")
     save_camera_path(cams_file, cameras, rig, fps)
     for name, path in written.items():
         print(f"{name}: {path}")
     print(f"camera path: {cams_file} (re-render with --path file --camera-path {cams_file})")
     print(f"{len(cameras)} frames in {seconds:.1f} s ({seconds / len(cameras):.2f} s/frame)")
     return 0
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def saved_path_file(out: Path, video: bool, camera_path: Path | None) -> Path:
+    """Where the rendered path is saved: OUT.cameras.json beside an MP4, DIR/cameras.json beside
+    PNG frames; never the input path file itself (`--path file --camera-path F.cameras.json --out
+    F.mp4`): then OUT.sampled.cameras.json (DIR/cameras.sampled.json), so the user's hand-written
+    keyframes are kept."""
+    target = out.with_suffix(".cameras.json") if video else out / "cameras.json"
+    while camera_path is not None and _same_file(target, Path(camera_path)):
+        name = target.name
+        base, ending = (name[: -len(".cameras.json")], ".cameras.json") if name.endswith(".cameras.json") else \
+            (name[: -len(".json")], ".json")
+        target = target.with_name(f"{base}.sampled{ending}")
+    return target

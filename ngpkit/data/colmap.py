@@ -35,12 +35,39 @@ from ngpkit.errors import DatasetError
 SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE")
 
 
+REQUIRED = ("cameras", "images")  # model files a reconstruction needs (points3D is optional)
+
+
+def _model_folders(root: Path) -> tuple[Path, ...]:
+    return root / "sparse" / "0", root / "sparse", root
+
+
 def find_sparse(root: Path) -> Path | None:
     """The folder holding cameras.* and images.*: sparse/0, sparse, or root itself."""
-    for folder in (root / "sparse" / "0", root / "sparse", root):
-        if model_file(folder, "cameras") and model_file(folder, "images"):
+    for folder in _model_folders(root):
+        if all(model_file(folder, stem) for stem in REQUIRED):
             return folder
     return None
+
+
+def find_partial_model(root: Path) -> Path | None:
+    """The first of sparse/0, sparse, root holding some COLMAP model file (cameras, images or
+    points3D .bin/.txt) but not all the required ones: a model with a missing file."""
+    for folder in _model_folders(root):
+        present = [stem for stem in (*REQUIRED, "points3D") if model_file(folder, stem)]
+        if present and not all(model_file(folder, stem) for stem in REQUIRED):
+            return folder
+    return None
+
+
+def _missing_model_error(root: Path) -> DatasetError:
+    partial = find_partial_model(root)
+    if partial is None:
+        return DatasetError(f"{root}: no COLMAP model (cameras and images .bin/.txt in sparse/0, sparse or the folder)")
+    missing = [stem for stem in REQUIRED if not model_file(partial, stem)]
+    present = ", ".join(p.name for p in sorted(partial.glob("*")) if p.suffix in (".bin", ".txt") and p.is_file())
+    return DatasetError(f"{partial}: COLMAP model without {' and '.join(f'{m}.bin (or {m}.txt)' for m in missing)}; "
+                        f"the folder has {present}")
 
 
 def camera_intrinsics(cam: ColmapCamera, source: Path) -> tuple[float, float, float, float, int, np.ndarray]:
@@ -99,7 +126,7 @@ def load_colmap(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
     """Read a COLMAP sparse model and its images (see the module docstring)."""
     sparse = find_sparse(root)
     if sparse is None:
-        raise DatasetError(f"{root}: no COLMAP model (cameras and images .bin/.txt in sparse/0, sparse or the folder)")
+        raise _missing_model_error(root)
     cam_file, img_file = model_file(sparse, "cameras"), model_file(sparse, "images")
     cameras = read_cameras(cam_file)
     intrinsics = {cid: camera_intrinsics(cam, cam_file) for cid, cam in cameras.items()}
@@ -209,7 +236,8 @@ def _depths(xyz: np.ndarray, c2w: np.ndarray) -> np.ndarray:
 
 FORMAT = DatasetFormat(
     name="colmap",
-    detect=lambda path: path.is_dir() and find_sparse(path) is not None,
+    # a partial model is detected too, so that loading it names the missing file
+    detect=lambda path: path.is_dir() and (find_sparse(path) is not None or find_partial_model(path) is not None),
     load=lambda path, downscale, strict: load_colmap(path.parent if path.is_file() else path, downscale, strict),
     expects="a COLMAP model (cameras and images .bin/.txt) in sparse/0, sparse or the folder",
 )

@@ -34,6 +34,8 @@ from ngpkit.data.scene import Scene
 from ngpkit.data.views import ViewSpec, check_pose, holdout_splits, load_views
 from ngpkit.errors import DatasetError
 
+NPY_MAGIC = b"\x93NUMPY"
+
 
 def llff_to_opengl(poses: np.ndarray) -> np.ndarray:
     """(N, 3, 4) [R | t] with columns (down, right, back) -> (right, up, back) camera-to-world."""
@@ -43,9 +45,21 @@ def llff_to_opengl(poses: np.ndarray) -> np.ndarray:
 def read_poses_bounds(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(N, 3, 4) OpenGL camera-to-world, (N, 3) hwf, (N, 2) bounds, validated."""
     try:
+        with open(path, "rb") as f:
+            magic = f.read(len(NPY_MAGIC))
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if magic != NPY_MAGIC:  # np.load would try to unpickle it (and refuse with "pickled data")
+        raise DatasetError(f"{path}: not a NumPy .npy file (expected an N x 17 float array written by numpy.save)")
+    try:
         arr = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise DatasetError(f"{path}: cannot read: {exc}") from None
+    except ValueError as exc:
+        reason = "it holds Python objects, not numbers" if "pickle" in str(exc).lower() else str(exc)
+        raise DatasetError(f"{path}: cannot read the array: {reason} (expected an N x 17 float array)") from None
+    except (OSError, EOFError) as exc:
+        raise DatasetError(f"{path}: cannot read the array: {exc} (a truncated file?)") from None
+    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
+        raise DatasetError(f"{path}: expected an N x 17 float array, got {getattr(arr, 'dtype', type(arr).__name__)}")
     if arr.ndim != 2 or arr.shape[1] != 17 or arr.shape[0] == 0:
         raise DatasetError(f"{path}: expected an N x 17 array, got shape {arr.shape}")
     arr = arr.astype(np.float64)

@@ -4,6 +4,7 @@ with the missing-file policy, intrinsics resolution and downscaling, splits and 
 A reader parses its files into `ViewSpec`s (pose already in OpenGL axes, intrinsics as declared
 for the full-resolution files) and calls `load_views`, which
   1. drops views whose image is missing with ONE warning (or raises with strict=True),
+     and replaces non-orthonormal rotations by the nearest rotation, with ONE warning,
   2. reads and area-downscales the images in a thread pool,
   3. checks sizes against the declared ones and within each size group,
   4. turns focal lengths / field-of-view angles into pixels and scales them by 1/downscale.
@@ -113,7 +114,38 @@ def check_pose(m: np.ndarray, source: Path, where: str, key: str = "pose") -> np
     det = float(np.linalg.det(m[:3, :3]))
     if not abs(det) > 1e-8:
         raise DatasetError(f"{source}: {where}: '{key}' is not invertible (rotation determinant {det:.3g})")
+    if det < 0:
+        raise DatasetError(f"{source}: {where}: '{key}' is a reflection (rotation determinant {det:.3g} < 0), not "
+                           "a camera pose")
     return m
+
+
+ORTHONORMAL_TOLERANCE = 1e-3  # max |R^T R - I| accepted as is (float32 round trips stay far below)
+
+
+def orthonormalize_views(views: list[ViewSpec]) -> None:
+    """Replace rotations that are not orthonormal (scaled or sheared axes would scale the rays'
+    directions and so the scene's distances) by the nearest rotation (SVD, U V^T), in place,
+    with ONE warning naming the frames; a reflection is an error."""
+    fixed = []
+    for v in views:
+        rot = v.c2w[:3, :3]
+        deviation = float(np.abs(rot.T @ rot - np.eye(3)).max())
+        if deviation <= ORTHONORMAL_TOLERANCE:
+            continue
+        u, _, vt = np.linalg.svd(rot)
+        nearest = u @ vt
+        if np.linalg.det(nearest) < 0:
+            raise DatasetError(f"{v.source}: {v.where}: the rotation is a reflection, not a camera pose")
+        v.c2w = v.c2w.copy()
+        v.c2w[:3, :3] = nearest
+        fixed.append((v, deviation))
+    if fixed:
+        worst_view, worst = max(fixed, key=lambda f: f[1])
+        listed = ", ".join(f"{v.where}" for v, _ in fixed[:3]) + (", ..." if len(fixed) > 3 else "")
+        warnings.warn(f"{fixed[0][0].source}: {len(fixed)} of {len(views)} camera rotations are not orthonormal "
+                      f"(largest |R^T R - I| = {worst:.3g}, {worst_view.where}); replaced by the nearest rotation: "
+                      f"{listed}", stacklevel=3)
 
 
 # ----------------------------------------------------------------------------- loading
@@ -193,6 +225,7 @@ def load_views(
     if not isinstance(downscale, int) or downscale < 1:
         raise DatasetError(f"{what}: downscale must be a positive integer, got {downscale!r}")
     views = _missing_policy(views, strict, what)
+    orthonormalize_views(views)
     images, sizes = load_images([v.path for v in views], downscale)
     _check_sizes(views, sizes)
     n = len(views)

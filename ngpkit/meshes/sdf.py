@@ -1,7 +1,7 @@
 """Ground-truth signed distance of triangle meshes, in the unit cube the SDF task trains in.
 
-`load_mesh` reads OBJ / PLY / STL / OFF / GLB through trimesh (vertices merged, degenerate faces
-dropped) with errors that name the file; `MeshNormalization` maps the mesh's bounding box into
+`load_mesh` reads OBJ / PLY / STL / OFF / GLB through trimesh (vertices checked finite as read,
+then merged; degenerate faces dropped) with errors that name the file; `MeshNormalization` maps the mesh's bounding box into
 [0, 1]^3 (centred, longest side 1 − 2·margin) and back; `MeshSDF` answers exact signed-distance
 queries (negative inside) and draws area-uniform surface samples.
 
@@ -41,13 +41,19 @@ def load_mesh(path: str | Path):
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise DatasetError(f"{path}: unsupported mesh format '{path.suffix}' (use {', '.join(MESH_SUFFIXES)})")
     try:
-        mesh = trimesh.load(str(path), force="mesh", process=True)
+        # process=False: trimesh's processing drops non-finite vertices and the faces using them,
+        # which would hide a broken file; check the raw vertices first, then merge and clean
+        mesh = trimesh.load(str(path), force="mesh", process=False)
     except Exception as exc:  # trimesh raises many kinds for corrupt files
         raise DatasetError(f"{path}: unreadable mesh ({type(exc).__name__}: {exc})") from exc
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise DatasetError(f"{path}: the file holds no triangles")
-    if not np.isfinite(mesh.vertices).all():
-        raise DatasetError(f"{path}: vertex coordinates are not all finite")
+    finite = np.isfinite(np.asarray(mesh.vertices)).all(axis=1)
+    if not finite.all():
+        bad = np.nonzero(~finite)[0]
+        raise DatasetError(f"{path}: {len(bad)} of {len(finite)} vertices have non-finite coordinates (NaN or "
+                           f"infinite), e.g. {np.asarray(mesh.vertices)[bad[0]].tolist()}")
+    mesh.process(validate=False)  # merge duplicate vertices, as the loader's processing does
     keep = mesh.nondegenerate_faces()
     if not keep.any():
         raise DatasetError(f"{path}: every face is degenerate (zero area)")

@@ -19,6 +19,8 @@ from ngpkit.runs.open import load_method_data
 from ngpkit.runs.scene_file import write_scene
 from ngpkit.tasks import Method
 from ngpkit.tasks.config import apply_overrides
+from ngpkit.tasks.memory import check_training_memory
+from ngpkit.tasks.validation import validate_config
 from ngpkit.train import Trainer
 
 
@@ -104,7 +106,9 @@ def start_session(method: Method, config: Any, run_dir: Path, device: torch.devi
     """A new run in `run_dir`: config.json and frame.json written, task built with the initial
     weights drawn from the config's seed."""
     device = torch.device(device)
+    validate_config(config)
     data = load_method_data(method, config)
+    check_training_memory(method.name, config, data, device)  # before anything is allocated or written
     info = RunInfo(method, config, method.frame(config, data), preset, list(ablations or []))
     run_dir = Path(run_dir)
     created = not run_dir.exists()

@@ -70,6 +70,9 @@ class Loop:
     """Held-out views scored at each validation (radiance fields)."""
     checkpoint_every: int = 2000
     """Save a checkpoint every this many steps (0: only at the end)."""
+    checkpoint_minutes: Annotated[float, alias("--checkpoint-minutes")] = 5.0
+    """Also save one every this many minutes of training (0: by steps only): a crash or kill -9
+    loses at most this much training."""
     log_every: int = 25
     """Write a record to RUN/metrics.jsonl (and TensorBoard) every this many steps."""
     log_seconds: Annotated[float, alias("--log-every")] = 30.0
@@ -196,13 +199,17 @@ def _hints(cls: type) -> dict[str, Any]:
 
 def apply_overrides(config: Any, overrides: dict[str, Any], what: str = "--set") -> Any:
     """A copy of `config` with each dotted (or unique bare) key set to its type-checked value."""
+    from ngpkit.tasks.validation import check_field, validate_config
+
     config = copy_config(config)
     paths = field_paths(config)
     for key, value in overrides.items():
         path = resolve_key(config, key)
         section, f = paths[path]
-        setattr(section, f.name, coerce(value, _hints(type(section))[f.name], f"{what} {path}"))
-    return config
+        value = coerce(value, _hints(type(section))[f.name], f"{what} {path}")
+        check_field(section, f.name, value, f"{what} {path}")
+        setattr(section, f.name, value)
+    return validate_config(config, what)
 
 
 def parse_set(pairs: list[str]) -> dict[str, Any]:
@@ -232,8 +239,14 @@ def to_dict(config: Any) -> dict:
 
 
 def from_dict(cls: type, values: dict, where: str = "config") -> Any:
-    """A config tree from `to_dict`'s output; missing fields take their defaults, unknown keys and
-    ill-typed values are errors naming the field."""
+    """A config tree from `to_dict`'s output; missing fields take their defaults, unknown keys,
+    ill-typed and out-of-range values are errors naming the field (`ngpkit.tasks.validation`)."""
+    from ngpkit.tasks.validation import validate_config
+
+    return validate_config(_from_dict(cls, values, where), where)
+
+
+def _from_dict(cls: type, values: dict, where: str) -> Any:
     if not isinstance(values, dict):
         raise NgpError(f"{where}: expected an object, got {type(values).__name__}")
     hints = _hints(cls)
@@ -247,7 +260,7 @@ def from_dict(cls: type, values: dict, where: str = "config") -> Any:
             continue
         tp = hints[f.name]
         if dataclasses.is_dataclass(tp):
-            kwargs[f.name] = from_dict(tp, values[f.name], f"{where}.{f.name}")
+            kwargs[f.name] = _from_dict(tp, values[f.name], f"{where}.{f.name}")
         else:
             kwargs[f.name] = coerce(values[f.name], tp, f"{where}.{f.name}")
     return cls(**kwargs)
