@@ -156,7 +156,7 @@ def subset(transforms: Path, frames: int) -> Path:
 # --- one training run per process ------------------------------------------------------------
 
 
-def train_child(data: Path, storage: list[str], steps: int, out: Path) -> dict:
+def train_child(data: Path, storage: list[str], steps: int, out: Path, warmup: int) -> dict:
     """Load `data` (with the storage options), train `steps` steps; figures of this process."""
     from ngpkit.ops import set_backend
     from ngpkit.runs import start_session
@@ -175,34 +175,41 @@ def train_child(data: Path, storage: list[str], steps: int, out: Path) -> dict:
     session = start_session(method, config, out)
     load_seconds = time.perf_counter() - t0
     rss_loaded = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    task, rays = session.task, [0]
+    task, starts, rays = session.task, [], []
     train_step = task.train_step
 
-    def counting_step(step, generator):
+    def timed_step(step, generator):  # the start of every step and its rays
+        starts.append(time.perf_counter())
         result = train_step(step, generator)
-        rays[0] += result.rays
+        rays.append(result.rays)
         return result
 
-    task.train_step = counting_step
+    task.train_step = timed_step
     summary = session.fit()
-    seconds = session.trainer.train_seconds
+    # Throughput of whole steps (sampling, forward, backward, Adam) from step `warmup` on, once the
+    # ray count has adapted: the rays of steps warmup..n-2 over the time from their first start to
+    # the last step's start.
+    first = min(warmup, len(starts) - 2)
+    rays_per_s = sum(rays[first:-1]) / (starts[-1] - starts[first])
     return {"storage": "memory" if "--in-memory" in storage else "cache", "views": len(task.scene),
             "train_views": int(len(task.scene.train_indices())), "steps": int(summary["step"]),
-            "load_seconds": round(load_seconds, 2), "train_seconds": round(seconds, 2),
-            "rays_per_s": rays[0] / seconds, "val_psnr": summary.get("psnr"),
+            "load_seconds": round(load_seconds, 2), "train_seconds": round(session.trainer.train_seconds, 2),
+            "timed_steps": len(starts) - 1 - first, "rays_per_step": sum(rays[first:-1]) / (len(starts) - 1 - first),
+            "rays_per_s": rays_per_s, "val_psnr": summary.get("psnr"),
             "peak_rss_gb_after_load": round(rss_loaded, 3),
             "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)}
 
 
-def run_child(data: Path, storage: list[str], steps: int) -> dict:
+def run_child(data: Path, storage: list[str], steps: int, warmup: int = 50) -> dict:
     with tempfile.TemporaryDirectory(prefix="ngp-capture-run-") as tmp:
         cmd = [sys.executable, "-m", "ngpkit.bench.capture", "--child", str(data), "--steps", str(steps),
-               "--out", tmp, "--", *storage]
+               "--warmup", str(warmup), "--out", tmp, "--", *storage]
         done = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         raise SystemExit(f"training run failed ({' '.join(cmd)}):\n{done.stderr[-3000:]}")
     result = json.loads(done.stdout.strip().splitlines()[-1])
-    print(f"  {result['storage']:6s} {result['views']:5d} views: {result['rays_per_s']:9.0f} rays/s, "
+    print(f"  {result['storage']:6s} {result['views']:5d} views: {result['rays_per_s']:9.0f} rays/s "
+          f"({result['rays_per_step']:.0f} rays/step), "
           f"peak RSS {result['peak_rss_gb']:.2f} GB (after loading {result['peak_rss_gb_after_load']:.2f}), "
           f"load {result['load_seconds']:.1f} s", flush=True)
     return result
@@ -217,6 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--height", type=int, default=1080)
     p.add_argument("--compare-frames", type=int, default=200, help="frames of the in-memory vs cache comparison")
     p.add_argument("--steps", type=int, default=300, help="training steps per run")
+    p.add_argument("--warmup", type=int, default=50, help="steps not timed (the ray count adapts)")
     p.add_argument("--repeats", type=int, default=2, help="in-memory / cache pairs of the comparison")
     p.add_argument("--json", type=Path, help="also write the figures to this file")
     p.add_argument("--child", type=Path, help=argparse.SUPPRESS)
@@ -224,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     args, storage = p.parse_known_args(argv)
     storage = [s for s in storage if s != "--"]
     if args.child is not None:
-        print(json.dumps(train_child(args.child, storage, args.steps, args.out)))
+        print(json.dumps(train_child(args.child, storage, args.steps, args.out, args.warmup)))
         return 0
     cache = args.work / "cache"
     transforms = generate_capture(args.work / "capture", args.frames, args.width, args.height)
@@ -235,16 +243,16 @@ def main(argv: list[str] | None = None) -> int:
     results: dict = {"frames": args.frames, "size": [args.width, args.height], "pixels_gb": pixels_gb,
                      "threads": torch.get_num_threads(), "steps": args.steps, "compare": [], "full": None}
     print(f"side by side, first {args.compare_frames} frames, {args.steps} steps:", flush=True)
-    run_child(small, ["--cache-dir", str(cache)], 1)  # builds the small capture's cache (not timed)
+    run_child(small, ["--cache-dir", str(cache)], 2, 0)  # builds the small capture's cache (not timed)
     for _ in range(args.repeats):
-        results["compare"].append(run_child(small, ["--in-memory"], args.steps))
-        results["compare"].append(run_child(small, ["--cache-dir", str(cache)], args.steps))
+        results["compare"].append(run_child(small, ["--in-memory"], args.steps, args.warmup))
+        results["compare"].append(run_child(small, ["--cache-dir", str(cache)], args.steps, args.warmup))
     memory = [r["rays_per_s"] for r in results["compare"] if r["storage"] == "memory"]
     cached = [r["rays_per_s"] for r in results["compare"] if r["storage"] == "cache"]
     results["cache_vs_memory_rays"] = float(np.median(cached) / np.median(memory))
     print(f"  cache / in-memory rays/s: {results['cache_vs_memory_rays']:.3f}", flush=True)
     print(f"every frame ({args.frames}) from the cache:", flush=True)
-    results["full"] = run_child(transforms, ["--cache-dir", str(cache)], args.steps)
+    results["full"] = run_child(transforms, ["--cache-dir", str(cache)], args.steps, args.warmup)
     print(json.dumps(results, indent=2))
     if args.json:
         from ngpkit.runio import write_json
