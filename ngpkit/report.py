@@ -57,6 +57,40 @@ def record_evaluation(run_dir: Path, result: dict, out_dir: Path, data: str | No
     return entry
 
 
+def evaluate_run(run_dir: Path, split: str = "auto", every: int = 1, data: Path | None = None,
+                 out_dir: Path | None = None, with_lpips: bool = True, strict: bool = False,
+                 device: str = "cpu") -> dict:
+    """`ngp eval` as a function: score a radiance run by the evaluation protocol on `split` (auto:
+    test, else val, else the training views, labelled so unless `strict`), write the renders,
+    comparisons and metrics.json to `out_dir` (default RUN/eval_<split>), record the result in
+    RUN/evaluations.json and refresh the report. Returns the result (`ngpkit.evaluation`)."""
+    from ngpkit.evaluation import HeldOut, evaluate_views, held_out
+    from ngpkit.lpips import lpips_available
+    from ngpkit.progress import phase
+    from ngpkit.runs import open_run
+
+    if every < 1:
+        raise NgpError(f"--every must be at least 1, got {every}")
+    run_dir = Path(run_dir)
+    opened = open_run(run_dir, data, device)
+    if opened.info.method.family != "radiance":
+        raise NgpError(f"{run_dir}: `ngp eval` scores radiance fields; this is a {opened.info.method.name} run "
+                       f"(see `ngp {opened.info.method.name} --help`)")
+    scene = opened.scene
+    views = held_out(scene, split, preference=("test", "val"), strict=strict)
+    if not views.honest:
+        print(f"note: {scene.root} has no test or val split: scoring TRAINING views (labelled 'training views'; "
+              "--strict refuses)")
+    views = HeldOut(views.split, views.indices[::every])
+    out_dir = Path(out_dir) if out_dir is not None else run_dir / f"eval_{views.split}"
+    with phase(f"rendering and scoring {len(views.indices)} {views.label} views"):
+        result = evaluate_views(opened.task, scene, views, out_dir, with_lpips=with_lpips and lpips_available())
+    write_json(out_dir / "metrics.json", result)
+    record_evaluation(run_dir, result, out_dir, str(scene.root), every)
+    write_report(run_dir, fresh=False)
+    return result
+
+
 def read_evaluations(run_dir: Path) -> dict[str, dict]:
     """split -> {"mean", "views", "label", ...} of `ngp eval`: RUN/evaluations.json, and for older
     runs RUN/eval_<split>/metrics.json."""

@@ -6,7 +6,9 @@ import os
 import stat
 
 import pytest
+import torch
 
+from ngpkit.errors import NgpError, RunError
 from ngpkit.runio import atomic_output, atomic_write_bytes, load_checkpoint, save_checkpoint, temp_sibling
 
 
@@ -32,7 +34,7 @@ def test_written_files_get_the_umask_permissions(tmp_path, umask_022):
     assert sorted(p.name for p in tmp_path.iterdir() if p.is_file()) == ["a.json", "checkpoint.pt"]
 
 
-def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
+def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path, monkeypatch):
     target = tmp_path / "metrics.json"
     atomic_write_bytes(target, b"old")
     with pytest.raises(RuntimeError, match="disk full"):
@@ -41,6 +43,15 @@ def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
             raise RuntimeError("disk full")
     assert target.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
-    with pytest.raises(AttributeError, match="local object"):
-        save_checkpoint(target.with_name("c.pt"), {"bad": lambda: None})  # lambdas cannot be pickled
+    with pytest.raises(RunError, match=r"state\.bad: a builtins\.function cannot be stored"):
+        save_checkpoint(target.with_name("c.pt"), {"bad": lambda: None})  # refused before anything is written
     assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
+    monkeypatch.setattr(torch, "save", _failing_save)
+    with pytest.raises(NgpError, match=r"c\.pt: cannot write: No space left on device \(nothing was replaced"):
+        save_checkpoint(target.with_name("c.pt"), {"w": torch.zeros(3)})  # the write itself fails
+    assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
+
+
+def _failing_save(state, f) -> None:
+    f.write(b"half a checkpoint")
+    raise OSError(28, "No space left on device")

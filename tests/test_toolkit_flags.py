@@ -147,6 +147,7 @@ def test_a_device_that_is_not_there_is_a_clear_error(tmp_path, capsys):
     for argv in (["eval", str(run)], ["render", str(run)], ["view", str(run)], ["export", "mesh", str(run), "--out",
                  str(tmp_path / "m.ply")], ["export", "pointcloud", str(run), "--out", str(tmp_path / "p.ply")],
                  ["sdf", "mesh", str(run), "--out", str(tmp_path / "m.ply")],
+                 ["image", "render", str(run), "--out", str(tmp_path / "i.png")],
                  ["train", str(run.parent / "scene"), "--method", "nerf"]):
         assert cli_error([*argv, "--device", device], capsys) == message, argv
     assert cli_error(["eval", str(run), "--device", "gpu"], capsys) == "--device gpu: not a torch device (cpu, cuda, " \

@@ -1,6 +1,6 @@
 """`ngp eval`: score a trained radiance run on held-out views (PSNR, SSIM, LPIPS) by the
 evaluation protocol (docs/design.md, "Evaluation protocol"), and add the result to the run's
-records (RUN/evaluations.json, report.md, report.json)."""
+records (RUN/evaluations.json, report.md, report.json). The work is `ngpkit.report.evaluate_run`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import argparse
 from pathlib import Path
 
 from ngpkit.commands.common import add_device, add_json, check_device, json_or_text, print_json, reject
-from ngpkit.runio import write_json
 
 
 def register(subparsers) -> None:
@@ -35,59 +34,37 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ngpkit.errors import NgpError
+    from ngpkit.lpips import lpips_available
+    from ngpkit.report import evaluate_run
 
-    if args.every < 1:
-        raise NgpError(f"--every must be at least 1, got {args.every}")
     if args.split != "auto":
         reject(args, ["strict"], f"only applies to --split auto (--split {args.split} never falls back to training "
                                  "views)")
     check_device(args.device)
-    with json_or_text(args.json):
-        result = _evaluate(args)
+    with json_or_text(args.json):  # with --json, what is printed here goes to stderr
+        result = evaluate_run(args.run, args.split, args.every, args.data, args.out, not args.no_lpips, args.strict,
+                              args.device)
+        show(result, with_lpips=not args.no_lpips and lpips_available(), asked_lpips=not args.no_lpips)
+        out_dir = args.out or args.run / f"eval_{result['split']}"
+        print(f"renders and comparisons: {out_dir}; report: {args.run / 'report.md'}")
     if args.json:
         print_json(result)
     return 0
 
 
-def _evaluate(args: argparse.Namespace) -> dict:
-    from ngpkit.errors import NgpError
-    from ngpkit.evaluation import HeldOut, evaluate_views, held_out
-    from ngpkit.lpips import lpips_available
-    from ngpkit.progress import phase
-    from ngpkit.report import record_evaluation, write_report
-    from ngpkit.runs import open_run
-
-    opened = open_run(args.run, args.data, args.device)
-    if opened.info.method.family != "radiance":
-        raise NgpError(f"{args.run}: `ngp eval` scores radiance fields; this is a {opened.info.method.name} run "
-                       f"(see `ngp {opened.info.method.name} --help`)")
-    scene = opened.scene
-    views = held_out(scene, args.split, preference=("test", "val"), strict=args.strict)
-    if not views.honest:
-        print(f"note: {scene.root} has no test or val split: scoring TRAINING views (labelled 'training views'; "
-              "--strict refuses)")
-    views = HeldOut(views.split, views.indices[:: args.every])
-    out_dir = args.out or args.run / f"eval_{views.split}"
-    with_lpips = not args.no_lpips and lpips_available()
-    with phase(f"rendering and scoring {len(views.indices)} {views.label} views", every=30.0):
-        result = evaluate_views(opened.task, scene, views, out_dir, with_lpips=with_lpips)
-
+def show(result: dict, with_lpips: bool, asked_lpips: bool) -> None:
+    """The per-view and mean figures as text."""
     def shown(value, missing: str = "n/a") -> str:
         return missing if value is None else f"{value:.4f}"
 
     for v in result["views"]:
         print(f"{v['name']:<32} PSNR {v['psnr']:6.2f}  SSIM {shown(v['ssim'])}  LPIPS {shown(v['lpips'])}")
     m = result["mean"]
-    print(f"mean over {len(views.indices)} views ({views.label}): PSNR {m['psnr']:.2f}  SSIM {shown(m['ssim'])}  "
+    print(f"mean over {len(result['views'])} views ({result['label']}): PSNR {m['psnr']:.2f}  SSIM {shown(m['ssim'])}  "
           f"LPIPS {shown(m['lpips'], 'unavailable')}")
     if m["ssim"] is None:
         print("SSIM skipped: its 11x11 window needs views of at least 11 pixels on each side.")
-    if not with_lpips and not args.no_lpips:
+    if not with_lpips and asked_lpips:
         print("LPIPS unavailable: its AlexNet weights were not found (see README, 'LPIPS').")
     elif with_lpips and m["lpips"] is None:
         print("LPIPS skipped: AlexNet needs views of at least 31 pixels on each side.")
-    write_json(out_dir / "metrics.json", result)
-    record_evaluation(args.run, result, out_dir, str(scene.root), args.every)
-    print(f"renders and comparisons: {out_dir}; report: {write_report(args.run, fresh=False)}")
-    return result

@@ -44,9 +44,10 @@ def register(subparsers) -> None:
 
 def open_image_run(run_dir: Path, device: str = "cpu"):
     """The ImageTask of an image run (weights loaded; the source image is not read)."""
+    from ngpkit.commands.common import check_device
     from ngpkit.runs import open_run
 
-    opened = open_run(run_dir, device=device)
+    opened = open_run(run_dir, device=check_device(device))
     if opened.info.method.name != "image":
         raise RunError(f"{run_dir}: not an image run (method {opened.info.method.name})")
     return opened.task

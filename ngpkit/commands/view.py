@@ -31,12 +31,13 @@ def register(subparsers) -> None:
 
 
 def start_viewer(task, scene, host: str, port: int, run_dir: Path, lock=None, trainer=None, title: str = "",
-                 method: str = ""):
+                 method: str = "", thumbnails=None):
     """Start the viewer of `task` (with `trainer`'s stats and pause button while training) and
     print its address; returns the Viewer."""
     from ngpkit.viewer.app import Viewer
 
-    viewer = Viewer(task, scene, run_dir, host, port, lock=lock, trainer=trainer, title=title, method=method).start()
+    viewer = Viewer(task, scene, run_dir, host, port, lock=lock, trainer=trainer, title=title, method=method,
+                    thumbnails=thumbnails).start()
     print(f"viewer: {viewer.url}", flush=True)
     return viewer
 
@@ -60,9 +61,11 @@ def wait_until_interrupted(viewer, training: str | None = None) -> None:
 def run(args: argparse.Namespace) -> int:
     from ngpkit.commands.common import open_radiance_run
     from ngpkit.runs import read_run
+    from ngpkit.viewer.thumbnails import dataset_train_images
 
-    task, scene = open_radiance_run(args.run, args.data, args.device, "view")
+    task, scene = open_radiance_run(args.run, args.data, args.device, "view")  # cameras only, unless --data
     viewer = start_viewer(task, scene, args.host, args.port, Path(args.run), title=Path(args.run).resolve().name,
-                          method=read_run(args.run).method.name)
+                          method=read_run(args.run).method.name,
+                          thumbnails=lambda: dataset_train_images(Path(args.run), args.data, scene))
     wait_until_interrupted(viewer)
     return 0

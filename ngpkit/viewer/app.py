@@ -15,6 +15,8 @@ import logging
 import math
 import socket
 import sys
+import threading
+import warnings
 from pathlib import Path
 
 from ngpkit.cameras import CameraRig
@@ -22,7 +24,14 @@ from ngpkit.errors import NgpError
 from ngpkit.viewer.controls import TrainingPanel, add_render_controls, notify
 from ngpkit.viewer.editor import PathEditor, client_view
 from ngpkit.viewer.guard import Guard, Limits, OneLine, loop_exception_handler
-from ngpkit.viewer.scene_objects import add_scene_box, add_sparse_points, add_training_cameras, frustum_scale
+from ngpkit.viewer.scene_objects import (
+    add_scene_box,
+    add_sparse_points,
+    add_training_cameras,
+    frustum_scale,
+    set_thumbnails,
+    train_images,
+)
 from ngpkit.viewer.worker import RenderWorker
 
 log = logging.getLogger("ngpkit.viewer")
@@ -43,6 +52,7 @@ def check_listen(host: str, port: int) -> None:
     family, kind, proto, _, address = infos[0]
     try:
         with socket.socket(family, kind, proto) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server will (TIME_WAIT is fine)
             probe.bind(address)
     except OSError as exc:
         raise NgpError(f"viewer: cannot listen on {host}:{port} ({exc.strerror or exc})") from exc
@@ -64,10 +74,11 @@ class Viewer:
     """Serve a viewer of `task` (a radiance task) with `scene`'s cameras; `trainer` while training.
 
     `lock` is the Trainer's step lock (renders take it band by band); `run_dir` is where camera
-    paths are saved (RUN/camera_paths/)."""
+    paths are saved (RUN/camera_paths/); `thumbnails()`, for a scene without images, reads the
+    training images (in a background thread) for the frustums' thumbnails."""
 
     def __init__(self, task, scene, run_dir: Path, host: str = "127.0.0.1", port: int = 8000, lock=None,
-                 trainer=None, title: str = "", method: str = "", limits: Limits | None = None):
+                 trainer=None, title: str = "", method: str = "", limits: Limits | None = None, thumbnails=None):
         self.task, self.scene, self.run_dir = task, scene, Path(run_dir)
         self.rig: CameraRig = scene.rig()
         self.host, self.port, self.lock, self.trainer = host, port, lock, trainer
@@ -77,10 +88,16 @@ class Viewer:
         self.training: TrainingPanel | None = None
         self.editor: PathEditor | None = None
         self.guard: Guard | None = None
+        self.thumbnails = thumbnails
+        self.frustums: list = []  # (training position, frustum handle)
+        self.box = self.points = None  # the scene box and sparse points handles (None: not shown)
+        self.thumbnails_done = threading.Event()
 
     @property
     def url(self) -> str:
-        host = self.host if ":" not in self.host else f"[{self.host}]"
+        """The address to open (this machine's loopback name when bound to every address)."""
+        host = "localhost" if self.host in ("", "0.0.0.0", "::") else self.host
+        host = host if ":" not in host else f"[{host}]"
         return f"http://{host}:{self.server.get_port()}/"
 
     def start(self) -> Viewer:
@@ -99,6 +116,9 @@ class Viewer:
                            "version 1.1.1?); refusing to serve without them")
         loop = server.get_event_loop()
         loop.call_soon_threadsafe(loop.set_exception_handler, loop_exception_handler)
+        # viser warns (two lines on stderr) about a crafted value before handing it on; camera.py and
+        # controls.py refuse such values with a message of their own
+        warnings.filterwarnings("ignore", category=UserWarning, module=r"viser\.infra\._messages")
         self._drop_unused_handlers()
         server.gui.configure_theme(show_share_button=False, control_width="medium")
         self._build_scene()
@@ -121,16 +141,31 @@ class Viewer:
         server, rig = self.server, self.rig
         up = rig.up()
         server.scene.set_up_direction(tuple(float(v) for v in up))
-        first = rig.c2w()[0, :3, 3]  # start behind the first training camera, looking at the centre
-        server.initial_camera.position = tuple(float(v) for v in rig.center + 1.25 * (first - rig.center))
+        first = rig.c2w()[0, :3, 3]  # start at (around the scene: behind) the first training camera
+        start = first if rig.forward_facing else rig.center + 1.25 * (first - rig.center)
+        server.initial_camera.position = tuple(float(v) for v in start)
         server.initial_camera.look_at = tuple(float(v) for v in rig.center)
         server.initial_camera.up = tuple(float(v) for v in up)
         server.initial_camera.fov = math.radians(rig.reference_fov_y())
         server.scene.world_axes.visible = False
-        add_training_cameras(server, self.scene, rig, on_click=self._go_to)
-        add_scene_box(server, self.scene.aabb)
-        scale = frustum_scale(rig)
-        add_sparse_points(server, self.scene, point_size=0.1 * scale)
+        images = train_images(self.scene)
+        self.frustums = add_training_cameras(server, rig, images, self.scene.background, on_click=self._go_to)
+        if images is None and self.thumbnails is not None:
+            threading.Thread(target=self._load_thumbnails, name="ngp-viewer-thumbnails", daemon=True).start()
+        else:
+            self.thumbnails_done.set()
+        self.box = add_scene_box(server, self.scene.aabb)
+        self.points = add_sparse_points(server, self.scene, point_size=0.1 * frustum_scale(rig))
+
+    def _load_thumbnails(self) -> None:
+        try:
+            images = self.thumbnails()
+            if images is not None:
+                set_thumbnails(self.frustums, images, self.scene.background)
+        except Exception as exc:  # thumbnails are a nicety; never a traceback
+            log.info("frustums without thumbnails: %s", exc)
+        finally:
+            self.thumbnails_done.set()
 
     def _build_panel(self) -> None:
         server = self.server

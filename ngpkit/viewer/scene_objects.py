@@ -51,23 +51,28 @@ def thumbnail(image: np.ndarray, background: str) -> np.ndarray:
     return to_uint8(composite_image(np.asarray(small), background))
 
 
-def add_training_cameras(server, scene, rig: CameraRig, on_click=None) -> list:
-    """One frustum per training view (at most MAX_FRUSTUMS); `on_click(event, c2w, fov_y_deg)`
-    is called when one is clicked. Returns the frustum handles."""
-    indices = [int(i) for i in scene.train_indices()] if scene is not None else list(range(len(rig)))
+def train_images(scene) -> list[np.ndarray] | None:
+    """The scene's training images in training order, or None when it holds no images."""
+    images = getattr(scene, "images", None)
+    if images is None or not len(images):
+        return None
+    return [images[int(i)] for i in scene.train_indices()]
+
+
+def add_training_cameras(server, rig: CameraRig, images: list | None = None, background: str = "none",
+                         on_click=None) -> list[tuple[int, object]]:
+    """One frustum per training view (at most MAX_FRUSTUMS), with a thumbnail of `images` (training
+    order) when given; `on_click(event, c2w, fov_y_deg)` is called when one is clicked. Returns
+    (training position, handle) pairs."""
     keep = np.unique(np.linspace(0, len(rig) - 1, min(len(rig), MAX_FRUSTUMS)).round().astype(int))
-    images = getattr(scene, "images", None) or []
     scale = frustum_scale(rig)
     c2w = rig.c2w()
     handles = []
-    for k in keep:
-        cam = rig.cameras[int(k)]
+    for k in (int(k) for k in keep):
+        cam = rig.cameras[k]
         w, h, fy = int(cam.width[0]), int(cam.height[0]), float(cam.fy[0])
         fov_y = 2.0 * math.atan(0.5 * h / fy)
-        thumb = None
-        view = indices[k] if k < len(indices) else None
-        if view is not None and view < len(images) and images[view] is not None:
-            thumb = thumbnail(images[view], scene.background)
+        thumb = thumbnail(images[k], background) if images is not None and k < len(images) else None
         wxyz, position = viser_pose(c2w[k])
         handle = server.scene.add_camera_frustum(f"/training_cameras/{k}", fov=fov_y, aspect=w / h, scale=scale,
                                                  thickness=1.5, thickness_units="screen", image=thumb, format="jpeg",
@@ -75,8 +80,18 @@ def add_training_cameras(server, scene, rig: CameraRig, on_click=None) -> list:
         if on_click is not None:
             pose, fov_deg = c2w[k].copy(), math.degrees(fov_y)
             handle.on_click(lambda event, pose=pose, fov_deg=fov_deg: on_click(event, pose, fov_deg))
-        handles.append(handle)
+        handles.append((k, handle))
     return handles
+
+
+def set_thumbnails(frustums: list[tuple[int, object]], images: list, background: str) -> int:
+    """Give the frustums of `add_training_cameras` thumbnails of `images` (training order); returns how many."""
+    done = 0
+    for k, handle in frustums:
+        if k < len(images):
+            handle.image = thumbnail(images[k], background)
+            done += 1
+    return done
 
 
 def add_scene_box(server, aabb: np.ndarray):

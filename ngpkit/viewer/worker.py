@@ -139,7 +139,8 @@ class RenderWorker:
             self._render(*job)
 
     def _next_job(self) -> tuple | None:
-        """(client id, client, version, full) of the most overdue frame, or None. Under the lock."""
+        """(client id, client, version, view, settings, full) of the most overdue frame, or None.
+        Called under the lock, so the view and settings are those of `version`."""
         now = time.monotonic()
         step = self.model_step()
         for client_id, client in self._clients.items():
@@ -147,16 +148,18 @@ class RenderWorker:
                 continue
             settled = now - client.moved_at >= self.settle
             shown = client.shown
+            job = client_id, client, client.version, client.view, self.settings
             if shown is None or shown[0] != client.version:
-                return client_id, client, client.version, settled
+                return *job, settled
             if not shown[1] and settled:
-                return client_id, client, client.version, True
+                return *job, True
             if shown[1] and shown[2] != step and now - shown[3] >= self.refresh:
-                return client_id, client, client.version, True
+                return *job, True
         return None
 
-    def _render(self, client_id: int, client: _Client, version: int, full: bool) -> None:
-        settings, view, step = self.settings, client.view, self.model_step()
+    def _render(self, client_id: int, client: _Client, version: int, view: View, settings: Settings,
+                full: bool) -> None:
+        step = self.model_step()
         width, height = view.size(settings.max_side)
         preview = view.size(max(MIN_SIDE, round(settings.max_side * settings.preview_scale)))
         if not full and preview[0] < width:
