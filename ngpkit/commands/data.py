@@ -64,6 +64,10 @@ def register(subparsers) -> None:
     synth.add_argument("--textured", action="store_true",
                        help="high-frequency texture on every surface and an opaque textured backdrop "
                             "(enough features for structure from motion: `ngp process`)")
+    synth.add_argument("--layout", choices=("object", "forward-facing", "360"), default="object",
+                       help="camera layout: object (Blender format, cameras around the subject on a transparent "
+                            "background; default), forward-facing or 360 (LLFF poses_bounds.npy, opaque images "
+                            "with a far textured sky)")
     synth.set_defaults(func=synth_handler)
 
 
@@ -171,6 +175,7 @@ def info_handler(args: argparse.Namespace) -> int:
 def synth_handler(args: argparse.Namespace) -> int:
     from ngpkit.data.synthetic import generate
 
-    path = generate(args.out, res=args.res, views=args.views, seed=args.seed, textured=args.textured)
-    print(f"wrote a synthetic scene ({args.views} views, {args.res}x{args.res}) to {path}")
+    path = generate(args.out, res=args.res, views=args.views, seed=args.seed, textured=args.textured,
+                    layout=args.layout)
+    print(f"wrote a synthetic {args.layout} scene ({args.views} views, {args.res}x{args.res}) to {path}")
     return 0

@@ -18,6 +18,7 @@ import numpy as np
 
 from ngpkit.data.formats import DatasetFormat
 from ngpkit.data.images import IMAGE_EXTENSIONS, resolve_image
+from ngpkit.data.masks import frame_mask, load_masks
 from ngpkit.data.scene import Scene
 from ngpkit.data.views import (
     SPLIT_ORDER,
@@ -118,10 +119,12 @@ def load_blender(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
                     angle_x=angle,
                     size_group=str(source),
                     depth_path=_depth_path(frame, source, i),
+                    mask_path=frame_mask(frame, source, f"frame {i}"),
                 )
             )
     views, images, cameras = load_views(views, downscale, strict, str(root))
     depths = load_depths(views, images, downscale)
+    masks = load_masks(views, images)
     n = len(views)
     return Scene(
         format="blender",
@@ -136,6 +139,7 @@ def load_blender(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
         kind="object",
         background="white",
         depths=depths,
+        masks=masks,
         meta={"camera_angle_x": angles, "downscale": downscale, **({"depth_type": depth_types} if depth_types else {})},
     )
 

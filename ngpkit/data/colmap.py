@@ -28,6 +28,7 @@ from ngpkit.data.colmap_io import ColmapCamera, ColmapImage, model_file, read_ca
 from ngpkit.data.formats import DatasetFormat
 from ngpkit.data.images import choose_image_folder, image_size, resolve_image
 from ngpkit.data.kinds import detect_kind
+from ngpkit.data.masks import folder_mask, load_masks, mask_folder
 from ngpkit.data.scene import Scene
 from ngpkit.data.views import ViewSpec, check_pose, holdout_splits, load_views, near_far_from_aabb, normalize_views
 from ngpkit.errors import DatasetError
@@ -138,6 +139,7 @@ def load_colmap(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
     if points is not None and len(points.ids) == 0:
         points = None
     folder, folder_factor, rest = choose_image_folder(root, downscale)
+    masks_in = mask_folder(root, folder)
 
     views = []
     for im in records:
@@ -174,6 +176,7 @@ def load_colmap(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
                 model=model,
                 dist=dist,
                 ref=im,
+                mask_path=None if masks_in is None else folder_mask(masks_in, im.name),
             )
         )
 
@@ -217,6 +220,7 @@ def load_colmap(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
         background=default_background(images),
         extent_scale=None,  # the points box bounds the subject; the background reaches beyond it
         normalization=norm,
+        masks=load_masks(views, images),
         meta={
             "sparse": str(sparse.relative_to(root)) if sparse != root else ".",
             "image_folder": folder.name,

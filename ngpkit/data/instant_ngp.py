@@ -32,6 +32,7 @@ from ngpkit.data.blender import frame_path, frame_pose, frames_of, split_files
 from ngpkit.data.formats import DatasetFormat
 from ngpkit.data.images import IMAGE_EXTENSIONS, resolve_image
 from ngpkit.data.kinds import detect_kind
+from ngpkit.data.masks import frame_mask, load_masks
 from ngpkit.data.scene import Scene
 from ngpkit.data.views import (
     ViewSpec,
@@ -139,6 +140,7 @@ def _views_of(data: dict, source: Path, split: str | None, name_prefix: str) -> 
                 path=resolve_image(source.parent, rel),
                 c2w=frame_pose(frame, source, i),
                 split=split,
+                mask_path=frame_mask(frame, source, where),
                 **_camera(merged, source, where),
             )
         )
@@ -198,6 +200,7 @@ def load_instant_ngp(path: Path, downscale: int = 1, strict: bool = False) -> Sc
         background=background,
         extent_scale=float(aabb_scale),
         normalization=norm,
+        masks=load_masks(views, images),
         meta={"aabb_scale": aabb_scale, "scale": scale, "offset": list(offset), "downscale": downscale},
     )
 

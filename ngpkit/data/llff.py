@@ -30,6 +30,7 @@ from ngpkit.data.background import default_background
 from ngpkit.data.formats import DatasetFormat
 from ngpkit.data.images import choose_image_folder, image_size, list_images
 from ngpkit.data.kinds import detect_kind
+from ngpkit.data.masks import folder_mask, load_masks, mask_folder
 from ngpkit.data.scene import Scene
 from ngpkit.data.views import ViewSpec, check_pose, holdout_splits, load_views
 from ngpkit.errors import DatasetError
@@ -85,6 +86,7 @@ def load_llff(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
     if len(files) != n:
         raise DatasetError(f"{folder}: {len(files)} images but {source.name} has {n} poses")
     img_w, img_h = image_size(files[0])
+    masks_in = mask_folder(root, folder)
 
     views = [
         ViewSpec(
@@ -97,6 +99,7 @@ def load_llff(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
             fx=float(hwf[i, 2] * img_w / hwf[i, 1]),
             fy=float(hwf[i, 2] * img_h / hwf[i, 0]),
             size_group=str(folder),
+            mask_path=None if masks_in is None else folder_mask(masks_in, files[i].name),
         )
         for i in range(n)
     ]
@@ -116,6 +119,7 @@ def load_llff(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
         far=far,
         kind=detect_kind(cameras.c2w.double().numpy(), any(img.shape[-1] == 4 for img in images)),
         background=default_background(images),
+        masks=load_masks(views, images),
         meta={
             "image_folder": folder.name,
             "folder_factor": folder_factor,

@@ -6,6 +6,11 @@ those to float, so a large dataset never exists as float32. Images in the on-dis
 (`ngpkit.data.image_store.CachedImages`) are not copied at all: each batch reads its pixels from
 the cache, so memory does not grow with the capture. Both give the same batches for the same
 random draws.
+
+A scene with masks (`ngpkit.data.masks`) is sampled over its kept pixels only: masked draws are
+redrawn (up to MASK_REDRAWS rounds, the uniform distribution over the kept pixels); the rare
+draw still masked after that takes the place of a kept pixel drawn in the same batch, so no
+ray of a batch ever lies on a masked pixel and losses need no weights.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from ngpkit.data.image_store import CachedImages
 from ngpkit.data.scene import Scene
 from ngpkit.errors import DatasetError
 
+MASK_REDRAWS = 16  # rounds of redrawing masked pixels before the leftovers copy kept ones
 
 @dataclass
 class RayBatch:
@@ -100,6 +106,17 @@ class PixelSampler:
         self.cameras = scene.cameras.to(self.device)
         self._near = torch.as_tensor(np.asarray(scene.near, dtype=np.float32)).to(self.device)
         self._far = torch.as_tensor(np.asarray(scene.far, dtype=np.float32)).to(self.device)
+        self.masks = scene.masks
+        if self.masks is not None:
+            for i in self.indices:
+                if self.masks.present[i] and tuple(self.masks.shapes[i]) != tuple(scene.images[int(i)].shape[:2]):
+                    raise DatasetError(f"{scene.root}: view '{scene.names[int(i)]}': mask is {self.masks.shapes[i][1]}x"
+                                       f"{self.masks.shapes[i][0]} but the image is {scene.images[int(i)].shape[1]}x"
+                                       f"{scene.images[int(i)].shape[0]}")
+            kept = np.where(self.masks.present[self.indices], self.masks.kept[self.indices], heights * widths)
+            if kept.sum() == 0:
+                raise DatasetError(f"{scene.root}: the masks of split '{split}' leave no pixel to train on")
+            self.kept_fraction = float(kept.sum() / (heights * widths).sum())
 
     def _stack(self, images: list[np.ndarray], heights: np.ndarray, widths: np.ndarray) -> torch.Tensor:
         """(V, H_max, W_max, C) uint8 on the device: the images, zero-padded where smaller, with
@@ -150,12 +167,44 @@ class PixelSampler:
     def sample(self, n: int, generator: torch.Generator) -> RayBatch:
         """`n` pixels drawn uniformly (with replacement) from all pixels of the split; views of
         different sizes are weighted by their pixel counts."""
+        local, row, col = self._draw(n, generator)
+        if self.masks is not None:
+            local, row, col = self._unmasked(local, row, col, generator)
+        return self._batch(local, row, col)
+
+    def _draw(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         flat = torch.randint(0, self.total_pixels, (n,), generator=generator, device=generator.device)
         flat = flat.to(self.device)
         local = torch.searchsorted(self._cum, flat, right=True)
         offset = flat - (self._cum[local] - self.heights[local] * self.widths[local])
         width = self.widths[local]
-        return self._batch(local, offset // width, offset % width)
+        return local, offset // width, offset % width
+
+    def kept(self, local: torch.Tensor, row: torch.Tensor, col: torch.Tensor) -> torch.Tensor:
+        """Whether pixels (row, col) of the split's views `local` are unmasked (bool)."""
+        if self.masks is None:
+            return torch.ones(local.shape, dtype=torch.bool, device=self.device)
+        keep = self.masks.gather(self.indices[local.cpu().numpy()], row.cpu().numpy(), col.cpu().numpy())
+        return torch.from_numpy(keep).to(self.device)
+
+    def _unmasked(self, local, row, col, generator):
+        """Redraw masked pixels (see the module docstring)."""
+        masked = ~self.kept(local, row, col)
+        for _ in range(MASK_REDRAWS):
+            if not masked.any():
+                return local, row, col
+            where = torch.nonzero(masked).squeeze(1)
+            local[where], row[where], col[where] = self._draw(len(where), generator)
+            masked[where] = ~self.kept(local[where], row[where], col[where])
+        good = torch.nonzero(~masked).squeeze(1)
+        if len(good) == 0:
+            raise DatasetError(f"{self.scene.root}: the masks keep too few pixels to sample a batch "
+                               f"({self.kept_fraction:.2e} of the split)")
+        where = torch.nonzero(masked).squeeze(1)
+        pick = good[torch.randint(0, len(good), (len(where),), generator=generator, device=generator.device)
+                    .to(self.device)]
+        local[where], row[where], col[where] = local[pick], row[pick], col[pick]
+        return local, row, col
 
     def view_rays(self, index: int) -> RayBatch:
         """Every pixel of the split's `index`-th view (0..len-1) as a (H, W) RayBatch."""

@@ -31,6 +31,7 @@ import numpy as np
 
 from ngpkit.cameras import CameraRig, Cameras, Normalization, attention_center, focus_depth
 from ngpkit.data.background import BACKGROUNDS, composite_image
+from ngpkit.data.masks import Masks
 from ngpkit.errors import DatasetError
 
 SCENE_KINDS = ("object", "forward-facing", "unbounded")
@@ -54,6 +55,7 @@ class Scene:
     extent_scale: float | None = 1.0  # all content within extent_scale x the aabb; None: unknown
     normalization: Normalization = field(default_factory=Normalization)
     depths: list[np.ndarray] | None = None  # optional ground-truth depth per view (float32, H x W)
+    masks: Masks | None = None  # optional per-view masks: pixels left out of training and scoring
     meta: dict = field(default_factory=dict)  # reader-specific extras, shown by `ngp data info`
 
     def __post_init__(self) -> None:
@@ -85,6 +87,10 @@ class Scene:
         """Image `index` as float32 RGB in [0, 1], transparent pixels composited by the scene's
         background rule (what every method is scored against)."""
         return composite_image(self.images[index], self.background)
+
+    def mask(self, index: int) -> np.ndarray | None:
+        """View `index`'s (H, W) bool mask (True = pixel used), None when every pixel is used."""
+        return None if self.masks is None else self.masks[index]
 
     def center(self) -> np.ndarray:
         """The point the training cameras look at: the aabb centre of an object scene, else the

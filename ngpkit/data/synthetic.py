@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +45,7 @@ _CHUNK = 1 << 16  # rays traced at once (keeps temporaries in cache)
 BACKDROP_RADIUS = 6.0  # textured scenes: an opaque sphere around everything, cameras inside
 _NOISE_CELLS = ((0.2, 0.45), (0.08, 0.33), (0.04, 0.22))  # (cell size, weight) of the octaves
 _BACKDROP_CELL_SCALE = 2.0  # the backdrop is seen from about twice as far as the primitives
+SKY_FEATURE = 0.8  # sky spheres (forward-facing and 360 layouts): noise cells scale as radius / this
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -184,12 +186,14 @@ def texture(p: np.ndarray, cell_scale: float = 1.0) -> np.ndarray:
     return np.clip((rgb - 0.5) * 2.5 + 0.5, 0.0, 1.0)  # octave sums cluster about 0.5: stretch
 
 
-def _backdrop(o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distance to and colour of the textured backdrop sphere for rays starting inside it."""
+def _backdrop(o: np.ndarray, d: np.ndarray, radius: float = BACKDROP_RADIUS,
+              cell_scale: float = _BACKDROP_CELL_SCALE) -> tuple[np.ndarray, np.ndarray]:
+    """Distance to and colour of a textured backdrop sphere about the origin for rays starting
+    inside it (textured scenes: BACKDROP_RADIUS; the forward-facing and 360 layouts: a far sky)."""
     b = np.einsum("ij,ij->i", o, d)
-    c = np.einsum("ij,ij->i", o, o) - BACKDROP_RADIUS**2
+    c = np.einsum("ij,ij->i", o, o) - radius**2
     t = -b + np.sqrt(np.maximum(b * b - c, 0.0))
-    rgb = 0.1 + 0.85 * texture(o + t[:, None] * d, _BACKDROP_CELL_SCALE)
+    rgb = 0.1 + 0.85 * texture(o + t[:, None] * d, cell_scale)
     return t, rgb
 
 
@@ -254,9 +258,9 @@ def _bounding_radius() -> float:
 _BOUND = _bounding_radius()  # every primitive lies inside this sphere around the origin
 
 
-def _trace_culled(o: np.ndarray, d: np.ndarray, textured: bool = False):
-    """`_trace_chunk` on only the rays that reach the scene's bounding sphere (textured: the
-    other rays, and those that miss, end on the backdrop)."""
+def _trace_culled(o: np.ndarray, d: np.ndarray, textured: bool = False, sky: float | None = None):
+    """`_trace_chunk` on only the rays that reach the scene's bounding sphere (textured, or a
+    `sky` radius: the other rays, and those that miss, end on the backdrop of that radius)."""
     b = np.einsum("ij,ij->i", o, d)
     reach = (b * b - np.einsum("ij,ij->i", o, o) + _BOUND * _BOUND >= 0.0) & (
         (b < 0.0) | (np.einsum("ij,ij->i", o, o) <= _BOUND * _BOUND)
@@ -265,32 +269,34 @@ def _trace_culled(o: np.ndarray, d: np.ndarray, textured: bool = False):
     normal, rgb, alpha = np.zeros_like(o), np.zeros_like(o), np.zeros(len(o))
     if reach.any():
         t[reach], normal[reach], rgb[reach], alpha[reach] = _trace_chunk(o[reach], d[reach], textured)
-    if textured:
+    if textured or sky is not None:
         miss = alpha == 0
         if miss.any():
-            t[miss], rgb[miss] = _backdrop(o[miss], d[miss])
+            backdrop = (BACKDROP_RADIUS, _BACKDROP_CELL_SCALE) if sky is None else (sky, sky / SKY_FEATURE)
+            t[miss], rgb[miss] = _backdrop(o[miss], d[miss], *backdrop)
             normal[miss] = -d[miss]
             alpha[miss] = 1.0
     return t, normal, rgb, alpha
 
 
 def trace(
-    origins: np.ndarray, dirs: np.ndarray, textured: bool = False
+    origins: np.ndarray, dirs: np.ndarray, textured: bool = False, sky: float | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Ray-trace the scene: for rays [..., 3] return the distance t [...] to the first surface
     along the *normalized* direction (inf on a miss), the outward unit normal [..., 3], the
     shaded colour rgb [..., 3] in [0, 1] and alpha [...] (1 on a hit, 0 on a miss; normal and
     rgb are 0 there). textured: the noise-textured variant, where every ray ends on a surface
-    (the backdrop when it misses the primitives), so alpha is 1."""
+    (the backdrop when it misses the primitives), so alpha is 1; `sky`: rays that miss end on a
+    textured sky sphere of that radius instead (alpha 1 too)."""
     o = np.asarray(origins, dtype=np.float64)
     d = np.asarray(dirs, dtype=np.float64)
     o, d = np.broadcast_arrays(o, d)
     shape = o.shape[:-1]
     o, d = o.reshape(-1, 3), d.reshape(-1, 3)
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    outs = [_trace_culled(o[s : s + _CHUNK], d[s : s + _CHUNK], textured) for s in range(0, len(o), _CHUNK)]
+    outs = [_trace_culled(o[s : s + _CHUNK], d[s : s + _CHUNK], textured, sky) for s in range(0, len(o), _CHUNK)]
     if not outs:
-        outs = [_trace_culled(o, d, textured)]
+        outs = [_trace_culled(o, d, textured, sky)]
     t, n, rgb, a = (np.concatenate(parts) for parts in zip(*outs))
     return t.reshape(shape), n.reshape(*shape, 3), rgb.reshape(*shape, 3), a.reshape(shape)
 
@@ -329,15 +335,16 @@ def _camera_dirs(res: int, focal: float, offsets: list[tuple[float, float]]) -> 
     return np.stack(out)
 
 
-def render_view(c2w: np.ndarray, res: int, supersample: int = 2, textured: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def render_view(c2w: np.ndarray, res: int, supersample: int = 2, textured: bool = False,
+                sky: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """RGBA uint8 [res, res, 4] (straight alpha, supersample^2 rays per pixel) and float32 depth
-    [res, res] (ray distance through the pixel centre, 0 on a miss) of one view."""
+    [res, res] (ray distance through the pixel centre, 0 on a miss) of one view; `sky`: see `trace`."""
     focal = 0.5 * res / math.tan(0.5 * CAMERA_ANGLE_X)
     grid = [(k + 0.5) / supersample for k in range(supersample)]
     offsets = [(ox, oy) for oy in grid for ox in grid] + [(0.5, 0.5)]
     d_cam = _camera_dirs(res, focal, offsets)
     dirs = d_cam.reshape(-1, 3) @ c2w[:3, :3].T
-    t, _, rgb, alpha = trace(np.broadcast_to(c2w[:3, 3], dirs.shape), dirs, textured)
+    t, _, rgb, alpha = trace(np.broadcast_to(c2w[:3, 3], dirs.shape), dirs, textured, sky)
     s = len(offsets) - 1
     t = t.reshape(s + 1, res, res)
     rgb = rgb.reshape(s + 1, res, res, 3)[:s]
@@ -365,45 +372,20 @@ def split_views(views: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 def _is_replaceable(path: Path) -> bool:
-    return path.is_dir() and (not any(path.iterdir()) or (path / "transforms_train.json").is_file())
+    return path.is_dir() and (not any(path.iterdir()) or (path / "transforms_train.json").is_file()
+                              or (path / "poses_bounds.npy").is_file())
 
 
-def generate(out: Path, res: int = 64, views: int = 24, seed: int = 0, textured: bool = False) -> Path:
-    """Write the dataset to `out` (replacing an earlier dataset there) and return `out`.
-
-    textured: the noise-textured scene inside a backdrop (see the module docstring), for tests
-    of structure from motion.
-
-    Everything is written into a temporary sibling directory that is renamed into place at the
-    end, so an interrupted run never leaves a partial dataset. Same arguments, same bytes.
-    """
+def write_replacing(out: Path, write: Callable[[Path], None]) -> Path:
+    """Call `write(tmp)` on a temporary sibling directory of `out`, then rename it to `out`
+    (replacing an earlier dataset there), so an interrupted run never leaves a partial dataset."""
     out = Path(out)
-    if res < 1:
-        raise NgpError(f"synthetic dataset: resolution must be positive, got {res}")
     if out.exists() and not _is_replaceable(out):
         raise NgpError(f"{out}: exists and is not a dataset; refusing to overwrite it")
     out.parent.mkdir(parents=True, exist_ok=True)
-    poses = camera_poses(views, seed)
-    splits = split_views(views, seed)
     tmp = temp_sibling(out, suffix=".tmp", directory=True)
     try:
-        for split, indices in splits.items():
-            (tmp / split).mkdir()
-            frames = []
-            for k, view in enumerate(indices):
-                rgba, depth = render_view(poses[view], res, textured=textured)
-                Image.fromarray(rgba, "RGBA").save(tmp / split / f"r_{k}.png")
-                np.save(tmp / split / f"r_{k}_depth.npy", depth)
-                frames.append(
-                    {
-                        "file_path": f"./{split}/r_{k}",
-                        "rotation": 0.0,
-                        "transform_matrix": [[float(v) for v in row] for row in poses[view]],
-                        "depth_path": f"./{split}/r_{k}_depth.npy",
-                    }
-                )
-            meta = {"camera_angle_x": CAMERA_ANGLE_X, "depth_type": "ray_distance", "frames": frames}
-            (tmp / f"transforms_{split}.json").write_text(json.dumps(meta, indent=2) + "\n")
+        write(tmp)
         old = None
         if out.exists():
             old = temp_sibling(out, suffix=".old", directory=True)
@@ -415,3 +397,49 @@ def generate(out: Path, res: int = 64, views: int = 24, seed: int = 0, textured:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def _write_blender(tmp: Path, res: int, views: int, seed: int, textured: bool) -> None:
+    poses = camera_poses(views, seed)
+    for split, indices in split_views(views, seed).items():
+        (tmp / split).mkdir()
+        frames = []
+        for k, view in enumerate(indices):
+            rgba, depth = render_view(poses[view], res, textured=textured)
+            Image.fromarray(rgba, "RGBA").save(tmp / split / f"r_{k}.png")
+            np.save(tmp / split / f"r_{k}_depth.npy", depth)
+            frames.append(
+                {
+                    "file_path": f"./{split}/r_{k}",
+                    "rotation": 0.0,
+                    "transform_matrix": [[float(v) for v in row] for row in poses[view]],
+                    "depth_path": f"./{split}/r_{k}_depth.npy",
+                }
+            )
+        meta = {"camera_angle_x": CAMERA_ANGLE_X, "depth_type": "ray_distance", "frames": frames}
+        (tmp / f"transforms_{split}.json").write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def generate(out: Path, res: int = 64, views: int = 24, seed: int = 0, textured: bool = False,
+             layout: str = "object") -> Path:
+    """Write the dataset to `out` (replacing an earlier dataset there) and return `out`.
+
+    textured: the noise-textured scene inside a backdrop (see the module docstring), for tests
+    of structure from motion. layout: "object" (Blender format, cameras on a sphere, transparent
+    background), or "forward-facing" / "360" (`ngpkit.data.synthetic_layouts`: LLFF format, opaque
+    images with a far textured sky).
+
+    Everything is written into a temporary sibling directory that is renamed into place at the
+    end, so an interrupted run never leaves a partial dataset. Same arguments, same bytes.
+    """
+    if res < 1:
+        raise NgpError(f"synthetic dataset: resolution must be positive, got {res}")
+    if layout != "object":
+        from ngpkit.data.synthetic_layouts import LAYOUTS, write_llff_layout
+
+        if layout not in LAYOUTS:
+            raise NgpError(f"synthetic dataset: layout '{layout}' is not one of {', '.join(LAYOUTS)}")
+        split_views(views, seed)  # the same view-count check as every layout
+        return write_replacing(out, lambda tmp: write_llff_layout(tmp, layout, res, views, seed, textured))
+    split_views(views, seed)
+    return write_replacing(out, lambda tmp: _write_blender(tmp, res, views, seed, textured))

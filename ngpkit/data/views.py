@@ -54,6 +54,7 @@ class ViewSpec:
     size_group: str | None = None  # views with the same group must share one image size
     ref: Any = None  # the reader's own record for this view
     depth_path: Path | None = None  # optional ground-truth depth (.npy, float32 H x W)
+    mask_path: Path | None = None  # optional mask (0 = leave the pixel out; ngpkit.data.masks)
 
 
 # ----------------------------------------------------------------------------- file parsing

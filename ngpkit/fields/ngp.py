@@ -2,7 +2,8 @@
 
 Points in the unit cube [0, 1]^3 -> position encoding (hash grid by default) -> density MLP
 (one hidden layer of 64, 16 outputs; the first is log-density, activated with a truncated exp)
--> [16 geometry features, 16 spherical-harmonics values of the direction] -> colour MLP (two hidden
+-> [16 geometry features, 16 spherical-harmonics values of the direction, and optionally an
+appearance vector per sample's image (`ngpkit.fields.appearance`)] -> colour MLP (two hidden
 layers of 64) -> RGB (sigmoid). MLPs have no biases, as tiny-cuda-nn's. Fields see points only.
 """
 
@@ -71,12 +72,13 @@ class NgpField(nn.Module):
 
     def __init__(self, encoding: str = "hash", n_levels: int = 16, n_features: int = 2, log2_T: int = 19,
                  n_min: int = 16, n_max: int = 2048, hidden: int = 64, density_layers: int = 1,
-                 color_layers: int = 2, geo_features: int = 16, freq_bands: int = 12):
+                 color_layers: int = 2, geo_features: int = 16, freq_bands: int = 12, appearance_dim: int = 0):
         super().__init__()
         self.encoding = make_position_encoding(encoding, n_levels, n_features, log2_T, n_min, n_max, freq_bands)
         self.frequency = encoding == "frequency"
         self.density_mlp = MLP(self.encoding.output_dim, hidden, density_layers, geo_features)
-        self.color_mlp = MLP(geo_features + 16, hidden, color_layers, 3, output_activation="sigmoid")
+        self.appearance_dim = appearance_dim
+        self.color_mlp = MLP(geo_features + 16 + appearance_dim, hidden, color_layers, 3, output_activation="sigmoid")
 
     def set_precision(self, precision: str) -> None:
         self.density_mlp.precision = precision
@@ -93,7 +95,15 @@ class NgpField(nn.Module):
     def density(self, x: torch.Tensor) -> torch.Tensor:
         return self.geometry(x)[0]
 
-    def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, d: torch.Tensor,
+                appearance: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """appearance: (N, appearance_dim) per point, required when appearance_dim > 0."""
         sigma, h = self.geometry(x)
-        rgb = self.color_mlp(torch.cat([h, sh_encode(d).to(h.dtype)], dim=-1))
+        parts = [h, sh_encode(d).to(h.dtype)]
+        if self.appearance_dim:
+            if appearance is None or appearance.shape != (x.shape[0], self.appearance_dim):
+                raise ValueError(f"NgpField: expected appearance vectors ({x.shape[0]}, {self.appearance_dim}), got "
+                                 f"{None if appearance is None else tuple(appearance.shape)}")
+            parts.append(appearance.to(h.dtype))
+        rgb = self.color_mlp(torch.cat(parts, dim=-1))
         return sigma, rgb.float()

@@ -1,0 +1,56 @@
+"""Per-image appearance embeddings (instant-ngp's `n_extra_learnable_dims`, nerfacto's appearance
+embedding): one learnable vector per training image, fed to the colour MLP beside the geometry
+features and the view direction, so exposure, white balance and lighting that change from photo
+to photo are explained by the image's vector instead of by floaters or a blurred colour.
+
+Held-out views (and every render that is not of a training image: `ngp eval`, `ngp render`,
+export, the viewer) use the mean of the training images' vectors (docs/design.md, "Evaluation
+protocol"). Vectors start at zero, so an untrained embedding changes no colour.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ngpkit.errors import NgpError
+
+HELD_OUT = "mean of the training images' appearance embeddings"
+
+
+class AppearanceEmbedding(nn.Module):
+    """`n_images` learnable vectors of `dim` values; `train_views` maps scene view indices to rows."""
+
+    def __init__(self, train_views: torch.Tensor, dim: int):
+        super().__init__()
+        self.dim = int(dim)
+        train_views = torch.as_tensor(train_views, dtype=torch.int64).reshape(-1)
+        rows = torch.full((int(train_views.max()) + 1 if train_views.numel() else 0,), -1, dtype=torch.int64)
+        rows[train_views] = torch.arange(train_views.numel())
+        self.register_buffer("rows", rows, persistent=False)
+        self.codes = nn.Parameter(torch.zeros(train_views.numel(), self.dim))
+
+    def for_views(self, views: torch.Tensor) -> torch.Tensor:
+        """(n, dim) vectors of scene views `views` (training views only)."""
+        views = views.to(self.rows.device)
+        rows = self.rows[views.clamp(max=len(self.rows) - 1)]
+        if bool(((views >= len(self.rows)) | (rows < 0)).any()):
+            raise ValueError("appearance embedding: a view that is not a training image has no vector of its own")
+        return self.codes[rows]
+
+    def held_out(self, n: int) -> torch.Tensor:
+        """(n, dim): the mean of the training vectors, for every view that is not a training image."""
+        return self.codes.mean(dim=0, keepdim=True).expand(n, self.dim)
+
+
+REAL_CAPTURE_DIM = 16  # the default size for real captures (nerfacto: 32; the colour MLP stays small)
+
+
+def appearance_dim_for(kind: str, configured: int | None) -> int:
+    """The embedding size: `configured`, or (None) REAL_CAPTURE_DIM for real captures
+    (forward-facing and unbounded scenes) and 0 for objects on a known background."""
+    if configured is not None:
+        if configured < 0:
+            raise NgpError(f"model.appearance_dim must be >= 0, got {configured}")
+        return int(configured)
+    return REAL_CAPTURE_DIM if kind in ("forward-facing", "unbounded") else 0
