@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 
 from ngpkit.data.scene import Scene
+from ngpkit.evaluation.masks import fill_masked, masked_psnr, view_mask
 from ngpkit.evaluation.views import HeldOut
 from ngpkit.imsave import save_comparison, save_depth_png, save_png
-from ngpkit.metrics import psnr, ssim
+from ngpkit.metrics import ssim
 
 SSIM_WINDOW = 11
 
@@ -18,8 +19,13 @@ PROTOCOL = ("Held-out views (the dataset's val or test split; figures on trainin
             "rendered images in [0, 1] against the ground truth composited by the scene's background rule "
             "(white for Blender data); PSNR = -10 log10(MSE) per view, averaged over views; SSIM with an 11x11 "
             "Gaussian window, sigma = 1.5, K = (0.01, 0.03), per channel and averaged; LPIPS with the AlexNet "
-            "backbone where its weights are present. Validation during training scores a few views of the "
-            "same split (PSNR only); `ngp eval` applies the full protocol to a whole split.")
+            "backbone where its weights are present. Masked pixels (a scene's per-image masks) count in no "
+            "figure: PSNR is over the kept pixels, SSIM and LPIPS see the masked pixels filled with the ground "
+            "truth. Methods with per-image appearance embeddings render every held-out view with the mean of "
+            "the training images' embeddings (reported as 'appearance'). Validation during training scores a "
+            "few views of the same split (PSNR only; under --max-minutes at a downscale that keeps one round "
+            "within 5% of the budget, recorded as 'downscale'); `ngp eval` applies the full protocol to a "
+            "whole split at full resolution.")
 
 
 def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips: bool = True) -> dict:
@@ -39,14 +45,16 @@ def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips
         save_png(out_dir / f"{stem}_gt.png", gt)
         save_depth_png(out_dir / f"{stem}_depth.png", out["depth"], out["opacity"])
         small = min(gt.shape[:2]) < SSIM_WINDOW
-        entry = {"name": name, "psnr": psnr(out["rgb"], gt), "ssim": None if small else ssim(out["rgb"], gt)}
+        mask = view_mask(scene, index)
+        whole = fill_masked(out["rgb"], gt, mask)  # masked pixels add no error to SSIM and LPIPS
+        entry = {"name": name, "psnr": masked_psnr(out["rgb"], gt, mask), "ssim": None if small else ssim(whole, gt)}
         save_comparison(out_dir / f"{stem}_compare.png", gt, out["rgb"], out["depth"], out["opacity"],
                         f"ours, {entry['psnr']:.2f} dB")
-        entry["lpips"] = lpips_alex(out["rgb"], gt) if with_lpips and min(gt.shape[:2]) >= MIN_SIZE else None
+        entry["lpips"] = lpips_alex(whole, gt) if with_lpips and min(gt.shape[:2]) >= MIN_SIZE else None
         scored.append(entry)
     mean = {}
     for key in ("psnr", "ssim", "lpips"):
         vals = [v[key] for v in scored if v[key] is not None]
         mean[key] = float(np.mean(vals)) if vals and len(vals) == len(scored) else None
     return {"split": views.split, "label": views.label, "held_out": views.honest, "mean": mean, "views": scored,
-            "protocol": PROTOCOL}
+            "protocol": PROTOCOL, "appearance": getattr(task, "appearance_protocol", None)}
