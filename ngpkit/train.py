@@ -4,8 +4,11 @@ A task owns its model and data and answers a small protocol (`ngpkit.tasks.proto
 loop owns the optimizer (Adam, from the config's `optim` section), learning-rate schedule,
 progress bar, logging, validation cadence, wall-clock and step limits (the `loop` section),
 checkpoints (atomic), exact resume (same step, optimizer state and RNG) and interruptions.
-`max_minutes` counts training time only: validation and checkpointing are excluded, and both
-clocks are logged. Validation is the task's own `validate` unless a validator is given (radiance
+`max_minutes` is wall-clock for the whole run (README, "Time budgets"): from `started_at` (the
+session's start, data loading included) through training, validation and checkpoints to the
+final save and validation, summed over resumed sessions; training stops early enough for the
+final validation and save to fit (the last round's measured cost is reserved). Paused time (the
+viewer's pause) is not counted. Training time and wall time are both logged. Validation is the task's own `validate` unless a validator is given (radiance
 fields are scored by `ngpkit.evaluation`).
 
 What an interruption costs (README, "Reliability"): checkpoints are written every
@@ -79,8 +82,11 @@ class Trainer:
     """Runs a Task in a run directory; `fit()` trains until a limit, `resume()` restores state first."""
 
     def __init__(self, task: Task, loop: Loop, optim: Optim, run_dir: Path, validator: Validator | None = None,
-                 extra_state: dict | None = None, step_lock: threading.Lock | None = None):
+                 extra_state: dict | None = None, step_lock: threading.Lock | None = None,
+                 started_at: float | None = None):
         """`validator(step, out_dir)` scores the model (default: the task's `validate`).
+        `started_at` (a `time.perf_counter()` value, default now): when this session started, so
+        that the wall-clock budget counts its data loading too.
         `step_lock` (any lock: a context manager), when given, is held during each step and its
         validation / checkpoint, so another thread (the live viewer) can render from the task
         between steps without races."""
@@ -111,6 +117,10 @@ class Trainer:
         self.optimizer = torch.optim.Adam(groups, lr=optim.lr, betas=tuple(optim.betas), eps=optim.eps, fused=fused)
         self.step = 0
         self.train_seconds = 0.0
+        self.wall_seconds = 0.0  # the budget's clock: every session's wall time up to its last step
+        self._session_start = time.perf_counter() if started_at is None else started_at
+        self._clock_start: float | None = None  # perf_counter() at wall_seconds 0 (while fitting)
+        self._reserve = self._val_seconds = self._save_seconds = 0.0  # the final validation and save's cost
         self.samples_seen = 0  # field samples (rays x samples, or points) trained on, for samples/s
         self.history: list[dict] = []  # validation results with step and time
         self._writer = None
@@ -129,6 +139,7 @@ class Trainer:
         return {
             "step": self.step,
             "train_seconds": self.train_seconds,
+            "wall_seconds": self._wall(),
             "samples_seen": self.samples_seen,
             "task": self.task.state_dict(),
             "optimizer": self.optimizer.state_dict(),
@@ -140,8 +151,10 @@ class Trainer:
     def save(self, signals: _Signals | None = None) -> Path:
         """Write the checkpoint atomically; while `signals` is given, Ctrl-C / SIGTERM wait until it is done."""
         path = self.run_dir / CHECKPOINT
+        t0 = time.perf_counter()
         with signals.deferred() if signals is not None else contextlib.nullcontext():
             save_checkpoint(path, self.checkpoint_state())
+        self._save_seconds = time.perf_counter() - t0
         self._last_save, self._saved_step = self.train_seconds, self.step
         return path
 
@@ -159,6 +172,7 @@ class Trainer:
             raise RunError(f"{self.run_dir / CHECKPOINT}: does not match this run ({type(exc).__name__}: "
                            f"{str(exc).splitlines()[0][:200] if str(exc) else exc!r})") from None
         self.samples_seen = int(state.get("samples_seen", 0))
+        self.wall_seconds = float(state.get("wall_seconds", self.train_seconds))
         self.history = list(state.get("history", []))
         dropped = truncate_jsonl(self.run_dir / METRICS_LOG, self.step)
         if dropped:
@@ -192,8 +206,11 @@ class Trainer:
 
     def validate(self) -> dict[str, float]:
         out_dir = self.run_dir / "val" / f"step_{self.step:06d}"
+        t0 = time.perf_counter()
         metrics = self.validator(self.step, out_dir)
-        entry = {"kind": "val", "step": self.step, "train_seconds": round(self.train_seconds, 3), **metrics}
+        self._val_seconds = time.perf_counter() - t0
+        entry = {"kind": "val", "step": self.step, "train_seconds": round(self.train_seconds, 3),
+                 "wall_seconds": round(self._wall(), 3), "val_seconds": round(self._val_seconds, 3), **metrics}
         self.history.append(entry)
         self._log(entry)
         return metrics
@@ -205,18 +222,32 @@ class Trainer:
             g["lr"] = g["base_lr"] * factor
         return self.optim_config.lr * factor
 
+    def _wall(self) -> float:
+        """The budget's clock: wall seconds of every session so far (live while fitting)."""
+        if self._clock_start is not None:
+            self.wall_seconds = time.perf_counter() - self._clock_start
+        return self.wall_seconds
+
     def budget_used(self) -> float:
         cfg = self.config
         done = self.step / max(cfg.steps, 1)
         if cfg.max_minutes:
-            done = max(done, self.train_seconds / (cfg.max_minutes * 60.0))
+            done = max(done, self._wall() / (cfg.max_minutes * 60.0))
         return min(done, 1.0)
 
+    def _room_for(self, seconds: float) -> bool:
+        """Whether `seconds` of work (a validation round) still fit in the wall-clock budget
+        before the final validation and save."""
+        cfg = self.config
+        return cfg.max_minutes is None or self._wall() + self._reserve + seconds < cfg.max_minutes * 60.0
+
     def _limit_reached(self) -> bool:
+        """The step limit, or the wall-clock budget less what the final validation and save will
+        take (the last measured ones)."""
         cfg = self.config
         if self.step >= cfg.steps:
             return True
-        return cfg.max_minutes is not None and self.train_seconds >= cfg.max_minutes * 60.0
+        return cfg.max_minutes is not None and self._wall() + self._reserve >= cfg.max_minutes * 60.0
 
     def _checkpoint_due(self) -> bool:
         cfg = self.config
@@ -242,11 +273,13 @@ class Trainer:
         stop = _Signals()
         in_step = False
         window_rays, window_seconds = 0, 0.0
-        with stop, self._writer_closed():
+        with stop, self._writer_closed(), self._budget_clock():
             try:
                 while not self._limit_reached() and not stop.requested:
+                    paused_at = time.perf_counter()
                     while self.pause is not None and self.pause.is_set() and not stop.requested:
                         time.sleep(0.05)  # paused: no step, no training time counted; Ctrl-C still stops
+                    self._clock_start += time.perf_counter() - paused_at  # nor budget time
                     if stop.requested:
                         break
                     with self.step_lock or contextlib.nullcontext():
@@ -280,12 +313,13 @@ class Trainer:
                             break
                         due_steps = cfg.val_every and self.step % cfg.val_every == 0
                         due_time = cfg.val_minutes and self.train_seconds - last_val_time >= cfg.val_minutes * 60.0
-                        if (due_steps or due_time) and not self._limit_reached():
+                        if (due_steps or due_time) and not self._limit_reached() and self._room_for(self._val_seconds):
                             with stop.abandoning():
                                 self.validate()
                             last_val_time = self.train_seconds
                         if self._checkpoint_due():
                             self.save(stop)
+                        self._reserve = self._val_seconds + self._save_seconds  # the final ones will cost as much
             except KeyboardInterrupt:
                 stop.requested = stop.requested or "Ctrl-C"
             finally:
@@ -301,7 +335,7 @@ class Trainer:
             except KeyboardInterrupt:
                 stop.requested = stop.requested or "Ctrl-C"
                 return self._stopped(stop, False, saved=True)
-            summary = {"step": self.step, "train_seconds": self.train_seconds,
+            summary = {"step": self.step, "train_seconds": self.train_seconds, "wall_seconds": self._wall(),
                        "samples_per_s": self.samples_seen / max(self.train_seconds, 1e-9), **final}
             with stop.deferred():
                 write_json(self.run_dir / "metrics.json", {"final": summary, "history": self.history})
@@ -326,6 +360,18 @@ class Trainer:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+
+    @contextlib.contextmanager
+    def _budget_clock(self) -> Iterator[None]:
+        """The wall clock runs while fit() does, from this session's start on top of earlier
+        sessions' time; it stops (`wall_seconds` frozen) however fit() ends."""
+        self._clock_start = self._session_start - self.wall_seconds
+        try:
+            yield
+        finally:
+            self._wall()
+            self._clock_start = None
+            self._session_start = time.perf_counter()  # a later fit() of this Trainer starts from there
 
     @contextlib.contextmanager
     def _writer_closed(self) -> Iterator[None]:

@@ -65,7 +65,7 @@ def _validator(method: Method, task, config):
     if method.family == "radiance":
         from ngpkit.evaluation import ViewValidator
 
-        validate = ViewValidator(task, task.scene, config.loop.val_views)
+        validate = ViewValidator(task, task.scene, config.loop.val_views, budget_minutes=config.loop.max_minutes)
     else:
         validate = task.validate
 
@@ -105,6 +105,7 @@ def start_session(method: Method, config: Any, run_dir: Path, device: torch.devi
                   step_lock: threading.Lock | None = None) -> TrainSession:
     """A new run in `run_dir`: config.json and frame.json written, task built with the initial
     weights drawn from the config's seed."""
+    started_at = time.perf_counter()  # the wall-clock budget counts loading the data
     device = torch.device(device)
     validate_config(config)
     data = load_method_data(method, config)
@@ -121,7 +122,7 @@ def start_session(method: Method, config: Any, run_dir: Path, device: torch.devi
         torch.manual_seed(config.loop.seed)  # the initial weights follow the seed
         task = method.build(config, data, info.frame, device)
         trainer = Trainer(task, config.loop, config.optim, run_dir, _validator(method, task, config),
-                          step_lock=step_lock)
+                          step_lock=step_lock, started_at=started_at)
     except BaseException:
         if created:  # a run that never started (a full disk, a failed build) leaves no directory behind
             shutil.rmtree(run_dir, ignore_errors=True)
@@ -133,6 +134,7 @@ def resume_session(run_dir: Path, device: torch.device | str = "cpu", overrides:
                    step_lock: threading.Lock | None = None) -> TrainSession:
     """Reopen a run and restore its step, weights, optimizer and RNG from the checkpoint;
     `overrides` (dotted keys, e.g. {"loop.steps": 5000}) change its limits."""
+    started_at = time.perf_counter()
     device = torch.device(device)
     info = read_run(run_dir)
     if overrides:
@@ -141,7 +143,7 @@ def resume_session(run_dir: Path, device: torch.device | str = "cpu", overrides:
     torch.manual_seed(info.config.loop.seed)
     task = info.method.build(info.config, data, info.frame, device)
     trainer = Trainer(task, info.config.loop, info.config.optim, Path(run_dir), _validator(info.method, task, info.config),
-                      step_lock=step_lock)
+                      step_lock=step_lock, started_at=started_at)
     trainer.resume()
     started = read_environment(Path(run_dir)).get("started")
     write_run(Path(run_dir), info, {**run_details(info.method, info.config, data, device), "started": started,
