@@ -30,13 +30,20 @@ class AppearanceEmbedding(nn.Module):
         self.register_buffer("rows", rows, persistent=False)
         self.codes = nn.Parameter(torch.zeros(train_views.numel(), self.dim))
 
-    def for_views(self, views: torch.Tensor) -> torch.Tensor:
-        """(n, dim) vectors of scene views `views` (training views only)."""
+    def for_samples(self, views: torch.Tensor, ray_indices: torch.Tensor) -> torch.Tensor:
+        """(n_samples, dim): each sample's ray's image's vector. A one-hot product rather than a
+        gather, so that the backward pass sums in a fixed order (index backward scatters with
+        atomics, and exact resume needs bit-identical sums)."""
+        rows = self.for_views_rows(views)[ray_indices.to(self.rows.device)]
+        return nn.functional.one_hot(rows, len(self.codes)).to(self.codes.dtype) @ self.codes
+
+    def for_views_rows(self, views: torch.Tensor) -> torch.Tensor:
+        """Rows of scene views `views` (training views only)."""
         views = views.to(self.rows.device)
         rows = self.rows[views.clamp(max=len(self.rows) - 1)]
         if bool(((views >= len(self.rows)) | (rows < 0)).any()):
             raise ValueError("appearance embedding: a view that is not a training image has no vector of its own")
-        return self.codes[rows]
+        return rows
 
     def held_out(self, n: int) -> torch.Tensor:
         """(n, dim): the mean of the training vectors, for every view that is not a training image."""

@@ -21,6 +21,7 @@ from ngpkit.cameras import ray_aabb
 from ngpkit.data.background import render_color, training_colors, training_targets
 from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Scene
+from ngpkit.fields.appearance import HELD_OUT, AppearanceEmbedding, appearance_dim_for
 from ngpkit.fields.ngp import NgpField
 from ngpkit.metrics import mse_to_psnr
 from ngpkit.ops.mlp import resolve_precision
@@ -55,6 +56,10 @@ class NgpModel:
     """Hidden layers of the colour MLP."""
     freq_bands: int = 12
     """Frequency bands (frequency encoding only)."""
+    appearance_dim: int | None = None
+    """Per-image appearance embedding size fed to the colour MLP (0: none); None: 16 for real
+    captures (forward-facing and unbounded scenes), 0 for objects on a known background. Held-out
+    views use the mean of the training embeddings."""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """MLP matrix products; auto: bf16 where the CPU has AMX (lego 10 min: 30.08 dB vs 29.66 fp32), else fp32."""
 
@@ -157,7 +162,10 @@ class NgpTask(RadianceTask):
         self.field = NgpField(encoding=model.encoding, n_levels=model.n_levels, n_features=model.n_features,
                               log2_T=model.log2_T, n_min=model.n_min, n_max=model.n_max * 2 ** (n_cascades - 1),
                               hidden=model.hidden, density_layers=model.density_layers,
-                              color_layers=model.color_layers, freq_bands=model.freq_bands).to(device)
+                              color_layers=model.color_layers, freq_bands=model.freq_bands,
+                              appearance_dim=appearance_dim_for(scene.kind, model.appearance_dim)).to(device)
+        self.appearance = AppearanceEmbedding(scene.train_indices(), self.field.appearance_dim).to(device) \
+            if self.field.appearance_dim else None  # one vector per training image
         self.field.set_precision(resolve_precision(model.precision, device))
         self.sampler = PixelSampler(scene, "train", device="cpu") if scene.images else None
         self.n_rays = sampler.initial_rays or max(self.target_samples // 512, sampler.min_rays)
@@ -168,7 +176,8 @@ class NgpTask(RadianceTask):
     def param_groups(self) -> list[dict]:
         mlp = list(self.field.density_mlp.parameters()) + list(self.field.color_mlp.parameters())
         return [{"params": list(self.field.encoding.parameters()), "weight_decay": 0.0},
-                {"params": mlp, "weight_decay": self.config.optim.weight_decay}]
+                {"params": mlp, "weight_decay": self.config.optim.weight_decay}] + \
+            ([{"params": [self.appearance.codes], "weight_decay": 0.0}] if self.appearance is not None else [])
 
     def lr_factor(self, step: int, progress: float) -> float:
         optim = self.config.optim
@@ -181,16 +190,34 @@ class NgpTask(RadianceTask):
             self.grid.update(step, lambda x: self.field.density(x.to(self.device)).float().cpu())
 
     def state_dict(self) -> dict:
-        return {"field": self.field.state_dict(), "grid": self.grid.state_dict(), "n_rays": self.n_rays}
+        return {"field": self.field.state_dict(), "grid": self.grid.state_dict(), "n_rays": self.n_rays,
+                **({"appearance": self.appearance.state_dict()} if self.appearance is not None else {})}
 
     def load_state_dict(self, state: dict) -> None:
         self.field.load_state_dict(state["field"])
+        if self.appearance is not None:
+            self.appearance.load_state_dict(state["appearance"])
         self.grid.load_state_dict(state["grid"])
         self.n_rays = int(state["n_rays"])
 
     # --- rendering ------------------------------------------------------------------------
-    def _field_fn(self, points: torch.Tensor, dirs: torch.Tensor):
-        return self.field(points.to(self.device), dirs.to(self.device))
+    @property
+    def appearance_protocol(self) -> str | None:
+        """What held-out views are rendered with (reported in the eval JSON)."""
+        return HELD_OUT if self.appearance is not None else None
+
+    def _field_fn(self, points: torch.Tensor, dirs: torch.Tensor, appearance: torch.Tensor | None = None):
+        """The field at points; with embeddings, `appearance` per point (default: the held-out one)."""
+        if self.appearance is not None and appearance is None:
+            appearance = self.appearance.held_out(points.shape[0])
+        return self.field(points.to(self.device), dirs.to(self.device), appearance)
+
+    def _training_field_fn(self, views: torch.Tensor, samples):
+        """The field for a training batch: each sample sees its ray's image's embedding."""
+        if self.appearance is None:
+            return self._field_fn
+        codes = self.appearance.for_samples(views, samples.ray_indices)
+        return lambda points, dirs: self._field_fn(points, dirs, codes)
 
     def _density_fn(self, points: torch.Tensor) -> torch.Tensor:
         return self.field.density(points.to(self.device)).float().cpu()
@@ -247,7 +274,7 @@ class NgpTask(RadianceTask):
         with record_function("targets"):
             target, bg = self.targets(batch, generator)
         with record_function("render"):
-            out = render_packed(self._field_fn, origins.to(self.device), dirs.to(self.device),
+            out = render_packed(self._training_field_fn(batch.view, samples), origins.to(self.device), dirs.to(self.device),
                                 samples.to(self.device), background=bg)
         with record_function("loss"):
             loss = torch.mean((out.rgb - target) ** 2)

@@ -162,6 +162,7 @@ RULES: dict[str, Rule] = {
     "n_hidden": at_least(0),
     "density_layers": at_least(0),
     "color_layers": at_least(0),
+    "appearance_dim": between(0, 256),
     "freq_bands": between(0, 32),
     "precision": ANY,
     "pos_freqs": between(0, 32),
