@@ -1,4 +1,4 @@
-"""Per-image appearance embeddings (instant-ngp's `n_extra_learnable_dims`, nerfacto's appearance
+"""Per-image appearance embeddings (Instant-NGP's `n_extra_learnable_dims`, nerfacto's appearance
 embedding): one learnable vector per training image, fed to the colour MLP beside the geometry
 features and the view direction, so exposure, white balance and lighting that change from photo
 to photo are explained by the image's vector instead of by floaters or a blurred colour.
