@@ -85,6 +85,8 @@ def evaluate_run(run_dir: Path, split: str = "auto", every: int = 1, data: Path 
     out_dir = Path(out_dir) if out_dir is not None else run_dir / f"eval_{views.split}"
     with phase(f"rendering and scoring {len(views.indices)} {views.label} views"):
         result = evaluate_views(opened.task, scene, views, out_dir, with_lpips=with_lpips and lpips_available())
+    if result is None:  # a data-parallel worker other than rank 0: its views went to rank 0
+        return {}
     write_json(out_dir / "metrics.json", result)
     record_evaluation(run_dir, result, out_dir, str(scene.root), every)
     write_report(run_dir, fresh=False)

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ngpkit.distributed import current as current_comm
 from ngpkit.errors import NgpError, RunError
 from ngpkit.progress import TrainProgress
 from ngpkit.runio import (
@@ -98,7 +99,10 @@ class Trainer:
         self.validator = validator if validator is not None else task.validate
         config = loop
         self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.comm = current_comm()  # data-parallel workers (ngpkit.distributed): rank 0 alone writes and prints
+        self._agreed: tuple[bool, float] | None = None  # workers: (limit reached, budget used) agreed at the last step
+        if self.comm.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
         self.extra_state = extra_state or {}
         self.generator = torch.Generator().manual_seed(config.seed)
         torch.manual_seed(config.seed)
@@ -128,7 +132,7 @@ class Trainer:
         self.interrupted_by: str | None = None  # set when fit() stopped for a signal ("Ctrl-C", "SIGTERM")
         self._last_save = 0.0  # training seconds at the last checkpoint
         self._saved_step: int | None = None  # the step the checkpoint on disk holds
-        removed = remove_stale_temporaries(self.run_dir)  # left by a process killed while saving
+        removed = remove_stale_temporaries(self.run_dir) if self.comm.is_main else []  # of a process killed while saving
         if removed:
             names = ", ".join(p.name for p in removed[:3]) + (", ..." if len(removed) > 3 else "")
             print(f"removed {len(removed)} temporary file(s) of an interrupted save from {self.run_dir}: {names}",
@@ -151,6 +155,8 @@ class Trainer:
     def save(self, signals: _Signals | None = None) -> Path:
         """Write the checkpoint atomically; while `signals` is given, Ctrl-C / SIGTERM wait until it is done."""
         path = self.run_dir / CHECKPOINT
+        if not self.comm.is_main:
+            return path
         t0 = time.perf_counter()
         with signals.deferred() if signals is not None else contextlib.nullcontext():
             save_checkpoint(path, self.checkpoint_state())
@@ -174,7 +180,7 @@ class Trainer:
         self.samples_seen = int(state.get("samples_seen", 0))
         self.wall_seconds = float(state.get("wall_seconds", self.train_seconds))
         self.history = list(state.get("history", []))
-        dropped = truncate_jsonl(self.run_dir / METRICS_LOG, self.step)
+        dropped = truncate_jsonl(self.run_dir / METRICS_LOG, self.step) if self.comm.is_main else 0
         if dropped:
             print(f"{self.run_dir / METRICS_LOG}: dropped {dropped} record(s) logged after the checkpoint's step "
                   f"{self.step}", flush=True)
@@ -183,6 +189,8 @@ class Trainer:
 
     # --- logging ---------------------------------------------------------------------------
     def _log(self, record: dict) -> None:
+        if not self.comm.is_main:
+            return
         path = self.run_dir / METRICS_LOG
         try:
             with open(path, "a") as f:
@@ -205,6 +213,8 @@ class Trainer:
                     self._writer.add_scalar(f"{prefix}/{key}", value, record["step"])
 
     def validate(self) -> dict[str, float]:
+        if not self.comm.is_main:
+            return {}
         out_dir = self.run_dir / "val" / f"step_{self.step:06d}"
         t0 = time.perf_counter()
         metrics = self.validator(self.step, out_dir)
@@ -229,6 +239,8 @@ class Trainer:
         return self.wall_seconds
 
     def budget_used(self) -> float:
+        if self._agreed is not None:
+            return self._agreed[1]
         cfg = self.config
         done = self.step / max(cfg.steps, 1)
         if cfg.max_minutes:
@@ -244,10 +256,19 @@ class Trainer:
     def _limit_reached(self) -> bool:
         """The step limit, or the wall-clock budget less what the final validation and save will
         take (the last measured ones)."""
+        if self._agreed is not None:
+            return self._agreed[0]
         cfg = self.config
         if self.step >= cfg.steps:
             return True
         return cfg.max_minutes is not None and self._wall() + self._reserve >= cfg.max_minutes * 60.0
+
+    def _agree(self, stop: _Signals) -> None:
+        """Data-parallel workers: every one takes the same limit, learning-rate schedule and signal
+        decisions at the same step (each measures its own clock)."""
+        self._agreed = None
+        limit, used, stop.agreed = self.comm.agree_stop(self._limit_reached(), self.budget_used(), stop.local)
+        self._agreed = (limit, used)
 
     def _checkpoint_due(self) -> bool:
         cfg = self.config
@@ -266,12 +287,16 @@ class Trainer:
         it is written; a third signal abandons the step in progress without saving (the last
         checkpoint stands)."""
         cfg = self.config
-        progress = TrainProgress(cfg.steps, self.step, cfg.progress, cfg.max_minutes, cfg.log_seconds, self.history)
+        progress = TrainProgress(cfg.steps, self.step, cfg.progress and self.comm.is_main, cfg.max_minutes, cfg.log_seconds, self.history)
         last_val_time = self.train_seconds
         self._last_save = self.train_seconds
         self.interrupted_by = None
-        stop = _Signals()
+        stop = _Signals(synced=self.comm.distributed)
         in_step = False
+        params = [p for g in self.optimizer.param_groups for p in g["params"]]
+        if stop.synced:
+            self.comm.broadcast_tensors(params, "sharing the initial weights")  # identical on every worker
+            self._agree(stop)
         window_rays, window_seconds = 0, 0.0
         with stop, self._writer_closed(), self._budget_clock():
             try:
@@ -290,9 +315,15 @@ class Trainer:
                         out = self.task.train_step(self.step, self.generator)
                         if not out.backward_done:
                             out.loss.backward()
+                        if stop.synced:  # the global batch's gradient, and its figures
+                            out.rays, loss, out.samples = self.comm.average_gradients(
+                                params, out.rays, float(out.loss.detach()), out.samples)
+                            out.loss = torch.tensor(loss)
                         self.optimizer.step()
                         self.step += 1
                         self.task.after_step(self.step, self.generator)
+                        if stop.synced:
+                            self._agree(stop)
                         dt = time.perf_counter() - t0
                         self.train_seconds += dt
                         in_step = False
@@ -314,7 +345,7 @@ class Trainer:
                         due_steps = cfg.val_every and self.step % cfg.val_every == 0
                         due_time = cfg.val_minutes and self.train_seconds - last_val_time >= cfg.val_minutes * 60.0
                         if (due_steps or due_time) and not self._limit_reached() and self._room_for(self._val_seconds):
-                            with stop.abandoning():
+                            with stop.deferred() if stop.synced else stop.abandoning():  # the others wait
                                 self.validate()
                             last_val_time = self.train_seconds
                         if self._checkpoint_due():
@@ -338,7 +369,8 @@ class Trainer:
             summary = {"step": self.step, "train_seconds": self.train_seconds, "wall_seconds": self._wall(),
                        "samples_per_s": self.samples_seen / max(self.train_seconds, 1e-9), **final}
             with stop.deferred():
-                write_json(self.run_dir / "metrics.json", {"final": summary, "history": self.history})
+                if self.comm.is_main:
+                    write_json(self.run_dir / "metrics.json", {"final": summary, "history": self.history})
             return summary
 
     def _stopped(self, stop: _Signals, in_step: bool, saved: bool = False) -> dict:
@@ -408,8 +440,10 @@ class _Signals:
 
     Outside the main thread it installs nothing (Python delivers signals to the main thread)."""
 
-    def __init__(self) -> None:
-        self.requested: str | None = None
+    def __init__(self, synced: bool = False) -> None:
+        self.local: str | None = None  # the signal this process got
+        self.synced = synced  # data-parallel workers: `requested` is what all agreed at the last step
+        self.agreed: str | None = None
         self.count = 0
         self._mode = "step"
         self._previous: dict[int, Callable | int | None] = {}
@@ -417,9 +451,9 @@ class _Signals:
     def _handle(self, signum: int, frame) -> None:
         name = _SIGNAL_NAMES.get(signum, f"signal {signum}")
         self.count += 1
-        first = self.requested is None
+        first = self.local is None
         if first:
-            self.requested = name
+            self.local = name
         if self._mode == "save":
             _say(f"\n{name}: writing the checkpoint; stopping as soon as it is saved")
             return
@@ -432,6 +466,14 @@ class _Signals:
         left = ABORT_AFTER - self.count
         _say(f"\n{name}: {'stopping' if first else 'still stopping'} after this step and saving a checkpoint "
              f"({left} more to abandon the step without saving)")
+
+    @property
+    def requested(self) -> str | None:
+        return self.agreed if self.synced else self.local
+
+    @requested.setter
+    def requested(self, value: str | None) -> None:
+        self.local = self.agreed = value
 
     @contextlib.contextmanager
     def _in(self, mode: str) -> Iterator[None]:

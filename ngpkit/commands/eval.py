@@ -8,6 +8,7 @@ import argparse
 from pathlib import Path
 
 from ngpkit.commands.common import add_device, add_json, check_device, json_or_text, print_json, reject
+from ngpkit.commands.parallel import add_nproc, start
 
 
 def register(subparsers) -> None:
@@ -30,6 +31,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
     add_json(p)
     add_device(p)
+    add_nproc(p, "views")
     p.set_defaults(func=run)
 
 
@@ -41,9 +43,14 @@ def run(args: argparse.Namespace) -> int:
         reject(args, ["strict"], f"only applies to --split auto (--split {args.split} never falls back to training "
                                  "views)")
     check_device(args.device)
+    launched = start(args, ["eval"])
+    if launched is not None:
+        return launched
     with json_or_text(args.json):  # with --json, what is printed here goes to stderr
         result = evaluate_run(args.run, args.split, args.every, args.data, args.out, not args.no_lpips, args.strict,
                               args.device)
+        if not result:  # a worker other than rank 0 (--nproc, torchrun): rank 0 prints and writes
+            return 0
         show(result, with_lpips=not args.no_lpips and lpips_available(), asked_lpips=not args.no_lpips)
         out_dir = args.out or args.run / f"eval_{result['split']}"
         print(f"renders and comparisons: {out_dir}; report: {args.run / 'report.md'}")

@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ngpkit.commands.common import add_device, open_radiance_run, reject
+from ngpkit.commands.parallel import add_nproc, start
 
 
 def register(subparsers) -> None:
@@ -23,6 +24,7 @@ def register(subparsers) -> None:
                                             "with --path: a .mp4 file, or a folder for PNG frames (default "
                                             "RUN/render_<path>.mp4)")
     add_device(p)
+    add_nproc(p, "views or frames")
     p.add_argument("--outputs", help="comma-separated: rgb,depth,opacity (default rgb with --path, all three "
                                      "without)")
     p.add_argument("--views", help="without --path: positions in the split to render, e.g. 0,3,5; "
@@ -62,9 +64,13 @@ def check_options(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> int:
     check_options(args)
+    launched = start(args, ["render"])
+    if launched is not None:
+        return launched
     if args.path is not None:
         args.outputs = args.outputs or "rgb"
         return run_path(args)
+    from ngpkit.distributed import current
     from ngpkit.errors import NgpError
     from ngpkit.export.video import parse_outputs
     from ngpkit.imsave import save_depth_png, save_png
@@ -78,8 +84,10 @@ def run(args: argparse.Namespace) -> int:
     task, scene = open_radiance_run(args.run, args.data, args.device, "render")
     indices = select_views(scene.split_indices(split), split, views, every)
     out_dir = args.out or args.run / f"render_{split}"
-    for index in bar(indices, desc="render", unit="view", enabled=not args.no_progress):
-        out = task.render_view(scene, index)
+    comm = current()  # data-parallel workers render their share of the views; rank 0 writes them all
+    renders = comm.sharded_map(lambda i: task.render_view(scene, i), indices)
+    for index, out in bar(renders, desc="render", unit="view", enabled=not args.no_progress and comm.is_main,
+                          total=len(indices)):
         stem = scene.names[index].replace("/", "_")
         if "rgb" in outputs:
             save_png(out_dir / f"{stem}.png", out["rgb"])
@@ -119,6 +127,7 @@ def run_path(args: argparse.Namespace) -> int:
 
     from ngpkit.cameras.path_file import save_camera_path
     from ngpkit.cameras.paths import PATH_KINDS, make_path, path_bounds
+    from ngpkit.distributed import current
     from ngpkit.errors import NgpError
     from ngpkit.export.video import parse_outputs, render_path
 
@@ -133,6 +142,12 @@ def run_path(args: argparse.Namespace) -> int:
     cameras, fps = make_path(args.path, rig, args.frames, args.width, args.height, args.res, views,
                              args.camera_path, args.fps, even=video)
     near, far = path_bounds(rig, cameras)
+    comm = current()
+    if comm.distributed:  # each worker renders its share of the frames; rank 0 writes them in order
+        task = ShardedFrames(task, cameras, near, far, comm)
+        if not comm.is_main:
+            task.serve()
+            return 0
     w, h = int(cameras.width[0]), int(cameras.height[0])
     cams_file = saved_path_file(Path(out), video, args.camera_path if args.path == "file" else None)
     print(f"rendering {len(cameras)} frames of {w}x{h} ({args.path}) to {out}")
@@ -145,6 +160,26 @@ def run_path(args: argparse.Namespace) -> int:
     print(f"camera path: {cams_file} (re-render with --path file --camera-path {cams_file})")
     print(f"{len(cameras)} frames in {seconds:.1f} s ({seconds / len(cameras):.2f} s/frame)")
     return 0
+
+
+class ShardedFrames:
+    """A task stand-in for `render_path` on data-parallel workers: frame k is rendered by worker
+    k % world and gathered on rank 0, which asks for the frames in order."""
+
+    def __init__(self, task, cameras, near, far, comm):
+        self._frames = comm.sharded_map(
+            lambda k: task.render_camera(cameras, k, float(near[k]), float(far[k])), range(len(cameras)),
+            "gathering frames")
+
+    def render_camera(self, cameras, index: int, near: float, far: float) -> dict:
+        k, frame = next(self._frames)
+        assert k == index, (k, index)  # render_path renders the path's frames in order
+        return frame
+
+    def serve(self) -> None:
+        """Workers other than rank 0: render this worker's frames until the path is done."""
+        for _ in self._frames:
+            pass
 
 
 def _same_file(a: Path, b: Path) -> bool:

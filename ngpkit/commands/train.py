@@ -73,6 +73,9 @@ def _command_type(config_cls: type, default: Any, fixed_method: str | None) -> t
         ("backend", Annotated[Literal["auto", "torch", "native"], tyro.conf.arg(
             help="kernel backend: native C++ where it builds, the PyTorch reference, or auto")], "auto"),
         ("device", Annotated[str, tyro.conf.arg(help=DEVICE_HELP)], default_device()),
+        ("nproc", Annotated[int, tyro.conf.arg(
+            metavar="N", help="data-parallel workers on this machine (torch.distributed, radiance fields): each "
+                              "trains on 1/N of every global batch; across hosts use torchrun instead")], 1),
         ("view", Annotated[bool, tyro.conf.arg(help="serve a live viewer of the model while it trains "
                                                     "(radiance fields)")], False),
         ("port", Annotated[int, tyro.conf.arg(help="viewer port (0 picks a free one)")], 8000),
@@ -137,6 +140,7 @@ def parse(argv: list[str], prog: str = "ngp train", fixed_method: str | None = N
 
 
 def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = None) -> int:
+    from ngpkit import distributed
     from ngpkit.heap import retain_freed_memory
     from ngpkit.ops import set_backend
     from ngpkit.runs import new_run_dir, resume_session, start_session
@@ -144,6 +148,11 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
     request = parse(argv, prog, fixed_method)
     args, method = request.args, request.method
     check_device(args.device)
+    if args.nproc != 1 or distributed.in_worker():
+        check_distributed(args, method)
+    if args.nproc > 1:
+        return launch_workers(argv, request, prog)
+    comm = distributed.init_from_env(args.device)  # a worker of torchrun or --nproc joins the others
     if not args.view and _explicit(argv, "--port", "--host"):
         raise NgpError("--port, --host: they set the live viewer's address; add --view (or use `ngp view RUN`)")
     if args.view and method.family != "radiance":
@@ -162,7 +171,8 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
         check_resume_limits(request.resume, request.config.loop)  # before the data is loaded
         session = resume_session(request.resume, args.device, overrides, step_lock=lock)
     else:
-        run_dir = Path(args.out) if args.out else new_run_dir(request.config.data.path, method.name)
+        run_dir = Path(args.out) if args.out else comm.broadcast_object(new_run_dir(request.config.data.path,
+                                                                                   method.name))
         session = start_session(method, request.config, run_dir, args.device, request.preset, request.ablations,
                                 step_lock=lock)
     server = None
@@ -174,7 +184,7 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
     train_views = f"  views: {len(session.scene.train_indices())} train" if session.scene is not None else ""
     print(f"run: {session.run_dir}  method: {method.name}{train_views}", flush=True)
     summary = session.fit()
-    if summary:
+    if summary and comm.is_main:
         shown = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items())
         print(f"done: {shown}")
         from ngpkit.report import write_report
@@ -185,6 +195,30 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
 
         wait_until_interrupted(server, "finished" if summary else "interrupted")  # keeps serving the model
     return 0 if summary else 130  # an interrupted run exits 130, after its checkpoint is saved
+
+
+def check_distributed(args: Any, method: Method) -> None:
+    """Data-parallel training applies to radiance fields without a viewer."""
+    if args.nproc < 1:
+        raise NgpError(f"--nproc must be at least 1, got {args.nproc}")
+    if method.family != "radiance":
+        raise NgpError(f"--nproc / torchrun: data-parallel training is for radiance fields (ngp, nerf); method "
+                       f"'{method.name}' trains in one process")
+    if args.view:
+        raise NgpError("--view: the live viewer shows a one-process run; leave out --nproc (or torchrun), or "
+                       "watch the run with `ngp view RUN` afterwards")
+
+
+def launch_workers(argv: list[str], request: TrainRequest, prog: str) -> int:
+    """`--nproc N`: the same command as N workers (ngpkit.distributed.launch), all writing into one
+    run directory, chosen here."""
+    from ngpkit import distributed
+    from ngpkit.runs import new_run_dir
+
+    workers = distributed.strip_nproc(argv)
+    if request.resume is None and request.args.out is None:
+        workers += ["--out", str(new_run_dir(request.config.data.path, request.method.name))]
+    return distributed.launch(request.args.nproc, prog.split()[1:], workers)
 
 
 def check_resume_limits(run: Path, loop: Any) -> None:

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ngpkit.data.scene import Scene
+from ngpkit.distributed import current as current_comm
 from ngpkit.evaluation.masks import fill_masked, masked_psnr, view_mask
 from ngpkit.evaluation.views import HeldOut
 from ngpkit.imsave import save_comparison, save_depth_png, save_png
@@ -28,16 +29,17 @@ PROTOCOL = ("Held-out views (the dataset's val or test split; figures on trainin
             "whole split at full resolution.")
 
 
-def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips: bool = True) -> dict:
+def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips: bool = True) -> dict | None:
     """Render each view with `task.render_view`, write it (and its ground truth, depth, and the
     labelled comparison of all three with a depth colour bar) to `out_dir`, score it. SSIM is None
     for views smaller than its 11x11 window, LPIPS without its weights or for views smaller than
-    AlexNet's 31-pixel minimum."""
+    AlexNet's 31-pixel minimum. Data-parallel workers (ngpkit.distributed) render their share of
+    the views; rank 0 gathers, writes and scores them all and the others return None."""
     from ngpkit.lpips import MIN_SIZE, lpips_alex
 
     scored = []
-    for index in views.indices:
-        out = task.render_view(scene, index)
+    comm = current_comm()
+    for index, out in comm.sharded_map(lambda i: task.render_view(scene, i), views.indices):
         gt = scene.image_float(index)
         name = scene.names[index]
         stem = name.replace("/", "_")
@@ -52,6 +54,8 @@ def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips
                         f"ours, {entry['psnr']:.2f} dB")
         entry["lpips"] = lpips_alex(whole, gt) if with_lpips and min(gt.shape[:2]) >= MIN_SIZE else None
         scored.append(entry)
+    if not comm.is_main:
+        return None
     mean = {}
     for key in ("psnr", "ssim", "lpips"):
         vals = [v[key] for v in scored if v[key] is not None]

@@ -12,6 +12,7 @@ from typing import Any
 
 import torch
 
+from ngpkit import distributed
 from ngpkit.progress import phase
 from ngpkit.runio import read_json, write_json
 from ngpkit.runs.layout import RunInfo, read_environment, read_run, write_run
@@ -85,7 +86,7 @@ def run_details(method: Method, config: Any, data: Any, device: torch.device) ->
     backend = get_backend()
     if backend == "auto":
         backend = "native" if device.type == "cpu" and load("composite") is not None else "torch"
-    details: dict = {"backend": backend, "device": str(device)}
+    details: dict = {"backend": backend, "device": str(device), **distributed.environment()}
     precision = getattr(getattr(config, "model", None), "precision", None)
     if isinstance(precision, str):
         from ngpkit.ops.mlp import resolve_precision
@@ -112,13 +113,16 @@ def start_session(method: Method, config: Any, run_dir: Path, device: torch.devi
     check_training_memory(method.name, config, data, device)  # before anything is allocated or written
     info = RunInfo(method, config, method.frame(config, data), preset, list(ablations or []))
     run_dir = Path(run_dir)
-    created = not run_dir.exists()
-    run_dir.mkdir(parents=True, exist_ok=True)
+    main = distributed.current().is_main  # data-parallel workers: rank 0 alone writes the run
+    created = main and not run_dir.exists()
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
     try:
-        if method.family == "radiance":
+        if main and method.family == "radiance":
             write_scene(run_dir, data)  # render / export / view reopen the run from it, without the images
-        write_run(run_dir, info, {**run_details(method, config, data, device),
-                                  "started": time.strftime("%Y-%m-%d %H:%M:%S")})
+        if main:
+            write_run(run_dir, info, {**run_details(method, config, data, device),
+                                      "started": time.strftime("%Y-%m-%d %H:%M:%S")})
         torch.manual_seed(config.loop.seed)  # the initial weights follow the seed
         task = method.build(config, data, info.frame, device)
         trainer = Trainer(task, config.loop, config.optim, run_dir, _validator(method, task, config),
@@ -146,6 +150,7 @@ def resume_session(run_dir: Path, device: torch.device | str = "cpu", overrides:
                       step_lock=step_lock, started_at=started_at)
     trainer.resume()
     started = read_environment(Path(run_dir)).get("started")
-    write_run(Path(run_dir), info, {**run_details(info.method, info.config, data, device), "started": started,
-                                    "resumed": time.strftime("%Y-%m-%d %H:%M:%S")})
+    if distributed.current().is_main:
+        write_run(Path(run_dir), info, {**run_details(info.method, info.config, data, device), "started": started,
+                                        "resumed": time.strftime("%Y-%m-%d %H:%M:%S")})
     return TrainSession(info, Path(run_dir), task, data, trainer)

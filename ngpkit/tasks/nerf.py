@@ -20,6 +20,8 @@ from ngpkit.cameras.rays import ndc_to_distance
 from ngpkit.data.background import render_color, training_colors, training_targets
 from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Scene
+from ngpkit.distributed import current as current_comm
+from ngpkit.distributed import shard_dataclass
 from ngpkit.errors import NgpError
 from ngpkit.fields.nerf import NeRFField
 from ngpkit.metrics import mse_to_psnr
@@ -252,6 +254,11 @@ class NerfTask(RadianceTask):
         rays = self.config.sampler.rays
         batch = self.require_sampler().sample(rays, generator).to(self.device)
         target, bg = self.targets(batch, generator)
+        comm = current_comm()
+        if comm.distributed:  # every worker draws the global batch and keeps its share; its own stream for the rest
+            part = comm.shard(rays)
+            batch, target, bg = shard_dataclass(batch, part), target[part], bg[part]
+            generator, rays = comm.rank_generator(generator, step), len(batch)
         chunk = self.rays_per_pass()
         split = chunk < rays
         if not split:

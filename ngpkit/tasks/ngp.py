@@ -21,6 +21,8 @@ from ngpkit.cameras import ray_aabb
 from ngpkit.data.background import render_color, training_colors, training_targets
 from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Scene
+from ngpkit.distributed import current as current_comm
+from ngpkit.distributed import shard_dataclass
 from ngpkit.fields.appearance import HELD_OUT, AppearanceEmbedding, appearance_dim_for
 from ngpkit.fields.ngp import NgpField
 from ngpkit.metrics import mse_to_psnr
@@ -150,6 +152,7 @@ class NgpTask(RadianceTask):
     def __init__(self, scene: Scene, config: NgpConfig, device: torch.device):
         super().__init__(scene, device, normalize_dirs=True)
         self.config = config
+        self.comm = current_comm()  # data-parallel workers: each takes its share of the global batch
         model, sampler = config.model, config.sampler
         self.target_samples = sampler.target_samples or (2**18 if device.type == "cuda" else 2**16)
         # constant steps inside an object's box; steps growing with distance in real surroundings
@@ -186,8 +189,12 @@ class NgpTask(RadianceTask):
         return optim.decay_factor ** ((step - optim.decay_start) // optim.decay_every + 1)
 
     def after_step(self, step: int, generator: torch.Generator) -> None:
-        with torch.no_grad():
-            self.grid.update(step, lambda x: self.field.density(x.to(self.device)).float().cpu())
+        if step % self.grid.update_interval:
+            return
+        with torch.no_grad():  # computed on rank 0, marched by every worker (ngpkit.distributed)
+            self.comm.on_main_then_broadcast(
+                lambda: self.grid.update(step, lambda x: self.field.density(x.to(self.device)).float().cpu()),
+                self.grid, "occupancy-grid broadcast")
 
     def state_dict(self) -> dict:
         return {"field": self.field.state_dict(), "grid": self.grid.state_dict(), "n_rays": self.n_rays,
@@ -262,28 +269,32 @@ class NgpTask(RadianceTask):
         sampler = self.config.sampler
         with record_function("sample rays"):
             batch = self.require_sampler().sample(self.n_rays, generator)
+            jitter = torch.rand(len(batch), generator=generator)
+            target, bg = self.targets(batch, generator)  # the same draws, in the same order, as at their use
+        n_global = len(batch)
+        if self.comm.distributed:  # every worker draws the global batch (one random stream) and keeps its share
+            part = self.comm.shard(n_global)
+            batch, jitter, target, bg = shard_dataclass(batch, part), jitter[part], target[part], bg[part]
         origins, dirs = batch.origins, batch.directions
         with record_function("march"):
-            jitter = torch.rand(origins.shape[0], generator=generator)
             samples = self._march(origins, dirs, jitter)
         marched = samples.n_samples
         if sampler.compact:
             with record_function("density pass"):
                 alpha_threshold = sampler.alpha_threshold if step >= sampler.grid_warmup else 0.0
                 samples = visible_samples(self._density_fn, origins, dirs, samples, alpha_threshold=alpha_threshold)
-        with record_function("targets"):
-            target, bg = self.targets(batch, generator)
         with record_function("render"):
             out = render_packed(self._training_field_fn(batch.view, samples), origins.to(self.device), dirs.to(self.device),
                                 samples.to(self.device), background=bg)
         with record_function("loss"):
             loss = torch.mean((out.rgb - target) ** 2)
         n_samples = samples.n_samples
-        # Adapt the ray count toward the target sample count (the paper's batch-size rule).
-        per_ray = max(n_samples / max(origins.shape[0], 1), 1.0)
+        # Adapt the ray count toward the target sample count (the paper's batch-size rule), over all workers.
+        total = self.comm.sum([n_samples], "summing sample counts")[0] if self.comm.distributed else n_samples
+        per_ray = max(total / max(n_global, 1), 1.0)
         self.n_rays = int(min(max(self.target_samples / per_ray, sampler.min_rays), sampler.max_rays))
         mse = float(loss.detach())
-        return StepOutput(loss=loss, log={"psnr": mse_to_psnr(max(mse, 1e-10)), "rays": origins.shape[0],
+        return StepOutput(loss=loss, log={"psnr": mse_to_psnr(max(mse, 1e-10)), "rays": n_global,
                                           "samples_per_ray": per_ray,
                                           "marched_per_ray": marched / max(origins.shape[0], 1)},
                           rays=origins.shape[0], samples=n_samples)
