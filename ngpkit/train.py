@@ -94,6 +94,7 @@ class Trainer:
         self.task = task
         self.step_lock = step_lock
         self.pause: threading.Event | None = None  # while set, the loop waits between steps (the viewer's pause)
+        self.held = False  # True while the loop waits on `pause`
         self.config = loop
         self.optim_config = optim
         self.validator = validator if validator is not None else task.validate
@@ -254,10 +255,10 @@ class Trainer:
         return cfg.max_minutes is None or self._wall() + self._reserve + seconds < cfg.max_minutes * 60.0
 
     def _limit_reached(self) -> bool:
-        """The step limit, or the wall-clock budget less what the final validation and save will
-        take (the last measured ones)."""
         if self._agreed is not None:
             return self._agreed[0]
+        """The step limit, or the wall-clock budget less what the final validation and save will
+        take (the last measured ones)."""
         cfg = self.config
         if self.step >= cfg.steps:
             return True
@@ -303,7 +304,9 @@ class Trainer:
                 while not self._limit_reached() and not stop.requested:
                     paused_at = time.perf_counter()
                     while self.pause is not None and self.pause.is_set() and not stop.requested:
+                        self.held = True  # between two steps, waiting for the resume
                         time.sleep(0.05)  # paused: no step, no training time counted; Ctrl-C still stops
+                    self.held = False
                     self._clock_start += time.perf_counter() - paused_at  # nor budget time
                     if stop.requested:
                         break

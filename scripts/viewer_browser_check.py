@@ -74,13 +74,6 @@ def wait_for(condition, timeout: float, what: str):
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
-def steady(value, seconds: float) -> bool:
-    """True when value() did not change for `seconds`."""
-    before = value()
-    time.sleep(seconds)
-    return value() == before
-
-
 def canvas_shot(driver):
     """(the 3D canvas as it shows on screen (H, W, 3) uint8, the canvas element)."""
     from PIL import Image
@@ -182,7 +175,7 @@ def check(run_dir: Path, timeout: float = 90.0, shots: Path | None = None) -> li
         button(driver, "Pause training").click()
         wait_for(lambda: viewer.training.paused, timeout, "the pause to take effect")
         clicked = trainer.step
-        wait_for(lambda: steady(lambda: trainer.step, 1.0), timeout, "the step in flight to finish")
+        wait_for(lambda: trainer.held, timeout, "the step in flight to finish")
         held = trainer.step
         time.sleep(2.0)
         assert trainer.step == held, f"training went on while paused ({held} -> {trainer.step})"

@@ -159,8 +159,12 @@ def test_area_downscale_is_the_box_mean():
     assert area_downscale(image, 1) is image
 
 
-@pytest.mark.parametrize("factor", [2, 4])
-def test_a_downscaled_camera_matches_the_downscaled_ground_truth(factor):
-    scene = _scene(100, 60)
-    cams = scene.cameras[[0]].scaled(1.0 / factor)
-    assert (int(cams.width[0]), int(cams.height[0])) == area_downscale(scene.image_float(0), factor).shape[1::-1]
+@pytest.mark.parametrize("size", [(100, 60), (504, 378)])  # 504 / 16 = 31.5: whole boxes only
+@pytest.mark.parametrize("factor", [2, 4, 16])
+def test_a_downscaled_render_matches_the_downscaled_ground_truth(factor, size):
+    clock = FakeClock()
+    task = SlowRenderer(clock, per_pixel=0.0)
+    check = ViewValidator(task, _scene(*size), 1, announce=False, clock=clock)
+    check.factor = factor
+    assert check(1, None)["downscale"] == factor  # scored without a shape mismatch
+    assert task.sizes[-1] == area_downscale(check.scene.image_float(0), factor).shape[1::-1]

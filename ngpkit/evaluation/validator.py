@@ -11,6 +11,8 @@ resolution") and recorded with each round. `ngp eval` always scores at full reso
 
 from __future__ import annotations
 
+import dataclasses
+
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -62,6 +64,9 @@ class ViewValidator:
         if factor == 1:
             return self.task.render_view(self.scene, index)
         cams = self.scene.cameras[[index]].scaled(1.0 / factor)
+        # whole boxes only, as area_downscale keeps them (scaled() rounds 31.5 up)
+        cams = dataclasses.replace(cams, width=self.scene.cameras.width[[index]] // factor,
+                                   height=self.scene.cameras.height[[index]] // factor)
         return self.task.render_camera(cams, 0, float(self.scene.near[index]), float(self.scene.far[index]))
 
     def choose_factor(self) -> int:

@@ -37,10 +37,14 @@ class Rendered:
     n_samples: int
 
 
-def sample_points(origins: torch.Tensor, dirs: torch.Tensor, samples: PackedSamples) -> tuple[torch.Tensor, torch.Tensor]:
-    """Midpoint positions [S,3] and the matching ray directions [S,3] of packed samples."""
+def sample_points(origins: torch.Tensor, dirs: torch.Tensor, samples: PackedSamples,
+                  view_dirs: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Midpoint positions [S,3] and the matching ray directions [S,3] of packed samples (those of
+    `view_dirs` [R,3] when given: the world directions of rays marched in a warped space, NDC)."""
     ray_dirs = dirs.index_select(0, samples.ray_indices)
     points = origins.index_select(0, samples.ray_indices) + ray_dirs * samples.t_mids[:, None]
+    if view_dirs is not None:
+        ray_dirs = view_dirs.index_select(0, samples.ray_indices)
     return points, ray_dirs
 
 
@@ -93,9 +97,11 @@ def render_packed(
     *,
     background: torch.Tensor | None = None,
     transmittance_threshold: float = 1e-4,
+    view_dirs: torch.Tensor | None = None,
 ) -> Rendered:
-    """Differentiable render of all given samples (training): one field call, one compositing pass."""
-    points, ray_dirs = sample_points(origins, dirs, samples)
+    """Differentiable render of all given samples (training): one field call, one compositing pass
+    (`view_dirs`: see `sample_points`)."""
+    points, ray_dirs = sample_points(origins, dirs, samples, view_dirs)
     sigma, rgb = _evaluate(field_fn, points, ray_dirs)
     out = composite(
         sigma, rgb, samples.deltas, samples.t_mids, samples.ray_indices, samples.n_rays,
@@ -121,6 +127,7 @@ def render_rounds(
     transmittance_threshold: float = 1e-4,
     density_fn: DensityFn | None = None,
     alpha_threshold: float = 0.0,
+    view_dirs: torch.Tensor | None = None,
 ) -> Rendered:
     """Inference render that marches in rounds and drops finished rays (no gradients).
 
@@ -133,6 +140,7 @@ def render_rounds(
     With `density_fn`, each round first finds the visible samples (`visible_samples`: densities without
     colour, then only samples with alpha >= `alpha_threshold` before the transmittance, carried over from
     earlier rounds, falls below the threshold) and evaluates the full field on those only.
+    `view_dirs` [R,3]: the directions the field sees, when the rays are marched in a warped space.
     """
     n_rays = origins.shape[0]
     t_cur = torch.as_tensor(t_near, dtype=torch.float32).expand(n_rays).clone()
@@ -153,7 +161,8 @@ def render_rounds(
             shaded = visible_samples(density_fn, o, d, samples, alpha_threshold=alpha_threshold,
                                      transmittance_threshold=transmittance_threshold, transmittance_in=trans[alive])
         if shaded.n_samples:
-            out = render_packed(field_fn, o, d, shaded, transmittance_threshold=0.0)
+            out = render_packed(field_fn, o, d, shaded, transmittance_threshold=0.0,
+                                view_dirs=None if view_dirs is None else view_dirs[alive])
             t_alive = trans[alive]
             rgb[alive] += t_alive[:, None] * out.rgb
             depth[alive] += t_alive * out.depth

@@ -2,7 +2,10 @@
 
 The scene is normalised into the unit cube (`ngpkit.data.normalize.unit_cube_normalization`:
 an object in [-1.5, 1.5]^3 becomes x / 3 + 0.5; scenes that state a larger extent get one occupancy cascade
-per power of two of it). Each step marches a batch of rays through the cascaded occupancy grid
+per power of two of it). Forward-facing scenes are marched in NeRF's NDC instead (the recentred forward-facing frame,
+`forward_facing_normalization`): the cube [-1, 1]^3 of NDC, mapped onto the unit cube, holds
+everything from the near plane to infinity, with steps linear in disparity (docs/design.md,
+"Scene kinds"). Each step marches a batch of rays through the cascaded occupancy grid
 into packed samples, renders them with the packed renderer, and takes an L2 loss against the
 pixels under the scene's background rule (a random colour per ray for RGBA data by default). The
 ray count adapts each step toward a target number of samples.
@@ -17,7 +20,8 @@ from typing import Annotated, Literal
 import torch
 from torch.profiler import record_function
 
-from ngpkit.cameras import ray_aabb
+from ngpkit.cameras import ndc_rays, ray_aabb
+from ngpkit.cameras.rays import ndc_to_distance
 from ngpkit.data.background import render_color, training_colors, training_targets
 from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Scene
@@ -144,7 +148,9 @@ PRESETS: dict[str, dict] = {
 
 def n_cascades_for(scene: Scene) -> int:
     """One cascade per power of two of the scene's stated extent (`Scene.extent_scale`; cascade 0
-    is the unit cube), else 1."""
+    is the unit cube), else 1 (and 1 for forward-facing scenes: NDC is bounded)."""
+    if scene.forward_facing:
+        return 1
     return max(1, int(math.ceil(math.log2(max(scene.extent_scale or 1.0, 1.0)))) + 1)
 
 
@@ -156,7 +162,10 @@ class NgpTask(RadianceTask):
         model, sampler = config.model, config.sampler
         self.target_samples = sampler.target_samples or (2**18 if device.type == "cuda" else 2**16)
         # constant steps inside an object's box; steps growing with distance in real surroundings
-        self.cone_angle = sampler.cone_angle if sampler.cone_angle is not None else (0.0 if scene.kind == "object" else 1 / 256)
+        # (NDC steps already grow with distance)
+        self.ndc = scene.forward_facing
+        self.cone_angle = sampler.cone_angle if sampler.cone_angle is not None else (
+            0.0 if scene.kind == "object" or self.ndc else 1 / 256)
         n_cascades = n_cascades_for(scene)
         self.grid = OccupancyGrid(torch.tensor([[0.0] * 3, [1.0] * 3]), n_cascades=n_cascades,
                                   resolution=sampler.grid_resolution, decay=sampler.grid_decay,
@@ -174,6 +183,10 @@ class NgpTask(RadianceTask):
         self.n_rays = sampler.initial_rays or max(self.target_samples // 512, sampler.min_rays)
         center, half = torch.tensor(self.grid.meta.center), torch.tensor(self.grid.meta.half) * 2 ** (n_cascades - 1)
         self.box = ((center - half).float(), (center + half).float())
+        if self.ndc:  # NeRF's NDC of the first training camera (a forward-facing capture has one focal)
+            first = int(scene.train_indices()[0])
+            self.ndc_camera = (int(scene.cameras.height[first]), int(scene.cameras.width[first]),
+                               float(scene.cameras.fx[first]))
 
     # --- protocol -------------------------------------------------------------------------
     def param_groups(self) -> list[dict]:
@@ -231,8 +244,37 @@ class NgpTask(RadianceTask):
 
     @torch.no_grad()
     def query(self, points: torch.Tensor, dirs: torch.Tensor):
-        sigma, rgb = self._field_fn(points, dirs)
-        return sigma.float().cpu(), rgb.float().cpu()
+        """Density and colour at method-frame points (for NDC, density per unit of the NDC cube,
+        zero before the near plane)."""
+        grid_points, seen = self._grid_points(points.cpu())
+        sigma, rgb = self._field_fn(grid_points, dirs)
+        return sigma.float().cpu() * seen, rgb.float().cpu()
+
+    def _marched_rays(self, origins: torch.Tensor, dirs: torch.Tensor):
+        """(origins, unit dirs, t_near, t_far, view dirs or None) of the rays the grid marches: the
+        method-frame rays clipped to the box, or for NDC their NDC rays mapped onto the unit cube
+        (t from 0 at the near plane to the far face at infinity) with the world directions kept
+        for the colour."""
+        if not self.ndc:
+            t_near, t_far, _ = ray_aabb(origins, dirs, self.box[0], self.box[1])
+            return origins, dirs, t_near, t_far, None
+        height, width, focal = self.ndc_camera
+        o, d = ndc_rays(origins, dirs, height, width, focal, near=1.0)
+        o, d = (o + 1.0) / 2.0, d / 2.0
+        d = d / d.norm(dim=-1, keepdim=True)
+        t_near, t_far, _ = ray_aabb(o, d, self.box[0], self.box[1])
+        return o, d, t_near, t_far, dirs
+
+    def _grid_points(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(points in the grid's unit cube, in front of the near plane) of method-frame points: the
+        identity, or the NDC map (x, y, z) -> (a_x x / z, a_y y / z, 1 + 2 / z) onto the cube."""
+        if not self.ndc:
+            return points, torch.ones(points.shape[0], dtype=torch.bool)
+        height, width, focal = self.ndc_camera
+        z = points[:, 2].clamp(max=-1e-6)
+        ndc = torch.stack([-focal / (0.5 * width) * points[:, 0] / z, -focal / (0.5 * height) * points[:, 1] / z,
+                           1.0 + 2.0 / z], dim=-1)
+        return (ndc + 1.0) / 2.0, points[:, 2] <= -1.0
 
     def _march(self, origins, dirs, jitter=None, max_samples_per_ray=None, t_near=None, t_far=None):
         if t_near is None:
@@ -243,8 +285,8 @@ class NgpTask(RadianceTask):
     @torch.no_grad()
     def render_rays(self, origins, dirs, near, far) -> RenderOutput:
         """Inference: march in rounds and retire rays whose transmittance fell below 1e-4."""
-        origins, dirs = origins.cpu(), dirs.cpu()
-        t_near, t_far, _ = ray_aabb(origins, dirs, self.box[0], self.box[1])
+        world_o, world_d = origins.cpu(), dirs.cpu()
+        origins, dirs, t_near, t_far, view_dirs = self._marched_rays(world_o, world_d)
 
         def march_fn(o, d, tn, tf, k):
             return self._march(o, d, max_samples_per_ray=k, t_near=tn, t_far=tf)
@@ -253,8 +295,18 @@ class NgpTask(RadianceTask):
         out = render_rounds(self._field_fn, march_fn, origins, dirs, t_near, t_far,
                             background=torch.tensor(render_color(self.scene.background)),
                             max_samples_per_ray=sampler.max_samples_per_ray, density_fn=self._density_fn,
-                            alpha_threshold=sampler.render_alpha_threshold)
-        return RenderOutput(rgb=out.rgb, depth=out.depth, opacity=out.opacity)
+                            alpha_threshold=sampler.render_alpha_threshold, view_dirs=view_dirs)
+        depth = out.depth
+        if self.ndc:  # expected NDC parameter -> distance along the world ray
+            opacity = out.opacity.clamp_min(1e-10)
+            t_ndc = depth / opacity / self._ndc_length(world_o, world_d)
+            depth = ndc_to_distance(t_ndc, world_o, world_d, near=1.0) * out.opacity
+        return RenderOutput(rgb=out.rgb, depth=depth, opacity=out.opacity)
+
+    def _ndc_length(self, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        """|d| of the unit-cube NDC rays: the marched t at NDC parameter 1."""
+        height, width, focal = self.ndc_camera
+        return (ndc_rays(origins, dirs, height, width, focal, near=1.0)[1] / 2.0).norm(dim=-1)
 
     def targets(self, batch, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """(target colours, background colour per ray) of a training batch: RGBA pixels over a
@@ -275,9 +327,9 @@ class NgpTask(RadianceTask):
         if self.comm.distributed:  # every worker draws the global batch (one random stream) and keeps its share
             part = self.comm.shard(n_global)
             batch, jitter, target, bg = shard_dataclass(batch, part), jitter[part], target[part], bg[part]
-        origins, dirs = batch.origins, batch.directions
         with record_function("march"):
-            samples = self._march(origins, dirs, jitter)
+            origins, dirs, t_near, t_far, view_dirs = self._marched_rays(batch.origins, batch.directions)
+            samples = self._march(origins, dirs, jitter, t_near=t_near, t_far=t_far)
         marched = samples.n_samples
         if sampler.compact:
             with record_function("density pass"):
@@ -285,7 +337,8 @@ class NgpTask(RadianceTask):
                 samples = visible_samples(self._density_fn, origins, dirs, samples, alpha_threshold=alpha_threshold)
         with record_function("render"):
             out = render_packed(self._training_field_fn(batch.view, samples), origins.to(self.device), dirs.to(self.device),
-                                samples.to(self.device), background=bg)
+                                samples.to(self.device), background=bg,
+                                view_dirs=None if view_dirs is None else view_dirs.to(self.device))
         with record_function("loss"):
             loss = torch.mean((out.rgb - target) ** 2)
         n_samples = samples.n_samples

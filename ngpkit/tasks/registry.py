@@ -86,9 +86,10 @@ def _nerf_normalization(scene):
 
 
 def _ngp_normalization(scene):
-    from ngpkit.data.normalize import unit_cube_normalization
+    """Instant-NGP's unit cube; forward-facing scenes NeRF's recentred forward-facing frame (marched in NDC)."""
+    from ngpkit.data.normalize import forward_facing_normalization, unit_cube_normalization
 
-    return unit_cube_normalization(scene)
+    return forward_facing_normalization(scene) if scene.forward_facing else unit_cube_normalization(scene)
 
 
 # --- image and SDF fitting --------------------------------------------------------------------
