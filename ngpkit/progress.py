@@ -247,6 +247,11 @@ class TrainProgress:
             parts.append(f"batch PSNR {r['psnr']:.2f}")
         if "rays_per_s" in r:
             parts.append(f"{r['rays_per_s']:,.0f} rays/s")
+        if plain and r.get("samples_per_ray") is not None:  # what the march keeps, in log lines only
+            marched = f" of {r['marched_per_ray']:.0f} marched" if r.get("marched_per_ray") is not None else ""
+            occupied = r.get("occupied")
+            grid = f", grid {'/'.join(f'{v:.0%}' for v in occupied)} occupied" if occupied else ""
+            parts.append(f"{r['samples_per_ray']:.1f} samples/ray{marched}{grid}")
         val = next((h for h in reversed(self.history) if h.get("psnr") is not None), None)
         if val is not None:
             parts.append(f"val PSNR {val['psnr']:.2f} ({val.get('split', 'val')}, step {val.get('step', '?')})")

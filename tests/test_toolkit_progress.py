@@ -39,6 +39,15 @@ def test_plain_lines_when_not_a_terminal():
     assert second.startswith("step 2/100 | 0:03 training |") and "val PSNR 21.50 (val, step 1)" in second
 
 
+def test_plain_lines_say_what_the_march_keeps():
+    log = io.StringIO()
+    progress = TrainProgress(100, 0, True, None, log_seconds=0.0, history=[], stream=log)
+    progress.logged({**RECORD, "samples_per_ray": 5.46, "marched_per_ray": 30.7, "occupied": [0.081, 0.5]}, 0.01, 1.5)
+    progress.stepped(1.5, 0.01)
+    progress.close()
+    assert "| 5.5 samples/ray of 31 marched, grid 8%/50% occupied |" in log.getvalue()
+
+
 def test_lines_every_log_seconds_and_the_time_budget():
     log = io.StringIO()
     progress = TrainProgress(10**9, 0, True, 10.0, log_seconds=3600.0, stream=log)

@@ -4,7 +4,7 @@ Generates (once, in --work, outside the repository) a --size x --size RGB image 
 uncompressed BigTIFF, band by band: every channel is a sum of multi-octave 1D value noises along
 x, y and both diagonals plus products of x and y noises (2D structure), with periods from 4 px to
 8192 px, so there is detail at every scale for the hash grid to fit. Then, in a child process (so
-that its peak RSS is its own), `ngp image fit` streams it (tiled cache in --work) for --minutes of
+that its peak RSS is its own), `ngp image fit` streams it (tiled cache in --work) for --max-minutes of
 training and scores it on --crops fixed random 256 x 256 crops.
 
 Prints one JSON with the figures (peak RSS, PSNR over the crops, steps, samples/s, cache build
@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "ngp-gigapixel",
                    help="folder for the generated image and its tile cache (outside the repository)")
     p.add_argument("--size", type=int, default=32768, help="side of the square image in pixels")
-    p.add_argument("--minutes", type=float, default=5.0, help="training time")
+    p.add_argument("--max-minutes", type=float, default=5.0, help="training time")
     p.add_argument("--crops", type=int, default=64, help="random 256 x 256 crops scored")
     p.add_argument("--json", type=Path, help="also write the figures to this file")
     p.add_argument("--child", type=Path, help=argparse.SUPPRESS)
@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     cache = args.work / "cache"
     if args.child is not None:
-        print(json.dumps(fit_child(args.child, args.minutes, cache, args.crops, args.out)))
+        print(json.dumps(fit_child(args.child, args.max_minutes, cache, args.crops, args.out)))
         return 0
     t0 = time.perf_counter()
     image = generate_image(args.work / f"texture_{args.size}.tif", args.size)
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{time.perf_counter() - t0:.0f} s)", flush=True)
     with tempfile.TemporaryDirectory(prefix="ngp-gigapixel-run-") as tmp:
         cmd = [sys.executable, "-m", "ngpkit.bench.gigapixel", "--child", str(image), "--work", str(args.work),
-               "--minutes", str(args.minutes), "--crops", str(args.crops), "--out", tmp]
+               "--max-minutes", str(args.max_minutes), "--crops", str(args.crops), "--out", tmp]
         done = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         raise SystemExit(f"fit failed ({' '.join(cmd)}):\n{done.stderr[-3000:]}")

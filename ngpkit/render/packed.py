@@ -35,6 +35,7 @@ class Rendered:
     depth: torch.Tensor  # (R,)
     weights: torch.Tensor  # (S,)
     n_samples: int
+    sigmas: torch.Tensor | None = None  # (S,) the field's densities (render_packed; with their gradients)
 
 
 def sample_points(origins: torch.Tensor, dirs: torch.Tensor, samples: PackedSamples,
@@ -108,7 +109,7 @@ def render_packed(
         packed_info=samples.packed_info, transmittance_threshold=transmittance_threshold,
     )  # fmt: skip
     rgb = _with_background(out.rgb, out.opacity, background)
-    return Rendered(rgb, out.opacity, out.depth, out.weights, samples.n_samples)
+    return Rendered(rgb, out.opacity, out.depth, out.weights, samples.n_samples, sigma)
 
 
 @torch.no_grad()

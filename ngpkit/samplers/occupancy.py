@@ -198,6 +198,10 @@ class OccupancyGrid(nn.Module):
         """Fraction of own (non-duplicated) cells that are occupied."""
         return float(self.occupancy[self.own].float().mean())
 
+    def cascade_occupancy(self) -> list[float]:
+        """Fraction of occupied cells per cascade (each over its whole cube, finest first)."""
+        return [float(v) for v in self.occupancy.reshape(self.meta.n_cascades, -1).float().mean(dim=1)]
+
     def march(
         self,
         origins: torch.Tensor,

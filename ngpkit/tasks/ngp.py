@@ -17,12 +17,14 @@ import math
 from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
+import numpy as np
 import torch
 from torch.profiler import record_function
 
 from ngpkit.cameras import ndc_rays, ray_aabb
 from ngpkit.cameras.rays import ndc_to_distance
 from ngpkit.data.background import render_color, training_colors, training_targets
+from ngpkit.data.normalize import surround_extent
 from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Scene
 from ngpkit.distributed import current as current_comm
@@ -31,6 +33,7 @@ from ngpkit.fields.appearance import HELD_OUT, AppearanceEmbedding, appearance_d
 from ngpkit.fields.ngp import NgpField
 from ngpkit.metrics import mse_to_psnr
 from ngpkit.ops.mlp import resolve_precision
+from ngpkit.render.losses import distortion_loss, packed_weights
 from ngpkit.render.packed import render_packed, render_rounds, visible_samples
 from ngpkit.samplers.occupancy import OccupancyGrid
 from ngpkit.tasks.config import Loop, Optim, SceneData, alias
@@ -108,6 +111,9 @@ class NgpSampler:
     """Step growth with distance; None: 0 for object scenes, 1/256 otherwise."""
     max_samples_per_ray: int = 1024
     """Cap on samples per ray."""
+    distortion: float | None = None
+    """Weight of mip-NeRF 360's distortion loss on the training weights (`ngpkit.render.losses`),
+    which clears semi-transparent fog; None: 1e-3 for real captures (forward-facing, unbounded), 0 for objects."""
 
 
 @dataclass
@@ -147,11 +153,16 @@ PRESETS: dict[str, dict] = {
 
 
 def n_cascades_for(scene: Scene) -> int:
-    """One cascade per power of two of the scene's stated extent (`Scene.extent_scale`; cascade 0
-    is the unit cube), else 1 (and 1 for forward-facing scenes: NDC is bounded)."""
+    """One cascade per power of two of the scene's extent (cascade 0 is the unit cube): the stated
+    one (`Scene.extent_scale`), else for a subject in real surroundings what holds the cameras
+    and the far bounds (`surround_extent`, up to 16), else 1; 1 for forward-facing scenes (NDC
+    is bounded)."""
     if scene.forward_facing:
         return 1
-    return max(1, int(math.ceil(math.log2(max(scene.extent_scale or 1.0, 1.0)))) + 1)
+    extent = scene.extent_scale
+    if extent is None and scene.kind == "unbounded":
+        extent = surround_extent(scene, np.array([[0.0] * 3, [1.0] * 3]))
+    return max(1, int(math.ceil(math.log2(max(extent or 1.0, 1.0)))) + 1)
 
 
 class NgpTask(RadianceTask):
@@ -162,6 +173,8 @@ class NgpTask(RadianceTask):
         model, sampler = config.model, config.sampler
         self.target_samples = sampler.target_samples or (2**18 if device.type == "cuda" else 2**16)
         # constant steps inside an object's box; steps growing with distance in real surroundings
+        self.distortion = sampler.distortion if sampler.distortion is not None else (
+            0.0 if scene.kind == "object" else 1e-3)
         # (NDC steps already grow with distance)
         self.ndc = scene.forward_facing
         self.cone_angle = sampler.cone_angle if sampler.cone_angle is not None else (
@@ -179,6 +192,7 @@ class NgpTask(RadianceTask):
         self.appearance = AppearanceEmbedding(scene.train_indices(), self.field.appearance_dim).to(device) \
             if self.field.appearance_dim else None  # one vector per training image
         self.field.set_precision(resolve_precision(model.precision, device))
+        self.occupied = [1.0] * n_cascades  # occupied fraction per cascade, as of the last grid update
         self.sampler = PixelSampler(scene, "train", device="cpu") if scene.images else None
         self.n_rays = sampler.initial_rays or max(self.target_samples // 512, sampler.min_rays)
         center, half = torch.tensor(self.grid.meta.center), torch.tensor(self.grid.meta.half) * 2 ** (n_cascades - 1)
@@ -208,6 +222,7 @@ class NgpTask(RadianceTask):
             self.comm.on_main_then_broadcast(
                 lambda: self.grid.update(step, lambda x: self.field.density(x.to(self.device)).float().cpu()),
                 self.grid, "occupancy-grid broadcast")
+            self.occupied = self.grid.cascade_occupancy()  # logged: how much of each cascade the march visits
 
     def state_dict(self) -> dict:
         return {"field": self.field.state_dict(), "grid": self.grid.state_dict(), "n_rays": self.n_rays,
@@ -336,18 +351,25 @@ class NgpTask(RadianceTask):
                 alpha_threshold = sampler.alpha_threshold if step >= sampler.grid_warmup else 0.0
                 samples = visible_samples(self._density_fn, origins, dirs, samples, alpha_threshold=alpha_threshold)
         with record_function("render"):
+            packed = samples.to(self.device)
             out = render_packed(self._training_field_fn(batch.view, samples), origins.to(self.device), dirs.to(self.device),
-                                samples.to(self.device), background=bg,
+                                packed, background=bg,
                                 view_dirs=None if view_dirs is None else view_dirs.to(self.device))
         with record_function("loss"):
-            loss = torch.mean((out.rgb - target) ** 2)
+            mse_loss = torch.mean((out.rgb - target) ** 2)
+            loss = mse_loss
+            if self.distortion > 0 and packed.n_samples:
+                weights = packed_weights(out.sigmas, packed.deltas, packed.ray_indices, packed.packed_info)
+                loss = loss + self.distortion * distortion_loss(weights, packed.t_mids, packed.deltas,
+                                                                packed.ray_indices, packed.packed_info).mean()
         n_samples = samples.n_samples
         # Adapt the ray count toward the target sample count (the paper's batch-size rule), over all workers.
         total = self.comm.sum([n_samples], "summing sample counts")[0] if self.comm.distributed else n_samples
         per_ray = max(total / max(n_global, 1), 1.0)
         self.n_rays = int(min(max(self.target_samples / per_ray, sampler.min_rays), sampler.max_rays))
-        mse = float(loss.detach())
+        mse = float(mse_loss.detach())
         return StepOutput(loss=loss, log={"psnr": mse_to_psnr(max(mse, 1e-10)), "rays": n_global,
                                           "samples_per_ray": per_ray,
-                                          "marched_per_ray": marched / max(origins.shape[0], 1)},
+                                          "marched_per_ray": marched / max(origins.shape[0], 1),
+                                          "occupied": self.occupied},
                           rays=origins.shape[0], samples=n_samples)

@@ -180,6 +180,7 @@ RULES: dict[str, Rule] = {
     "compact": ANY,
     "alpha_threshold": between(0, 1, open_high=True),
     "render_alpha_threshold": between(0, 1, open_high=True),
+    "distortion": at_least(0),
     "grid_resolution": at_least(1),
     "grid_every": at_least(1),
     "grid_warmup": at_least(0),

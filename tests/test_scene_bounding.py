@@ -1,0 +1,63 @@
+"""How Instant-NGP bounds each scene kind: a subject in real surroundings gets an inner cube at
+the subject (cameras outside it, as in instant-ngp's frame) and cascades out to the far bounds;
+a stated extent wins; forward-facing scenes march NDC in one cascade."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ngpkit.cameras.paths import pinhole_cameras
+from ngpkit.cameras.poses import look_at
+from ngpkit.data.normalize import apply_normalization, surround_extent, unit_cube_normalization
+from ngpkit.data.scene import Scene
+from ngpkit.tasks.ngp import n_cascades_for
+
+
+def surround_scene(center=(1.0, -2.0, 0.5), radius: float = 4.0, far: float = 10.0, n: int = 12,
+                   kind: str = "unbounded", extent_scale: float | None = None) -> Scene:
+    center = np.asarray(center)
+    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    eyes = center + radius * np.stack([np.cos(angles), np.sin(angles), 0.3 * np.ones(n)], axis=1) / np.sqrt(1.09)
+    c2w = np.stack([look_at(eye, center, up=np.array([0.0, 0.0, 1.0])) for eye in eyes])
+    cameras = pinhole_cameras(c2w, 8, 8, 8.0, 8.0)
+    return Scene(format="test", root=Path("s"), names=[f"v{i}" for i in range(n)], images=[], cameras=cameras,
+                 splits={"train": np.arange(n)}, aabb=np.stack([center - 0.5, center + 0.5]).astype(np.float32),
+                 near=np.full(n, 0.1), far=np.full(n, far), kind=kind, extent_scale=extent_scale)
+
+
+def normalized(scene: Scene) -> Scene:
+    return apply_normalization(scene, unit_cube_normalization(scene))
+
+
+def test_the_subject_is_the_inner_cube_and_the_cameras_lie_outside_it():
+    scene = normalized(surround_scene())
+    eyes = scene.cameras.c2w[:, :3, 3].double().numpy()
+    distance = np.linalg.norm(eyes - 0.5, axis=1)
+    np.testing.assert_allclose(distance, 4.0 / 3.0, rtol=1e-5)  # instant-ngp's cameras at 1.33 of a 0.5 cube
+    np.testing.assert_allclose(scene.center(), [0.5, 0.5, 0.5], atol=1e-5)
+
+
+@pytest.mark.parametrize(("far", "cascades"), [(4.5, 3), (10.0, 3), (14.0, 4), (40.0, 5), (1e4, 5)])
+def test_cascades_reach_the_far_bounds_up_to_sixteen(far, cascades):
+    # far points: the camera (at 4/3) plus far / 3 along its axis through the centre
+    scene = normalized(surround_scene(far=far))
+    reach = max(4.0 / 3.0, far / 3.0 - 4.0 / 3.0) / 0.5
+    assert surround_extent(scene, np.array([[0.0] * 3, [1.0] * 3])) == min(16.0, 2.0 ** np.ceil(np.log2(reach)))
+    assert n_cascades_for(scene) == cascades
+
+
+def test_a_stated_extent_wins_and_object_scenes_keep_theirs():
+    stated = surround_scene(extent_scale=2.0)
+    assert n_cascades_for(normalized(stated)) == 2
+    np.testing.assert_allclose(unit_cube_normalization(stated).scale, 1.0)  # its aabb (side 1) is the unit cube
+    assert n_cascades_for(normalized(surround_scene(kind="object", extent_scale=1.0))) == 1
+
+
+def test_forward_facing_scenes_have_one_cascade():
+    scene = surround_scene(kind="forward-facing")
+    assert n_cascades_for(scene) == 1
+    assert torch.is_tensor(scene.cameras.c2w)
