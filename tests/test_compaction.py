@@ -9,7 +9,7 @@ import torch
 
 from ngpkit.ops.composite import composite_torch, packed_info_from_indices, transmittance
 from ngpkit.ops.raymarch import PackedSamples
-from ngpkit.render.packed import render_packed, render_rounds, visible_samples
+from ngpkit.render.packed import SplitField, render_packed, render_rounds, visible_samples
 from ngpkit.samplers import OccupancyGrid
 
 
@@ -89,6 +89,18 @@ def test_rounds_with_compaction_match_the_full_render():
     torch.testing.assert_close(compacted.rgb, full.rgb, atol=2e-4, rtol=0)
     torch.testing.assert_close(compacted.opacity, full.opacity, atol=2e-4, rtol=0)
     assert compacted.n_samples < 0.5 * full.n_samples  # the samples behind the ball's front are not shaded
+    # a field in two halves (geometry once per sample, colour on the visible ones) gives the same render
+    colored = []
+
+    def color(features, dirs):
+        colored.append(features.shape[0])
+        return torch.sigmoid(features * 3.0)
+
+    split = SplitField(geometry=lambda p: (field(p, p)[0], p), color=color)
+    halves = render_rounds(field, march, origins, dirs, 0.0, 3.0, background=white, split_field=split)
+    torch.testing.assert_close(halves.rgb, compacted.rgb, atol=1e-6, rtol=0)
+    torch.testing.assert_close(halves.depth, compacted.depth, atol=1e-6, rtol=0)
+    assert halves.n_samples == compacted.n_samples == sum(colored)
     # a differentiable render of only the visible samples of one pass gives the same colours too
     samples = grid.march(origins, dirs, torch.zeros(300), torch.full((300,), 3.0), max_samples_per_ray=1024)
     visible = visible_samples(lambda p: field(p, p)[0], origins, dirs, samples, alpha_threshold=0.0)

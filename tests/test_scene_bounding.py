@@ -61,3 +61,21 @@ def test_forward_facing_scenes_have_one_cascade():
     scene = surround_scene(kind="forward-facing")
     assert n_cascades_for(scene) == 1
     assert torch.is_tensor(scene.cameras.c2w)
+
+
+def test_ndc_and_compaction_follow_the_kind_unless_set():
+    from ngpkit.errors import NgpError
+    from ngpkit.tasks.ngp import NgpConfig, NgpTask, uses_ndc
+
+    forward = surround_scene(kind="forward-facing")
+    assert uses_ndc(forward) and not uses_ndc(forward, False)
+    with pytest.raises(NgpError, match="forward-facing scenes only"):
+        uses_ndc(surround_scene(), True)
+    config = NgpConfig()
+    task = NgpTask(normalized(surround_scene(kind="object", extent_scale=1.0)), config, torch.device("cpu"))
+    assert task.compact and not task.ndc and task.distortion == 0.0
+    task = NgpTask(normalized(surround_scene()), config, torch.device("cpu"))
+    assert not task.compact and not task.ndc and task.distortion > 0 and task.cone_angle > 0
+    config.sampler.ndc, config.sampler.compact = False, True
+    task = NgpTask(normalized(forward), config, torch.device("cpu"))  # frusta-bounded, as before NDC
+    assert not task.ndc and task.compact and task.grid.meta.n_cascades == 1

@@ -12,7 +12,6 @@ resolution") and recorded with each round. `ngp eval` always scores at full reso
 from __future__ import annotations
 
 import dataclasses
-
 import time
 from collections.abc import Callable
 from pathlib import Path

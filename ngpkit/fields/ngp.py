@@ -99,11 +99,15 @@ class NgpField(nn.Module):
                 appearance: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """appearance: (N, appearance_dim) per point, required when appearance_dim > 0."""
         sigma, h = self.geometry(x)
+        return sigma, self.color(h, d, appearance)
+
+    def color(self, h: torch.Tensor, d: torch.Tensor, appearance: torch.Tensor | None = None) -> torch.Tensor:
+        """RGB from the geometry features `h` of `geometry` (so a renderer can shade only the
+        samples that turned out visible without encoding them twice)."""
         parts = [h, sh_encode(d).to(h.dtype)]
         if self.appearance_dim:
-            if appearance is None or appearance.shape != (x.shape[0], self.appearance_dim):
-                raise ValueError(f"NgpField: expected appearance vectors ({x.shape[0]}, {self.appearance_dim}), got "
+            if appearance is None or appearance.shape != (h.shape[0], self.appearance_dim):
+                raise ValueError(f"NgpField: expected appearance vectors ({h.shape[0]}, {self.appearance_dim}), got "
                                  f"{None if appearance is None else tuple(appearance.shape)}")
             parts.append(appearance.to(h.dtype))
-        rgb = self.color_mlp(torch.cat(parts, dim=-1))
-        return sigma, rgb.float()
+        return self.color_mlp(torch.cat(parts, dim=-1)).float()

@@ -27,6 +27,15 @@ MarchFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int]
 
 
 @dataclass
+class SplitField:
+    """A field in two halves: `geometry(points[S,3]) -> (sigma[S], features[S,F])` and
+    `color(features[K,F], dirs[K,3]) -> rgb[K,3]`."""
+
+    geometry: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+    color: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass
 class Rendered:
     """Per-ray render outputs; `weights` is per sample for render_packed and empty for round-based rendering."""
 
@@ -81,13 +90,21 @@ def visible_samples(density_fn: DensityFn, origins: torch.Tensor, dirs: torch.Te
     if samples.n_samples == 0:
         return samples
     points, _ = sample_points(origins, dirs, samples)
-    sigma = density_fn(points).reshape(-1).to(samples.t0.dtype)
+    sigma = density_fn(points).reshape(-1)
+    return samples.select(visible_mask(sigma, samples, alpha_threshold, transmittance_threshold, transmittance_in))
+
+
+@torch.no_grad()
+def visible_mask(sigma: torch.Tensor, samples: PackedSamples, alpha_threshold: float = 1e-2,
+                 transmittance_threshold: float = 1e-4, transmittance_in: torch.Tensor | None = None) -> torch.Tensor:
+    """Which packed samples of densities `sigma` are visible (see `visible_samples`)."""
+    sigma = sigma.detach().reshape(-1).to(samples.t0.dtype)
     deltas = samples.deltas
     trans = transmittance(sigma, deltas, samples.ray_indices, samples.packed_info)
     if transmittance_in is not None:
         trans = trans * transmittance_in.to(trans.dtype)[samples.ray_indices]
     alpha = -torch.expm1(-sigma * deltas)
-    return samples.select((alpha >= alpha_threshold) & (trans >= transmittance_threshold))
+    return (alpha >= alpha_threshold) & (trans >= transmittance_threshold)
 
 
 def render_packed(
@@ -129,6 +146,7 @@ def render_rounds(
     density_fn: DensityFn | None = None,
     alpha_threshold: float = 0.0,
     view_dirs: torch.Tensor | None = None,
+    split_field: SplitField | None = None,
 ) -> Rendered:
     """Inference render that marches in rounds and drops finished rays (no gradients).
 
@@ -142,6 +160,9 @@ def render_rounds(
     colour, then only samples with alpha >= `alpha_threshold` before the transmittance, carried over from
     earlier rounds, falls below the threshold) and evaluates the full field on those only.
     `view_dirs` [R,3]: the directions the field sees, when the rays are marched in a warped space.
+    With `split_field` (a field in two halves), each round evaluates the geometry half once on
+    every marched sample and the colour half on the visible ones only: the same pixels as
+    `density_fn` + `field_fn`, without encoding the visible samples twice.
     """
     n_rays = origins.shape[0]
     t_cur = torch.as_tensor(t_near, dtype=torch.float32).expand(n_rays).clone()
@@ -157,13 +178,16 @@ def render_rounds(
         o, d = origins[alive], dirs[alive]
         samples = march_fn(o, d, t_cur[alive], t_far[alive], k)
         counts = samples.packed_info[:, 1]
-        shaded = samples
-        if density_fn is not None and samples.n_samples:
+        shaded, shade_fn = samples, field_fn
+        vd = None if view_dirs is None else view_dirs[alive]
+        if split_field is not None and samples.n_samples:
+            shaded, shade_fn = _shade_visible(split_field, o, d, vd, samples, alpha_threshold, transmittance_threshold,
+                                              trans[alive])
+        elif density_fn is not None and samples.n_samples:
             shaded = visible_samples(density_fn, o, d, samples, alpha_threshold=alpha_threshold,
                                      transmittance_threshold=transmittance_threshold, transmittance_in=trans[alive])
         if shaded.n_samples:
-            out = render_packed(field_fn, o, d, shaded, transmittance_threshold=0.0,
-                                view_dirs=None if view_dirs is None else view_dirs[alive])
+            out = render_packed(shade_fn, o, d, shaded, transmittance_threshold=0.0, view_dirs=vd)
             t_alive = trans[alive]
             rgb[alive] += t_alive[:, None] * out.rgb
             depth[alive] += t_alive * out.depth
@@ -175,3 +199,17 @@ def render_rounds(
         alive = alive[keep]
     opacity = 1.0 - trans
     return Rendered(_with_background(rgb, opacity, background), opacity, depth, origins.new_zeros(0), total)
+
+
+def _shade_visible(split_field: SplitField, origins, dirs, view_dirs, samples: PackedSamples, alpha_threshold: float,
+                   transmittance_threshold: float, transmittance_in: torch.Tensor) -> tuple[PackedSamples, FieldFn]:
+    """(the visible samples, a field_fn that returns their precomputed densities and colours)."""
+    points, ray_dirs = sample_points(origins, dirs, samples, view_dirs)
+    sigma, features = split_field.geometry(points)
+    keep = visible_mask(sigma, samples, alpha_threshold, transmittance_threshold, transmittance_in)
+    sigma, rgb = sigma.reshape(-1)[keep], split_field.color(features[keep], ray_dirs[keep])
+
+    def precomputed(points, dirs):
+        return sigma, rgb
+
+    return samples.select(keep), precomputed

@@ -29,12 +29,13 @@ from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Scene
 from ngpkit.distributed import current as current_comm
 from ngpkit.distributed import shard_dataclass
+from ngpkit.errors import NgpError
 from ngpkit.fields.appearance import HELD_OUT, AppearanceEmbedding, appearance_dim_for
 from ngpkit.fields.ngp import NgpField
 from ngpkit.metrics import mse_to_psnr
 from ngpkit.ops.mlp import resolve_precision
 from ngpkit.render.losses import distortion_loss, packed_weights
-from ngpkit.render.packed import render_packed, render_rounds, visible_samples
+from ngpkit.render.packed import SplitField, render_packed, render_rounds, visible_samples
 from ngpkit.samplers.occupancy import OccupancyGrid
 from ngpkit.tasks.config import Loop, Optim, SceneData, alias
 from ngpkit.tasks.protocol import RenderOutput, StepOutput
@@ -80,9 +81,11 @@ class NgpSampler:
     target_samples: int | None = None
     """Samples per step that the differentiable pass sees (after compaction); the ray count adapts
     toward it. None: 2^18 on a GPU, 2^16 on a CPU."""
-    compact: bool = True
+    compact: bool | None = None
     """Two-pass training march: densities of every marched sample without gradients, then the
-    differentiable pass on the samples that matter only (alpha and transmittance thresholds)."""
+    differentiable pass on the samples that matter only (alpha and transmittance thresholds).
+    None: on for object scenes (lego 3 min: +1 dB), off for real captures (fern 3 min: 21.0 dB
+    off, 19.5 on)."""
     alpha_threshold: float = 1e-2
     """Training: drop samples whose alpha is below this (with compact), from the end of the grid's
     warm-up on (at initialisation every alpha is about 2e-3)."""
@@ -111,6 +114,9 @@ class NgpSampler:
     """Step growth with distance; None: 0 for object scenes, 1/256 otherwise."""
     max_samples_per_ray: int = 1024
     """Cap on samples per ray."""
+    ndc: bool | None = None
+    """March in NeRF's NDC (forward-facing scenes only); None: for forward-facing scenes. False
+    bounds them by the training frusta instead."""
     distortion: float | None = None
     """Weight of mip-NeRF 360's distortion loss on the training weights (`ngpkit.render.losses`),
     which clears semi-transparent fog; None: 1e-3 for real captures (forward-facing, unbounded), 0 for objects."""
@@ -152,12 +158,19 @@ PRESETS: dict[str, dict] = {
 }
 
 
-def n_cascades_for(scene: Scene) -> int:
+def uses_ndc(scene: Scene, ndc: bool | None = None) -> bool:
+    """Whether Instant-NGP marches `scene` in NDC (`NgpSampler.ndc`): forward-facing scenes by default."""
+    if ndc and not scene.forward_facing:
+        raise NgpError(f"{scene.root}: sampler.ndc applies to forward-facing scenes only (this one is {scene.kind})")
+    return scene.forward_facing if ndc is None else bool(ndc)
+
+
+def n_cascades_for(scene: Scene, ndc: bool | None = None) -> int:
     """One cascade per power of two of the scene's extent (cascade 0 is the unit cube): the stated
     one (`Scene.extent_scale`), else for a subject in real surroundings what holds the cameras
     and the far bounds (`surround_extent`, up to 16), else 1; 1 for forward-facing scenes (NDC
     is bounded)."""
-    if scene.forward_facing:
+    if uses_ndc(scene, ndc):
         return 1
     extent = scene.extent_scale
     if extent is None and scene.kind == "unbounded":
@@ -166,6 +179,11 @@ def n_cascades_for(scene: Scene) -> int:
 
 
 class NgpTask(RadianceTask):
+    # Rays per rendering chunk: with render_rounds' 2^18 samples a round, each ray first marches
+    # 4 samples (most rays of an object end within a few), not 32 of which most lie behind the
+    # surface; memory stays bounded by the round.
+    chunk = 1 << 16
+
     def __init__(self, scene: Scene, config: NgpConfig, device: torch.device):
         super().__init__(scene, device, normalize_dirs=True)
         self.config = config
@@ -176,10 +194,11 @@ class NgpTask(RadianceTask):
         self.distortion = sampler.distortion if sampler.distortion is not None else (
             0.0 if scene.kind == "object" else 1e-3)
         # (NDC steps already grow with distance)
-        self.ndc = scene.forward_facing
+        self.ndc = uses_ndc(scene, sampler.ndc)
+        self.compact = sampler.compact if sampler.compact is not None else scene.kind == "object"
         self.cone_angle = sampler.cone_angle if sampler.cone_angle is not None else (
             0.0 if scene.kind == "object" or self.ndc else 1 / 256)
-        n_cascades = n_cascades_for(scene)
+        n_cascades = n_cascades_for(scene, sampler.ndc)
         self.grid = OccupancyGrid(torch.tensor([[0.0] * 3, [1.0] * 3]), n_cascades=n_cascades,
                                   resolution=sampler.grid_resolution, decay=sampler.grid_decay,
                                   threshold=sampler.grid_threshold, warmup_steps=sampler.grid_warmup,
@@ -310,13 +329,22 @@ class NgpTask(RadianceTask):
         out = render_rounds(self._field_fn, march_fn, origins, dirs, t_near, t_far,
                             background=torch.tensor(render_color(self.scene.background)),
                             max_samples_per_ray=sampler.max_samples_per_ray, density_fn=self._density_fn,
-                            alpha_threshold=sampler.render_alpha_threshold, view_dirs=view_dirs)
+                            alpha_threshold=sampler.render_alpha_threshold, view_dirs=view_dirs,
+                            split_field=SplitField(self._geometry_fn, self._color_fn))
         depth = out.depth
         if self.ndc:  # expected NDC parameter -> distance along the world ray
             opacity = out.opacity.clamp_min(1e-10)
             t_ndc = depth / opacity / self._ndc_length(world_o, world_d)
             depth = ndc_to_distance(t_ndc, world_o, world_d, near=1.0) * out.opacity
         return RenderOutput(rgb=out.rgb, depth=depth, opacity=out.opacity)
+
+    def _geometry_fn(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        sigma, features = self.field.geometry(points.to(self.device))
+        return sigma.float().cpu(), features
+
+    def _color_fn(self, features: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        appearance = self.appearance.held_out(features.shape[0]) if self.appearance is not None else None
+        return self.field.color(features, dirs.to(self.device), appearance).cpu()
 
     def _ndc_length(self, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
         """|d| of the unit-cube NDC rays: the marched t at NDC parameter 1."""
@@ -346,7 +374,7 @@ class NgpTask(RadianceTask):
             origins, dirs, t_near, t_far, view_dirs = self._marched_rays(batch.origins, batch.directions)
             samples = self._march(origins, dirs, jitter, t_near=t_near, t_far=t_far)
         marched = samples.n_samples
-        if sampler.compact:
+        if self.compact:
             with record_function("density pass"):
                 alpha_threshold = sampler.alpha_threshold if step >= sampler.grid_warmup else 0.0
                 samples = visible_samples(self._density_fn, origins, dirs, samples, alpha_threshold=alpha_threshold)

@@ -54,14 +54,14 @@ def load_radiance_scene(config) -> Any:
 
 
 def _radiance(name: str, summary: str, module: str, config_cls: str, task_cls: str,
-              normalization: Callable[[Any], Any]) -> Callable[[], Method]:
+              normalization: Callable[[Any, Any], Any]) -> Callable[[], Method]:
     def factory() -> Method:
         import importlib
 
         mod = importlib.import_module(module)
 
         def frame(config, scene) -> dict:
-            return {"normalization": normalization(scene).to_dict()}
+            return {"normalization": normalization(scene, config).to_dict()}
 
         def build(config, scene, frame_info: dict, device: torch.device):
             from ngpkit.cameras import Normalization
@@ -78,18 +78,20 @@ def _radiance(name: str, summary: str, module: str, config_cls: str, task_cls: s
     return factory
 
 
-def _nerf_normalization(scene):
+def _nerf_normalization(scene, config=None):
     from ngpkit.cameras import Normalization
     from ngpkit.data.normalize import forward_facing_normalization
 
     return forward_facing_normalization(scene) if scene.forward_facing else Normalization()
 
 
-def _ngp_normalization(scene):
-    """Instant-NGP's unit cube; forward-facing scenes NeRF's recentred forward-facing frame (marched in NDC)."""
+def _ngp_normalization(scene, config=None):
+    """Instant-NGP's unit cube; NeRF's recentred forward-facing frame for scenes marched in NDC."""
     from ngpkit.data.normalize import forward_facing_normalization, unit_cube_normalization
+    from ngpkit.tasks.ngp import uses_ndc
 
-    return forward_facing_normalization(scene) if scene.forward_facing else unit_cube_normalization(scene)
+    ndc = uses_ndc(scene, None if config is None else config.sampler.ndc)
+    return forward_facing_normalization(scene) if ndc else unit_cube_normalization(scene)
 
 
 # --- image and SDF fitting --------------------------------------------------------------------

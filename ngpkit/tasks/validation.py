@@ -178,6 +178,7 @@ RULES: dict[str, Rule] = {
     "max_rays": at_least(1),
     "random_background": ANY,
     "compact": ANY,
+    "ndc": ANY,
     "alpha_threshold": between(0, 1, open_high=True),
     "render_alpha_threshold": between(0, 1, open_high=True),
     "distortion": at_least(0),
