@@ -1,4 +1,4 @@
-"""Instant-NGP on forward-facing scenes marches NeRF's NDC mapped onto the unit cube: the marched
+"""Instant-NGP on forward-facing scenes with `sampler.ndc` marches NeRF's NDC mapped onto the unit cube: the marched
 points are the NDC images of the world points, a known surface renders at its world distance,
 and the colour sees the world directions."""
 
@@ -25,8 +25,14 @@ def forward_scene(n: int = 3, size: int = 16) -> Scene:
                  near=np.full(n, 1.0), far=np.full(n, 20.0), kind="forward-facing", extent_scale=None)
 
 
+def ndc_config() -> NgpConfig:
+    config = NgpConfig()
+    config.sampler.ndc = True
+    return config
+
+
 def test_marched_points_are_the_ndc_images_of_the_world_points():
-    task = NgpTask(forward_scene(), NgpConfig(), torch.device("cpu"))
+    task = NgpTask(forward_scene(), ndc_config(), torch.device("cpu"))
     assert task.ndc and task.grid.meta.n_cascades == 1 and task.cone_angle == 0.0
     g = torch.Generator().manual_seed(0)
     origins = torch.randn(64, 3, generator=g) * 0.1
@@ -50,7 +56,7 @@ def test_marched_points_are_the_ndc_images_of_the_world_points():
 
 
 def test_a_wall_renders_at_its_world_distance():
-    task = NgpTask(forward_scene(), NgpConfig(), torch.device("cpu"))
+    task = NgpTask(forward_scene(), ndc_config(), torch.device("cpu"))
     wall_z = -6.0  # a plane at world z = -6 (grid z = 1 + 1 / z, so world z = 1 / (grid z - 1))
 
     def density(points):
@@ -74,6 +80,6 @@ def test_a_wall_renders_at_its_world_distance():
 
 
 def test_points_before_the_near_plane_have_no_density():
-    task = NgpTask(forward_scene(), NgpConfig(), torch.device("cpu"))
+    task = NgpTask(forward_scene(), ndc_config(), torch.device("cpu"))
     sigma, _ = task.query(torch.tensor([[0.0, 0.0, -0.5], [0.0, 0.0, -3.0]]), torch.tensor([[0.0, 0.0, -1.0]] * 2))
     assert float(sigma[0]) == 0.0

@@ -1,6 +1,6 @@
 """How Instant-NGP bounds each scene kind: a subject in real surroundings gets an inner cube at
 the subject (cameras outside it, as in instant-ngp's frame) and cascades out to the far bounds;
-a stated extent wins; forward-facing scenes march NDC in one cascade."""
+a stated extent wins; forward-facing scenes are bounded by their frusta (or NDC) in one cascade."""
 
 from __future__ import annotations
 
@@ -59,8 +59,7 @@ def test_a_stated_extent_wins_and_object_scenes_keep_theirs():
 
 def test_forward_facing_scenes_have_one_cascade():
     scene = surround_scene(kind="forward-facing")
-    assert n_cascades_for(scene) == 1
-    assert torch.is_tensor(scene.cameras.c2w)
+    assert n_cascades_for(scene) == 1 and n_cascades_for(scene, ndc=True) == 1
 
 
 def test_ndc_and_compaction_follow_the_kind_unless_set():
@@ -68,7 +67,7 @@ def test_ndc_and_compaction_follow_the_kind_unless_set():
     from ngpkit.tasks.ngp import NgpConfig, NgpTask, uses_ndc
 
     forward = surround_scene(kind="forward-facing")
-    assert uses_ndc(forward) and not uses_ndc(forward, False)
+    assert uses_ndc(forward, True) and not uses_ndc(forward)
     with pytest.raises(NgpError, match="forward-facing scenes only"):
         uses_ndc(surround_scene(), True)
     config = NgpConfig()
@@ -76,6 +75,8 @@ def test_ndc_and_compaction_follow_the_kind_unless_set():
     assert task.compact and not task.ndc and task.distortion == 0.0
     task = NgpTask(normalized(surround_scene()), config, torch.device("cpu"))
     assert not task.compact and not task.ndc and task.distortion > 0 and task.cone_angle > 0
-    config.sampler.ndc, config.sampler.compact = False, True
-    task = NgpTask(normalized(forward), config, torch.device("cpu"))  # frusta-bounded, as before NDC
-    assert not task.ndc and task.compact and task.grid.meta.n_cascades == 1
+    task = NgpTask(normalized(forward), config, torch.device("cpu"))  # bounded by the training frusta
+    assert not task.ndc and not task.compact and task.grid.meta.n_cascades == 1 and task.cone_angle > 0
+    config.sampler.ndc, config.sampler.compact = True, True
+    task = NgpTask(normalized(forward), config, torch.device("cpu"))
+    assert task.ndc and task.compact and task.grid.meta.n_cascades == 1 and task.cone_angle == 0.0

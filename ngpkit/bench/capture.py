@@ -185,6 +185,9 @@ def train_child(data: Path, storage: list[str], steps: int, out: Path, warmup: i
         return result
 
     task.train_step = timed_step
+    # no validation: a full-resolution render of a model this young marches every cell of every
+    # cascade (minutes per 1080p view) and says nothing about the pixel reads measured here
+    session.trainer.validator = lambda step, out_dir: {}
     summary = session.fit()
     # Throughput of whole steps (sampling, forward, backward, Adam) from step `warmup` on, once the
     # ray count has adapted: the rays of steps warmup..n-2 over the time from their first start to
@@ -195,7 +198,7 @@ def train_child(data: Path, storage: list[str], steps: int, out: Path, warmup: i
             "train_views": int(len(task.scene.train_indices())), "steps": int(summary["step"]),
             "load_seconds": round(load_seconds, 2), "train_seconds": round(session.trainer.train_seconds, 2),
             "timed_steps": len(starts) - 1 - first, "rays_per_step": sum(rays[first:-1]) / (len(starts) - 1 - first),
-            "rays_per_s": rays_per_s, "val_psnr": summary.get("psnr"),
+            "rays_per_s": rays_per_s,
             "peak_rss_gb_after_load": round(rss_loaded, 3),
             "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)}
 

@@ -2,10 +2,10 @@
 
 The scene is normalised into the unit cube (`ngpkit.data.normalize.unit_cube_normalization`:
 an object in [-1.5, 1.5]^3 becomes x / 3 + 0.5; scenes that state a larger extent get one occupancy cascade
-per power of two of it). Forward-facing scenes are marched in NeRF's NDC instead (the recentred forward-facing frame,
-`forward_facing_normalization`): the cube [-1, 1]^3 of NDC, mapped onto the unit cube, holds
-everything from the near plane to infinity, with steps linear in disparity (docs/design.md,
-"Scene kinds"). Each step marches a batch of rays through the cascaded occupancy grid
+per power of two of it). Forward-facing scenes are bounded by the box of the training frusta, or with `sampler.ndc`
+marched in NeRF's NDC (the recentred forward-facing frame, `forward_facing_normalization`): the
+cube [-1, 1]^3 of NDC, mapped onto the unit cube, holds everything from the near plane to
+infinity, with steps linear in disparity (docs/design.md, "Scene kinds in Instant-NGP"). Each step marches a batch of rays through the cascaded occupancy grid
 into packed samples, renders them with the packed renderer, and takes an L2 loss against the
 pixels under the scene's background rule (a random colour per ray for RGBA data by default). The
 ray count adapts each step toward a target number of samples.
@@ -114,9 +114,9 @@ class NgpSampler:
     """Step growth with distance; None: 0 for object scenes, 1/256 otherwise."""
     max_samples_per_ray: int = 1024
     """Cap on samples per ray."""
-    ndc: bool | None = None
-    """March in NeRF's NDC (forward-facing scenes only); None: for forward-facing scenes. False
-    bounds them by the training frusta instead."""
+    ndc: bool = False
+    """March forward-facing scenes in NeRF's NDC instead of the box of the training frusta (fern,
+    3 minutes: 20.75 dB in NDC, 23.22 in the frusta box, at 1/4 resolution)."""
     distortion: float | None = None
     """Weight of mip-NeRF 360's distortion loss on the training weights (`ngpkit.render.losses`),
     which clears semi-transparent fog; None: 1e-3 for real captures (forward-facing, unbounded), 0 for objects."""
@@ -158,14 +158,14 @@ PRESETS: dict[str, dict] = {
 }
 
 
-def uses_ndc(scene: Scene, ndc: bool | None = None) -> bool:
-    """Whether Instant-NGP marches `scene` in NDC (`NgpSampler.ndc`): forward-facing scenes by default."""
+def uses_ndc(scene: Scene, ndc: bool = False) -> bool:
+    """Whether Instant-NGP marches `scene` in NDC (`NgpSampler.ndc`, forward-facing scenes only)."""
     if ndc and not scene.forward_facing:
         raise NgpError(f"{scene.root}: sampler.ndc applies to forward-facing scenes only (this one is {scene.kind})")
-    return scene.forward_facing if ndc is None else bool(ndc)
+    return bool(ndc)
 
 
-def n_cascades_for(scene: Scene, ndc: bool | None = None) -> int:
+def n_cascades_for(scene: Scene, ndc: bool = False) -> int:
     """One cascade per power of two of the scene's extent (cascade 0 is the unit cube): the stated
     one (`Scene.extent_scale`), else for a subject in real surroundings what holds the cameras
     and the far bounds (`surround_extent`, up to 16), else 1; 1 for forward-facing scenes (NDC

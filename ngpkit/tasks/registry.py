@@ -90,7 +90,7 @@ def _ngp_normalization(scene, config=None):
     from ngpkit.data.normalize import forward_facing_normalization, unit_cube_normalization
     from ngpkit.tasks.ngp import uses_ndc
 
-    ndc = uses_ndc(scene, None if config is None else config.sampler.ndc)
+    ndc = uses_ndc(scene, False if config is None else config.sampler.ndc)
     return forward_facing_normalization(scene) if ndc else unit_cube_normalization(scene)
 
 
