@@ -21,7 +21,6 @@ import json
 import math
 import os
 import resource
-import subprocess
 import sys
 import tempfile
 import time
@@ -30,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from ngpkit.bench.child import report, run_json_child
 
 CENTER = np.array([0.5, 0.5, 0.5])  # the scene frame of instant-ngp files with scale 1, offset 0
 OBJECT_RADIUS, BACKDROP_RADIUS, CAMERA_RADIUS = 0.3, 1.6, 0.9
@@ -207,10 +208,7 @@ def run_child(data: Path, storage: list[str], steps: int, warmup: int = 50) -> d
     with tempfile.TemporaryDirectory(prefix="ngp-capture-run-") as tmp:
         cmd = [sys.executable, "-m", "ngpkit.bench.capture", "--child", str(data), "--steps", str(steps),
                "--warmup", str(warmup), "--out", tmp, "--", *storage]
-        done = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    if done.returncode != 0:
-        raise SystemExit(f"training run failed ({' '.join(cmd)}):\n{done.stderr[-3000:]}")
-    result = json.loads(done.stdout.strip().splitlines()[-1])
+        result = run_json_child(cmd, "training run")
     print(f"  {result['storage']:6s} {result['views']:5d} views: {result['rays_per_s']:9.0f} rays/s "
           f"({result['rays_per_step']:.0f} rays/step), "
           f"peak RSS {result['peak_rss_gb']:.2f} GB (after loading {result['peak_rss_gb_after_load']:.2f}), "
@@ -256,11 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  cache / in-memory rays/s: {results['cache_vs_memory_rays']:.3f}", flush=True)
     print(f"every frame ({args.frames}) from the cache:", flush=True)
     results["full"] = run_child(transforms, ["--cache-dir", str(cache)], args.steps, args.warmup)
-    print(json.dumps(results, indent=2))
-    if args.json:
-        from ngpkit.runio import write_json
-
-        write_json(args.json, results)
+    report(results, args.json)
     return 0
 
 

@@ -16,13 +16,14 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from ngpkit.bench.child import report, run_json_child
 
 PERIODS = (4, 9, 19, 41, 89, 193, 419, 911, 1979, 4297, 8192)  # px, roughly doubling
 
@@ -139,15 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="ngp-gigapixel-run-") as tmp:
         cmd = [sys.executable, "-m", "ngpkit.bench.gigapixel", "--child", str(image), "--work", str(args.work),
                "--max-minutes", str(args.max_minutes), "--crops", str(args.crops), "--out", tmp]
-        done = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    if done.returncode != 0:
-        raise SystemExit(f"fit failed ({' '.join(cmd)}):\n{done.stderr[-3000:]}")
-    results = json.loads(done.stdout.strip().splitlines()[-1])
-    print(json.dumps(results, indent=2))
-    if args.json:
-        from ngpkit.runio import write_json
-
-        write_json(args.json, results)
+        results = run_json_child(cmd, "fit")
+    report(results, args.json)
     return 0
 
 
