@@ -106,7 +106,10 @@ def test_kill_9_loses_at_most_checkpoint_minutes_of_training(scene, tmp_path):
     logged = records(run)[-1]
     step_seconds = max(b["train_seconds"] - a["train_seconds"] for a, b in zip(records(run), records(run)[1:]))
     lost = logged["train_seconds"] - saved["train_seconds"]
-    assert 0.0 <= lost <= minutes * 60 + 2 * step_seconds + 0.5, (lost, step_seconds)  # + a step and a save
+    # The kill may fall between a save and that step's log line: the checkpoint is then at most a
+    # step ahead of the log (nothing lost). Otherwise at most the interval, a step and a save are lost.
+    assert -(step_seconds + 0.5) <= lost <= minutes * 60 + 2 * step_seconds + 0.5, (lost, step_seconds)
+    assert saved["step"] <= logged["step"] + 1
 
     stale = run / ".checkpoint.pt.x8k2qv.tmp"  # what a kill during a save leaves
     stale.write_bytes(b"\0" * 4096)

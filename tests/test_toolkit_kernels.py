@@ -63,7 +63,10 @@ def checkout(root: Path, header: str = "// v1\n") -> Path:
 def run_workers(tmp_path: Path, names: list[str]) -> dict[str, tuple[dict, str]]:
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
-    env = {**os.environ, "NGPKIT_CACHE": str(tmp_path / "cache")}
+    # The worker imports this checkout's ngpkit whether or not it is installed.
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "NGPKIT_CACHE": str(tmp_path / "cache"),
+           "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
     env.pop("NGPKIT_NO_NATIVE", None)
     procs = {n: subprocess.Popen([sys.executable, str(script), str(tmp_path), n, str(checkout(tmp_path / f"src_{n}")),
                                   ",".join(names)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
