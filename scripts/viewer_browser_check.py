@@ -97,6 +97,21 @@ def agreement(shot: np.ndarray, frame: np.ndarray) -> float:
     return float((diff < 24).mean())
 
 
+def settled_shot(driver, frame: np.ndarray, timeout: float, enough: float = 0.85):
+    """(screenshot, canvas element, agreement) once the canvas shows `frame` on `enough` of its
+    pixels, or the best screenshot of `timeout` seconds: software WebGL under load paints seconds
+    after a frame arrives."""
+    deadline = time.monotonic() + timeout
+    best = None
+    while best is None or (best[2] < enough and time.monotonic() < deadline):
+        shot, canvas = canvas_shot(driver)
+        match = agreement(shot, frame)
+        if best is None or match > best[2]:
+            best = (shot, canvas, match)
+        time.sleep(0.25)
+    return best
+
+
 def discrimination(shot: np.ndarray, frame: np.ndarray, other: np.ndarray) -> tuple[float, float, float]:
     """On the canvas pixels where `frame` and `other` differ (by over 48 / 255), the fractions that
     show `frame` and that show `other`, and the share of such pixels."""
@@ -183,14 +198,21 @@ def check(run_dir: Path, timeout: float = 90.0, shots: Path | None = None) -> li
         wait_for(lambda: button(driver, "Resume training"), timeout, "the Resume button")
         log.append(f"paused at step {held}: no step in 2 s")
 
-        # 1. the page shows the rendered frame
-        first = wait_for(full_frame, timeout, "the first full frame")
-        time.sleep(1.0)  # the page draws it
-        first = full_frame()
-        shot, canvas = canvas_shot(driver)
+        # 1. the page shows the rendered frame (with the cameras and box, drawn over it, hidden)
+        driver.find_element("xpath", "//label[normalize-space(.)='Show cameras and box']").click()
+        wait_for(lambda: viewer.box is None or not viewer.box.visible, timeout, "the overlays to hide")
+        log.append(f"overlays hidden: {sum(not h.visible for _, h in viewer.frustums)} of {len(viewer.frustums)} frustums")
+        def settled_full_frame():
+            # the frame the page shows once no new one comes (one may still be in flight from
+            # the weights at the pause): a full frame, and none sent in the 1.5 s after it
+            sent = worker.frames_sent
+            time.sleep(1.5)
+            return full_frame() if worker.frames_sent == sent else None
+
+        first = wait_for(settled_full_frame, timeout, "the first full frame, and no newer one")
         std = float(first.image.std())
         assert std > 3.0, f"the rendered frame is flat (std {std:.1f})"
-        match_first = agreement(shot, first.image)
+        shot, canvas, match_first = settled_shot(driver, first.image, timeout)
         log.append(f"first frame {first.image.shape[1]}x{first.image.shape[0]}; canvas {shot.shape[1]}x{shot.shape[0]}; "
                    f"{100 * match_first:.0f}% of the canvas shows it")
         assert match_first > 0.4, f"the canvas does not show the rendered frame ({100 * match_first:.0f}% agree)"
@@ -217,7 +239,7 @@ def check(run_dir: Path, timeout: float = 90.0, shots: Path | None = None) -> li
         sent = list(worker.sent)[sent_before:]
         previews = [s for s in sent if not s[3]]
         angle = rotation_deg(second.view.c2w, first.view.c2w)
-        shot2, _ = canvas_shot(driver)
+        shot2, _, _ = settled_shot(driver, second.image, timeout)
         match_new, match_old = agreement(shot2, second.image), agreement(shot2, first.image)
         change = float(np.abs(shot2.astype(np.float64) - shot).mean())
         log.append(f"drag turned the camera {angle:.1f} deg: {len(previews)} coarse while dragging "
@@ -260,6 +282,8 @@ def check(run_dir: Path, timeout: float = 90.0, shots: Path | None = None) -> li
         log.append(f"resumed: step {resumed} -> {trainer.step}")
         errors = [e for e in (driver.get_log("browser") or []) if e.get("level") == "SEVERE"]
         assert not errors, f"the page logged errors: {errors[:3]}"
+    except AssertionError as exc:  # what was measured up to the failure, to read in a CI log
+        raise AssertionError("\n".join([str(exc), *log])) from None
     finally:
         trainer.config.steps = trainer.step  # ends the training loop at its next check
         trainer.pause.clear()

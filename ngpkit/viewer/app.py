@@ -157,6 +157,12 @@ class Viewer:
         self.box = add_scene_box(server, self.scene.aabb)
         self.points = add_sparse_points(server, self.scene, point_size=0.1 * frustum_scale(rig))
 
+    def show_overlays(self, visible: bool) -> None:
+        """Show or hide what is drawn over the render: training frustums, scene box, sparse points."""
+        for handle in [*(h for _, h in self.frustums or []), self.box, self.points]:
+            if handle is not None:
+                handle.visible = visible
+
     def _load_thumbnails(self) -> None:
         try:
             images = self.thumbnails()
@@ -173,6 +179,9 @@ class Viewer:
         server.gui.add_markdown(f"**{what}**  \ndrag to orbit · click a camera to look through it" if what else
                                 "drag to orbit · click a camera to look through it")
         add_render_controls(server, self.worker)
+        overlays = server.gui.add_checkbox("Show cameras and box", initial_value=True,
+                                           hint="training cameras, the scene box and sparse points")
+        overlays.on_update(lambda _: self.show_overlays(overlays.value))
         if self.trainer is not None:
             self.training = TrainingPanel(server, self.trainer, self.run_dir, self.worker)
         self.editor = PathEditor(server, self.rig, self.run_dir, frustum_scale(self.rig))
