@@ -155,6 +155,33 @@ def test_state_dict_roundtrip():
     assert torch.equal(a.bitfield, b.bitfield) and torch.equal(a.density, b.density)
 
 
+def test_occupied_box_encloses_exactly_the_occupied_cells():
+    grid = OccupancyGrid(CUBE, n_cascades=2, resolution=16)
+    assert torch.allclose(grid.occupied_box(), torch.tensor([[-2.0] * 3, [2.0] * 3]))  # all occupied at first
+    occupancy = torch.zeros(2, 16, 16, 16, dtype=torch.bool)
+    occupancy[0, 3, 5, 7] = occupancy[0, 9, 6, 8] = True  # cascade 0 covers [-1, 1]^3 in cells of 1/8
+    grid.occupancy.copy_(occupancy.reshape(-1))
+    lo, hi = grid.occupied_box()
+    assert torch.allclose(lo, torch.tensor([3, 5, 7]) / 8 - 1.0) and torch.allclose(hi, torch.tensor([10, 7, 9]) / 8 - 1.0)
+    occupancy[1, 0, 15, 2] = True  # cascade 1: [-2, 2]^3 in cells of 1/4
+    grid.occupancy.copy_(occupancy.reshape(-1))
+    lo, hi = grid.occupied_box()
+    assert torch.allclose(lo, torch.tensor([-2.0, 5 / 8 - 1, -1.5])) and torch.allclose(hi, torch.tensor([10 / 8 - 1, 2.0, 9 / 8 - 1]))
+    grid.occupancy.zero_()
+    assert grid.occupied_box() is None
+
+
+def test_block_radius_follows_the_bitfield():
+    grid = OccupancyGrid(CUBE, n_cascades=1, resolution=32)
+    assert int(grid.block_radius().max()) == 0  # all occupied at first
+    grid.update(0, ball_density(0.2, center=(0.5, 0.5, 0.5)), force=True)
+    radius = grid.block_radius()
+    assert int(radius.max()) >= 2 and int((radius == 0).sum()) >= 1
+    b = OccupancyGrid(CUBE, n_cascades=1, resolution=32)
+    b.load_state_dict(grid.state_dict())
+    assert torch.equal(b.block_radius(), radius)  # recomputed after the load
+
+
 def test_bad_arguments():
     with pytest.raises(NgpError, match="decay"):
         OccupancyGrid(CUBE, decay=1.5)

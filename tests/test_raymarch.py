@@ -9,7 +9,7 @@ import torch
 
 from ngpkit.errors import NgpError
 from ngpkit.ops import set_backend
-from ngpkit.ops.raymarch import GridMeta, PackedSamples, march_rays
+from ngpkit.ops.raymarch import GridMeta, PackedSamples, block_radius, march_rays
 from ngpkit.samplers.occupancy import pack_bits
 
 AABB = torch.tensor([[-1.5, -1.0, -1.5], [1.5, 1.0, 1.5]])
@@ -134,18 +134,16 @@ def test_cone_angle_steps_grow_with_t(backend):
     assert float((out.t1 - out.t0).max()) == pytest.approx(max_step, abs=4e-6)  # ray 0 reaches the clamp
 
 
-def test_skipping_matches_brute_force(backend):
-    """Samples are exactly the steps whose midpoints fall in occupied cells (up to rounding at cell faces)."""
-    res = 32
-    meta = GridMeta.from_aabb(AABB, 1, res)
-    origins, dirs, t_near, t_far, g = _rays(150, seed=5)
-    occ = torch.rand(meta.n_cells, generator=g) < 0.15
-    out = march_rays(origins, dirs, t_near, t_far, pack_bits(occ), meta)
+def _compare_with_brute_force(out: PackedSamples, origins, dirs, t_near, t_far, occ, meta: GridMeta) -> tuple[int, int, int]:
+    """(emitted, expected, differing) lattice steps over all rays, where expected are the steps whose
+    midpoints fall in occupied cells of a single-cascade grid; asserts per ray that they differ only
+    by rounding at cell faces."""
+    res = meta.resolution
     min_step = torch.tensor(meta.default_steps()[0], dtype=torch.float32).double()
     lo, hi = AABB[0].double(), AABB[1].double()
     t_in, t_out = _box_interval(origins.double(), dirs.double(), lo, hi)
-    emitted, expected = 0, 0
-    for r in range(150):
+    emitted, expected, differ = 0, 0, 0
+    for r in range(len(origins)):
         ts, te = max(t_near[r].item(), t_in[r].item()), min(t_far[r].item(), t_out[r].item())
         if ts >= te:
             continue
@@ -160,9 +158,18 @@ def test_skipping_matches_brute_force(backend):
         s, c = out.packed_info[r].tolist()
         got = set(torch.round(out.t0[s : s + c].double() / min_step).long().tolist())
         want = set(torch.round(t0[hit] / min_step).long().tolist())
-        emitted += len(got)
-        expected += len(want)
+        emitted, expected, differ = emitted + len(got), expected + len(want), differ + len(got ^ want)
         assert len(got ^ want) <= 2 + len(want) // 50, r  # only face-rounding differences
+    return emitted, expected, differ
+
+
+def test_skipping_matches_brute_force(backend):
+    """Samples are exactly the steps whose midpoints fall in occupied cells (up to rounding at cell faces)."""
+    meta = GridMeta.from_aabb(AABB, 1, 32)
+    origins, dirs, t_near, t_far, g = _rays(150, seed=5)
+    occ = torch.rand(meta.n_cells, generator=g) < 0.15
+    out = march_rays(origins, dirs, t_near, t_far, pack_bits(occ), meta)
+    emitted, expected, _ = _compare_with_brute_force(out, origins, dirs, t_near, t_far, occ, meta)
     assert expected > 1000 and abs(emitted - expected) <= expected // 100
 
 
@@ -197,3 +204,77 @@ def test_invalid_arguments():
         GridMeta.from_aabb(AABB, 1, 30)
     with pytest.raises(NgpError, match="aabb"):
         GridMeta.from_aabb(torch.tensor([[1.0, 0, 0], [0.0, 1, 1]]), 1, 16)
+
+
+def _clustered_bits(meta: GridMeta, g: torch.Generator, n_clusters: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+    """(occupancy [K res^3], its bitfield): a few small occupied clusters in each cascade and wide
+    empty space between them, where the marcher skips whole cubes of blocks."""
+    k, res = meta.n_cascades, meta.resolution
+    occ = torch.zeros(k, res, res, res, dtype=torch.bool)
+    for c in range(k):
+        for _ in range(n_clusters):
+            x, y, z = torch.randint(0, res - 6, (3,), generator=g).tolist()
+            occ[c, x : x + 6, y : y + 6, z : z + 6] = torch.rand(6, 6, 6, generator=g) < 0.6
+    occ = occ.reshape(-1)
+    return occ, pack_bits(occ)
+
+
+def _aim_at_occupied(origins: torch.Tensor, dirs: torch.Tensor, occ: torch.Tensor, meta: GridMeta,
+                     g: torch.Generator) -> torch.Tensor:
+    """`dirs` with every other ray turned towards a random occupied cell of cascade 0."""
+    res = meta.resolution
+    cells = occ[: res**3].nonzero().squeeze(1)
+    pick = cells[torch.randint(0, len(cells), (len(origins) // 2,), generator=g)]
+    ijk = torch.stack([pick // (res * res), (pick // res) % res, pick % res], 1).float() + 0.5
+    target = AABB[0] + ijk / res * (AABB[1] - AABB[0])
+    dirs = dirs.clone()
+    dirs[: len(pick)] = torch.nn.functional.normalize(target - origins[: len(pick)], dim=1)
+    return dirs
+
+
+def test_block_radius_is_the_empty_cube_around_each_block():
+    """0 for blocks with an occupied cell, else 1 + r for the largest empty cube of blocks within r,
+    which for inner cascades also stays inside the grid (brute force over every block)."""
+    g = torch.Generator().manual_seed(3)
+    for n_cascades in (1, 3):
+        meta = GridMeta.from_aabb(AABB, n_cascades, 48)
+        occ, bits = _clustered_bits(meta, g, n_clusters=2)
+        radius = block_radius(bits, meta).view(n_cascades, 6, 6, 6).long()
+        blocks = occ.view(n_cascades, 6, 8, 6, 8, 6, 8).any(dim=6).any(dim=4).any(dim=2)
+        ijk = torch.stack(torch.meshgrid(*[torch.arange(6)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        for k in range(n_cascades):
+            occupied = ijk[blocks[k].reshape(-1)]
+            for b in ijk:
+                cheb = (occupied - b).abs().amax(dim=1).min().item() if len(occupied) else 255
+                if k < n_cascades - 1:
+                    cheb = min(cheb, 1 + int(torch.minimum(b, 5 - b).min()))
+                assert radius[k, b[0], b[1], b[2]].item() == cheb, (k, b.tolist())
+        assert int(radius.max()) > 2  # some cubes span several blocks
+
+
+@pytest.mark.parametrize("n_cascades,cone", [(1, 0.0), (3, 0.0), (3, 1 / 256)])
+def test_native_matches_reference_on_sparse_grids(n_cascades, cone):
+    """Identical samples where the marcher skips cubes of several blocks at once."""
+    meta = GridMeta.from_aabb(AABB, n_cascades, 64)
+    origins, dirs, t_near, t_far, g = _rays(300, seed=40 + n_cascades)
+    occ, bits = _clustered_bits(meta, g, n_clusters=2)
+    assert int(block_radius(bits, meta).max()) > 2
+    dirs = _aim_at_occupied(origins, dirs, occ, meta, g)
+    a, b = _both(origins=origins, dirs=dirs, t_near=t_near, t_far=t_far, bitfield=bits, meta=meta, cone_angle=cone)
+    assert a.n_samples > 50
+    for x, y in zip((a.packed_info, a.ray_indices, a.t0, a.t1, a.t_resume),
+                    (b.packed_info, b.ray_indices, b.t0, b.t1, b.t_resume)):
+        assert torch.equal(x, y)
+
+
+def test_skipping_empty_cubes_matches_brute_force(backend):
+    """On a sparse grid (big empty cubes skipped at once) the samples are still exactly the lattice
+    steps whose midpoints fall in occupied cells."""
+    meta = GridMeta.from_aabb(AABB, 1, 64)
+    origins, dirs, t_near, t_far, g = _rays(400, seed=12)
+    occ, bits = _clustered_bits(meta, g, n_clusters=3)
+    assert int(block_radius(bits, meta).max()) > 2
+    dirs = _aim_at_occupied(origins, dirs, occ, meta, g)
+    out = march_rays(origins, dirs, t_near, t_far, bits, meta)
+    _, expected, differ = _compare_with_brute_force(out, origins, dirs, t_near, t_far, occ, meta)
+    assert expected > 200 and differ <= expected // 100

@@ -29,12 +29,22 @@ C3_E = 0.25 * math.sqrt(105 / _PI)  # z(x^2 - y^2)
 MAX_DEGREE = 4
 
 
-def sh_encode(dirs: torch.Tensor, degree: int = 4) -> torch.Tensor:
-    """Unit directions (..., 3) -> real SH values (..., degree**2), degree in 1..4."""
+def sh_encode(dirs: torch.Tensor, degree: int = 4, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Unit directions (..., 3) -> real SH values (..., degree**2), degree in 1..4.
+
+    `out` (N, degree**2), e.g. columns of a larger feature buffer, receives the values in place
+    (directions (N, 3) without gradients): the same numbers as the differentiable expression below,
+    without a fresh tensor per term and the final stack (which dominated the colour pass)."""
     if not 1 <= degree <= MAX_DEGREE:
         raise NgpError(f"sh_encode: degree must lie in 1..{MAX_DEGREE}, got {degree}")
     if dirs.shape[-1] != 3:
         raise NgpError(f"sh_encode: directions must end in dimension 3, got {tuple(dirs.shape)}")
+    if out is not None:
+        if dirs.dim() != 2 or out.shape != (dirs.shape[0], degree**2):
+            raise NgpError(f"sh_encode: out must be ({dirs.shape[0]}, {degree**2}), got {tuple(out.shape)}")
+        if dirs.requires_grad and torch.is_grad_enabled():
+            raise NgpError("sh_encode: out= is for directions without gradients")
+        return _sh_into(dirs, degree, out)
     x, y, z = dirs.unbind(-1)
     out = [torch.full_like(x, C0)]
     if degree > 1:
@@ -59,6 +69,39 @@ def sh_encode(dirs: torch.Tensor, degree: int = 4) -> torch.Tensor:
             -C3_A * x * (xx - 3 * yy),
         ]
     return torch.stack(out, -1)
+
+
+def _sh_into(dirs: torch.Tensor, degree: int, out: torch.Tensor) -> torch.Tensor:
+    """sh_encode's terms, each written in place into a row of a contiguous (degree**2, N) block
+    (scratch rows reused), then one transposing copy into `out`."""
+    x, y, z = dirs.to(torch.float32).t().contiguous()
+    rows = torch.empty(degree**2, dirs.shape[0], dtype=torch.float32, device=dirs.device)
+    col = list(rows)
+    col[0].fill_(C0)
+    if degree > 1:
+        torch.mul(y, -C1, out=col[1])
+        torch.mul(z, C1, out=col[2])
+        torch.mul(x, -C1, out=col[3])
+    if degree > 2:
+        xx, yy, zz = x * x, y * y, z * z
+        tmp = torch.empty_like(x)
+        torch.mul(torch.mul(x, y, out=tmp), C2_XY, out=col[4])
+        torch.mul(torch.mul(y, z, out=tmp), -C2_XY, out=col[5])
+        torch.mul(torch.sub(torch.mul(zz, 3, out=tmp), 1, out=tmp), C2_Z, out=col[6])
+        torch.mul(torch.mul(x, z, out=tmp), -C2_XY, out=col[7])
+        x2_y2 = xx - yy
+        torch.mul(x2_y2, C2_XX, out=col[8])
+    if degree > 3:
+        torch.mul(torch.mul(torch.sub(torch.mul(xx, 3, out=tmp), yy, out=tmp), y, out=tmp), -C3_A, out=col[9])
+        torch.mul(torch.mul(torch.mul(x, y, out=tmp), z, out=tmp), C3_B, out=col[10])
+        five_zz_1 = torch.sub(torch.mul(zz, 5), 1)
+        torch.mul(torch.mul(five_zz_1, y, out=tmp), -C3_C, out=col[11])
+        torch.mul(torch.mul(torch.sub(torch.mul(zz, 5, out=tmp), 3, out=tmp), z, out=tmp), C3_D, out=col[12])
+        torch.mul(torch.mul(five_zz_1, x, out=tmp), -C3_C, out=col[13])
+        torch.mul(torch.mul(x2_y2, z, out=tmp), C3_E, out=col[14])
+        torch.mul(torch.mul(torch.sub(xx, torch.mul(yy, 3, out=tmp), out=tmp), x, out=tmp), -C3_A, out=col[15])
+    out.copy_(rows.t())
+    return out
 
 
 class SHEncoding(nn.Module):

@@ -104,10 +104,19 @@ class NgpField(nn.Module):
     def color(self, h: torch.Tensor, d: torch.Tensor, appearance: torch.Tensor | None = None) -> torch.Tensor:
         """RGB from the geometry features `h` of `geometry` (so a renderer can shade only the
         samples that turned out visible without encoding them twice)."""
+        if self.appearance_dim and (appearance is None or appearance.shape != (h.shape[0], self.appearance_dim)):
+            raise ValueError(f"NgpField: expected appearance vectors ({h.shape[0]}, {self.appearance_dim}), got "
+                             f"{None if appearance is None else tuple(appearance.shape)}")
+        if not torch.is_grad_enabled() and h.dtype == torch.float32 and not d.requires_grad:
+            # inference: one input buffer filled in place (features | SH | appearance), no concatenation
+            width = h.shape[1]
+            inp = torch.empty(h.shape[0], width + 16 + self.appearance_dim, dtype=h.dtype, device=h.device)
+            inp[:, :width] = h
+            sh_encode(d, out=inp[:, width:width + 16])
+            if self.appearance_dim:
+                inp[:, width + 16:] = appearance
+            return self.color_mlp(inp).float()
         parts = [h, sh_encode(d).to(h.dtype)]
         if self.appearance_dim:
-            if appearance is None or appearance.shape != (h.shape[0], self.appearance_dim):
-                raise ValueError(f"NgpField: expected appearance vectors ({h.shape[0]}, {self.appearance_dim}), got "
-                                 f"{None if appearance is None else tuple(appearance.shape)}")
             parts.append(appearance.to(h.dtype))
         return self.color_mlp(torch.cat(parts, dim=-1)).float()

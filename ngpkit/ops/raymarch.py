@@ -145,6 +145,32 @@ def block_field(bits: torch.Tensor, meta: GridMeta) -> torch.Tensor:
     return (b.amax(dim=(2, 4)) > 0).to(torch.uint8).reshape(-1).contiguous()
 
 
+def block_radius(bits: torch.Tensor, meta: GridMeta) -> torch.Tensor:
+    """uint8 [K (res/8)^3], what the marcher skips by: 0 for a block with an occupied cell, else 1 + r
+    where the cube of blocks within r (Chebyshev distance) of it is empty, r as large as the grid
+    allows (capped at 254). For every cascade but the outermost, the cube also stays inside the
+    cascade's grid (beyond it a coarser cascade's cells, perhaps occupied, take over); past the
+    outermost one there is nothing to march. A ray in a big empty region then crosses it in a few
+    steps instead of one step per block."""
+    k, nb = meta.n_cascades, meta.resolution // 8
+    occupied = block_field(bits, meta).view(k, 1, nb, nb, nb).bool()
+    dist = torch.full((k, 1, nb, nb, nb), 255, dtype=torch.uint8)
+    dist[occupied] = 0
+    reached = occupied.to(torch.float32)
+    for r in range(1, min(nb, 254) + 1):  # grow the occupied set by one block (Chebyshev) per round
+        reached = torch.nn.functional.max_pool3d(reached, 3, stride=1, padding=1)
+        new = (reached > 0) & (dist == 255)
+        if not bool(new.any()):
+            break
+        dist[new] = r
+    if k > 1:
+        i = torch.arange(nb)
+        edge = torch.minimum(i, nb - 1 - i) + 1  # 1 + blocks to the nearer face, per axis
+        edge3 = torch.minimum(torch.minimum(edge[:, None, None], edge[None, :, None]), edge[None, None, :])
+        dist[:-1] = torch.minimum(dist[:-1], edge3.to(torch.uint8))
+    return dist.reshape(-1).contiguous()
+
+
 def _march_torch(qo, qd, igd, ts, te, bits, blocks, meta: GridMeta, min_step, max_step, cone, max_n):
     """Reference marcher: one step of every ray still marching per iteration, the native kernel's step math."""
     n_rays = ts.shape[0]
@@ -159,7 +185,7 @@ def _march_torch(qo, qd, igd, ts, te, bits, blocks, meta: GridMeta, min_step, ma
     lattice = float(f_cone) == 0.0
     dtc = torch.minimum(torch.maximum(zero, f_min), f_max)
     inv_dtc = 1.0 / dtc
-    bits, blocks = bits.to(torch.int64), blocks.bool()
+    bits = bits.to(torch.int64)
 
     step = torch.zeros(n_rays, dtype=torch.int64)  # lattice index i
     t = ts.clone()  # cone mode: current t
@@ -200,14 +226,17 @@ def _march_torch(qo, qd, igd, ts, te, bits, blocks, meta: GridMeta, min_step, ma
         bg = g * eighth
         fb = torch.floor(bg)
         bijk = fb.to(torch.int64).clamp(0, nb - 1)
-        block_occ = blocks[mip * nb**3 + (bijk[:, 0] * nb + bijk[:, 1]) * nb + bijk[:, 2]]
+        block_dist = blocks[mip * nb**3 + (bijk[:, 0] * nb + bijk[:, 1]) * nb + bijk[:, 2]].to(torch.int64)
+        block_occ = block_dist == 0
+        rad = torch.where(block_occ, 0, block_dist - 1).to(torch.float32)[:, None]  # empty cube: block +- rad
         fl = torch.floor(g)
         ijk = fl.to(torch.int64).clamp(0, res - 1)
         idx = mip * res**3 + (ijk[:, 0] * res + ijk[:, 1]) * res + ijk[:, 2]
         occ = block_occ & ((bits[idx >> 3] >> (idx & 7)) & 1).bool()
-        # where the ray leaves the empty block (block empty) or the empty cell (block occupied)
+        # where the ray leaves the empty cube of blocks (block empty) or the empty cell (block occupied)
         bo = block_occ[:, None]
-        sel_f, sel_g = torch.where(bo, fl, fb), torch.where(bo, g, bg)
+        sel_f = torch.where(bo, fl, torch.where(a_qd > zero, fb + rad, fb - rad))
+        sel_g = torch.where(bo, g, bg)
         scale = torch.where(block_occ, up[mip], up8[mip])[:, None]
         tx = (sel_f + (a_qd > zero).to(torch.float32) - sel_g) * igd[act] * scale
         tgt = tm + torch.maximum(torch.minimum(torch.minimum(tx[:, 0], tx[:, 1]), tx[:, 2]), zero)
@@ -243,6 +272,7 @@ def march_rays(
     bitfield: torch.Tensor,
     meta: GridMeta,
     *,
+    blocks: torch.Tensor | None = None,
     min_step: float | None = None,
     max_step: float | None = None,
     cone_angle: float = 0.0,
@@ -253,6 +283,7 @@ def march_rays(
 
     origins, dirs: (R, 3); t_near, t_far: (R,) or scalars; bitfield: uint8 [K res^3 / 8];
     jitter: optional (R,) in [0, 1), the fraction of the first step by which each ray's start is moved.
+    blocks: `block_radius(bitfield, meta)`, when the caller keeps it (it changes only with the bitfield).
     min_step / max_step default to `meta.default_steps()`. Marching runs on the CPU; the float32
     samples are returned on the device of `origins`.
     """
@@ -284,15 +315,18 @@ def march_rays(
     jitter = None if jitter is None else jitter.cpu()
     qo, qd, igd, ts, te = _prepare(origins, dirs, t_near, t_far, meta, min_step, max_step, cone_angle, jitter)
     bits = bitfield.detach().reshape(-1).cpu().contiguous()
+    blocks = block_radius(bits, meta) if blocks is None else blocks.detach().reshape(-1).cpu().contiguous()
+    if blocks.dtype != torch.uint8 or blocks.numel() * 512 != meta.n_cells:
+        raise NgpError(f"march_rays: blocks must be uint8 with {meta.n_cells // 512} entries, got {blocks.dtype} "
+                       f"with {blocks.numel()}")
     if use_native("raymarch", qo, bits):
         from ngpkit.ops.native import load
 
         inv_hr, dt_scale = float(_f32(2.0 / meta.resolution)), float(_f32(meta.resolution / max(meta.half)))
         out = load("raymarch").march(
-            qo, qd, igd, ts, te, bits, meta.resolution, meta.n_cascades, inv_hr, dt_scale,
+            qo, qd, igd, ts, te, bits, blocks, meta.resolution, meta.n_cascades, inv_hr, dt_scale,
             min_step, max_step, cone_angle, int(max_samples_per_ray),
         )  # fmt: skip
     else:
-        blocks = block_field(bits, meta)
         out = _march_torch(qo, qd, igd, ts, te, bits, blocks, meta, min_step, max_step, cone_angle, max_samples_per_ray)
     return PackedSamples(*(x.to(device) for x in out))

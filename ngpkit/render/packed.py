@@ -170,7 +170,7 @@ def render_rounds(
     rgb = origins.new_zeros(n_rays, 3)
     depth = origins.new_zeros(n_rays)
     trans = origins.new_ones(n_rays)
-    alive = torch.arange(n_rays)
+    alive = (t_cur < t_far).nonzero().squeeze(1)  # rays with nothing to march are done before the first round
     used = 0  # samples per live ray so far: every live ray got k samples in each round
     total = 0
     while alive.numel() and used < max_samples_per_ray:

@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from ngpkit.errors import NgpError
-from ngpkit.ops.raymarch import GridMeta, PackedSamples, march_rays
+from ngpkit.ops.raymarch import GridMeta, PackedSamples, block_radius, march_rays
 
 DensityFn = Callable[[torch.Tensor], torch.Tensor]
 
@@ -194,6 +194,43 @@ class OccupancyGrid(nn.Module):
         return int((~seen & self.own).sum())
 
     # --- queries --------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def block_radius(self) -> torch.Tensor:
+        """ngpkit.ops.raymarch.block_radius of the bitfield, kept until the bitfield changes."""
+        key = (self.bitfield.data_ptr(), self.bitfield._version)
+        cached = getattr(self, "_radius_cache", None)
+        if cached is None or cached[0] != key:
+            cached = (key, block_radius(self.bitfield, self.meta))
+            self._radius_cache = cached
+        return cached[1]
+
+    @torch.no_grad()
+    def occupied_box(self) -> torch.Tensor | None:
+        """[[min x,y,z],[max x,y,z]] enclosing every occupied cell (float32, the grid's frame), or None
+        when no cell is occupied. Rays clipped to it march exactly the same occupied cells; those
+        that miss it march nothing. Cached until the occupancy changes (an update or a load)."""
+        key = (self.occupancy.data_ptr(), self.occupancy._version)
+        cached = getattr(self, "_box_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        res, k = self.meta.resolution, self.meta.n_cascades
+        grid = self.occupancy.view(k, res, res, res)
+        center = torch.tensor(self.meta.center, dtype=torch.float64)
+        half = torch.tensor(self.meta.half, dtype=torch.float64)
+        lo, hi = None, None
+        for c in range(k):
+            cells = grid[c].nonzero()
+            if cells.numel() == 0:
+                continue
+            scale = half * 2.0**c
+            c_lo = center + (cells.amin(dim=0).double() / res * 2.0 - 1.0) * scale
+            c_hi = center + ((cells.amax(dim=0).double() + 1.0) / res * 2.0 - 1.0) * scale
+            lo = c_lo if lo is None else torch.minimum(lo, c_lo)
+            hi = c_hi if hi is None else torch.maximum(hi, c_hi)
+        box = None if lo is None else torch.stack([lo, hi]).float()
+        self._box_cache = (key, box)
+        return box
+
     def occupancy_fraction(self) -> float:
         """Fraction of own (non-duplicated) cells that are occupied."""
         return float(self.occupancy[self.own].float().mean())
@@ -215,7 +252,7 @@ class OccupancyGrid(nn.Module):
     ) -> PackedSamples:
         """March rays through this grid with its step sizes (ngpkit.ops.raymarch.march_rays)."""
         return march_rays(
-            origins, dirs, t_near, t_far, self.bitfield, self.meta,
+            origins, dirs, t_near, t_far, self.bitfield, self.meta, blocks=self.block_radius(),
             min_step=self.min_step, max_step=self.max_step, cone_angle=cone_angle,
             max_samples_per_ray=max_samples_per_ray, jitter=jitter,
         )  # fmt: skip

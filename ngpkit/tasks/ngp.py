@@ -321,6 +321,7 @@ class NgpTask(RadianceTask):
         """Inference: march in rounds and retire rays whose transmittance fell below 1e-4."""
         world_o, world_d = origins.cpu(), dirs.cpu()
         origins, dirs, t_near, t_far, view_dirs = self._marched_rays(world_o, world_d)
+        t_near, t_far = self._clip_to_occupied(origins, dirs, t_near, t_far)
 
         def march_fn(o, d, tn, tf, k):
             return self._march(o, d, max_samples_per_ray=k, t_near=tn, t_far=tf)
@@ -337,6 +338,17 @@ class NgpTask(RadianceTask):
             t_ndc = depth / opacity / self._ndc_length(world_o, world_d)
             depth = ndc_to_distance(t_ndc, world_o, world_d, near=1.0) * out.opacity
         return RenderOutput(rgb=out.rgb, depth=depth, opacity=out.opacity)
+
+    def _clip_to_occupied(self, origins, dirs, t_near, t_far):
+        """The marching intervals cut to the box of the occupied cells: the same samples (up to the
+        lattice's start), and rays that miss every occupied cell (most of an object's frame) cost nothing."""
+        box = self.grid.occupied_box()
+        if box is None:
+            return t_near, t_near
+        b_near, b_far, hit = ray_aabb(origins, dirs, box[0], box[1])
+        t_near = torch.maximum(t_near, b_near)
+        t_far = torch.where(hit, torch.minimum(t_far, b_far), t_near)
+        return t_near, torch.maximum(t_far, t_near)
 
     def _geometry_fn(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         sigma, features = self.field.geometry(points.to(self.device))

@@ -2,15 +2,16 @@
 //
 // Inputs are prepared in Python (shared with the PyTorch reference): per ray, the origin and direction in
 // cascade-0 grid units relative to the grid centre (q = qo + qd t), 1/qd, the clipped interval [ts, te),
-// and the cell bitfield; a byte per 8^3-cell block (any cell occupied) is derived here. One step of one
+// the cell bitfield, and a byte per 8^3-cell block: 0 when any of its cells is occupied, else 1 + the
+// radius in blocks of the empty cube around it (ops/raymarch.py::block_radius). One step of one
 // ray below performs exactly the float32 operations of one iteration of ops/raymarch.py::_march_torch,
 // so floating-point contraction (FMA) is disabled for it: both backends produce bit-identical samples.
 //
 // Step rule: dt = clamp(t * cone, min_step, max_step); cone == 0 uses the lattice t_i = ts + i dt.
 // Step [t0, t1 = min(t0 + dt, te)] is tested at its midpoint in cascade
 // mip = max(cascade containing the point, cascade whose cell is 2-4 dt): an occupied cell emits the step;
-// otherwise the ray skips every later step whose midpoint lies before it leaves the empty block (when the
-// whole 8^3 block is empty) or the empty cell.
+// otherwise the ray skips every later step whose midpoint lies before it leaves the empty cube of blocks
+// (when the whole 8^3 block is empty) or the empty cell.
 //
 // Speed: a step is branch-free and one ray's steps form a serial dependency chain, so each thread marches
 // kLanes rays at once, interleaved, which lets the CPU overlap the chains. Samples go to a per-ray scratch
@@ -109,15 +110,19 @@ inline bool lane_step(Lane& L, const Rays& R, const uint8_t* bits, const uint8_t
   const int64_t bx = std::min(std::max(static_cast<int>(fbx), 0), lastb);
   const int64_t by = std::min(std::max(static_cast<int>(fby), 0), lastb);
   const int64_t bz = std::min(std::max(static_cast<int>(fbz), 0), lastb);
-  const int block_occ = blocks[mip * p.blocks + (bx * p.nb + by) * p.nb + bz];  // 0 or 1
+  const int block_dist = blocks[mip * p.blocks + (bx * p.nb + by) * p.nb + bz];
+  const int block_occ = block_dist == 0 ? 1 : 0;
+  const float rad = block_occ ? 0.0f : static_cast<float>(block_dist - 1);  // empty cube: the block +- rad
   const float fx = std::floor(gx), fy = std::floor(gy), fz = std::floor(gz);
   const int64_t ix = std::min(std::max(static_cast<int>(fx), 0), last);
   const int64_t iy = std::min(std::max(static_cast<int>(fy), 0), last);
   const int64_t iz = std::min(std::max(static_cast<int>(fz), 0), last);
   const int64_t idx = mip * p.cells + (ix * p.res + iy) * p.res + iz;
   const int occ = block_occ & (bits[idx >> 3] >> (idx & 7)) & 1;  // no short-circuit: keep the step branch-free
-  // where the ray leaves the empty block (block empty) or the empty cell (block occupied)
-  const float sx = block_occ ? fx : fbx, sy = block_occ ? fy : fby, sz = block_occ ? fz : fbz;
+  // where the ray leaves the empty cube of blocks (block empty) or the empty cell (block occupied)
+  const float sx = block_occ ? fx : (qd[0] > 0.0f ? fbx + rad : fbx - rad);
+  const float sy = block_occ ? fy : (qd[1] > 0.0f ? fby + rad : fby - rad);
+  const float sz = block_occ ? fz : (qd[2] > 0.0f ? fbz + rad : fbz - rad);
   const float hx = block_occ ? gx : bgx, hy = block_occ ? gy : bgy, hz = block_occ ? gz : bgz;
   const float scale = block_occ ? p.up[mip] : p.up8[mip];
   const float tx = (sx + (qd[0] > 0.0f ? 1.0f : 0.0f) - hx) * igd[0] * scale;
@@ -192,30 +197,10 @@ void march_chunk(int64_t begin, int64_t end, const Rays& R, const uint8_t* bits,
 
 #pragma GCC pop_options
 
-// Byte per 8^3-cell block: 1 when any of its cells is occupied. Along z, 8 cells are one bitfield byte.
-std::vector<uint8_t> block_field(const uint8_t* bits, int64_t res, int64_t n_cascades) {
-  const int64_t nb = res / 8, row = res / 8;  // bytes per z row
-  std::vector<uint8_t> blocks(static_cast<size_t>(n_cascades * nb * nb * nb));
-#pragma omp parallel for schedule(static)
-  for (int64_t kb = 0; kb < n_cascades * nb; ++kb) {  // cascade and block x
-    const int64_t k = kb / nb, bx = kb % nb;
-    for (int64_t by = 0; by < nb; ++by) {
-      for (int64_t bz = 0; bz < nb; ++bz) {
-        uint8_t any = 0;
-        for (int64_t x = 8 * bx; x < 8 * bx + 8; ++x) {
-          for (int64_t y = 8 * by; y < 8 * by + 8; ++y) any |= bits[((k * res + x) * res + y) * row + bz];
-        }
-        blocks[((k * nb + bx) * nb + by) * nb + bz] = any != 0;
-      }
-    }
-  }
-  return blocks;
-}
-
 }  // namespace
 
 std::vector<torch::Tensor> march(torch::Tensor qo, torch::Tensor qd, torch::Tensor igd, torch::Tensor ts,
-                                 torch::Tensor te, torch::Tensor bits, int64_t res,
+                                 torch::Tensor te, torch::Tensor bits, torch::Tensor blocks, int64_t res,
                                  int64_t n_cascades, double inv_hr, double dt_scale, double min_step, double max_step,
                                  double cone, int64_t max_n) {
   for (const auto* x : {&qo, &qd, &igd, &ts, &te}) {
@@ -226,6 +211,9 @@ std::vector<torch::Tensor> march(torch::Tensor qo, torch::Tensor qd, torch::Tens
   TORCH_CHECK(n_cascades >= 1 && n_cascades <= kMaxCascades, "march: 1..24 cascades");
   TORCH_CHECK(res >= 8 && res % 8 == 0, "march: resolution must be a multiple of 8");
   TORCH_CHECK(bits.numel() * 8 == n_cascades * res * res * res, "march: bitfield size does not match the grid");
+  TORCH_CHECK(blocks.scalar_type() == torch::kUInt8 && blocks.is_contiguous() &&
+                  blocks.numel() * 512 == n_cascades * res * res * res,
+              "march: block radii must be contiguous uint8, one per 8^3 cells");
   TORCH_CHECK(max_n >= 1, "march: max_n >= 1");
   const int64_t n_rays = ts.numel();
   Params p;
@@ -262,8 +250,7 @@ std::vector<torch::Tensor> march(torch::Tensor qo, torch::Tensor qd, torch::Tens
   std::vector<int64_t> counts(n_rays);
   auto t_resume = torch::empty({n_rays}, ts.options());
   const uint8_t* pbits = bits.data_ptr<uint8_t>();
-  const std::vector<uint8_t> block_bytes = block_field(pbits, res, n_cascades);
-  const uint8_t* pblocks = block_bytes.data();
+  const uint8_t* pblocks = blocks.data_ptr<uint8_t>();
   float* ptr = t_resume.data_ptr<float>();
 
 #pragma omp parallel num_threads(n_threads)
