@@ -74,6 +74,20 @@ def test_sample_returns_the_right_pixels_and_rays() -> None:
     assert bool((batch.rgba[batch.view == 0, 3] < 1).all())
 
 
+def test_jittered_rays_pass_through_random_points_of_their_pixels() -> None:
+    scene = tiny_scene()
+    sampler = PixelSampler(scene, "train")
+    centred = sampler.sample(2000, torch.Generator().manual_seed(4))
+    jittered = sampler.sample(2000, torch.Generator().manual_seed(4), jitter=True)
+    assert torch.equal(jittered.view, centred.view)  # the same pixels, and so the same colours
+    torch.testing.assert_close(jittered.rgba, centred.rgba)
+    offset = torch.stack([jittered.px - (centred.px - 0.5), jittered.py - (centred.py - 0.5)], 1)
+    assert bool(((offset >= 0) & (offset < 1)).all())
+    assert abs(float(offset.mean()) - 0.5) < 0.02 and float(offset.std()) > 0.25  # uniform over the pixel
+    o, d = generate_rays(scene.cameras, jittered.view, jittered.px, jittered.py)
+    torch.testing.assert_close(jittered.directions, d)
+
+
 def test_sampling_is_uniform_over_pixels() -> None:
     """Every pixel is equally likely: per-view frequencies follow pixel counts, and each pixel's
     count stays within a few standard deviations of the mean."""

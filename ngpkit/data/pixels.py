@@ -155,22 +155,28 @@ class PixelSampler:
             pix = torch.cat([pix, torch.ones_like(pix[..., :1])], dim=-1)
         return pix
 
-    def _batch(self, local: torch.Tensor, row: torch.Tensor, col: torch.Tensor) -> RayBatch:
-        """Rays and colours of pixels (row, col) of the split's views `local` (0..V-1)."""
+    def _batch(self, local: torch.Tensor, row: torch.Tensor, col: torch.Tensor,
+               offset: torch.Tensor | None = None) -> RayBatch:
+        """Rays and colours of pixels (row, col) of the split's views `local` (0..V-1), through the
+        pixel centres or through `offset` (n, 2) in [0, 1)^2 inside each pixel."""
         pix = self._pixels(local, row, col)
         view = self._view_ids[local]
-        px = col.float() + 0.5
-        py = row.float() + 0.5
+        px = col.float() + (0.5 if offset is None else offset[:, 0])
+        py = row.float() + (0.5 if offset is None else offset[:, 1])
         origins, dirs = generate_rays(self.cameras, view, px, py, normalize=self.normalize)
         return RayBatch(origins, dirs, pix, view, px, py, self._near[view], self._far[view])
 
-    def sample(self, n: int, generator: torch.Generator) -> RayBatch:
+    def sample(self, n: int, generator: torch.Generator, jitter: bool = False) -> RayBatch:
         """`n` pixels drawn uniformly (with replacement) from all pixels of the split; views of
-        different sizes are weighted by their pixel counts."""
+        different sizes are weighted by their pixel counts. With `jitter`, each ray passes through
+        a uniformly random point of its pixel instead of the centre."""
         local, row, col = self._draw(n, generator)
         if self.masks is not None:
             local, row, col = self._unmasked(local, row, col, generator)
-        return self._batch(local, row, col)
+        offset = None
+        if jitter:
+            offset = torch.rand(n, 2, generator=generator, device=generator.device).to(self.device)
+        return self._batch(local, row, col, offset)
 
     def _draw(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         flat = torch.randint(0, self.total_pixels, (n,), generator=generator, device=generator.device)

@@ -100,6 +100,9 @@ class NgpSampler:
     """Most rays per step."""
     random_background: bool = True
     """Train RGBA data over a random colour per ray (the model learns alpha)."""
+    pixel_jitter: bool = False
+    """Training rays through a uniformly random point of their pixel (the official code's rule),
+    not its centre; the colour is the pixel's either way."""
     grid_resolution: int = 128
     """Occupancy-grid cells per axis and cascade."""
     grid_every: int = 16
@@ -375,7 +378,7 @@ class NgpTask(RadianceTask):
         # The named ranges mark the stages for `ngp bench ngp DATA --profile` (free without a profiler).
         sampler = self.config.sampler
         with record_function("sample rays"):
-            batch = self.require_sampler().sample(self.n_rays, generator)
+            batch = self.require_sampler().sample(self.n_rays, generator, jitter=self.config.sampler.pixel_jitter)
             jitter = torch.rand(len(batch), generator=generator)
             target, bg = self.targets(batch, generator)  # the same draws, in the same order, as at their use
         n_global = len(batch)
