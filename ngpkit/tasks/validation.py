@@ -177,6 +177,7 @@ RULES: dict[str, Rule] = {
     "min_rays": at_least(1),
     "max_rays": at_least(1),
     "random_background": ANY,
+    "pixel_jitter": ANY,
     "compact": ANY,
     "ndc": ANY,
     "alpha_threshold": between(0, 1, open_high=True),
