@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ngpkit.cameras import DIST_NAMES, MODEL_NAMES, OPENCV, OPENCV_FISHEYE
-from ngpkit.commands.common import add_json
+from ngpkit.commands.common import add_json, positive_int
 from ngpkit.data.background import BACKGROUNDS
 from ngpkit.data.scene import SCENE_KINDS, Scene
 
@@ -28,16 +28,6 @@ BACKGROUND_TEXT = {
     "random": "RGBA trained over random colours, scored over black",
     "none": "opaque images",
 }
-
-
-def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
 
 
 def register(subparsers) -> None:
