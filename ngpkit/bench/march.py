@@ -15,7 +15,7 @@ import torch
 
 from ngpkit.ops.backend import get_backend, set_backend
 from ngpkit.ops.composite import composite
-from ngpkit.ops.raymarch import GridMeta, march_rays
+from ngpkit.ops.raymarch import GridMeta, block_radius, march_rays
 
 AABB = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
 
@@ -78,8 +78,10 @@ def bench(
     t_mids = torch.rand(s, generator=g) * 4 + 2
     grad_rgb = torch.randn(comp_rays, 3, generator=g)
 
+    blocks = block_radius(bits, meta)  # once, as the occupancy grid keeps it between updates
+
     def march():
-        return march_rays(origins, dirs, t_near, t_far, bits, meta, jitter=jitter)
+        return march_rays(origins, dirs, t_near, t_far, bits, meta, blocks=blocks, jitter=jitter)
 
     def comp():
         out = composite(sigmas, rgbs, deltas, t_mids, ray_indices, comp_rays)

@@ -77,6 +77,7 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("occupancy", torch.ones(n, dtype=torch.bool))
         self.register_buffer("bitfield", pack_bits(self.occupancy))
         self.register_buffer("own", self._own_cells(), persistent=False)
+        self._derived_cache: dict[str, tuple] = {}  # see _derived
 
     # --- geometry -------------------------------------------------------------------------------------------
     def _own_cells(self) -> torch.Tensor:
@@ -194,25 +195,29 @@ class OccupancyGrid(nn.Module):
         return int((~seen & self.own).sum())
 
     # --- queries --------------------------------------------------------------------------------------------
+    def _derived(self, name: str, source: torch.Tensor, compute: Callable[[], object]):
+        """`compute()`, kept under `name` until `source` changes (an update writes it in place, a
+        load copies into it: either bumps its version; a move to another device gives new storage)."""
+        key = (source.data_ptr(), source._version)
+        cached = self._derived_cache.get(name)
+        if cached is None or cached[0] != key:
+            cached = (key, compute())
+            self._derived_cache[name] = cached
+        return cached[1]
+
     @torch.no_grad()
     def block_radius(self) -> torch.Tensor:
         """ngpkit.ops.raymarch.block_radius of the bitfield, kept until the bitfield changes."""
-        key = (self.bitfield.data_ptr(), self.bitfield._version)
-        cached = getattr(self, "_radius_cache", None)
-        if cached is None or cached[0] != key:
-            cached = (key, block_radius(self.bitfield, self.meta))
-            self._radius_cache = cached
-        return cached[1]
+        return self._derived("block_radius", self.bitfield, lambda: block_radius(self.bitfield, self.meta))
 
     @torch.no_grad()
     def occupied_box(self) -> torch.Tensor | None:
         """[[min x,y,z],[max x,y,z]] enclosing every occupied cell (float32, the grid's frame), or None
         when no cell is occupied. Rays clipped to it march exactly the same occupied cells; those
-        that miss it march nothing. Cached until the occupancy changes (an update or a load)."""
-        key = (self.occupancy.data_ptr(), self.occupancy._version)
-        cached = getattr(self, "_box_cache", None)
-        if cached is not None and cached[0] == key:
-            return cached[1]
+        that miss it march nothing. Kept until the occupancy changes."""
+        return self._derived("occupied_box", self.occupancy, self._occupied_box)
+
+    def _occupied_box(self) -> torch.Tensor | None:
         res, k = self.meta.resolution, self.meta.n_cascades
         grid = self.occupancy.view(k, res, res, res)
         center = torch.tensor(self.meta.center, dtype=torch.float64)
@@ -227,9 +232,7 @@ class OccupancyGrid(nn.Module):
             c_hi = center + ((cells.amax(dim=0).double() + 1.0) / res * 2.0 - 1.0) * scale
             lo = c_lo if lo is None else torch.minimum(lo, c_lo)
             hi = c_hi if hi is None else torch.maximum(hi, c_hi)
-        box = None if lo is None else torch.stack([lo, hi]).float()
-        self._box_cache = (key, box)
-        return box
+        return None if lo is None else torch.stack([lo, hi]).float()
 
     def occupancy_fraction(self) -> float:
         """Fraction of own (non-duplicated) cells that are occupied."""

@@ -332,7 +332,7 @@ class NgpTask(RadianceTask):
         sampler = self.config.sampler
         out = render_rounds(self._field_fn, march_fn, origins, dirs, t_near, t_far,
                             background=torch.tensor(render_color(self.scene.background)),
-                            max_samples_per_ray=sampler.max_samples_per_ray, density_fn=self._density_fn,
+                            max_samples_per_ray=sampler.max_samples_per_ray,
                             alpha_threshold=sampler.render_alpha_threshold, view_dirs=view_dirs,
                             split_field=SplitField(self._geometry_fn, self._color_fn))
         depth = out.depth
@@ -344,7 +344,8 @@ class NgpTask(RadianceTask):
 
     def _clip_to_occupied(self, origins, dirs, t_near, t_far):
         """The marching intervals cut to the box of the occupied cells: the same samples (up to the
-        lattice's start), and rays that miss every occupied cell (most of an object's frame) cost nothing."""
+        lattice's start); rays that miss that box cost nothing (on a trained lego grid, whose stray
+        occupied cells reach the box's faces, it is the whole box)."""
         box = self.grid.occupied_box()
         if box is None:
             return t_near, t_near
