@@ -69,6 +69,9 @@ def _run(command) -> int:
         result = command()
     except NgpError as exc:
         print(f"ngp: error: {exc}", file=sys.stderr)
+        from ngpkit.distributed import exit_now_if_broken
+
+        exit_now_if_broken(2)
         return 2
     except KeyboardInterrupt:
         print("ngp: interrupted", file=sys.stderr)

@@ -86,9 +86,11 @@ class Comm:
 
     # --- collectives -----------------------------------------------------------------------
     def _run(self, what: str, fn: Callable[[], T]) -> T:
+        global _broken
         try:
             return fn()
         except (RuntimeError, ValueError) as exc:  # DistBackendError and gloo's socket errors are RuntimeErrors
+            _broken = True
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
             raise NgpError(f"rank {self.rank} of {self.world}: {what} failed: another worker stopped or cannot be "
                            f"reached ({first})") from None
@@ -181,6 +183,18 @@ class Comm:
 
 
 _current = Comm()
+_broken = False  # a collective of this process failed (see exit_now_if_broken)
+
+
+def exit_now_if_broken(code: int) -> None:
+    """End this process with `code` at once if one of its collectives failed: the process group's
+    threads, still tied to the dead worker's sockets, would otherwise abort the interpreter's
+    exit ("terminate called without an active exception") after the one-line error. Called once
+    the command has returned or raised, so its files are closed and its outputs renamed."""
+    if _broken:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
 
 
 def current() -> Comm:
