@@ -9,7 +9,7 @@ import torch
 
 from ngpkit.ops.composite import composite_torch, packed_info_from_indices, transmittance
 from ngpkit.ops.raymarch import PackedSamples
-from ngpkit.render.packed import SplitField, render_packed, render_rounds, visible_samples
+from ngpkit.render.packed import SplitField, render_packed, render_rounds, visible_samples, visible_samples_in_rounds
 from ngpkit.samplers import OccupancyGrid
 
 
@@ -106,3 +106,44 @@ def test_rounds_with_compaction_match_the_full_render():
     visible = visible_samples(lambda p: field(p, p)[0], origins, dirs, samples, alpha_threshold=0.0)
     torch.testing.assert_close(render_packed(field, origins, dirs, visible, background=white).rgb, full.rgb,
                                atol=2e-4, rtol=0)
+
+
+def test_visible_samples_in_rounds_are_those_of_one_pass_without_marching_behind_opaque_points():
+    """Rounds that stop opaque rays keep the samples one pass keeps (up to the lattice's rounding
+    where rays resume), march far fewer behind the ball's front, apply the chosen threshold to
+    every marched sample's alpha, and jitter only the first round."""
+    grid = OccupancyGrid(torch.tensor([[0.0] * 3, [1.0] * 3]), resolution=32, warmup_steps=0)
+    field = ball()
+    density = lambda p: field(p, p)[0]  # noqa: E731
+    grid.update(0, density, force=True)
+    g = torch.Generator().manual_seed(4)
+    n = 300
+    origins = torch.tensor([0.5, 0.5, -1.0]) + (torch.rand(n, 3, generator=g) - 0.5) * torch.tensor([0.8, 0.8, 0.0])
+    dirs = torch.nn.functional.normalize(torch.tensor([0.0, 0.0, 1.0]) + 0.1 * torch.randn(n, 3, generator=g), dim=1)
+    t_near, t_far, jitter = torch.zeros(n), torch.full((n,), 3.0), torch.rand(n, generator=g)
+    one = grid.march(origins, dirs, t_near, t_far, jitter=jitter, max_samples_per_ray=1024)
+    expected = visible_samples(density, origins, dirs, one, alpha_threshold=1e-2)
+    seen, jitters = [], []
+
+    def march(o, d, tn, tf, k, j):
+        jitters.append(j)
+        return grid.march(o, d, tn, tf, jitter=j, max_samples_per_ray=k)
+
+    def threshold(alpha):
+        seen.append(alpha)
+        return 1e-2
+
+    rounds, marched = visible_samples_in_rounds(march, density, origins, dirs, t_near, t_far, jitter=jitter,
+                                                round_samples=8, max_samples_per_ray=1024, alpha_threshold=threshold)
+    assert len(jitters) > 2 and jitters[0] is jitter and all(j is None for j in jitters[1:])
+    assert len(seen) == 1 and seen[0].numel() == marched
+    assert marched < 0.5 * one.n_samples  # the samples behind the ball's front are not marched
+    assert expected.n_samples > 500 and abs(rounds.n_samples - expected.n_samples) <= expected.n_samples // 200
+    assert torch.equal(rounds.packed_info[:, 1] > 0, expected.packed_info[:, 1] > 0)
+    ordered = torch.all(rounds.ray_indices[1:] >= rounds.ray_indices[:-1])
+    inside = rounds.t0[1:] > rounds.t0[:-1]
+    same_ray = rounds.ray_indices[1:] == rounds.ray_indices[:-1]
+    assert ordered and bool(inside[same_ray].all())  # packed by ray, ordered along each ray
+    white = torch.ones(3)
+    torch.testing.assert_close(render_packed(field, origins, dirs, rounds, background=white).rgb,
+                               render_packed(field, origins, dirs, expected, background=white).rgb, atol=2e-3, rtol=0)

@@ -76,11 +76,27 @@ def _two_workers(tmp_path: Path, method: str, data: Path, overrides: dict) -> li
     return [torch.load(tmp_path / f"rank{r}.pt") for r in range(2)]
 
 
-def _assert_same(one: dict, two: dict, initial: dict, atol: float) -> None:
+# Adam with eps 1e-15 turns rounding-level gradient differences (the workers' gradients are summed
+# in another order) on hash entries whose gradient is nearly zero into steps of about the learning
+# rate: measured 12 of 234,082 entries beyond 1e-4 after 12 steps, all MLP weights within 3e-5.
+_ADAM_STRAYS = {"field.encoding.table": (1e-4, 1e-2)}  # (fraction of entries, their bound)
+
+
+def _assert_same(one: dict, two: dict, initial: dict, atol: float, stray: dict | None = None) -> None:
     moved = max(float((one[k] - initial[k]).abs().max()) for k in one)
     assert moved > 100 * atol, moved  # training changed the weights far beyond the tolerance
+    _assert_close(one, two, atol, stray)
+
+
+def _assert_close(one: dict, two: dict, atol: float, stray: dict | None = None) -> None:
     for k in one:
-        assert torch.allclose(two[k], one[k], rtol=0, atol=atol), (k, float((two[k] - one[k]).abs().max()))
+        diff = (two[k] - one[k]).abs()
+        if stray and k in stray:
+            fraction, bound = stray[k]
+            assert float((diff > atol).float().mean()) <= fraction and float(diff.max()) <= bound, \
+                (k, int((diff > atol).sum()), float(diff.max()))
+        else:
+            assert float(diff.max()) <= atol, (k, float(diff.max()))
 
 
 def _initial(method: str, data: Path, overrides: dict) -> dict:
@@ -90,7 +106,7 @@ def _initial(method: str, data: Path, overrides: dict) -> dict:
 def test_two_ngp_workers_with_half_the_batch_match_one_process(scene_dir, tmp_path):
     one = _train("ngp", scene_dir, TINY_NGP, tmp_path / "one")
     ranks = _two_workers(tmp_path, "ngp", scene_dir, TINY_NGP)
-    _assert_same(one, ranks[0], _initial("ngp", scene_dir, TINY_NGP), atol=1e-4)
+    _assert_same(one, ranks[0], _initial("ngp", scene_dir, TINY_NGP), atol=1e-4, stray=_ADAM_STRAYS)
     for k in one:  # the workers hold bit-identical weights
         assert torch.equal(ranks[0][k], ranks[1][k]), k
     # rank 0 alone wrote the run; the grid updates of steps 4, 8, 12 and the ray count took effect
@@ -142,8 +158,8 @@ def test_resume_with_another_worker_count_continues_exactly(scene_dir, tmp_path)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     a, b = load_checkpoint(straight), load_checkpoint(split)
     assert a["step"] == b["step"] == 12
-    for k, v in a["task"]["field"].items():
-        assert torch.allclose(b["task"]["field"][k], v, rtol=0, atol=1e-4), k
+    _assert_close({f"field.{k}": v for k, v in a["task"]["field"].items()},
+                  {f"field.{k}": v for k, v in b["task"]["field"].items()}, 1e-4, _ADAM_STRAYS)
     env = json.loads((split / "config.json").read_text())["environment"]
     assert env["world_size"] == 2 and env["threads_per_worker"] >= 1
     assert resumed.stdout.count("run: ") == 1  # rank 0 alone prints

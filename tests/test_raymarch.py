@@ -9,7 +9,7 @@ import torch
 
 from ngpkit.errors import NgpError
 from ngpkit.ops import set_backend
-from ngpkit.ops.raymarch import GridMeta, PackedSamples, block_radius, march_rays
+from ngpkit.ops.raymarch import BLOCK_SIDES, GridMeta, PackedSamples, block_radius, march_rays
 from ngpkit.samplers.occupancy import pack_bits
 
 AABB = torch.tensor([[-1.5, -1.0, -1.5], [1.5, 1.0, 1.5]])
@@ -232,49 +232,62 @@ def _aim_at_occupied(origins: torch.Tensor, dirs: torch.Tensor, occ: torch.Tenso
     return dirs
 
 
-def test_block_radius_is_the_empty_cube_around_each_block():
+@pytest.mark.parametrize("side", BLOCK_SIDES)
+def test_block_radius_is_the_empty_cube_around_each_block(side):
     """0 for blocks with an occupied cell, else 1 + r for the largest empty cube of blocks within r,
     which for inner cascades also stays inside the grid (brute force over every block)."""
     g = torch.Generator().manual_seed(3)
     for n_cascades in (1, 3):
-        meta = GridMeta.from_aabb(AABB, n_cascades, 48)
+        meta = GridMeta.from_aabb(AABB, n_cascades, 16 if side == 1 else 48 if side == 8 else 32)
+        nb = meta.resolution // side
         occ, bits = _clustered_bits(meta, g, n_clusters=2)
-        radius = block_radius(bits, meta).view(n_cascades, 6, 6, 6).long()
-        blocks = occ.view(n_cascades, 6, 8, 6, 8, 6, 8).any(dim=6).any(dim=4).any(dim=2)
-        ijk = torch.stack(torch.meshgrid(*[torch.arange(6)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        radius = block_radius(bits, meta, side).view(n_cascades, nb, nb, nb).long()
+        blocks = occ.view(n_cascades, nb, side, nb, side, nb, side).any(dim=6).any(dim=4).any(dim=2)
+        ijk = torch.stack(torch.meshgrid(*[torch.arange(nb)] * 3, indexing="ij"), -1).reshape(-1, 3)
         for k in range(n_cascades):
             occupied = ijk[blocks[k].reshape(-1)]
-            for b in ijk:
-                cheb = (occupied - b).abs().amax(dim=1).min().item() if len(occupied) else 255
-                if k < n_cascades - 1:
-                    cheb = min(cheb, 1 + int(torch.minimum(b, 5 - b).min()))
-                assert radius[k, b[0], b[1], b[2]].item() == cheb, (k, b.tolist())
+            assert 0 < len(occupied) < len(ijk)
+            cheb = (ijk[:, None, :] - occupied[None]).abs().amax(dim=2).amin(dim=1)
+            if k < n_cascades - 1:
+                cheb = torch.minimum(cheb, 1 + torch.minimum(ijk, nb - 1 - ijk).amin(dim=1))
+            assert torch.equal(radius[k].reshape(-1), cheb), (side, k)
         assert int(radius.max()) > 2  # some cubes span several blocks
 
 
+def test_block_radius_of_an_empty_grid_is_the_cap():
+    meta = GridMeta.from_aabb(AABB, 1, 16)
+    assert torch.equal(block_radius(torch.zeros(16**3 // 8, dtype=torch.uint8), meta, 2),
+                       torch.full((8**3,), 255, dtype=torch.uint8))
+
+
+@pytest.mark.parametrize("side", BLOCK_SIDES)
 @pytest.mark.parametrize("n_cascades,cone", [(1, 0.0), (3, 0.0), (3, 1 / 256)])
-def test_native_matches_reference_on_sparse_grids(n_cascades, cone):
-    """Identical samples where the marcher skips cubes of several blocks at once."""
+def test_native_matches_reference_on_sparse_grids(n_cascades, cone, side):
+    """Identical samples where the marcher skips cubes of several blocks at once, for every block side."""
     meta = GridMeta.from_aabb(AABB, n_cascades, 64)
     origins, dirs, t_near, t_far, g = _rays(300, seed=40 + n_cascades)
     occ, bits = _clustered_bits(meta, g, n_clusters=2)
-    assert int(block_radius(bits, meta).max()) > 2
+    blocks = block_radius(bits, meta, side)
+    assert int(blocks.max()) > 2
     dirs = _aim_at_occupied(origins, dirs, occ, meta, g)
-    a, b = _both(origins=origins, dirs=dirs, t_near=t_near, t_far=t_far, bitfield=bits, meta=meta, cone_angle=cone)
+    a, b = _both(origins=origins, dirs=dirs, t_near=t_near, t_far=t_far, bitfield=bits, meta=meta, cone_angle=cone,
+                 blocks=blocks)
     assert a.n_samples > 50
     for x, y in zip((a.packed_info, a.ray_indices, a.t0, a.t1, a.t_resume),
                     (b.packed_info, b.ray_indices, b.t0, b.t1, b.t_resume)):
         assert torch.equal(x, y)
 
 
-def test_skipping_empty_cubes_matches_brute_force(backend):
+@pytest.mark.parametrize("side", BLOCK_SIDES)
+def test_skipping_empty_cubes_matches_brute_force(backend, side):
     """On a sparse grid (big empty cubes skipped at once) the samples are still exactly the lattice
-    steps whose midpoints fall in occupied cells."""
+    steps whose midpoints fall in occupied cells, for every block side."""
     meta = GridMeta.from_aabb(AABB, 1, 64)
     origins, dirs, t_near, t_far, g = _rays(400, seed=12)
     occ, bits = _clustered_bits(meta, g, n_clusters=3)
-    assert int(block_radius(bits, meta).max()) > 2
+    blocks = block_radius(bits, meta, side)
+    assert int(blocks.max()) > 2
     dirs = _aim_at_occupied(origins, dirs, occ, meta, g)
-    out = march_rays(origins, dirs, t_near, t_far, bits, meta)
+    out = march_rays(origins, dirs, t_near, t_far, bits, meta, blocks=blocks)
     _, expected, differ = _compare_with_brute_force(out, origins, dirs, t_near, t_far, occ, meta)
     assert expected > 200 and differ <= expected // 100

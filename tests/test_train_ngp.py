@@ -16,7 +16,7 @@ from ngpkit.data.synthetic import generate
 from ngpkit.errors import NgpError
 from ngpkit.metrics import psnr
 from ngpkit.ops.mlp import bf16_uses_amx
-from ngpkit.render.packed import render_packed
+from ngpkit.render.packed import render_packed, sample_points
 from ngpkit.runio import load_checkpoint
 
 TINY = dict(n_levels=8, log2_T=14, n_max=256, target_samples=1 << 13, grid_resolution=32, grid_warmup=32,
@@ -49,7 +49,7 @@ def test_training_beats_a_constant_colour_on_held_out_views(scene_dir, tmp_path)
 
 def test_inference_rendering_matches_the_training_render(scene_dir, tmp_path):
     """render_rounds (rounds, early termination) gives the colours of one full differentiable pass."""
-    task = _task(scene_dir, random_background=False)
+    task = _task(scene_dir, random_background=False, render_alpha_threshold=0.0)
     trainer(task, tmp_path / "run", 60).fit()
     batch = task.sampler.sample(256, torch.Generator().manual_seed(3))
     bg = torch.ones(3)  # the synthetic scene's white background
@@ -61,6 +61,36 @@ def test_inference_rendering_matches_the_training_render(scene_dir, tmp_path):
     # early termination drops at most T < 1e-4 of the weight per ray
     torch.testing.assert_close(rounds.rgb, full_rgb, atol=2e-3, rtol=0)
     torch.testing.assert_close(rounds.opacity, full.opacity, atol=2e-3, rtol=0)
+
+
+def test_compaction_clamps_its_alpha_threshold_to_the_mean_alpha(scene_dir, tmp_path):
+    """While every density is small (a fresh field: alpha about 2e-3), compaction keeps the samples
+    above the mean alpha instead of dropping all of them; inference then uses the threshold the
+    last step used, and a checkpoint keeps it."""
+    task = _task(scene_dir)
+    warmup = task.config.sampler.grid_warmup
+    batch = task.sampler.sample(256, torch.Generator().manual_seed(5))
+    o, d, t_near, t_far, _ = task._marched_rays(batch.origins, batch.directions)
+    samples = task._march(o, d, None, t_near=t_near, t_far=t_far)
+    with torch.no_grad():
+        sigma = task.field.density(sample_points(o, d, samples)[0]).float().reshape(-1)
+    alpha = -torch.expm1(-sigma * samples.deltas)
+    assert float(alpha.max()) < 1e-2  # a fixed threshold would keep nothing
+
+    def visible(step):
+        return task._march_visible(step, o, d, None, t_near, t_far)
+
+    kept, marched = visible(warmup - 1)
+    assert task.trained_alpha_threshold == 0.0 and kept.n_samples == marched  # nothing opaque yet: all kept
+    assert abs(marched - samples.n_samples) <= samples.n_samples // 1000  # the lattice's rounding where rays resume
+    kept, _ = visible(warmup)
+    assert task.trained_alpha_threshold == pytest.approx(float(alpha.double().mean()), rel=1e-5)
+    assert 0 < kept.n_samples < samples.n_samples
+    assert task.render_alpha_threshold == task.trained_alpha_threshold
+    other = _task(scene_dir)
+    other.load_state_dict(task.state_dict())
+    assert other.render_alpha_threshold == task.trained_alpha_threshold
+    assert _task(scene_dir, render_alpha_threshold=0.0).render_alpha_threshold == 0.0
 
 
 def test_resume_is_exact(scene_dir, tmp_path):

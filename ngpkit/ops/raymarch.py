@@ -15,9 +15,10 @@ emit bit-identical samples):
   mip = max(the finest cascade containing the point, the cascade whose cells are 2-4 dt wide);
   an occupied step is emitted, an empty one makes the ray skip all later steps whose midpoint lies before
   the point where the ray leaves that cell (Instant-NGP's jump to the next cell boundary, kept on the
-  step lattice so that samples do not depend on where a skip started) or, when the whole 8^3-cell block
-  around it is empty, that block (a two-level lookup: fewer steps through empty space, same samples up
-  to rounding at cell faces);
+  step lattice so that samples do not depend on where a skip started) or, when the whole block of
+  B^3 cells around it is empty, the largest empty cube of blocks around that block (a two-level
+  lookup, `block_radius`: fewer steps through empty space, same samples up to rounding at cell
+  faces; B = 2 by default, which on a trained lego grid marches in 0.6 of the time of B = 8);
 - at most `max_samples_per_ray` samples are emitted; `t_resume` tells where each ray stopped, so that
   marching can continue from there (used by round-based inference rendering).
 
@@ -138,31 +139,68 @@ def _prepare(origins, dirs, t_near, t_far, meta: GridMeta, min_step, max_step, c
     return qo, qd, igd, ts.contiguous(), te
 
 
-def block_field(bits: torch.Tensor, meta: GridMeta) -> torch.Tensor:
-    """uint8 [K (res/8)^3]: 1 where an 8^3-cell block has an occupied cell (z runs of 8 cells are one byte)."""
-    nb = meta.resolution // 8
-    b = bits.view(meta.n_cascades, nb, 8, nb, 8, nb)
-    return (b.amax(dim=(2, 4)) > 0).to(torch.uint8).reshape(-1).contiguous()
+BLOCK_SIDES = (1, 2, 4, 8)
+DEFAULT_BLOCK_SIDE = 2  # an 800x800 lego frame: march 0.93 s with B = 8, 0.67 with 4, 0.56 with 2 and 1
 
 
-def block_radius(bits: torch.Tensor, meta: GridMeta) -> torch.Tensor:
-    """uint8 [K (res/8)^3], what the marcher skips by: 0 for a block with an occupied cell, else 1 + r
-    where the cube of blocks within r (Chebyshev distance) of it is empty, r as large as the grid
-    allows (capped at 254). For every cascade but the outermost, the cube also stays inside the
-    cascade's grid (beyond it a coarser cascade's cells, perhaps occupied, take over); past the
-    outermost one there is nothing to march. A ray in a big empty region then crosses it in a few
-    steps instead of one step per block."""
-    k, nb = meta.n_cascades, meta.resolution // 8
-    occupied = block_field(bits, meta).view(k, 1, nb, nb, nb).bool()
-    dist = torch.full((k, 1, nb, nb, nb), 255, dtype=torch.uint8)
-    dist[occupied] = 0
-    reached = occupied.to(torch.float32)
+def block_side(blocks: torch.Tensor, meta: GridMeta) -> int:
+    """B of a block-radius array: its blocks are B^3 cells (B in BLOCK_SIDES), read from its size."""
+    for side in BLOCK_SIDES:
+        if blocks.numel() * side**3 == meta.n_cells:
+            return side
+    raise NgpError(f"march_rays: blocks must be uint8 with one entry per B^3 cells (B in {BLOCK_SIDES}) of a grid "
+                   f"of {meta.n_cells} cells, got {blocks.numel()} entries")
+
+
+def occupied_cells(bits: torch.Tensor, meta: GridMeta) -> torch.Tensor:
+    """bool [K, res, res, res]: the bitfield unpacked (bit j of byte b is cell 8 b + j)."""
+    shifts = torch.arange(8, dtype=torch.uint8)
+    cells = (bits.reshape(-1, 1) >> shifts) & 1
+    res = meta.resolution
+    return cells.bool().view(meta.n_cascades, res, res, res)
+
+
+def block_field(bits: torch.Tensor, meta: GridMeta, side: int = DEFAULT_BLOCK_SIDE) -> torch.Tensor:
+    """uint8 [K (res/side)^3]: 1 where a side^3-cell block has an occupied cell."""
+    nb = meta.resolution // side
+    if side == 8:  # z runs of 8 cells are one byte
+        b = bits.view(meta.n_cascades, nb, 8, nb, 8, nb)
+        return (b.amax(dim=(2, 4)) > 0).to(torch.uint8).reshape(-1).contiguous()
+    cells = occupied_cells(bits, meta).view(meta.n_cascades, nb, side, nb, side, nb, side)
+    return cells.any(dim=6).any(dim=4).any(dim=2).to(torch.uint8).reshape(-1).contiguous()
+
+
+def _dilate(mask: torch.Tensor) -> torch.Tensor:
+    """bool [K, n, n, n] grown by one cell in every direction (diagonals included): three
+    separable passes of shifted ORs (max_pool3d is ~50x slower here)."""
+    n = mask.shape[1]
+    for dim in (1, 2, 3):
+        grown = mask.clone()
+        grown.narrow(dim, 1, n - 1).logical_or_(mask.narrow(dim, 0, n - 1))
+        grown.narrow(dim, 0, n - 1).logical_or_(mask.narrow(dim, 1, n - 1))
+        mask = grown
+    return mask
+
+
+def block_radius(bits: torch.Tensor, meta: GridMeta, side: int = DEFAULT_BLOCK_SIDE) -> torch.Tensor:
+    """uint8 [K (res/side)^3], what the marcher skips by: 0 for a block of side^3 cells with an
+    occupied cell, else 1 + r where the cube of blocks within r (Chebyshev distance) of it is
+    empty, r as large as the grid allows (capped at 254). For every cascade but the outermost, the
+    cube also stays inside the cascade's grid (beyond it a coarser cascade's cells, perhaps
+    occupied, take over); past the outermost one there is nothing to march. A ray in a big empty
+    region then crosses it in a few steps instead of one step per block; smaller blocks cost more
+    to compute (once per grid update) and skip closer to the occupied cells."""
+    if side not in BLOCK_SIDES:
+        raise NgpError(f"block_radius: side must be one of {BLOCK_SIDES}, got {side}")
+    k, nb = meta.n_cascades, meta.resolution // side
+    reached = block_field(bits, meta, side).view(k, nb, nb, nb).bool()
+    dist = torch.where(reached, 0, 255).to(torch.uint8)
     for r in range(1, min(nb, 254) + 1):  # grow the occupied set by one block (Chebyshev) per round
-        reached = torch.nn.functional.max_pool3d(reached, 3, stride=1, padding=1)
-        new = (reached > 0) & (dist == 255)
+        reached = _dilate(reached)
+        new = reached & (dist == 255)
         if not bool(new.any()):
             break
-        dist[new] = r
+        dist.masked_fill_(new, r)
     if k > 1:
         i = torch.arange(nb)
         edge = torch.minimum(i, nb - 1 - i) + 1  # 1 + blocks to the nearer face, per axis
@@ -174,14 +212,15 @@ def block_radius(bits: torch.Tensor, meta: GridMeta) -> torch.Tensor:
 def _march_torch(qo, qd, igd, ts, te, bits, blocks, meta: GridMeta, min_step, max_step, cone, max_n):
     """Reference marcher: one step of every ray still marching per iteration, the native kernel's step math."""
     n_rays = ts.shape[0]
-    res, n_casc, nb = meta.resolution, meta.n_cascades, meta.resolution // 8
+    side = block_side(blocks, meta)
+    res, n_casc, nb = meta.resolution, meta.n_cascades, meta.resolution // side
     hr, inv_hr = _f32(res / 2), _f32(2.0 / res)
     dt_scale = _f32(res / max(meta.half))
     f_min, f_max, f_cone = _f32(min_step), _f32(max_step), _f32(cone)
     down = torch.tensor([2.0**-k for k in range(n_casc)], dtype=torch.float32)
     up = torch.tensor([2.0**k for k in range(n_casc)], dtype=torch.float32)
-    up8 = up * 8
-    half, eighth, zero = _f32(0.5), _f32(0.125), _f32(0.0)
+    upb = up * side
+    half, inv_side, zero = _f32(0.5), _f32(1.0 / side), _f32(0.0)
     lattice = float(f_cone) == 0.0
     dtc = torch.minimum(torch.maximum(zero, f_min), f_max)
     inv_dtc = 1.0 / dtc
@@ -223,7 +262,7 @@ def _march_torch(qo, qd, igd, ts, te, bits, blocks, meta: GridMeta, min_step, ma
         else:
             mip = torch.zeros(act.numel(), dtype=torch.int64)
         g = q * down[mip][:, None] + hr
-        bg = g * eighth
+        bg = g * inv_side
         fb = torch.floor(bg)
         bijk = fb.to(torch.int64).clamp(0, nb - 1)
         block_dist = blocks[mip * nb**3 + (bijk[:, 0] * nb + bijk[:, 1]) * nb + bijk[:, 2]].to(torch.int64)
@@ -237,7 +276,7 @@ def _march_torch(qo, qd, igd, ts, te, bits, blocks, meta: GridMeta, min_step, ma
         bo = block_occ[:, None]
         sel_f = torch.where(bo, fl, torch.where(a_qd > zero, fb + rad, fb - rad))
         sel_g = torch.where(bo, g, bg)
-        scale = torch.where(block_occ, up[mip], up8[mip])[:, None]
+        scale = torch.where(block_occ, up[mip], upb[mip])[:, None]
         tx = (sel_f + (a_qd > zero).to(torch.float32) - sel_g) * igd[act] * scale
         tgt = tm + torch.maximum(torch.minimum(torch.minimum(tx[:, 0], tx[:, 1]), tx[:, 2]), zero)
         if lattice:
@@ -316,9 +355,9 @@ def march_rays(
     qo, qd, igd, ts, te = _prepare(origins, dirs, t_near, t_far, meta, min_step, max_step, cone_angle, jitter)
     bits = bitfield.detach().reshape(-1).cpu().contiguous()
     blocks = block_radius(bits, meta) if blocks is None else blocks.detach().reshape(-1).cpu().contiguous()
-    if blocks.dtype != torch.uint8 or blocks.numel() * 512 != meta.n_cells:
-        raise NgpError(f"march_rays: blocks must be uint8 with {meta.n_cells // 512} entries, got {blocks.dtype} "
-                       f"with {blocks.numel()}")
+    if blocks.dtype != torch.uint8:
+        raise NgpError(f"march_rays: blocks must be uint8, got {blocks.dtype}")
+    block_side(blocks, meta)
     if use_native("raymarch", qo, bits):
         from ngpkit.ops.native import load
 

@@ -34,8 +34,9 @@ from ngpkit.fields.appearance import HELD_OUT, AppearanceEmbedding, appearance_d
 from ngpkit.fields.ngp import NgpField
 from ngpkit.metrics import mse_to_psnr
 from ngpkit.ops.mlp import resolve_precision
+from ngpkit.ops.raymarch import PackedSamples
 from ngpkit.render.losses import distortion_loss, packed_weights
-from ngpkit.render.packed import SplitField, render_packed, render_rounds, visible_samples
+from ngpkit.render.packed import SplitField, render_packed, render_rounds, visible_samples_in_rounds
 from ngpkit.samplers.occupancy import OccupancyGrid
 from ngpkit.tasks.config import Loop, Optim, SceneData, alias
 from ngpkit.tasks.protocol import RenderOutput, StepOutput
@@ -86,12 +87,18 @@ class NgpSampler:
     differentiable pass on the samples that matter only (alpha and transmittance thresholds).
     None: on for object scenes (lego 3 min: +1 dB), off for real captures (fern 3 min: 21.0 dB
     off, 19.5 on)."""
+    compact_round: int = 16
+    """Training with compact marches in rounds of this many samples per ray and stops a ray once
+    it is opaque (on a trained lego grid 71 % of the one-pass march lies behind opaque points)."""
     alpha_threshold: float = 1e-2
-    """Training: drop samples whose alpha is below this (with compact), from the end of the grid's
-    warm-up on (at initialisation every alpha is about 2e-3)."""
-    render_alpha_threshold: float = 0.0
+    """Training: drop samples whose alpha is below this or below the mean alpha of the marched
+    samples, whichever is smaller (with compact), from the end of the grid's warm-up on (at
+    initialisation every alpha is about 2e-3: a fixed 1e-2 could drop every sample for good)."""
+    render_alpha_threshold: float | None = None
     """Rendering: drop samples whose alpha is below this before shading (0: only those behind an
-    opaque point, which changes no pixel by more than 1e-4)."""
+    opaque point, which changes no pixel by more than 1e-4). None: the threshold training compacted
+    with at its last step (the samples it was trained on; lego: +0.04 dB and 0.8x the frame time
+    of 0), 0 without compaction (fern's surfaces are many faint samples: 1e-2 costs 7.5 dB there)."""
     initial_rays: int | None = None
     """Rays in the first step; None: target_samples / 512 (the grid starts fully occupied)."""
     min_rays: int = 64
@@ -199,6 +206,7 @@ class NgpTask(RadianceTask):
         # (NDC steps already grow with distance)
         self.ndc = uses_ndc(scene, sampler.ndc)
         self.compact = sampler.compact if sampler.compact is not None else scene.kind == "object"
+        self.trained_alpha_threshold = 0.0  # what the last training step compacted with (see _march_visible)
         self.cone_angle = sampler.cone_angle if sampler.cone_angle is not None else (
             0.0 if scene.kind == "object" or self.ndc else 1 / 256)
         n_cascades = n_cascades_for(scene, sampler.ndc)
@@ -248,6 +256,7 @@ class NgpTask(RadianceTask):
 
     def state_dict(self) -> dict:
         return {"field": self.field.state_dict(), "grid": self.grid.state_dict(), "n_rays": self.n_rays,
+                "alpha_threshold": self.trained_alpha_threshold,
                 **({"appearance": self.appearance.state_dict()} if self.appearance is not None else {})}
 
     def load_state_dict(self, state: dict) -> None:
@@ -256,8 +265,18 @@ class NgpTask(RadianceTask):
             self.appearance.load_state_dict(state["appearance"])
         self.grid.load_state_dict(state["grid"])
         self.n_rays = int(state["n_rays"])
+        # checkpoints from before the mean clamp compacted with the fixed threshold
+        self.trained_alpha_threshold = float(state.get("alpha_threshold", self.config.sampler.alpha_threshold))
 
     # --- rendering ------------------------------------------------------------------------
+    @property
+    def render_alpha_threshold(self) -> float:
+        """The alpha below which inference drops samples (see NgpSampler.render_alpha_threshold)."""
+        chosen = self.config.sampler.render_alpha_threshold
+        if chosen is not None:
+            return chosen
+        return self.trained_alpha_threshold if self.compact else 0.0
+
     @property
     def appearance_protocol(self) -> str | None:
         """What held-out views are rendered with (reported in the eval JSON)."""
@@ -333,7 +352,7 @@ class NgpTask(RadianceTask):
         out = render_rounds(self._field_fn, march_fn, origins, dirs, t_near, t_far,
                             background=torch.tensor(render_color(self.scene.background)),
                             max_samples_per_ray=sampler.max_samples_per_ray,
-                            alpha_threshold=sampler.render_alpha_threshold, view_dirs=view_dirs,
+                            alpha_threshold=self.render_alpha_threshold, view_dirs=view_dirs,
                             split_field=SplitField(self._geometry_fn, self._color_fn))
         depth = out.depth
         if self.ndc:  # expected NDC parameter -> distance along the world ray
@@ -367,6 +386,39 @@ class NgpTask(RadianceTask):
         height, width, focal = self.ndc_camera
         return (ndc_rays(origins, dirs, height, width, focal, near=1.0)[1] / 2.0).norm(dim=-1)
 
+    @torch.no_grad()
+    def _march_visible(self, step: int, origins, dirs, jitter, t_near, t_far) -> tuple[PackedSamples, int]:
+        """(the samples the differentiable pass sees, the marched count) of a training batch:
+        marched in rounds that stop at opaque points (`visible_samples_in_rounds`), then all of
+        them during the grid's warm-up, else those visible at alpha >= min(alpha_threshold, the
+        mean alpha of the marched samples over all workers). The clamp, like the occupancy grid's,
+        keeps the denser samples while every density is still small, where a fixed threshold could
+        drop them all and stop training; on lego the mean is far above 1e-2 after the warm-up."""
+        sampler = self.config.sampler
+
+        def march_fn(o, d, tn, tf, k, j):
+            with record_function("march"):
+                return self._march(o, d, j, max_samples_per_ray=k, t_near=tn, t_far=tf)
+
+        def density_fn(points):
+            with record_function("density pass"):
+                return self._density_fn(points)
+
+        def threshold(alpha: torch.Tensor) -> float:
+            if step < sampler.grid_warmup:
+                value = 0.0
+            else:  # every worker gets here once per step (with no samples too): the sum is collective
+                total, count = float(alpha.double().sum()), float(alpha.numel())
+                if self.comm.distributed:
+                    total, count = self.comm.sum([total, count], "summing alphas")
+                value = min(sampler.alpha_threshold, total / count) if count else sampler.alpha_threshold
+            self.trained_alpha_threshold = value
+            return value
+
+        return visible_samples_in_rounds(march_fn, density_fn, origins, dirs, t_near, t_far, jitter=jitter,
+                                         round_samples=sampler.compact_round,
+                                         max_samples_per_ray=sampler.max_samples_per_ray, alpha_threshold=threshold)
+
     def targets(self, batch, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """(target colours, background colour per ray) of a training batch: RGBA pixels over a
         random colour per ray when `random_background` (so the model learns alpha), else by the
@@ -386,14 +438,13 @@ class NgpTask(RadianceTask):
         if self.comm.distributed:  # every worker draws the global batch (one random stream) and keeps its share
             part = self.comm.shard(n_global)
             batch, jitter, target, bg = shard_dataclass(batch, part), jitter[part], target[part], bg[part]
-        with record_function("march"):
-            origins, dirs, t_near, t_far, view_dirs = self._marched_rays(batch.origins, batch.directions)
-            samples = self._march(origins, dirs, jitter, t_near=t_near, t_far=t_far)
-        marched = samples.n_samples
+        origins, dirs, t_near, t_far, view_dirs = self._marched_rays(batch.origins, batch.directions)
         if self.compact:
-            with record_function("density pass"):
-                alpha_threshold = sampler.alpha_threshold if step >= sampler.grid_warmup else 0.0
-                samples = visible_samples(self._density_fn, origins, dirs, samples, alpha_threshold=alpha_threshold)
+            samples, marched = self._march_visible(step, origins, dirs, jitter, t_near, t_far)
+        else:
+            with record_function("march"):
+                samples = self._march(origins, dirs, jitter, t_near=t_near, t_far=t_far)
+            marched = samples.n_samples
         with record_function("render"):
             packed = samples.to(self.device)
             out = render_packed(self._training_field_fn(batch.view, samples), origins.to(self.device), dirs.to(self.device),
@@ -415,5 +466,6 @@ class NgpTask(RadianceTask):
         return StepOutput(loss=loss, log={"psnr": mse_to_psnr(max(mse, 1e-10)), "rays": n_global,
                                           "samples_per_ray": per_ray,
                                           "marched_per_ray": marched / max(origins.shape[0], 1),
-                                          "occupied": self.occupied},
+                                          "occupied": self.occupied,
+                                          **({"alpha_threshold": self.trained_alpha_threshold} if self.compact else {})},
                           rays=origins.shape[0], samples=n_samples)

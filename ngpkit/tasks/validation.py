@@ -179,6 +179,7 @@ RULES: dict[str, Rule] = {
     "random_background": ANY,
     "pixel_jitter": ANY,
     "compact": ANY,
+    "compact_round": at_least(1),
     "ndc": ANY,
     "alpha_threshold": between(0, 1, open_high=True),
     "render_alpha_threshold": between(0, 1, open_high=True),

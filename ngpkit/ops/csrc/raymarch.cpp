@@ -2,8 +2,9 @@
 //
 // Inputs are prepared in Python (shared with the PyTorch reference): per ray, the origin and direction in
 // cascade-0 grid units relative to the grid centre (q = qo + qd t), 1/qd, the clipped interval [ts, te),
-// the cell bitfield, and a byte per 8^3-cell block: 0 when any of its cells is occupied, else 1 + the
-// radius in blocks of the empty cube around it (ops/raymarch.py::block_radius). One step of one
+// the cell bitfield, and a byte per B^3-cell block (B = 1, 2, 4 or 8, from the size of that array): 0 when any
+// of its cells is occupied, else 1 + the radius in blocks of the empty cube around it
+// (ops/raymarch.py::block_radius). One step of one
 // ray below performs exactly the float32 operations of one iteration of ops/raymarch.py::_march_torch,
 // so floating-point contraction (FMA) is disabled for it: both backends produce bit-identical samples.
 //
@@ -35,6 +36,7 @@ constexpr int kLanes = 8;
 
 struct Params {
   int res, nb;          // cells and blocks per axis
+  float inv_b;          // 1 / B (a power of two: exact)
   int n_cascades;
   int64_t cells, blocks;  // per cascade
   float hr, inv_hr;     // res / 2, 2 / res
@@ -43,7 +45,7 @@ struct Params {
   int64_t max_n;
   float down[kMaxCascades];  // 2^-k
   float up[kMaxCascades];    // 2^k
-  float up8[kMaxCascades];   // 8 * 2^k
+  float upb[kMaxCascades];   // B * 2^k
 };
 
 struct Rays {
@@ -104,7 +106,7 @@ inline bool lane_step(Lane& L, const Rays& R, const uint8_t* bits, const uint8_t
     mip = std::min(p.n_cascades - 1, std::max(e_pos, e_dt));
   }
   const float gx = qx * p.down[mip] + p.hr, gy = qy * p.down[mip] + p.hr, gz = qz * p.down[mip] + p.hr;
-  const float bgx = gx * 0.125f, bgy = gy * 0.125f, bgz = gz * 0.125f;
+  const float bgx = gx * p.inv_b, bgy = gy * p.inv_b, bgz = gz * p.inv_b;
   const float fbx = std::floor(bgx), fby = std::floor(bgy), fbz = std::floor(bgz);
   const int lastb = p.nb - 1, last = p.res - 1;
   const int64_t bx = std::min(std::max(static_cast<int>(fbx), 0), lastb);
@@ -124,7 +126,7 @@ inline bool lane_step(Lane& L, const Rays& R, const uint8_t* bits, const uint8_t
   const float sy = block_occ ? fy : (qd[1] > 0.0f ? fby + rad : fby - rad);
   const float sz = block_occ ? fz : (qd[2] > 0.0f ? fbz + rad : fbz - rad);
   const float hx = block_occ ? gx : bgx, hy = block_occ ? gy : bgy, hz = block_occ ? gz : bgz;
-  const float scale = block_occ ? p.up[mip] : p.up8[mip];
+  const float scale = block_occ ? p.up[mip] : p.upb[mip];
   const float tx = (sx + (qd[0] > 0.0f ? 1.0f : 0.0f) - hx) * igd[0] * scale;
   const float ty = (sy + (qd[1] > 0.0f ? 1.0f : 0.0f) - hy) * igd[1] * scale;
   const float tz = (sz + (qd[2] > 0.0f ? 1.0f : 0.0f) - hz) * igd[2] * scale;
@@ -211,17 +213,21 @@ std::vector<torch::Tensor> march(torch::Tensor qo, torch::Tensor qd, torch::Tens
   TORCH_CHECK(n_cascades >= 1 && n_cascades <= kMaxCascades, "march: 1..24 cascades");
   TORCH_CHECK(res >= 8 && res % 8 == 0, "march: resolution must be a multiple of 8");
   TORCH_CHECK(bits.numel() * 8 == n_cascades * res * res * res, "march: bitfield size does not match the grid");
-  TORCH_CHECK(blocks.scalar_type() == torch::kUInt8 && blocks.is_contiguous() &&
-                  blocks.numel() * 512 == n_cascades * res * res * res,
-              "march: block radii must be contiguous uint8, one per 8^3 cells");
+  int64_t block = 0;  // B: the block side in cells, from the size of the block array
+  for (int64_t b : {1, 2, 4, 8}) {
+    if (blocks.numel() * b * b * b == n_cascades * res * res * res) block = b;
+  }
+  TORCH_CHECK(blocks.scalar_type() == torch::kUInt8 && blocks.is_contiguous() && block > 0,
+              "march: block radii must be contiguous uint8, one per B^3 cells (B = 1, 2, 4 or 8)");
   TORCH_CHECK(max_n >= 1, "march: max_n >= 1");
   const int64_t n_rays = ts.numel();
   Params p;
   p.res = static_cast<int>(res);
-  p.nb = static_cast<int>(res / 8);
+  p.nb = static_cast<int>(res / block);
+  p.inv_b = 1.0f / static_cast<float>(block);
   p.n_cascades = static_cast<int>(n_cascades);
   p.cells = res * res * res;
-  p.blocks = p.cells / 512;
+  p.blocks = p.cells / (block * block * block);
   p.hr = static_cast<float>(res) * 0.5f;
   p.inv_hr = static_cast<float>(inv_hr);
   p.dt_scale = static_cast<float>(dt_scale);
@@ -234,7 +240,7 @@ std::vector<torch::Tensor> march(torch::Tensor qo, torch::Tensor qd, torch::Tens
   for (int k = 0; k < kMaxCascades; ++k) {
     p.down[k] = std::ldexp(1.0f, -k);
     p.up[k] = std::ldexp(1.0f, k);
-    p.up8[k] = std::ldexp(1.0f, k + 3);
+    p.upb[k] = std::ldexp(static_cast<float>(block), k);
   }
   const bool lattice = p.cone == 0.0f;
   const Rays R{qo.data_ptr<float>(), qd.data_ptr<float>(), igd.data_ptr<float>(), ts.data_ptr<float>(),
