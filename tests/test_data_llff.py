@@ -53,7 +53,7 @@ def test_llff_scene_projection_bounds_and_splits(tmp_path):
     assert detect_format(tmp_path) == "llff"
     scene = load_scene(tmp_path, downscale=4)
     assert scene.format == "llff" and scene.kind == "forward-facing" and len(scene) == n
-    assert scene.background == "none" and scene.extent_scale == 1.0
+    assert scene.background == "none" and scene.extent_scale is None  # bounded by kind, not by the bounds
     assert scene.splits["test"].tolist() == [0, 8]
     assert scene.splits["train"].tolist() == [1, 2, 3, 4, 5, 6, 7, 9]
     assert scene.names[0] == "IMG_0000"

@@ -80,3 +80,22 @@ def test_ndc_and_compaction_follow_the_kind_unless_set():
     config.sampler.ndc, config.sampler.compact = True, True
     task = NgpTask(normalized(forward), config, torch.device("cpu"))
     assert task.ndc and task.compact and task.grid.meta.n_cascades == 1 and task.cone_angle == 0.0
+
+
+def test_rays_of_cameras_inside_the_grid_start_at_their_near_bound():
+    """In a capture around a subject the cameras lie inside the outer cascades: marching starts at
+    each view's near bound, not at the camera (where floaters would grow), and never before the box."""
+    from ngpkit.tasks.ngp import NgpConfig, NgpTask
+
+    scene = normalized(surround_scene(far=40.0))
+    task = NgpTask(scene, NgpConfig(), torch.device("cpu"))
+    eyes = scene.cameras.c2w[:, :3, 3].float()
+    dirs = torch.nn.functional.normalize(-scene.cameras.c2w[:, :3, 2].float(), dim=1)
+    near = torch.as_tensor(scene.near, dtype=torch.float32) * 3.0
+    _, _, free, _, _ = task._marched_rays(eyes, dirs)
+    assert bool((free == 0).all())  # inside the grid: the box alone would start at the camera
+    _, _, t_near, t_far, _ = task._marched_rays(eyes, dirs, near)
+    torch.testing.assert_close(t_near, near)
+    assert bool((t_far > t_near).all())
+    samples = task._march(eyes, dirs, None, t_near=t_near, t_far=t_far)
+    assert samples.n_samples > 0 and bool((samples.t0 >= near[samples.ray_indices]).all())

@@ -25,17 +25,18 @@ PSNR_FLOOR = 20.5  # test views; measured 22.66 dB; forced object: 16.62 dB; sam
 MOST_MARCHED = 290  # samples marched per ray in the last logged step; measured 237; forced object: 331
 
 
-def train_and_score(data: Path, run: Path) -> tuple[float, float]:
+def train_and_score(data: Path, run: Path, steps: int = STEPS, extra: tuple[str, ...] = (),
+                    views: int = 16) -> tuple[float, float]:
     """Train Instant-NGP on `data` through the CLI; (test-view PSNR, marched samples per ray in the
     last logged step)."""
     sets = [f"--set={key}={json.dumps(value)}" for key, value in SMALL.items()]
-    assert ngp(["train", str(data), "--method", "ngp", *sets, "--steps", str(STEPS), "--val-every", "0",
+    assert ngp(["train", str(data), "--method", "ngp", *sets, *extra, "--steps", str(steps), "--val-every", "0",
                 "--no-progress", "--out", str(run)]) == 0
     result = ngpkit.evaluate(run, split="test", with_lpips=False)
-    assert result["split"] == "test" and len(result["views"]) == 2  # views 0 and 8 (LLFF)
+    assert result["split"] == "test" and len(result["views"]) == len(range(0, views, 8))  # views 0, 8, ... (LLFF)
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     last = [r for r in records if "marched_per_ray" in r][-1]
-    assert last["step"] >= STEPS - 25
+    assert last["step"] >= steps - 25
     return float(result["mean"]["psnr"]), float(last["marched_per_ray"])
 
 
@@ -47,3 +48,4 @@ def test_forward_facing_is_detected_bounded_and_learned(tmp_path, capsys):
     psnr, marched = train_and_score(data, tmp_path / "run")
     assert psnr >= PSNR_FLOOR, f"test PSNR {psnr:.2f} dB below the floor {PSNR_FLOOR}"
     assert marched <= MOST_MARCHED, f"{marched:.1f} samples marched per ray"
+

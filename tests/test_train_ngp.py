@@ -54,8 +54,9 @@ def test_inference_rendering_matches_the_training_render(scene_dir, tmp_path):
     batch = task.sampler.sample(256, torch.Generator().manual_seed(3))
     bg = torch.ones(3)  # the synthetic scene's white background
     with torch.no_grad():
-        samples = task._march(batch.origins, batch.directions, None)
-        full = render_packed(task._field_fn, batch.origins, batch.directions, samples, background=bg)
+        o, d, t_near, t_far, _ = task._marched_rays(batch.origins, batch.directions, batch.near)
+        samples = task._march(o, d, None, t_near=t_near, t_far=t_far)
+        full = render_packed(task._field_fn, o, d, samples, background=bg)
         rounds = task.render_rays(batch.origins, batch.directions, batch.near, batch.far)
     full_rgb = full.rgb
     # early termination drops at most T < 1e-4 of the weight per ray
@@ -114,3 +115,18 @@ def test_precision_auto_is_bf16_only_with_amx(scene_dir):
     assert _task(scene_dir, precision="fp32").field.color_mlp.precision == "fp32"
     with pytest.raises(NgpError, match="model.precision: expected one of auto, fp32, bf16"):
         _task(scene_dir, precision="fp16")
+
+
+def test_learning_rate_decays_over_a_time_budget_only(scene_dir):
+    """The paper's step decay always; under --max-minutes also the exponential budget decay
+    from budget_decay_start to budget_decay_final (the step schedule cannot see a time budget's end)."""
+    steps_only = _task(scene_dir)
+    assert steps_only.lr_factor(100, 0.9) == 1.0  # a step budget: the paper's schedule alone
+    assert steps_only.lr_factor(20000, 0.9) == pytest.approx(0.33)
+    timed = _task(scene_dir, max_minutes=10.0)
+    optim = timed.config.optim
+    assert timed.lr_factor(100, optim.budget_decay_start) == 1.0
+    assert timed.lr_factor(100, 1.0) == pytest.approx(optim.budget_decay_final)
+    halfway = (1.0 + optim.budget_decay_start) / 2
+    assert timed.lr_factor(100, halfway) == pytest.approx(optim.budget_decay_final ** 0.5)
+    assert timed.lr_factor(20000, 1.0) == pytest.approx(0.33 * optim.budget_decay_final)

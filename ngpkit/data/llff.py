@@ -14,7 +14,10 @@ What this reader does, following the NeRF paper's LLFF loader:
   NeRF's LLFF preprocessing (recentre on the average pose, scale the closest near bound to
   1 / 0.75, then NDC with near plane 1) is a method's choice for forward-facing scenes, made by
   `ngpkit.data.normalize.forward_facing_normalization`;
-- per-view near/far are the bounds; the aabb encloses every camera and its frustum between them;
+- per-view near/far are the bounds; the aabb encloses every camera and its frustum between them,
+  but the extent is unknown (`extent_scale` None): the bounds say how far the content reaches,
+  not where a subject is, so each method bounds the scene by its kind (the frusta box of the
+  training views for forward-facing captures, a cube at the subject plus cascades for 360 ones);
 - kind: `ngpkit.data.kinds.detect_kind` (forward-facing when the viewing axes agree);
 - views 0, 8, 16, ... are "test", the others "train".
 """
@@ -115,6 +118,7 @@ def load_llff(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
         cameras=cameras,
         splits=holdout_splits(n),
         aabb=aabb,
+        extent_scale=None,
         near=near,
         far=far,
         kind=detect_kind(cameras.c2w.double().numpy(), any(img.shape[-1] == 4 for img in images)),

@@ -38,7 +38,7 @@ from ngpkit.ops.raymarch import PackedSamples
 from ngpkit.render.losses import distortion_loss, packed_weights
 from ngpkit.render.packed import SplitField, render_packed, render_rounds, visible_samples_in_rounds
 from ngpkit.samplers.occupancy import OccupancyGrid
-from ngpkit.tasks.config import Loop, Optim, SceneData, alias
+from ngpkit.tasks.config import Loop, Optim, SceneData, alias, budget_decay
 from ngpkit.tasks.protocol import RenderOutput, StepOutput
 from ngpkit.tasks.radiance import RadianceTask
 
@@ -144,6 +144,11 @@ class NgpOptim(Optim):
     """Steps between decays."""
     decay_factor: float = 0.33
     """Learning-rate factor per decay."""
+    budget_decay_start: float = 0.5
+    """Under a time budget (--max-minutes), where the step schedule above cannot see the end, the
+    learning rate also decays exponentially from this fraction of the budget ..."""
+    budget_decay_final: float = 0.1
+    """... to this factor at its end (1: no budget decay)."""
 
 
 @dataclass
@@ -241,9 +246,11 @@ class NgpTask(RadianceTask):
 
     def lr_factor(self, step: int, progress: float) -> float:
         optim = self.config.optim
-        if step < optim.decay_start:
-            return 1.0
-        return optim.decay_factor ** ((step - optim.decay_start) // optim.decay_every + 1)
+        factor = 1.0 if step < optim.decay_start else \
+            optim.decay_factor ** ((step - optim.decay_start) // optim.decay_every + 1)
+        if self.config.loop.max_minutes:
+            factor *= budget_decay(progress, optim.budget_decay_start, optim.budget_decay_final)
+        return factor
 
     def after_step(self, step: int, generator: torch.Generator) -> None:
         if step % self.grid.update_interval:
@@ -306,13 +313,17 @@ class NgpTask(RadianceTask):
         sigma, rgb = self._field_fn(grid_points, dirs)
         return sigma.float().cpu() * seen, rgb.float().cpu()
 
-    def _marched_rays(self, origins: torch.Tensor, dirs: torch.Tensor):
+    def _marched_rays(self, origins: torch.Tensor, dirs: torch.Tensor, near: torch.Tensor | None = None):
         """(origins, unit dirs, t_near, t_far, view dirs or None) of the rays the grid marches: the
-        method-frame rays clipped to the box, or for NDC their NDC rays mapped onto the unit cube
-        (t from 0 at the near plane to the far face at infinity) with the world directions kept
-        for the colour."""
+        method-frame rays clipped to the box and starting no closer than the view's `near` bound
+        [R] (cameras inside the grid, in real captures, would otherwise grow floaters right in
+        front of themselves: a 360 capture's sky rendered at a tenth of its near bound), or for
+        NDC their NDC rays mapped onto the unit cube (t from 0 at the near plane to the far face at
+        infinity) with the world directions kept for the colour."""
         if not self.ndc:
             t_near, t_far, _ = ray_aabb(origins, dirs, self.box[0], self.box[1])
+            if near is not None:
+                t_near = torch.maximum(t_near, near.to(t_near))
             return origins, dirs, t_near, t_far, None
         height, width, focal = self.ndc_camera
         o, d = ndc_rays(origins, dirs, height, width, focal, near=1.0)
@@ -342,7 +353,7 @@ class NgpTask(RadianceTask):
     def render_rays(self, origins, dirs, near, far) -> RenderOutput:
         """Inference: march in rounds and retire rays whose transmittance fell below 1e-4."""
         world_o, world_d = origins.cpu(), dirs.cpu()
-        origins, dirs, t_near, t_far, view_dirs = self._marched_rays(world_o, world_d)
+        origins, dirs, t_near, t_far, view_dirs = self._marched_rays(world_o, world_d, torch.as_tensor(near).cpu())
         t_near, t_far = self._clip_to_occupied(origins, dirs, t_near, t_far)
 
         def march_fn(o, d, tn, tf, k):
@@ -438,7 +449,7 @@ class NgpTask(RadianceTask):
         if self.comm.distributed:  # every worker draws the global batch (one random stream) and keeps its share
             part = self.comm.shard(n_global)
             batch, jitter, target, bg = shard_dataclass(batch, part), jitter[part], target[part], bg[part]
-        origins, dirs, t_near, t_far, view_dirs = self._marched_rays(batch.origins, batch.directions)
+        origins, dirs, t_near, t_far, view_dirs = self._marched_rays(batch.origins, batch.directions, batch.near)
         if self.compact:
             samples, marched = self._march_visible(step, origins, dirs, jitter, t_near, t_far)
         else:

@@ -148,6 +148,8 @@ RULES: dict[str, Rule] = {
     "decay_every": at_least(1),
     "decay_factor": between(0, 1, open_low=True),
     "decay_final": between(0, 1, open_low=True),
+    "budget_decay_start": fraction(),
+    "budget_decay_final": between(0, 1, open_low=True),
     "lr_final": positive(),
     "decay_steps": at_least(1),
     # grids and MLPs
