@@ -182,6 +182,31 @@ def test_block_radius_follows_the_bitfield():
     assert torch.equal(b.block_radius(), radius)  # recomputed after the load
 
 
+def test_marching_at_a_stricter_threshold_is_marching_a_grid_with_that_threshold():
+    """grid.march(threshold=t) walks exactly the cells a grid of threshold t keeps (a ball of faint
+    density around a dense core: the stricter grid drops the shell), and follows later updates."""
+    def density(x):
+        r = (x - torch.tensor([0.1, 0.0, -0.1])).norm(dim=1)
+        return torch.where(r < 0.2, 500.0, torch.where(r < 0.5, 15.0, 0.0))
+
+    grids = [OccupancyGrid(CUBE, resolution=32, threshold=t, mean_clamp=False) for t in (0.01, 0.1)]
+    for grid in grids:
+        torch.manual_seed(0)  # the same jittered points in both grids' cells
+        grid.update(0, density, force=True)
+    lenient, strict = grids
+    assert int(strict.occupancy.sum()) < 0.5 * int(lenient.occupancy.sum())  # the faint shell is gone
+    g = torch.Generator().manual_seed(6)
+    origins = torch.tensor([0.0, 0.0, -3.0]) + 0.6 * (torch.rand(200, 3, generator=g) - 0.5)
+    dirs = torch.nn.functional.normalize(torch.tensor([0.0, 0.0, 1.0]) + 0.2 * torch.randn(200, 3, generator=g), dim=1)
+    near, far = torch.zeros(200), torch.full((200,), 6.0)
+    for a, b in [(lenient.march(origins, dirs, near, far, threshold=0.1), strict.march(origins, dirs, near, far)),
+                 (lenient.march(origins, dirs, near, far, threshold=0.01), lenient.march(origins, dirs, near, far))]:
+        assert a.n_samples > 100 and torch.equal(a.ray_indices, b.ray_indices) and torch.equal(a.t0, b.t0)
+    before = lenient.march(origins, dirs, near, far, threshold=0.1).n_samples
+    lenient.update(1, lambda x: torch.where(density(x) > 0, 500.0, 0.0), force=True)  # the shell turns dense
+    assert lenient.march(origins, dirs, near, far, threshold=0.1).n_samples > before
+
+
 def test_bad_arguments():
     with pytest.raises(NgpError, match="decay"):
         OccupancyGrid(CUBE, decay=1.5)

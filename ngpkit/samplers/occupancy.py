@@ -138,7 +138,13 @@ class OccupancyGrid(nn.Module):
         return True
 
     def _refresh_occupancy(self) -> None:
-        thr = self.threshold
+        occ = self._occupancy_at(self.threshold)
+        self.occupancy.copy_(occ)
+        self.bitfield.copy_(pack_bits(occ))
+
+    def _occupancy_at(self, threshold: float) -> torch.Tensor:
+        """bool [K res^3]: the occupancy rule of the module docstring at `threshold`."""
+        thr = threshold
         if self.mean_clamp:
             per = self.meta.resolution**3
             thr = min(thr, float(self.density[:per].mean()) * self.min_step)
@@ -150,8 +156,16 @@ class OccupancyGrid(nn.Module):
         for k in range(1, self.meta.n_cascades):
             pooled = grid[k - 1].view(h, 2, h, 2, h, 2).any(dim=5).any(dim=3).any(dim=1)
             grid[k, lo:hi, lo:hi, lo:hi] = pooled
-        self.occupancy.copy_(occ)
-        self.bitfield.copy_(pack_bits(occ))
+        return occ
+
+    @torch.no_grad()
+    def _stricter(self, threshold: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """(bitfield, block radii) of the occupancy at another threshold, kept until the occupancy is refreshed."""
+        def compute():
+            bits = pack_bits(self._occupancy_at(threshold))
+            return bits, block_radius(bits, self.meta)
+
+        return self._derived(f"at {threshold!r}", self.occupancy, compute)  # refreshed with the occupancy
 
     @torch.no_grad()
     def mark_unseen(self, c2w: torch.Tensor, fx, fy, cx, cy, width, height, *, chunk: int = 4096) -> int:
@@ -252,10 +266,16 @@ class OccupancyGrid(nn.Module):
         cone_angle: float = 0.0,
         max_samples_per_ray: int = 1024,
         jitter: torch.Tensor | None = None,
+        threshold: float | None = None,
     ) -> PackedSamples:
-        """March rays through this grid with its step sizes (ngpkit.ops.raymarch.march_rays)."""
+        """March rays through this grid with its step sizes (ngpkit.ops.raymarch.march_rays); with
+        `threshold`, through the cells that the occupancy rule keeps at that threshold instead (a
+        stricter one skips cells of faint density: rendering)."""
+        bits, blocks = self.bitfield, None
+        if threshold is not None and threshold != self.threshold:
+            bits, blocks = self._stricter(float(threshold))
         return march_rays(
-            origins, dirs, t_near, t_far, self.bitfield, self.meta, blocks=self.block_radius(),
+            origins, dirs, t_near, t_far, bits, self.meta, blocks=self.block_radius() if blocks is None else blocks,
             min_step=self.min_step, max_step=self.max_step, cone_angle=cone_angle,
             max_samples_per_ray=max_samples_per_ray, jitter=jitter,
         )  # fmt: skip

@@ -99,6 +99,10 @@ class NgpSampler:
     opaque point, which changes no pixel by more than 1e-4). None: the threshold training compacted
     with at its last step (the samples it was trained on; lego: +0.04 dB and 0.8x the frame time
     of 0), 0 without compaction (fern's surfaces are many faint samples: 1e-2 costs 7.5 dB there)."""
+    render_grid_threshold: float | None = None
+    """Rendering: march only the cells whose density x step exceeds this (the occupancy rule at
+    another threshold than grid_threshold). None: 0.05 where training compacts (lego: -0.013 dB
+    on 5 val views for 0.8x the frame time; 0.1: -0.028 dB, 0.75x), else grid_threshold."""
     initial_rays: int | None = None
     """Rays in the first step; None: target_samples / 512 (the grid starts fully occupied)."""
     min_rays: int = 64
@@ -343,11 +347,21 @@ class NgpTask(RadianceTask):
                            1.0 + 2.0 / z], dim=-1)
         return (ndc + 1.0) / 2.0, points[:, 2] <= -1.0
 
-    def _march(self, origins, dirs, jitter=None, max_samples_per_ray=None, t_near=None, t_far=None):
+    def _march(self, origins, dirs, jitter=None, max_samples_per_ray=None, t_near=None, t_far=None,
+               threshold=None):
         if t_near is None:
             t_near, t_far, _ = ray_aabb(origins, dirs, self.box[0], self.box[1])
         return self.grid.march(origins, dirs, t_near, t_far, cone_angle=self.cone_angle, jitter=jitter,
-                               max_samples_per_ray=max_samples_per_ray or self.config.sampler.max_samples_per_ray)
+                               max_samples_per_ray=max_samples_per_ray or self.config.sampler.max_samples_per_ray,
+                               threshold=threshold)
+
+    @property
+    def render_grid_threshold(self) -> float:
+        """The occupancy threshold inference marches with (see NgpSampler.render_grid_threshold)."""
+        sampler = self.config.sampler
+        if sampler.render_grid_threshold is not None:
+            return sampler.render_grid_threshold
+        return 0.05 if self.compact else sampler.grid_threshold
 
     @torch.no_grad()
     def render_rays(self, origins, dirs, near, far) -> RenderOutput:
@@ -357,7 +371,7 @@ class NgpTask(RadianceTask):
         t_near, t_far = self._clip_to_occupied(origins, dirs, t_near, t_far)
 
         def march_fn(o, d, tn, tf, k):
-            return self._march(o, d, max_samples_per_ray=k, t_near=tn, t_far=tf)
+            return self._march(o, d, max_samples_per_ray=k, t_near=tn, t_far=tf, threshold=self.render_grid_threshold)
 
         sampler = self.config.sampler
         out = render_rounds(self._field_fn, march_fn, origins, dirs, t_near, t_far,

@@ -191,6 +191,7 @@ RULES: dict[str, Rule] = {
     "grid_warmup": at_least(0),
     "grid_decay": fraction(),
     "grid_threshold": at_least(0),
+    "render_grid_threshold": at_least(0),
     "cone_angle": at_least(0),
     "max_samples_per_ray": at_least(1),
     "rays": at_least(1),
