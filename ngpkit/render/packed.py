@@ -123,7 +123,8 @@ def visible_samples_in_rounds(march_fn: JitteredMarchFn, density_fn: DensityFn, 
     one pass up to the lattice's rounding where rays resume. `march_fn` marches every ray's first
     round from `t_near` with `jitter` [R] and later ones from where each ray stopped, unjittered;
     `alpha_threshold(alpha of every marched sample) -> float` picks the threshold once all are
-    known (called exactly once, with no samples too). Returns (the visible samples of all rays, packed and ordered, the marched count)."""
+    known (called exactly once, with no samples too). Returns (the visible samples of all rays,
+    packed and ordered, the marched count)."""
     n_rays = origins.shape[0]
     t_cur, t_far = t_near.to(torch.float32).clone(), t_far.to(torch.float32)
     trans = origins.new_ones(n_rays)
@@ -212,9 +213,10 @@ def render_rounds(
     Each round marches every live ray for k = clamp(samples_per_round / live rays, 1, max_steps_per_round)
     more samples from where it stopped, evaluates the field once, composites, and folds the round into the
     ray's colour with the transmittance so far (a small k wastes fewer samples behind opaque points
-    at the price of more rounds: an 800x800 lego frame takes 1.75 s with 16, 1.95 s with 64). A ray stops when its marching ends, its transmittance falls
-    below `transmittance_threshold` (tested after each round, so the rest of that round still adds at most
-    the threshold's worth of weight), or it has `max_samples_per_ray` samples (never more).
+    at the price of more rounds: an 800x800 lego frame takes 1.75 s with 16, 1.95 s with 64). A ray
+    stops when its marching ends, its transmittance falls below `transmittance_threshold` (tested
+    after each round, so the rest of that round still adds at most the threshold's worth of
+    weight), or it has `max_samples_per_ray` samples (never more).
 
     With `density_fn`, each round first finds the visible samples (`visible_samples`: densities without
     colour, then only samples with alpha >= `alpha_threshold` before the transmittance, carried over from

@@ -160,7 +160,8 @@ class OccupancyGrid(nn.Module):
 
     @torch.no_grad()
     def _stricter(self, threshold: float) -> tuple[torch.Tensor, torch.Tensor]:
-        """(bitfield, block radii) of the occupancy at another threshold, kept until the occupancy is refreshed."""
+        """(bitfield, block radii) of the occupancy at another threshold, kept until the occupancy
+        is refreshed."""
         def compute():
             bits = pack_bits(self._occupancy_at(threshold))
             return bits, block_radius(bits, self.meta)
@@ -271,11 +272,10 @@ class OccupancyGrid(nn.Module):
         """March rays through this grid with its step sizes (ngpkit.ops.raymarch.march_rays); with
         `threshold`, through the cells that the occupancy rule keeps at that threshold instead (a
         stricter one skips cells of faint density: rendering)."""
-        bits, blocks = self.bitfield, None
-        if threshold is not None and threshold != self.threshold:
-            bits, blocks = self._stricter(float(threshold))
+        stricter = threshold is not None and threshold != self.threshold
+        bits, blocks = self._stricter(float(threshold)) if stricter else (self.bitfield, self.block_radius())
         return march_rays(
-            origins, dirs, t_near, t_far, bits, self.meta, blocks=self.block_radius() if blocks is None else blocks,
+            origins, dirs, t_near, t_far, bits, self.meta, blocks=blocks,
             min_step=self.min_step, max_step=self.max_step, cone_angle=cone_angle,
             max_samples_per_ray=max_samples_per_ray, jitter=jitter,
         )  # fmt: skip

@@ -370,8 +370,10 @@ class NgpTask(RadianceTask):
         origins, dirs, t_near, t_far, view_dirs = self._marched_rays(world_o, world_d, torch.as_tensor(near).cpu())
         t_near, t_far = self._clip_to_occupied(origins, dirs, t_near, t_far)
 
+        grid_threshold = self.render_grid_threshold
+
         def march_fn(o, d, tn, tf, k):
-            return self._march(o, d, max_samples_per_ray=k, t_near=tn, t_far=tf, threshold=self.render_grid_threshold)
+            return self._march(o, d, max_samples_per_ray=k, t_near=tn, t_far=tf, threshold=grid_threshold)
 
         sampler = self.config.sampler
         out = render_rounds(self._field_fn, march_fn, origins, dirs, t_near, t_far,
