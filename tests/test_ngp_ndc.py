@@ -83,3 +83,19 @@ def test_points_before_the_near_plane_have_no_density():
     task = NgpTask(forward_scene(), ndc_config(), torch.device("cpu"))
     sigma, _ = task.query(torch.tensor([[0.0, 0.0, -0.5], [0.0, 0.0, -3.0]]), torch.tensor([[0.0, 0.0, -1.0]] * 2))
     assert float(sigma[0]) == 0.0
+
+
+def test_every_training_view_lies_inside_the_ndc_cube():
+    """Cameras beside the first see past the edges of its NDC image: the cube's x', y' extent
+    grows to hold every training pixel from the near plane to infinity (the first camera's
+    [-1, 1] alone cut black corners into held-out views)."""
+    from ngpkit.cameras import all_pixel_rays
+
+    scene = forward_scene(n=3)
+    task = NgpTask(scene, ndc_config(), torch.device("cpu"))
+    assert task.ndc_extent[0] > task.ndc_extent[1] >= 1.0  # the cameras lie along x: x' widens
+    for view in range(3):
+        origins, dirs = (a.reshape(-1, 3) for a in all_pixel_rays(scene.cameras, view))
+        o, d = task._ndc_cube_rays(origins, dirs)
+        for end in (o, o + d):  # the near plane, infinity
+            assert bool(((end >= 0) & (end <= 1)).all()), f"view {view} leaves the cube"

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.profiler import record_function
 
-from ngpkit.cameras import ndc_rays, ray_aabb
+from ngpkit.cameras import generate_rays, ndc_rays, ray_aabb
 from ngpkit.cameras.rays import ndc_to_distance
 from ngpkit.data.background import render_color, training_colors, training_targets
 from ngpkit.data.normalize import surround_extent
@@ -240,6 +240,7 @@ class NgpTask(RadianceTask):
             first = int(scene.train_indices()[0])
             self.ndc_camera = (int(scene.cameras.height[first]), int(scene.cameras.width[first]),
                                float(scene.cameras.fx[first]))
+            self.ndc_extent = self._ndc_extent(scene)
 
     # --- protocol -------------------------------------------------------------------------
     def param_groups(self) -> list[dict]:
@@ -329,12 +330,37 @@ class NgpTask(RadianceTask):
             if near is not None:
                 t_near = torch.maximum(t_near, near.to(t_near))
             return origins, dirs, t_near, t_far, None
-        height, width, focal = self.ndc_camera
-        o, d = ndc_rays(origins, dirs, height, width, focal, near=1.0)
-        o, d = (o + 1.0) / 2.0, d / 2.0
+        o, d = self._ndc_cube_rays(origins, dirs)
         d = d / d.norm(dim=-1, keepdim=True)
         t_near, t_far, _ = ray_aabb(o, d, self.box[0], self.box[1])
         return o, d, t_near, t_far, dirs
+
+    def _ndc_cube_rays(self, origins: torch.Tensor, dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """NDC rays (`ndc_rays`) in the unit cube: z' in [-1, 1] onto [0, 1], and x', y' in
+        [-e, e] (`ndc_extent`) onto [0, 1]; the directions keep their NDC length."""
+        height, width, focal = self.ndc_camera
+        o, d = ndc_rays(origins, dirs, height, width, focal, near=1.0)
+        scale = torch.tensor([*self.ndc_extent, 1.0], dtype=o.dtype)
+        return (o / scale + 1.0) / 2.0, d / scale / 2.0
+
+    def _ndc_extent(self, scene: Scene) -> tuple[float, float]:
+        """The NDC half-widths (x', y') that hold every training view's frustum: the NDC of the
+        first camera is [-1, 1] across its own image, but cameras beside it see past its edges,
+        which a cube of [-1, 1] would cut off (black corners in held-out views)."""
+        idx = torch.as_tensor(scene.train_indices()).long()
+        cams = scene.cameras
+        corners = []
+        for u in (0.0, 1.0):
+            for v in (0.0, 1.0):
+                px, py = cams.width[idx].float() * u, cams.height[idx].float() * v
+                corners.append(generate_rays(cams, idx, px, py))
+        height, width, focal = self.ndc_camera
+        extent = [1.0, 1.0]
+        for origins, dirs in corners:
+            o, d = ndc_rays(origins.double(), dirs.double(), height, width, focal, near=1.0)
+            for end in (o, o + d):  # the near plane and infinity
+                extent = [max(extent[k], float(end[:, k].abs().max())) for k in range(2)]
+        return (extent[0] * 1.02, extent[1] * 1.02)  # a margin of 2 %
 
     def _grid_points(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(points in the grid's unit cube, in front of the near plane) of method-frame points: the
@@ -343,8 +369,9 @@ class NgpTask(RadianceTask):
             return points, torch.ones(points.shape[0], dtype=torch.bool)
         height, width, focal = self.ndc_camera
         z = points[:, 2].clamp(max=-1e-6)
-        ndc = torch.stack([-focal / (0.5 * width) * points[:, 0] / z, -focal / (0.5 * height) * points[:, 1] / z,
-                           1.0 + 2.0 / z], dim=-1)
+        ex, ey = self.ndc_extent
+        ndc = torch.stack([-focal / (0.5 * width * ex) * points[:, 0] / z,
+                           -focal / (0.5 * height * ey) * points[:, 1] / z, 1.0 + 2.0 / z], dim=-1)
         return (ndc + 1.0) / 2.0, points[:, 2] <= -1.0
 
     def _march(self, origins, dirs, jitter=None, max_samples_per_ray=None, t_near=None, t_far=None,
@@ -410,8 +437,7 @@ class NgpTask(RadianceTask):
 
     def _ndc_length(self, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
         """|d| of the unit-cube NDC rays: the marched t at NDC parameter 1."""
-        height, width, focal = self.ndc_camera
-        return (ndc_rays(origins, dirs, height, width, focal, near=1.0)[1] / 2.0).norm(dim=-1)
+        return self._ndc_cube_rays(origins, dirs)[1].norm(dim=-1)
 
     @torch.no_grad()
     def _march_visible(self, step: int, origins, dirs, jitter, t_near, t_far) -> tuple[PackedSamples, int]:
