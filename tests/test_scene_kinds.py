@@ -1,10 +1,11 @@
-"""Instant-NGP end to end on a forward-facing capture: a small synthetic scene (`ngp data synth
---layout forward-facing`, the subject before a far textured sky) is detected as forward-facing,
-trained for a fixed number of steps and scored on its held-out views. The PSNR floor sits below
-what the forward-facing bounding and marching reach and above what the same training reaches
-with the scene forced to `object`, which also marches more samples per ray, so wrong bounding or
-marching fails. The 360° layout is not here: at a CI-sized scene and budget its held-out PSNR
-(about 12-13 dB) is within 1.3-1.8 dB of the forced-object run, too close for a floor."""
+"""Instant-NGP end to end on real-capture layouts: small synthetic scenes (`ngp data synth --layout
+forward-facing` and `--layout 360`, the subject before a far textured sky) are detected by kind,
+trained for a fixed number of steps and scored on their held-out views. Each PSNR floor sits below
+what that kind's bounding and marching reach and above what the same training reaches with the
+scene forced to another kind, so wrong bounding or marching fails. A 360 capture needs many views
+(each part of its sky is seen by a few of them) and enough pixels that the subject's resolution
+shows: 64 views of 48 px (at 32 px the subject's cube alone gained 0.8 dB over a forced object;
+with 24 views of 40 px every bounding stayed at 12-17 dB)."""
 
 from __future__ import annotations
 
@@ -49,3 +50,18 @@ def test_forward_facing_is_detected_bounded_and_learned(tmp_path, capsys):
     assert psnr >= PSNR_FLOOR, f"test PSNR {psnr:.2f} dB below the floor {PSNR_FLOOR}"
     assert marched <= MOST_MARCHED, f"{marched:.1f} samples marched per ray"
 
+
+
+PSNR_FLOOR_360 = 19.0  # test views; measured 20.35 dB; forced object: 17.05 dB; forced forward-facing: 16.08 dB
+STEPS_360 = 1000
+
+
+@pytest.mark.slow
+def test_360_capture_is_detected_unbounded_and_learned(tmp_path, capsys):
+    data = generate(tmp_path / "scene", res=48, views=64, layout="360")
+    assert ngp(["data", "info", str(data), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["kind"] == "unbounded"
+    psnr, _ = train_and_score(data, tmp_path / "run", steps=STEPS_360, views=64)
+    run = ngpkit.open_run(tmp_path / "run", images=False)
+    assert run.task.grid.meta.n_cascades > 1  # the sky lies beyond the subject's cube: cascades reach it
+    assert psnr >= PSNR_FLOOR_360, f"test PSNR {psnr:.2f} dB below the floor {PSNR_FLOOR_360}"

@@ -45,7 +45,7 @@ _CHUNK = 1 << 16  # rays traced at once (keeps temporaries in cache)
 BACKDROP_RADIUS = 6.0  # textured scenes: an opaque sphere around everything, cameras inside
 _NOISE_CELLS = ((0.2, 0.45), (0.08, 0.33), (0.04, 0.22))  # (cell size, weight) of the octaves
 _BACKDROP_CELL_SCALE = 2.0  # the backdrop is seen from about twice as far as the primitives
-SKY_FEATURE = 0.8  # sky spheres (forward-facing and 360 layouts): noise cells scale as radius / this
+SKY_FEATURE = 0.8  # sky spheres (forward-facing and 360 layouts): noise cells scale as radius / this by default
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -258,9 +258,11 @@ def _bounding_radius() -> float:
 _BOUND = _bounding_radius()  # every primitive lies inside this sphere around the origin
 
 
-def _trace_culled(o: np.ndarray, d: np.ndarray, textured: bool = False, sky: float | None = None):
+def _trace_culled(o: np.ndarray, d: np.ndarray, textured: bool = False, sky: float | None = None,
+                  sky_feature: float = SKY_FEATURE):
     """`_trace_chunk` on only the rays that reach the scene's bounding sphere (textured, or a
-    `sky` radius: the other rays, and those that miss, end on the backdrop of that radius)."""
+    `sky` radius: the other rays, and those that miss, end on the backdrop of that radius, its
+    noise cells scaled by sky / sky_feature)."""
     b = np.einsum("ij,ij->i", o, d)
     reach = (b * b - np.einsum("ij,ij->i", o, o) + _BOUND * _BOUND >= 0.0) & (
         (b < 0.0) | (np.einsum("ij,ij->i", o, o) <= _BOUND * _BOUND)
@@ -272,7 +274,7 @@ def _trace_culled(o: np.ndarray, d: np.ndarray, textured: bool = False, sky: flo
     if textured or sky is not None:
         miss = alpha == 0
         if miss.any():
-            backdrop = (BACKDROP_RADIUS, _BACKDROP_CELL_SCALE) if sky is None else (sky, sky / SKY_FEATURE)
+            backdrop = (BACKDROP_RADIUS, _BACKDROP_CELL_SCALE) if sky is None else (sky, sky / sky_feature)
             t[miss], rgb[miss] = _backdrop(o[miss], d[miss], *backdrop)
             normal[miss] = -d[miss]
             alpha[miss] = 1.0
@@ -280,23 +282,24 @@ def _trace_culled(o: np.ndarray, d: np.ndarray, textured: bool = False, sky: flo
 
 
 def trace(
-    origins: np.ndarray, dirs: np.ndarray, textured: bool = False, sky: float | None = None
+    origins: np.ndarray, dirs: np.ndarray, textured: bool = False, sky: float | None = None,
+    sky_feature: float = SKY_FEATURE,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Ray-trace the scene: for rays [..., 3] return the distance t [...] to the first surface
     along the *normalized* direction (inf on a miss), the outward unit normal [..., 3], the
     shaded colour rgb [..., 3] in [0, 1] and alpha [...] (1 on a hit, 0 on a miss; normal and
     rgb are 0 there). textured: the noise-textured variant, where every ray ends on a surface
     (the backdrop when it misses the primitives), so alpha is 1; `sky`: rays that miss end on a
-    textured sky sphere of that radius instead (alpha 1 too)."""
+    textured sky sphere of that radius instead (alpha 1 too), its noise cells radius / sky_feature."""
     o = np.asarray(origins, dtype=np.float64)
     d = np.asarray(dirs, dtype=np.float64)
     o, d = np.broadcast_arrays(o, d)
     shape = o.shape[:-1]
     o, d = o.reshape(-1, 3), d.reshape(-1, 3)
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    outs = [_trace_culled(o[s : s + _CHUNK], d[s : s + _CHUNK], textured, sky) for s in range(0, len(o), _CHUNK)]
+    outs = [_trace_culled(o[s : s + _CHUNK], d[s : s + _CHUNK], textured, sky, sky_feature) for s in range(0, len(o), _CHUNK)]
     if not outs:
-        outs = [_trace_culled(o, d, textured, sky)]
+        outs = [_trace_culled(o, d, textured, sky, sky_feature)]
     t, n, rgb, a = (np.concatenate(parts) for parts in zip(*outs))
     return t.reshape(shape), n.reshape(*shape, 3), rgb.reshape(*shape, 3), a.reshape(shape)
 
@@ -336,15 +339,16 @@ def _camera_dirs(res: int, focal: float, offsets: list[tuple[float, float]]) -> 
 
 
 def render_view(c2w: np.ndarray, res: int, supersample: int = 2, textured: bool = False,
-                sky: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                sky: float | None = None, sky_feature: float = SKY_FEATURE) -> tuple[np.ndarray, np.ndarray]:
     """RGBA uint8 [res, res, 4] (straight alpha, supersample^2 rays per pixel) and float32 depth
-    [res, res] (ray distance through the pixel centre, 0 on a miss) of one view; `sky`: see `trace`."""
+    [res, res] (ray distance through the pixel centre, 0 on a miss) of one view; `sky`,
+    `sky_feature`: see `trace`."""
     focal = 0.5 * res / math.tan(0.5 * CAMERA_ANGLE_X)
     grid = [(k + 0.5) / supersample for k in range(supersample)]
     offsets = [(ox, oy) for oy in grid for ox in grid] + [(0.5, 0.5)]
     d_cam = _camera_dirs(res, focal, offsets)
     dirs = d_cam.reshape(-1, 3) @ c2w[:3, :3].T
-    t, _, rgb, alpha = trace(np.broadcast_to(c2w[:3, 3], dirs.shape), dirs, textured, sky)
+    t, _, rgb, alpha = trace(np.broadcast_to(c2w[:3, 3], dirs.shape), dirs, textured, sky, sky_feature)
     s = len(offsets) - 1
     t = t.reshape(s + 1, res, res)
     rgb = rgb.reshape(s + 1, res, res, 3)[:s]

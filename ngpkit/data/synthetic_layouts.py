@@ -11,7 +11,10 @@ textured sky, with the cameras of a forward-facing (LLFF) or a 360° capture, wr
 
 The subject lies within about 1.1 of the origin; every other ray ends on an opaque sky sphere of
 radius SKY_RADIUS about the origin (several times farther than the subject), textured with the
-multi-octave value noise, its cells growing with the radius. Images are opaque RGB
+multi-octave value noise, its cells growing with the radius: four times coarser in the 360 layout,
+whose views each see their own part of a whole sphere of sky (at 32 px and 64 views the default
+texture is not learnable from the few views that see each part of it: 15.0 dB on held-out views
+against 20.4 with the coarser one). Images are opaque RGB
 (2x2 supersampled). Per-view near/far bounds are 0.8x the nearest and 1.2x the farthest ray
 distance of the view's pixel centres, as COLMAP-derived LLFF bounds enclose the scene's points.
 Views 0, 8, 16, ... are the LLFF reader's test split.
@@ -31,6 +34,7 @@ LAYOUTS = ("object", "forward-facing", "360")
 CAMERA_DISTANCE = synthetic.CAMERA_RADIUS  # camera centres from the subject's centre
 FORWARD_SPREAD = 0.6  # forward-facing: radius of the disc the camera centres lie on
 SKY_RADIUS = 16.0  # the sky sphere: about 15x the subject's radius, 4x the cameras' distance
+SKY_FEATURES = {"forward-facing": synthetic.SKY_FEATURE, "360": synthetic.SKY_FEATURE / 4}  # see the docstring
 
 
 def forward_facing_poses(views: int, seed: int = 0) -> np.ndarray:
@@ -73,7 +77,8 @@ def write_llff_layout(out: Path, layout: str, res: int, views: int, seed: int, t
     (out / "images").mkdir()
     rows = []
     for k, c2w in enumerate(poses):
-        rgba, depth = synthetic.render_view(c2w, res, textured=textured, sky=SKY_RADIUS)
+        rgba, depth = synthetic.render_view(c2w, res, textured=textured, sky=SKY_RADIUS,
+                                             sky_feature=SKY_FEATURES[layout])
         Image.fromarray(rgba[..., :3], "RGB").save(out / "images" / f"image_{k:03d}.png")
         hwf = np.array([[res], [res], [focal]], dtype=np.float64)
         bounds = [0.8 * float(depth.min()), 1.2 * float(depth.max())]
