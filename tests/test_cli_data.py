@@ -29,6 +29,7 @@ def test_info_json_blender(tmp_path, capsys):
     assert info["aabb"] == [[-1.5] * 3, [1.5] * 3]
     assert info["near"] == [2.0, 2.0] and info["far"] == [6.0, 6.0]
     assert info["background"] == "white" and info["kind"] == "object" and info["channels"] == 4
+    assert info["masks"] is None
 
     half = run_json(capsys, tmp_path, "--downscale", "2")
     assert (half["width"], half["height"]) == (4, 3) and half["fl_x"] == pytest.approx(f / 2)

@@ -12,6 +12,7 @@ import pytest
 import torch
 from PIL import Image
 
+from ngpkit.commands.data import describe
 from ngpkit.data import load_scene
 from ngpkit.data.image_store import image_storage
 from ngpkit.data.masks import Masks
@@ -71,6 +72,25 @@ def test_full_resolution_masks_are_min_pooled(llff, tmp_path):
     scene = load_scene(root, downscale=2)
     assert scene.mask(0).shape == (RES // 2, RES // 2)
     assert not scene.mask(0)[:, : RES // 4].any() and scene.mask(0)[:, RES // 4 :].all()
+
+
+def test_numbered_masks_match_by_number(llff, tmp_path):
+    """DTU-style names: images 000000.png, ... with masks 000.png, ...: matched by their number
+    (each mask keeps a different number of columns, so a mix-up shows)."""
+    import shutil
+
+    root = tmp_path / "s"
+    shutil.copytree(llff, root)
+    (root / "masks").mkdir()
+    for k, image in enumerate(sorted((root / "images").iterdir())):
+        image.rename(root / "images" / f"{k:06d}.png")
+        mask = np.zeros((RES, RES), np.uint8)
+        mask[:, : k + 1] = 255
+        Image.fromarray(mask).save(root / "masks" / f"{k:03d}.png")
+    scene = load_scene(root)
+    assert [int(scene.mask(k).sum()) for k in range(len(scene))] == [RES * (k + 1) for k in range(len(scene))]
+    n = len(scene)  # `ngp data info` reports them
+    assert describe(scene)["masks"] == {"views": n, "kept": pytest.approx(sum(range(1, n + 1)) / (n * RES))}
 
 
 def test_a_missing_mask_names_the_file(llff, tmp_path):

@@ -117,8 +117,19 @@ def describe(scene: Scene) -> dict:
         "center": [float(v) for v in scene.center()],
         "normalization": scene.normalization.to_dict(),
         "image_memory_mb": round(scene.memory_bytes() / 2**20, 2),
+        "masks": _mask_summary(scene),
         "meta": _jsonable(scene.meta),
     }
+
+
+def _mask_summary(scene: Scene) -> dict | None:
+    """How many views carry a mask and what fraction of their pixels it keeps (None: no masks)."""
+    masks = scene.masks
+    if masks is None or not masks.present.any():
+        return None
+    present = masks.present
+    pixels = int(np.prod(masks.shapes[present], axis=1).sum())
+    return {"views": int(present.sum()), "kept": float(masks.kept[present].sum()) / max(pixels, 1)}
 
 
 def _text(d: dict, seconds: float) -> str:
@@ -140,6 +151,8 @@ def _text(d: dict, seconds: float) -> str:
         "centre      [" + ", ".join(f"{v:.4g}" for v in d["center"]) + "] (what the cameras look at)",
         f"near/far    near {d['near'][0]:.4g}..{d['near'][1]:.4g}, far {d['far'][0]:.4g}..{d['far'][1]:.4g}",
         f"background  {d['background']}  ({BACKGROUND_TEXT[d['background']]})",
+        "masks       " + ("none" if d["masks"] is None else
+                          f"{d['masks']['views']} views, {100 * d['masks']['kept']:.1f} % of their pixels kept"),
         f"frame       scale {d['normalization']['scale']:.6g}, offset "
         + "[" + ", ".join(f"{v:.4g}" for v in d["normalization"]["offset"]) + "] (dataset -> scene)",
         f"loaded in   {seconds:.2f} s",

@@ -4,7 +4,9 @@ Where masks come from (README, "What a scene is"):
 - transforms.json (instant-ngp, Blender): a `mask_path` per frame, relative to the json; a frame
   without one keeps every pixel;
 - LLFF and COLMAP: a `masks/` folder beside `images/` holding a mask per image under the same
-  name (or the same stem with another image extension, e.g. IMG_1.JPG -> IMG_1.png); with a
+  name (or the same stem with another image extension, e.g. IMG_1.JPG -> IMG_1.png, or for
+  numbered images the same number with other zero padding, e.g. 000012.png -> 012.png as DTU's
+  masks are named); with a
   pre-downscaled images_F/ folder, masks_F/ is used where it exists. When the folder exists,
   every image needs its mask.
 A mask is any image PIL reads (its luminance; 8- or 16-bit): black (below half intensity) =
@@ -18,6 +20,7 @@ images in RAM and in the on-disk cache alike; `gather` looks pixels up without u
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -91,7 +94,8 @@ def mask_folder(root: Path, image_folder: Path) -> Path | None:
 
 def folder_mask(folder: Path, image_name: str) -> Path:
     """The mask of image `image_name` in `folder`: the same name, else the same stem with an image
-    extension; DatasetError naming the expected file when there is none."""
+    extension, else (numbered images) the image file of the same number; DatasetError naming the
+    expected file when there is none."""
     same = folder / image_name
     if same.is_file():
         return same
@@ -100,8 +104,17 @@ def folder_mask(folder: Path, image_name: str) -> Path:
         for candidate in (folder / f"{stem}{ext}", folder / f"{image_name}{ext}"):
             if candidate.is_file():
                 return candidate
+    if stem.name.isdigit() and int(stem.name) in _numbered_images(folder):
+        return _numbered_images(folder)[int(stem.name)]
     raise DatasetError(f"{same}: missing mask for image {image_name} ({folder} must hold one per image, "
                        "black = ignore)")
+
+
+@functools.lru_cache(maxsize=8)
+def _numbered_images(folder: Path) -> dict[int, Path]:
+    """The image files of `folder` whose stem is a number, by that number (listed once per folder)."""
+    return {int(p.stem): p for p in sorted(folder.iterdir())
+            if p.stem.isdigit() and p.suffix.lower() in IMAGE_EXTENSIONS}
 
 
 def read_mask(path: Path, width: int, height: int, where: str) -> np.ndarray:
