@@ -22,8 +22,8 @@ STEPS = 600
 SMALL = {"model.n_levels": 8, "model.log2_T": 14, "model.n_max": 256, "sampler.target_samples": 1 << 13,
          "sampler.grid_resolution": 64, "loop.val_views": 1, "loop.tensorboard": False}
 
-PSNR_FLOOR = 20.5  # test views; measured 22.66 dB; forced object: 16.62 dB; sampler.ndc: 19.50 dB
-MOST_MARCHED = 290  # samples marched per ray in the last logged step; measured 237; forced object: 331
+PSNR_FLOOR = 21.5  # test views; measured 23.21 dB; forced object: 19.69 dB; sampler.ndc: 19.17 dB
+MOST_MARCHED = 290  # marched per ray in the last logged step; measured 222 (forced object 241): a cap on runaway marching
 
 
 def train_and_score(data: Path, run: Path, steps: int = STEPS, extra: tuple[str, ...] = (),

@@ -130,7 +130,8 @@ class NgpSampler:
     """Cap on samples per ray."""
     ndc: bool = False
     """March forward-facing scenes in NeRF's NDC instead of the box of the training frusta (fern,
-    3 minutes: 20.75 dB in NDC, 23.22 in the frusta box, at 1/4 resolution)."""
+    10 minutes: 25.13 dB on the test views in NDC, 24.34 in the box at the same step count; the
+    small synthetic forward-facing scene of the tests: 19.17 in NDC, 23.21 in the box)."""
     distortion: float | None = None
     """Weight of mip-NeRF 360's distortion loss on the training weights (`ngpkit.render.losses`),
     which clears semi-transparent fog; None: 1e-3 for real captures (forward-facing, unbounded), 0 for objects."""
