@@ -341,8 +341,12 @@ class NgpTask(RadianceTask):
         [-e, e] (`ndc_extent`) onto [0, 1]; the directions keep their NDC length."""
         height, width, focal = self.ndc_camera
         o, d = ndc_rays(origins, dirs, height, width, focal, near=1.0)
-        scale = torch.tensor([*self.ndc_extent, 1.0], dtype=o.dtype)
+        scale = self._ndc_scale(o.dtype)
         return (o / scale + 1.0) / 2.0, d / scale / 2.0
+
+    def _ndc_scale(self, dtype: torch.dtype) -> torch.Tensor:
+        """(e_x, e_y, 1): NDC divided by this spans [-1, 1]^3 (see `_ndc_extent`)."""
+        return torch.tensor([*self.ndc_extent, 1.0], dtype=dtype)
 
     def _ndc_extent(self, scene: Scene) -> tuple[float, float]:
         """The NDC half-widths (x', y') that hold every training view's frustum: the NDC of the
@@ -350,14 +354,10 @@ class NgpTask(RadianceTask):
         which a cube of [-1, 1] would cut off (black corners in held-out views)."""
         idx = torch.as_tensor(scene.train_indices()).long()
         cams = scene.cameras
-        corners = []
-        for u in (0.0, 1.0):
-            for v in (0.0, 1.0):
-                px, py = cams.width[idx].float() * u, cams.height[idx].float() * v
-                corners.append(generate_rays(cams, idx, px, py))
         height, width, focal = self.ndc_camera
         extent = [1.0, 1.0]
-        for origins, dirs in corners:
+        for u, v in ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)):  # the image corners
+            origins, dirs = generate_rays(cams, idx, cams.width[idx].float() * u, cams.height[idx].float() * v)
             o, d = ndc_rays(origins.double(), dirs.double(), height, width, focal, near=1.0)
             for end in (o, o + d):  # the near plane and infinity
                 extent = [max(extent[k], float(end[:, k].abs().max())) for k in range(2)]
@@ -365,15 +365,14 @@ class NgpTask(RadianceTask):
 
     def _grid_points(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(points in the grid's unit cube, in front of the near plane) of method-frame points: the
-        identity, or the NDC map (x, y, z) -> (a_x x / z, a_y y / z, 1 + 2 / z) onto the cube."""
+        identity, or the NDC map (x, y, z) -> (a_x x / z, a_y y / z, 1 + 2 / z) over `_ndc_scale` onto the cube."""
         if not self.ndc:
             return points, torch.ones(points.shape[0], dtype=torch.bool)
         height, width, focal = self.ndc_camera
         z = points[:, 2].clamp(max=-1e-6)
-        ex, ey = self.ndc_extent
-        ndc = torch.stack([-focal / (0.5 * width * ex) * points[:, 0] / z,
-                           -focal / (0.5 * height * ey) * points[:, 1] / z, 1.0 + 2.0 / z], dim=-1)
-        return (ndc + 1.0) / 2.0, points[:, 2] <= -1.0
+        ndc = torch.stack([-focal / (0.5 * width) * points[:, 0] / z, -focal / (0.5 * height) * points[:, 1] / z,
+                           1.0 + 2.0 / z], dim=-1)
+        return (ndc / self._ndc_scale(ndc.dtype) + 1.0) / 2.0, points[:, 2] <= -1.0
 
     def _march(self, origins, dirs, jitter=None, max_samples_per_ray=None, t_near=None, t_far=None,
                threshold=None):
