@@ -17,12 +17,14 @@ def sample_pdf(
     deterministic: bool,
     generator: torch.Generator | None = None,
     weight_eps: float = 1e-5,
+    u: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Draw (R, n_samples) sorted samples from the PDF that is constant on each bin.
 
     bins: (R, M + 1) increasing edges; weights: (R, M) non-negative mass per bin (need not sum
     to 1). Samples are u -> CDF^-1(u) with the CDF linear inside each bin; u are sorted uniform
-    draws, or linspace(0, 1, n_samples) when ``deterministic`` (exact quantiles).
+    draws, or linspace(0, 1, n_samples) when ``deterministic`` (exact quantiles), or the given
+    sorted `u` (R, n_samples) (e.g. stratified draws).
     """
     if bins.ndim != 2 or weights.ndim != 2 or bins.shape[0] != weights.shape[0] or bins.shape[1] != weights.shape[1] + 1:
         raise ValueError(f"sample_pdf: need bins (R, M+1) and weights (R, M), got {tuple(bins.shape)}, {tuple(weights.shape)}")
@@ -35,7 +37,9 @@ def sample_pdf(
     cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, dim=-1)], dim=-1)  # (R, M + 1)
     cdf[:, -1] = 1.0  # remove the cumulative rounding error at the top
 
-    if deterministic:
+    if u is not None:
+        u = u.to(device=bins.device, dtype=bins.dtype).expand(n_rays, n_samples)
+    elif deterministic:
         u = torch.linspace(0.0, 1.0, n_samples, device=bins.device, dtype=bins.dtype).expand(n_rays, n_samples)
     else:
         u = torch.rand(n_rays, n_samples, generator=generator, device=bins.device, dtype=bins.dtype)

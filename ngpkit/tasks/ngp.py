@@ -38,6 +38,7 @@ from ngpkit.ops.raymarch import PackedSamples
 from ngpkit.render.losses import distortion_loss, packed_weights
 from ngpkit.render.packed import SplitField, render_packed, render_rounds, visible_samples_in_rounds
 from ngpkit.samplers.occupancy import OccupancyGrid
+from ngpkit.samplers.proposal import ProposalSampler, ProposalSamples, Spacing, interlevel_loss
 from ngpkit.tasks.config import Loop, Optim, SceneData, alias, budget_decay
 from ngpkit.tasks.protocol import RenderOutput, StepOutput
 from ngpkit.tasks.radiance import RadianceTask
@@ -132,6 +133,18 @@ class NgpSampler:
     """March forward-facing scenes in NeRF's NDC instead of the box of the training frusta (fern,
     10 minutes: 25.13 dB on the test views in NDC, 24.34 in the box at the same step count; the
     small synthetic forward-facing scene of the tests: 19.17 in NDC, 23.21 in the box)."""
+    proposal: bool = False
+    """Place each ray's samples with mip-NeRF 360's proposal networks (`ngpkit.samplers.proposal`)
+    instead of marching the occupancy grid: `samples_per_ray` samples on every ray however much
+    semi-transparent fog the scene holds (fern's occupancy march needs about 100)."""
+    proposal_samples: tuple[int, ...] = (64, 32)
+    """With proposal: samples per ray of each proposal network (one small network per entry)."""
+    proposal_n_max: tuple[int, ...] = (128, 256)
+    """With proposal: the finest hash-grid resolution of each proposal network."""
+    samples_per_ray: int = 32
+    """With proposal: the radiance field's samples per ray."""
+    proposal_loss: float = 1.0
+    """With proposal: weight of the interlevel loss that trains the proposal networks."""
     distortion: float | None = None
     """Weight of mip-NeRF 360's distortion loss on the training weights (`ngpkit.render.losses`),
     which clears semi-transparent fog; None: 1e-3 for real captures (forward-facing, unbounded), 0 for objects."""
@@ -232,6 +245,10 @@ class NgpTask(RadianceTask):
         self.appearance = AppearanceEmbedding(scene.train_indices(), self.field.appearance_dim).to(device) \
             if self.field.appearance_dim else None  # one vector per training image
         self.field.set_precision(resolve_precision(model.precision, device))
+        self.proposal = ProposalSampler(sampler.proposal_samples, sampler.proposal_n_max).to(device) \
+            if sampler.proposal else None  # with proposal networks the occupancy grid stays unused
+        # proposal partitions: linear in the marched t for NDC (already linear in disparity) and objects
+        self.spacing = "linear" if self.ndc or scene.kind == "object" else "disparity"
         self.occupied = [1.0] * n_cascades  # occupied fraction per cascade, as of the last grid update
         self.sampler = PixelSampler(scene, "train", device="cpu") if scene.images else None
         self.n_rays = sampler.initial_rays or max(self.target_samples // 512, sampler.min_rays)
@@ -246,7 +263,11 @@ class NgpTask(RadianceTask):
     # --- protocol -------------------------------------------------------------------------
     def param_groups(self) -> list[dict]:
         mlp = list(self.field.density_mlp.parameters()) + list(self.field.color_mlp.parameters())
-        return [{"params": list(self.field.encoding.parameters()), "weight_decay": 0.0},
+        tables = list(self.field.encoding.parameters())
+        if self.proposal is not None:
+            tables += [network.encoding.table for network in self.proposal.networks]
+            mlp += [weight for network in self.proposal.networks for weight in network.mlp.parameters()]
+        return [{"params": tables, "weight_decay": 0.0},
                 {"params": mlp, "weight_decay": self.config.optim.weight_decay}] + \
             ([{"params": [self.appearance.codes], "weight_decay": 0.0}] if self.appearance is not None else [])
 
@@ -259,7 +280,7 @@ class NgpTask(RadianceTask):
         return factor
 
     def after_step(self, step: int, generator: torch.Generator) -> None:
-        if step % self.grid.update_interval:
+        if step % self.grid.update_interval or self.proposal is not None:
             return
         with torch.no_grad():  # computed on rank 0, marched by every worker (ngpkit.distributed)
             self.comm.on_main_then_broadcast(
@@ -270,12 +291,15 @@ class NgpTask(RadianceTask):
     def state_dict(self) -> dict:
         return {"field": self.field.state_dict(), "grid": self.grid.state_dict(), "n_rays": self.n_rays,
                 "alpha_threshold": self.trained_alpha_threshold,
-                **({"appearance": self.appearance.state_dict()} if self.appearance is not None else {})}
+                **({"appearance": self.appearance.state_dict()} if self.appearance is not None else {}),
+                **({"proposal": self.proposal.state_dict()} if self.proposal is not None else {})}
 
     def load_state_dict(self, state: dict) -> None:
         self.field.load_state_dict(state["field"])
         if self.appearance is not None:
             self.appearance.load_state_dict(state["appearance"])
+        if self.proposal is not None:
+            self.proposal.load_state_dict(state["proposal"])
         self.grid.load_state_dict(state["grid"])
         self.n_rays = int(state["n_rays"])
         # checkpoints from before the mean clamp compacted with the fixed threshold
@@ -395,25 +419,41 @@ class NgpTask(RadianceTask):
         """Inference: march in rounds and retire rays whose transmittance fell below 1e-4."""
         world_o, world_d = origins.cpu(), dirs.cpu()
         origins, dirs, t_near, t_far, view_dirs = self._marched_rays(world_o, world_d, torch.as_tensor(near).cpu())
-        t_near, t_far = self._clip_to_occupied(origins, dirs, t_near, t_far)
-
-        grid_threshold = self.render_grid_threshold
-
-        def march_fn(o, d, tn, tf, k):
-            return self._march(o, d, max_samples_per_ray=k, t_near=tn, t_far=tf, threshold=grid_threshold)
-
-        sampler = self.config.sampler
-        out = render_rounds(self._field_fn, march_fn, origins, dirs, t_near, t_far,
-                            background=torch.tensor(render_color(self.scene.background)),
-                            max_samples_per_ray=sampler.max_samples_per_ray,
-                            alpha_threshold=self.render_alpha_threshold, view_dirs=view_dirs,
-                            split_field=SplitField(self._geometry_fn, self._color_fn))
+        background = torch.tensor(render_color(self.scene.background))
+        if self.proposal is not None:
+            samples = self._proposed(origins, dirs, t_near, t_far).samples
+            out = render_packed(self._field_fn, origins.to(self.device), dirs.to(self.device), samples,
+                                background=background.to(self.device),
+                                view_dirs=None if view_dirs is None else view_dirs.to(self.device))
+            out.rgb, out.opacity, out.depth = out.rgb.float().cpu(), out.opacity.float().cpu(), out.depth.float().cpu()
+        else:
+            out = self._render_marched(origins, dirs, t_near, t_far, view_dirs, background)
         depth = out.depth
         if self.ndc:  # expected NDC parameter -> distance along the world ray
             opacity = out.opacity.clamp_min(1e-10)
             t_ndc = depth / opacity / self._ndc_length(world_o, world_d)
             depth = ndc_to_distance(t_ndc, world_o, world_d, near=1.0) * out.opacity
         return RenderOutput(rgb=out.rgb, depth=depth, opacity=out.opacity)
+
+    def _render_marched(self, origins, dirs, t_near, t_far, view_dirs, background):
+        """Inference through the occupancy grid, in rounds (`render_rounds`)."""
+        t_near, t_far = self._clip_to_occupied(origins, dirs, t_near, t_far)
+        grid_threshold = self.render_grid_threshold
+
+        def march_fn(o, d, tn, tf, k):
+            return self._march(o, d, max_samples_per_ray=k, t_near=tn, t_far=tf, threshold=grid_threshold)
+
+        return render_rounds(self._field_fn, march_fn, origins, dirs, t_near, t_far, background=background,
+                             max_samples_per_ray=self.config.sampler.max_samples_per_ray,
+                             alpha_threshold=self.render_alpha_threshold, view_dirs=view_dirs,
+                             split_field=SplitField(self._geometry_fn, self._color_fn))
+
+    def _proposed(self, origins, dirs, t_near, t_far, generator: torch.Generator | None = None) -> ProposalSamples:
+        """The proposal networks' samples of marched rays (jittered, with gradients, given a generator)."""
+        device = self.device
+        spacing = Spacing(self.spacing, t_near.to(device), torch.maximum(t_far, t_near).to(device))
+        return self.proposal(origins.to(device), dirs.to(device), spacing, self.config.sampler.samples_per_ray,
+                             generator)
 
     def _clip_to_occupied(self, origins, dirs, t_near, t_far):
         """The marching intervals cut to the box of the occupied cells: the same samples (up to the
@@ -492,7 +532,12 @@ class NgpTask(RadianceTask):
             part = self.comm.shard(n_global)
             batch, jitter, target, bg = shard_dataclass(batch, part), jitter[part], target[part], bg[part]
         origins, dirs, t_near, t_far, view_dirs = self._marched_rays(batch.origins, batch.directions, batch.near)
-        if self.compact:
+        proposed = None
+        if self.proposal is not None:
+            with record_function("proposal"):
+                proposed = self._proposed(origins, dirs, t_near, t_far, generator)
+            samples, marched = proposed.samples, sum(sampler.proposal_samples) * origins.shape[0]
+        elif self.compact:
             samples, marched = self._march_visible(step, origins, dirs, jitter, t_near, t_far)
         else:
             with record_function("march"):
@@ -510,6 +555,9 @@ class NgpTask(RadianceTask):
                 weights = packed_weights(out.sigmas, packed.deltas, packed.ray_indices, packed.packed_info)
                 loss = loss + self.distortion * distortion_loss(weights, packed.t_mids, packed.deltas,
                                                                 packed.ray_indices, packed.packed_info).mean()
+            if proposed is not None:
+                weights = out.weights.reshape(origins.shape[0], sampler.samples_per_ray)
+                loss = loss + sampler.proposal_loss * interlevel_loss(proposed.s_edges, weights, proposed.histograms)
         n_samples = samples.n_samples
         # Adapt the ray count toward the target sample count (the paper's batch-size rule), over all workers.
         total = self.comm.sum([n_samples], "summing sample counts")[0] if self.comm.distributed else n_samples
@@ -519,6 +567,6 @@ class NgpTask(RadianceTask):
         return StepOutput(loss=loss, log={"psnr": mse_to_psnr(max(mse, 1e-10)), "rays": n_global,
                                           "samples_per_ray": per_ray,
                                           "marched_per_ray": marched / max(origins.shape[0], 1),
-                                          "occupied": self.occupied,
+                                          **({"occupied": self.occupied} if proposed is None else {}),
                                           **({"alpha_threshold": self.trained_alpha_threshold} if self.compact else {})},
                           rays=origins.shape[0], samples=n_samples)

@@ -1,0 +1,173 @@
+"""Proposal sampling (mip-NeRF 360, Barron et al. 2022, section 2; nerfacto's hash-grid proposal
+networks): small density-only fields say where along each ray the radiance field should be
+sampled, so every ray gets a fixed, small number of samples however foggy the scene is.
+
+A ray's interval [t_near, t_far] is parameterised by s in [0, 1] (`Spacing`: linear in t, or
+linear in disparity 1/t). The first proposal network is evaluated at the midpoints of a uniform
+partition of s (jittered in training), its weights w_i = T_i (1 - exp(-sigma_i dt_i)) become a
+piecewise-constant PDF over s (plus `padding` per bin, so that no part of the ray is ever
+abandoned), and the next partition's edges are its quantiles (stratified in training, exact
+quantiles at inference). The last partition holds the samples the radiance field renders.
+
+The proposal networks learn from the radiance field's weights alone, through the interlevel loss
+of mip-NeRF 360 (eq. 13): each proposal histogram, summed over the proposal intervals that overlap
+a final interval, must bound that interval's (detached) weight from above; the radiance field
+gets no gradient from the proposals (the edges are detached).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import nn
+
+from ngpkit.encodings.hashgrid import HashGridEncoding
+from ngpkit.fields.ngp import MLP, trunc_exp
+from ngpkit.ops.raymarch import PackedSamples
+from ngpkit.samplers.pdf import sample_pdf
+
+SpacingKind = Literal["linear", "disparity"]
+
+
+class ProposalDensity(nn.Module):
+    """density(x) of points x in [0, 1]^3: a coarse hash grid and one narrow hidden layer."""
+
+    def __init__(self, n_levels: int = 5, n_features: int = 2, log2_T: int = 17, n_min: int = 16,
+                 n_max: int = 128, hidden: int = 16):
+        super().__init__()
+        self.encoding = HashGridEncoding(dim=3, n_levels=n_levels, n_features=n_features, log2_T=log2_T,
+                                         n_min=n_min, n_max=n_max)
+        self.mlp = MLP(self.encoding.output_dim, hidden, 1, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return trunc_exp(self.mlp(self.encoding(x))[:, 0].float())
+
+
+@dataclass(frozen=True)
+class Spacing:
+    """The map s in [0, 1] -> t in [t_near, t_far] per ray: linear in t, or linear in 1/t (mip-NeRF
+    360's disparity spacing for scenes whose content reaches far from the cameras)."""
+
+    kind: SpacingKind
+    t_near: torch.Tensor  # (R,)
+    t_far: torch.Tensor  # (R,)
+
+    def to_t(self, s: torch.Tensor) -> torch.Tensor:
+        near, far = self.t_near[:, None], self.t_far[:, None]
+        if self.kind == "linear":
+            return near + s * (far - near)
+        near = near.clamp_min(1e-6)
+        far = torch.maximum(far, near)
+        return 1.0 / (1.0 / near + s * (1.0 / far - 1.0 / near))
+
+
+def dense_weights(sigma: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
+    """Volume-rendering weights (R, K) of densities and interval lengths (R, K) along each ray."""
+    tau = sigma * deltas
+    optical_depth = torch.cumsum(tau, dim=-1) - tau  # exclusive: the depth in front of each sample
+    return torch.exp(-optical_depth) * -torch.expm1(-tau)
+
+
+def packed_from_edges(t_edges: torch.Tensor) -> PackedSamples:
+    """K samples per ray from interval edges (R, K + 1), packed ray after ray."""
+    n_rays, k = t_edges.shape[0], t_edges.shape[1] - 1
+    ray_indices = torch.arange(n_rays, device=t_edges.device).repeat_interleave(k)
+    starts = torch.arange(n_rays, device=t_edges.device) * k
+    packed_info = torch.stack([starts, torch.full_like(starts, k)], dim=1)
+    return PackedSamples(ray_indices, t_edges[:, :-1].reshape(-1).contiguous(), t_edges[:, 1:].reshape(-1).contiguous(),
+                         packed_info, t_edges[:, -1].contiguous())
+
+
+def _uniform_edges(n_rays: int, n_bins: int, generator: torch.Generator | None, device: torch.device) -> torch.Tensor:
+    """(R, n_bins + 1) edges of s in [0, 1]: uniform, or with each inner edge jittered within half
+    a bin (training: every part of the ray is sampled over the steps)."""
+    edges = torch.linspace(0.0, 1.0, n_bins + 1).expand(n_rays, n_bins + 1).clone()
+    if generator is not None:
+        noise = torch.rand(n_rays, n_bins - 1, generator=generator) - 0.5
+        edges[:, 1:-1] += noise / n_bins
+    return edges.to(device)
+
+
+def _quantile_edges(s_edges: torch.Tensor, weights: torch.Tensor, n_bins: int, padding: float,
+                    generator: torch.Generator | None) -> torch.Tensor:
+    """(R, n_bins + 1) edges at the quantiles of the histogram `weights` over `s_edges`: exact
+    quantiles including 0 and 1 at inference, stratified ones in training; the end edges are 0 and 1
+    either way (the whole ray stays covered)."""
+    n_rays = s_edges.shape[0]
+    if generator is None:
+        u = torch.linspace(0.0, 1.0, n_bins + 1).expand(n_rays, n_bins + 1)
+    else:
+        u = (torch.arange(n_bins + 1) + torch.rand(n_rays, n_bins + 1, generator=generator)) / (n_bins + 1)
+    edges = sample_pdf(s_edges, weights, n_bins + 1, deterministic=generator is None, generator=None,
+                       weight_eps=padding, u=u)
+    edges[:, 0], edges[:, -1] = 0.0, 1.0
+    return edges
+
+
+@dataclass
+class ProposalSamples:
+    """The radiance field's samples of a batch of rays and the proposal histograms that placed them."""
+
+    samples: PackedSamples  # K per ray
+    s_edges: torch.Tensor  # (R, K + 1) the final partition of s
+    histograms: list[tuple[torch.Tensor, torch.Tensor]]  # per proposal network: (s edges (R, M + 1), weights (R, M))
+
+
+class ProposalSampler(nn.Module):
+    """One proposal density network per resampling round (`ProposalDensity`, finest resolution
+    `n_max[i]`), evaluated at `n_samples[i]` samples per ray."""
+
+    def __init__(self, n_samples: tuple[int, ...] = (64, 32), n_max: tuple[int, ...] = (128, 256),
+                 n_levels: int = 5, log2_T: int = 17, hidden: int = 16, padding: float = 1e-3):
+        super().__init__()
+        if not n_samples or len(n_samples) != len(n_max) or min(n_samples) < 2:
+            raise ValueError(f"ProposalSampler: need one n_max per round and >= 2 samples each, got "
+                             f"n_samples {n_samples}, n_max {n_max}")
+        self.n_samples = tuple(n_samples)
+        self.padding = padding
+        self.networks = nn.ModuleList(ProposalDensity(n_levels=n_levels, log2_T=log2_T, n_max=m, hidden=hidden)
+                                      for m in n_max)
+
+    def forward(self, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing, n_final: int,
+                generator: torch.Generator | None = None) -> ProposalSamples:
+        """`n_final` samples per ray of rays x = o + t d (t in `spacing`); with `generator` (training)
+        the partitions are jittered and the proposal weights keep their gradients."""
+        n_rays = origins.shape[0]
+        s_edges = _uniform_edges(n_rays, self.n_samples[0], generator, origins.device)
+        histograms = []
+        for i, network in enumerate(self.networks):
+            t_edges = spacing.to_t(s_edges)
+            t_mids = 0.5 * (t_edges[:, 1:] + t_edges[:, :-1])
+            points = origins[:, None, :] + dirs[:, None, :] * t_mids[..., None]
+            sigma = network(points.reshape(-1, 3)).reshape(t_mids.shape)
+            weights = dense_weights(sigma, t_edges[:, 1:] - t_edges[:, :-1])
+            histograms.append((s_edges, weights))
+            n_next = self.n_samples[i + 1] if i + 1 < len(self.n_samples) else n_final
+            s_edges = _quantile_edges(s_edges, weights.detach(), n_next, self.padding, generator)
+        return ProposalSamples(packed_from_edges(spacing.to_t(s_edges)), s_edges, histograms)
+
+
+def _outer_bound(s_final: torch.Tensor, s_proposal: torch.Tensor, w_proposal: torch.Tensor) -> torch.Tensor:
+    """(R, K) the proposal weight summed over every proposal interval that overlaps each final
+    interval (mip-NeRF 360's `outer` measure)."""
+    cumulative = torch.cat([torch.zeros_like(w_proposal[:, :1]), torch.cumsum(w_proposal, dim=-1)], dim=-1)
+    last = s_proposal.shape[1] - 1
+    lo = (torch.searchsorted(s_proposal.contiguous(), s_final[:, :-1].contiguous(), right=True) - 1).clamp(0, last)
+    hi = torch.searchsorted(s_proposal.contiguous(), s_final[:, 1:].contiguous(), right=False).clamp(0, last)
+    return torch.gather(cumulative, 1, hi) - torch.gather(cumulative, 1, lo)
+
+
+def interlevel_loss(s_final: torch.Tensor, weights: torch.Tensor,
+                    histograms: list[tuple[torch.Tensor, torch.Tensor]], eps: float = 1e-7) -> torch.Tensor:
+    """mip-NeRF 360's proposal loss (eq. 13), summed over the proposal networks and averaged over
+    rays: sum_k max(0, w_k - bound_k)^2 / (w_k + eps) with the final weights `weights` (R, K)
+    detached, so that only the proposal networks learn from it."""
+    weights = weights.detach()
+    loss = weights.new_zeros(())
+    for s_proposal, w_proposal in histograms:
+        bound = _outer_bound(s_final.detach(), s_proposal.detach(), w_proposal)
+        loss = loss + (torch.clamp(weights - bound, min=0.0).square() / (weights + eps)).sum(dim=-1).mean()
+    return loss
+
