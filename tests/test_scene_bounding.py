@@ -4,6 +4,8 @@ a stated extent wins; forward-facing scenes are bounded by their frusta (or NDC)
 
 from __future__ import annotations
 
+import dataclasses
+
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +16,7 @@ from ngpkit.cameras.paths import pinhole_cameras
 from ngpkit.cameras.poses import look_at
 from ngpkit.data.normalize import apply_normalization, surround_extent, unit_cube_normalization
 from ngpkit.data.scene import Scene
+from ngpkit.fields.ngp import NgpField
 from ngpkit.tasks.ngp import n_cascades_for
 
 
@@ -72,14 +75,24 @@ def test_ndc_and_compaction_follow_the_kind_unless_set():
         uses_ndc(surround_scene(), True)
     config = NgpConfig()
     task = NgpTask(normalized(surround_scene(kind="object", extent_scale=1.0)), config, torch.device("cpu"))
-    assert task.compact and not task.ndc and task.distortion == 0.0
+    assert task.compact and not task.ndc and task.distortion == 0.0 and task.proposal is None
     task = NgpTask(normalized(surround_scene()), config, torch.device("cpu"))
     assert not task.compact and not task.ndc and task.distortion > 0 and task.cone_angle > 0
+    assert task.proposal is not None and task.spacing == "disparity"  # real captures: proposal sampling
+    assert task.field.domain_scale == 2 ** (task.grid.meta.n_cascades - 1) > 1
     task = NgpTask(normalized(forward), config, torch.device("cpu"))  # bounded by the training frusta
     assert not task.ndc and not task.compact and task.grid.meta.n_cascades == 1 and task.cone_angle > 0
+    assert task.proposal is not None and task.field.domain_scale == 1
     config.sampler.ndc, config.sampler.compact = True, True
+    with pytest.raises(NgpError, match="sampler.compact apply to occupancy-grid marching"):
+        NgpTask(normalized(forward), config, torch.device("cpu"))
+    config.sampler.proposal = False
     task = NgpTask(normalized(forward), config, torch.device("cpu"))
     assert task.ndc and task.compact and task.grid.meta.n_cascades == 1 and task.cone_angle == 0.0
+    config.sampler.compact = None
+    task = NgpTask(normalized(forward), NgpConfig(sampler=dataclasses.replace(config.sampler, proposal=None)),
+                   torch.device("cpu"))
+    assert task.ndc and task.proposal is not None and task.spacing == "linear"  # NDC is linear in disparity
 
 
 def test_rays_of_cameras_inside_the_grid_start_at_their_near_bound():
@@ -99,3 +112,19 @@ def test_rays_of_cameras_inside_the_grid_start_at_their_near_bound():
     assert bool((t_far > t_near).all())
     samples = task._march(eyes, dirs, None, t_near=t_near, t_far=t_far)
     assert samples.n_samples > 0 and bool((samples.t0 >= near[samples.ray_indices]).all())
+
+
+def test_the_field_encodes_the_whole_cascaded_box():
+    """With cascades the field's encoding spans their whole box (instant-ngp's aabb), not the unit
+    cube: a grid encoding clamps to [0, 1], so a point beyond the cube would read its face."""
+    torch.manual_seed(0)
+    field = NgpField(n_levels=4, log2_T=12, n_min=4, n_max=64, domain_scale=4.0)
+    with torch.no_grad():
+        field.encoding.table.uniform_(-1, 1)
+        inside_box = torch.tensor([[1.7, 0.5, 0.5]])  # beyond the unit cube, inside 0.5 +- 2
+        on_face = torch.tensor([[1.0, 0.5, 0.5]])
+        assert not torch.allclose(field._encode(inside_box), field._encode(on_face))
+        assert torch.equal(field._encode(inside_box), field.encoding((inside_box - 0.5) / 4.0 + 0.5))
+        unit = NgpField(n_levels=4, log2_T=12, n_min=4, n_max=64)
+        unit.encoding.table.copy_(field.encoding.table)
+        assert torch.equal(unit._encode(inside_box), unit._encode(on_face))  # the unit cube's field clamps

@@ -47,6 +47,25 @@ def test_training_beats_a_constant_colour_on_held_out_views(scene_dir, tmp_path)
     assert float(task.grid.occupancy.float().mean()) < 0.5
 
 
+def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir, tmp_path):
+    """With sampler.proposal the proposal networks place 8 samples per ray; training still beats
+    the untrained field by far, and rendering gives every ray exactly those samples."""
+    task = _task(scene_dir, proposal=True, proposal_samples=(16, 8), samples_per_ray=8)
+    check = validator(task)
+    before = check(0, None)["psnr"]
+    trainer(task, tmp_path / "run", 200, log_every=10).fit()
+    after = check(200, None)["psnr"]
+    assert after > before + 5.0, (before, after)
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    last = [r for r in records if "samples_per_ray" in r][-1]
+    assert last["samples_per_ray"] == 8 and last["marched_per_ray"] == 24 and "occupied" not in last
+    batch = task.sampler.sample(64, torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        o, d, t_near, t_far, _ = task._marched_rays(batch.origins, batch.directions, batch.near)
+        samples = task._proposed(o, d, t_near, t_far).samples
+    assert samples.packed_info[:, 1].eq(8).all()
+
+
 def test_inference_rendering_matches_the_training_render(scene_dir, tmp_path):
     """render_rounds (rounds, early termination) gives the colours of one full differentiable pass."""
     task = _task(scene_dir, random_background=False, render_alpha_threshold=0.0)
@@ -94,8 +113,10 @@ def test_compaction_clamps_its_alpha_threshold_to_the_mean_alpha(scene_dir, tmp_
     assert _task(scene_dir, render_alpha_threshold=0.0).render_alpha_threshold == 0.0
 
 
-def test_resume_is_exact(scene_dir, tmp_path):
-    common = ["--method", "ngp", *TINY_SET, "--no-progress", "--val-every", "0"]
+@pytest.mark.parametrize("sampler", ["occupancy", "proposal"])
+def test_resume_is_exact(scene_dir, tmp_path, sampler):
+    common = ["--method", "ngp", *TINY_SET, "--no-progress", "--val-every", "0",
+              f"--set=sampler.proposal={json.dumps(sampler == 'proposal')}"]
     assert ngp(["train", str(scene_dir), *common, "--steps", "40", "--out", str(tmp_path / "a")]) == 0
     assert ngp(["train", str(scene_dir), *common, "--steps", "20", "--out", str(tmp_path / "b")]) == 0
     assert ngp(["train", "--resume", str(tmp_path / "b"), "--steps", "40", "--no-progress"]) == 0
@@ -105,6 +126,9 @@ def test_resume_is_exact(scene_dir, tmp_path):
         assert torch.equal(value, b["task"]["field"][key]), key
     for key, value in a["task"]["grid"].items():
         assert torch.equal(value, b["task"]["grid"][key]), key
+    assert ("proposal" in a["task"]) == (sampler == "proposal")
+    for key, value in a["task"].get("proposal", {}).items():
+        assert torch.equal(value, b["task"]["proposal"][key]), key
     assert a["task"]["n_rays"] == b["task"]["n_rays"]
 
 

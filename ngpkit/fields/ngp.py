@@ -67,13 +67,24 @@ def make_position_encoding(kind: str, n_levels: int, n_features: int, log2_T: in
     raise ValueError(f"unknown position encoding '{kind}' (hash, dense, frequency)")
 
 
+def to_domain(x: torch.Tensor, domain_scale: float) -> torch.Tensor:
+    """Points of the box 0.5 +- 0.5 domain_scale (the outermost of `log2(domain_scale) + 1`
+    occupancy cascades) onto the encoding's [0, 1]^3, as instant-ngp encodes its whole aabb: the
+    grid encodings clamp to [0, 1], so without it everything beyond the unit cube would read the
+    features of the cube's faces."""
+    return x if domain_scale == 1 else (x - 0.5) / domain_scale + 0.5
+
+
 class NgpField(nn.Module):
-    """density(x) and (density, rgb)(x, d) for points x in [0, 1]^3 and unit directions d."""
+    """density(x) and (density, rgb)(x, d) for points x in the box 0.5 +- 0.5 `domain_scale`
+    ([0, 1]^3 by default) and unit directions d."""
 
     def __init__(self, encoding: str = "hash", n_levels: int = 16, n_features: int = 2, log2_T: int = 19,
                  n_min: int = 16, n_max: int = 2048, hidden: int = 64, density_layers: int = 1,
-                 color_layers: int = 2, geo_features: int = 16, freq_bands: int = 12, appearance_dim: int = 0):
+                 color_layers: int = 2, geo_features: int = 16, freq_bands: int = 12, appearance_dim: int = 0,
+                 domain_scale: float = 1.0):
         super().__init__()
+        self.domain_scale = float(domain_scale)
         self.encoding = make_position_encoding(encoding, n_levels, n_features, log2_T, n_min, n_max, freq_bands)
         self.frequency = encoding == "frequency"
         self.density_mlp = MLP(self.encoding.output_dim, hidden, density_layers, geo_features)
@@ -85,6 +96,7 @@ class NgpField(nn.Module):
         self.color_mlp.precision = precision
 
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
+        x = to_domain(x, self.domain_scale)
         # The frequency encoding expects coordinates in [-1, 1].
         return self.encoding(x * 2.0 - 1.0) if self.frequency else self.encoding(x)
 

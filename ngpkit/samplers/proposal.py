@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from ngpkit.encodings.hashgrid import HashGridEncoding
-from ngpkit.fields.ngp import MLP, trunc_exp
+from ngpkit.fields.ngp import MLP, to_domain, trunc_exp
 from ngpkit.ops.raymarch import PackedSamples
 from ngpkit.samplers.pdf import sample_pdf
 
@@ -32,23 +32,27 @@ SpacingKind = Literal["linear", "disparity"]
 
 
 class ProposalDensity(nn.Module):
-    """density(x) of points x in [0, 1]^3: a coarse hash grid and one narrow hidden layer."""
+    """density(x) of points x in the box 0.5 +- 0.5 `domain_scale` (`to_domain`): a coarse hash grid and one
+    narrow hidden layer."""
 
     def __init__(self, n_levels: int = 5, n_features: int = 2, log2_T: int = 17, n_min: int = 16,
-                 n_max: int = 128, hidden: int = 16):
+                 n_max: int = 128, hidden: int = 16, domain_scale: float = 1.0):
         super().__init__()
+        self.domain_scale = float(domain_scale)
         self.encoding = HashGridEncoding(dim=3, n_levels=n_levels, n_features=n_features, log2_T=log2_T,
                                          n_min=n_min, n_max=n_max)
         self.mlp = MLP(self.encoding.output_dim, hidden, 1, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return trunc_exp(self.mlp(self.encoding(x))[:, 0].float())
+        return trunc_exp(self.mlp(self.encoding(to_domain(x, self.domain_scale)))[:, 0].float())
 
 
 @dataclass(frozen=True)
 class Spacing:
     """The map s in [0, 1] -> t in [t_near, t_far] per ray: linear in t, or linear in 1/t (mip-NeRF
-    360's disparity spacing for scenes whose content reaches far from the cameras)."""
+    360's disparity spacing, for content that reaches far from the cameras; on the synthetic 360
+    scene of the tests it did as well as linear spacing and nerfacto's piecewise one, linear up to
+    a unit distance and in disparity beyond: 21.3 / 21.6 / 21.4 dB)."""
 
     kind: SpacingKind
     t_near: torch.Tensor  # (R,)
@@ -114,21 +118,33 @@ class ProposalSamples:
     s_edges: torch.Tensor  # (R, K + 1) the final partition of s
     histograms: list[tuple[torch.Tensor, torch.Tensor]]  # per proposal network: (s edges (R, M + 1), weights (R, M))
 
+    @property
+    def s_mids(self) -> torch.Tensor:
+        """(R K,) midpoints in s of the packed samples."""
+        return (0.5 * (self.s_edges[:, 1:] + self.s_edges[:, :-1])).reshape(-1)
+
+    @property
+    def s_deltas(self) -> torch.Tensor:
+        """(R K,) lengths in s of the packed samples."""
+        return (self.s_edges[:, 1:] - self.s_edges[:, :-1]).reshape(-1)
+
 
 class ProposalSampler(nn.Module):
     """One proposal density network per resampling round (`ProposalDensity`, finest resolution
-    `n_max[i]`), evaluated at `n_samples[i]` samples per ray."""
+    `n_max[i]` over the unit cube), evaluated at `n_samples[i]` samples per ray."""
 
     def __init__(self, n_samples: tuple[int, ...] = (64, 32), n_max: tuple[int, ...] = (128, 256),
-                 n_levels: int = 5, log2_T: int = 17, hidden: int = 16, padding: float = 1e-3):
+                 n_levels: int = 5, log2_T: int = 17, hidden: int = 16, padding: float = 1e-3,
+                 domain_scale: float = 1.0):
         super().__init__()
         if not n_samples or len(n_samples) != len(n_max) or min(n_samples) < 2:
             raise ValueError(f"ProposalSampler: need one n_max per round and >= 2 samples each, got "
                              f"n_samples {n_samples}, n_max {n_max}")
         self.n_samples = tuple(n_samples)
         self.padding = padding
-        self.networks = nn.ModuleList(ProposalDensity(n_levels=n_levels, log2_T=log2_T, n_max=m, hidden=hidden)
-                                      for m in n_max)
+        self.networks = nn.ModuleList(
+            ProposalDensity(n_levels=n_levels, log2_T=log2_T, n_max=int(m * domain_scale), hidden=hidden,
+                            domain_scale=domain_scale) for m in n_max)
 
     def forward(self, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing, n_final: int,
                 generator: torch.Generator | None = None) -> ProposalSamples:

@@ -133,10 +133,12 @@ class NgpSampler:
     """March forward-facing scenes in NeRF's NDC instead of the box of the training frusta (fern,
     10 minutes: 25.13 dB on the test views in NDC, 24.34 in the box at the same step count; the
     small synthetic forward-facing scene of the tests: 19.17 in NDC, 23.21 in the box)."""
-    proposal: bool = False
+    proposal: bool | None = None
     """Place each ray's samples with mip-NeRF 360's proposal networks (`ngpkit.samplers.proposal`)
     instead of marching the occupancy grid: `samples_per_ray` samples on every ray however much
-    semi-transparent fog the scene holds (fern's occupancy march needs about 100)."""
+    semi-transparent fog the scene holds. None: on for real captures (forward-facing, unbounded;
+    fern 10 min: 26.56 dB with 32 samples per ray against 24.34 with about 100 marched), off for
+    objects on a known background (lego: the grid's empty space and opaque surfaces need fewer)."""
     proposal_samples: tuple[int, ...] = (64, 32)
     """With proposal: samples per ray of each proposal network (one small network per entry)."""
     proposal_n_max: tuple[int, ...] = (128, 256)
@@ -241,12 +243,20 @@ class NgpTask(RadianceTask):
                               log2_T=model.log2_T, n_min=model.n_min, n_max=model.n_max * 2 ** (n_cascades - 1),
                               hidden=model.hidden, density_layers=model.density_layers,
                               color_layers=model.color_layers, freq_bands=model.freq_bands,
-                              appearance_dim=appearance_dim_for(scene.kind, model.appearance_dim)).to(device)
+                              appearance_dim=appearance_dim_for(scene.kind, model.appearance_dim),
+                              domain_scale=2 ** (n_cascades - 1)).to(device)
         self.appearance = AppearanceEmbedding(scene.train_indices(), self.field.appearance_dim).to(device) \
             if self.field.appearance_dim else None  # one vector per training image
         self.field.set_precision(resolve_precision(model.precision, device))
-        self.proposal = ProposalSampler(sampler.proposal_samples, sampler.proposal_n_max).to(device) \
-            if sampler.proposal else None  # with proposal networks the occupancy grid stays unused
+        use_proposal = sampler.proposal if sampler.proposal is not None else scene.kind != "object"
+        self.proposal = ProposalSampler(sampler.proposal_samples, sampler.proposal_n_max,
+                                        domain_scale=2 ** (n_cascades - 1)).to(device) \
+            if use_proposal else None  # with proposal networks the occupancy grid stays unused
+        ignored = [f"sampler.{name}" for name in ("render_alpha_threshold", "render_grid_threshold")
+                   if getattr(sampler, name) is not None] + (["sampler.compact"] if sampler.compact else [])
+        if self.proposal is not None and ignored:
+            raise NgpError(f"{scene.root}: {', '.join(ignored)} apply to occupancy-grid marching, but this "
+                           f"{scene.kind} scene is sampled by proposal networks (set sampler.proposal=false)")
         # proposal partitions: linear in the marched t for NDC (already linear in disparity) and objects
         self.spacing = "linear" if self.ndc or scene.kind == "object" else "disparity"
         self.occupied = [1.0] * n_cascades  # occupied fraction per cascade, as of the last grid update
@@ -289,13 +299,16 @@ class NgpTask(RadianceTask):
             self.occupied = self.grid.cascade_occupancy()  # logged: how much of each cascade the march visits
 
     def state_dict(self) -> dict:
-        return {"field": self.field.state_dict(), "grid": self.grid.state_dict(), "n_rays": self.n_rays,
+        return {"field": self.field.state_dict(), "domain_scale": self.field.domain_scale,
+                "grid": self.grid.state_dict(), "n_rays": self.n_rays,
                 "alpha_threshold": self.trained_alpha_threshold,
                 **({"appearance": self.appearance.state_dict()} if self.appearance is not None else {}),
                 **({"proposal": self.proposal.state_dict()} if self.proposal is not None else {})}
 
     def load_state_dict(self, state: dict) -> None:
         self.field.load_state_dict(state["field"])
+        # runs from before the field encoded the whole cascaded box read the unit cube's features (clamped)
+        self.field.domain_scale = float(state.get("domain_scale", 1.0))
         if self.appearance is not None:
             self.appearance.load_state_dict(state["appearance"])
         if self.proposal is not None:
@@ -553,7 +566,11 @@ class NgpTask(RadianceTask):
             loss = mse_loss
             if self.distortion > 0 and packed.n_samples:
                 weights = packed_weights(out.sigmas, packed.deltas, packed.ray_indices, packed.packed_info)
-                loss = loss + self.distortion * distortion_loss(weights, packed.t_mids, packed.deltas,
+                # with proposals over the normalised ray coordinate s, as mip-NeRF 360 (in t, far
+                # intervals of an unbounded scene's background pay for their length)
+                mids, deltas = (packed.t_mids, packed.deltas) if proposed is None else (
+                    proposed.s_mids, proposed.s_deltas)
+                loss = loss + self.distortion * distortion_loss(weights, mids, deltas,
                                                                 packed.ray_indices, packed.packed_info).mean()
             if proposed is not None:
                 weights = out.weights.reshape(origins.shape[0], sampler.samples_per_ray)
