@@ -5,7 +5,6 @@ a stated extent wins; forward-facing scenes are bounded by their frusta (or NDC)
 from __future__ import annotations
 
 import dataclasses
-
 from pathlib import Path
 
 import numpy as np
