@@ -69,7 +69,7 @@ def make_position_encoding(kind: str, n_levels: int, n_features: int, log2_T: in
 
 def to_domain(x: torch.Tensor, domain_scale: float) -> torch.Tensor:
     """Points of the box 0.5 +- 0.5 domain_scale (the outermost of `log2(domain_scale) + 1`
-    occupancy cascades) onto the encoding's [0, 1]^3, as instant-ngp encodes its whole aabb: the
+    occupancy cascades) onto the encoding's [0, 1]^3, as Instant-NGP encodes its whole aabb: the
     grid encodings clamp to [0, 1], so without it everything beyond the unit cube would read the
     features of the cube's faces."""
     return x if domain_scale == 1 else (x - 0.5) / domain_scale + 0.5
