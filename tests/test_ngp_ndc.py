@@ -28,6 +28,7 @@ def forward_scene(n: int = 3, size: int = 16) -> Scene:
 def ndc_config() -> NgpConfig:
     config = NgpConfig()
     config.sampler.ndc = True
+    config.sampler.proposal = False  # the grid's march in NDC (proposals share the depth conversion)
     return config
 
 
