@@ -48,6 +48,13 @@ def test_packed_from_edges_keeps_every_interval_in_ray_order():
     assert packed.packed_info.tolist() == [[0, 2], [2, 2]] and packed.t_resume.tolist() == [1.0, 5.0]
 
 
+def test_piecewise_spacing_is_linear_up_to_one_and_in_disparity_beyond():
+    near, far = torch.tensor([0.2]), torch.tensor([10.0])  # g: 0.2 .. 2 - 1/10 = 1.9
+    s = torch.tensor([[0.0, 0.4 / 1.7, 0.8 / 1.7, 1.3 / 1.7, 1.0]])  # g = 0.2, 0.6, 1.0, 1.5, 1.9
+    t = Spacing("piecewise", near, far).to_t(s)
+    assert torch.allclose(t, torch.tensor([[0.2, 0.6, 1.0, 2.0, 10.0]]), rtol=1e-5)
+
+
 @pytest.mark.parametrize("kind", ["linear", "disparity"])
 def test_spacings_span_the_ray_interval(kind):
     near, far = torch.tensor([0.5, 2.0]), torch.tensor([4.0, 100.0])
@@ -113,7 +120,7 @@ def test_sampler_places_k_sorted_samples_inside_each_ray():
     origins = torch.rand(6, 3, generator=g) * 0.2 + 0.4
     dirs = torch.nn.functional.normalize(torch.randn(6, 3, generator=g), dim=-1)
     near, far = torch.full((6,), 0.05), torch.full((6,), 0.5)
-    for kind in ("linear", "disparity"):
+    for kind in ("linear", "disparity", "piecewise"):
         out = sampler(origins, dirs, Spacing(kind, near, far), 12, generator=g)
         samples = out.samples
         assert samples.n_samples == 6 * 12 and samples.packed_info[:, 1].eq(12).all()

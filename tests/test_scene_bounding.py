@@ -77,11 +77,11 @@ def test_ndc_and_compaction_follow_the_kind_unless_set():
     assert task.compact and not task.ndc and task.distortion == 0.0 and task.proposal is None
     task = NgpTask(normalized(surround_scene()), config, torch.device("cpu"))
     assert not task.compact and not task.ndc and task.distortion > 0 and task.cone_angle > 0
-    assert task.proposal is not None and task.spacing == "disparity"  # real captures: proposal sampling
+    assert task.proposal is not None and task.spacing == "piecewise"  # real captures: proposal sampling
     assert task.field.domain_scale == 2 ** (task.grid.meta.n_cascades - 1) > 1
     task = NgpTask(normalized(forward), config, torch.device("cpu"))  # bounded by the training frusta
     assert not task.ndc and not task.compact and task.grid.meta.n_cascades == 1 and task.cone_angle > 0
-    assert task.proposal is not None and task.field.domain_scale == 1
+    assert task.proposal is not None and task.field.domain_scale == 1 and task.spacing == "disparity"
     config.sampler.ndc, config.sampler.compact = True, True
     with pytest.raises(NgpError, match="sampler.compact apply to occupancy-grid marching"):
         NgpTask(normalized(forward), config, torch.device("cpu"))

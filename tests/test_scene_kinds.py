@@ -55,7 +55,8 @@ def test_forward_facing_is_detected_bounded_and_learned(tmp_path, capsys):
 
 
 
-# test views; measured 26.06 dB; forced object 17.05; forced forward-facing 23.48; occupancy marching 21.09
+# test views; measured 26.36 dB (26.06 with disparity spacing); forced object 17.05; forced forward-facing
+# 23.48; occupancy marching 21.09
 PSNR_FLOOR_360 = 24.5
 STEPS_360 = 1000
 

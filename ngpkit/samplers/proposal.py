@@ -28,7 +28,7 @@ from ngpkit.fields.ngp import MLP, to_domain, trunc_exp
 from ngpkit.ops.raymarch import PackedSamples
 from ngpkit.samplers.pdf import sample_pdf
 
-SpacingKind = Literal["linear", "disparity"]
+SpacingKind = Literal["linear", "disparity", "piecewise"]
 
 
 class ProposalDensity(nn.Module):
@@ -49,10 +49,12 @@ class ProposalDensity(nn.Module):
 
 @dataclass(frozen=True)
 class Spacing:
-    """The map s in [0, 1] -> t in [t_near, t_far] per ray: linear in t, or linear in 1/t (mip-NeRF
-    360's disparity spacing, for content that reaches far from the cameras; on the synthetic 360
-    scene of the tests it did as well as linear spacing and nerfacto's piecewise one, linear up to
-    a unit distance and in disparity beyond: 21.3 / 21.6 / 21.4 dB)."""
+    """The map s in [0, 1] -> t in [t_near, t_far] per ray: linear in t; linear in 1/t (mip-NeRF
+    360's disparity spacing, for content that reaches far from cameras with a real near bound);
+    or piecewise, nerfacto's spacing, linear in g(t) = t up to t = 1 and 2 - 1/t beyond (uniform
+    over the first unit of distance, a subject's cube, and in disparity behind it): a camera inside
+    the grid has a near bound of almost 0, where disparity spacing would put nearly every sample
+    right in front of it."""
 
     kind: SpacingKind
     t_near: torch.Tensor  # (R,)
@@ -62,9 +64,18 @@ class Spacing:
         near, far = self.t_near[:, None], self.t_far[:, None]
         if self.kind == "linear":
             return near + s * (far - near)
+        if self.kind == "piecewise":
+            g_near, g_far = _piecewise(near), _piecewise(far)
+            g = g_near + s * (g_far - g_near)
+            return torch.where(g < 1.0, g, 1.0 / (2.0 - g).clamp_min(1e-6))
         near = near.clamp_min(1e-6)
         far = torch.maximum(far, near)
         return 1.0 / (1.0 / near + s * (1.0 / far - 1.0 / near))
+
+
+def _piecewise(t: torch.Tensor) -> torch.Tensor:
+    """g(t) = t below 1, 2 - 1/t above (continuous, slope 1 at 1, bounded by 2)."""
+    return torch.where(t < 1.0, t, 2.0 - 1.0 / t.clamp_min(1.0))
 
 
 def dense_weights(sigma: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:

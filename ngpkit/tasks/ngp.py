@@ -257,8 +257,12 @@ class NgpTask(RadianceTask):
         if self.proposal is not None and ignored:
             raise NgpError(f"{scene.root}: {', '.join(ignored)} apply to occupancy-grid marching, but this "
                            f"{scene.kind} scene is sampled by proposal networks (set sampler.proposal=false)")
-        # proposal partitions: linear in the marched t for NDC (already linear in disparity) and objects
-        self.spacing = "linear" if self.ndc or scene.kind == "object" else "disparity"
+        # proposal partitions: linear in the marched t for NDC (already linear in disparity) and
+        # objects; in disparity from the near bound in the box of forward-facing frusta; for unbounded
+        # scenes (cameras inside the grid, near bounds of almost 0) linear over the first unit and in
+        # disparity beyond
+        self.spacing = "linear" if self.ndc or scene.kind == "object" else \
+            "disparity" if scene.kind == "forward-facing" else "piecewise"
         self.occupied = [1.0] * n_cascades  # occupied fraction per cascade, as of the last grid update
         self.sampler = PixelSampler(scene, "train", device="cpu") if scene.images else None
         self.n_rays = sampler.initial_rays or max(self.target_samples // 512, sampler.min_rays)
