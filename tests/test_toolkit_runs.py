@@ -155,3 +155,22 @@ def test_ngp_runs_lists_every_method_with_what_each_figure_means(trained, tmp_pa
     assert any(line.startswith("sdf ") and f"{rows['sdf']['iou']:.4f}" in line for line in table)
     assert main(["runs", str(root), "--hide-failed"]) == 0
     assert not any(line.startswith("crashed") for line in capsys.readouterr().out.splitlines())
+
+
+def test_runs_saved_before_a_field_existed_reopen_as_they_were_trained():
+    """An Instant-NGP run saved before proposal sampling existed marched the occupancy grid: its
+    config, without `sampler.proposal`, reopens with the grid (the new default would build
+    untrained proposal networks, and refuse the grid options such runs saved); a saved value wins."""
+    from ngpkit.tasks import get_method
+    from ngpkit.tasks.config import from_dict, to_dict
+    from ngpkit.tasks.ngp import NgpConfig
+
+    method = get_method("ngp")
+    saved = to_dict(NgpConfig())
+    del saved["sampler"]["proposal"]
+    upgraded = method.upgrade_saved_config(saved)
+    assert "proposal" not in saved["sampler"]  # the saved dict itself is left alone
+    assert from_dict(NgpConfig, upgraded).sampler.proposal is False
+    saved["sampler"]["proposal"] = True
+    assert from_dict(NgpConfig, method.upgrade_saved_config(saved)).sampler.proposal is True
+    assert from_dict(NgpConfig, to_dict(NgpConfig())).sampler.proposal is None  # new configs keep the default

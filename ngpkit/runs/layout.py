@@ -68,7 +68,7 @@ def read_run(run_dir: Path) -> RunInfo:
                        f"{cfg.get('format') if isinstance(cfg, dict) else '?'}, expected {FORMAT_VERSION})")
     try:
         method = get_method(cfg["method"])
-        config = from_dict(method.config_cls, cfg["config"], f"{run_dir / CONFIG}: config")
+        config = from_dict(method.config_cls, method.upgrade_saved_config(cfg["config"]), f"{run_dir / CONFIG}: config")
         frame = read_json(run_dir / FRAME)
         return RunInfo(method, config, frame, cfg.get("preset"), list(cfg.get("ablations") or []))
     except KeyError as exc:

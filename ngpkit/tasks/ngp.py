@@ -145,6 +145,12 @@ class NgpSampler:
     """With proposal: the finest hash-grid resolution of each proposal network."""
     samples_per_ray: int = 32
     """With proposal: the radiance field's samples per ray."""
+    proposal_min_near: float = 0.2
+    """With proposal, unbounded scenes: rays start at least this far from the camera, in units of
+    the subject's cube: a camera inside the grid has a near bound of almost 0 (1e-3 of the box's
+    diagonal), where the proposals let each view explain itself with floaters in front of it (a
+    1920x1080 capture, 2 minutes at 1/4 resolution: 12.27 dB from that near bound, 22.86 from 0.2,
+    15.50 with the occupancy grid)."""
     proposal_loss: float = 1.0
     """With proposal: weight of the interlevel loss that trains the proposal networks."""
     distortion: float | None = None
@@ -191,6 +197,10 @@ PRESETS: dict[str, dict] = {
     "frequency": {"model.encoding": "frequency", "model.hidden": 128, "model.density_layers": 3, "model.color_layers": 2},
     "dense": {"model.encoding": "dense"},
 }
+
+
+# runs saved before proposal sampling existed marched the occupancy grid
+SAVED_RUN_DEFAULTS = {"sampler.proposal": False}
 
 
 def uses_ndc(scene: Scene, ndc: bool = False) -> bool:
@@ -466,8 +476,11 @@ class NgpTask(RadianceTask):
                              split_field=SplitField(self._geometry_fn, self._color_fn))
 
     def _proposed(self, origins, dirs, t_near, t_far, generator: torch.Generator | None = None) -> ProposalSamples:
-        """The proposal networks' samples of marched rays (jittered, with gradients, given a generator)."""
+        """The proposal networks' samples of marched rays (jittered, with gradients, given a
+        generator), from at least `proposal_min_near` for unbounded scenes."""
         device = self.device
+        if self.scene.kind == "unbounded":
+            t_near = torch.minimum(t_near.clamp_min(self.config.sampler.proposal_min_near), t_far)
         spacing = Spacing(self.spacing, t_near.to(device), torch.maximum(t_far, t_near).to(device))
         return self.proposal(origins.to(device), dirs.to(device), spacing, self.config.sampler.samples_per_ray,
                              generator)

@@ -5,9 +5,10 @@ in the run (`frame`), and how to build its task. Commands are generic over this 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import torch
@@ -28,9 +29,22 @@ class Method:
     load_data: Callable[[Any], Any]  # config -> the training data (Scene, image, mesh)
     frame: Callable[[Any, Any], dict]  # (config, data) -> JSON the run keeps to reopen without recomputing
     build: Callable[[Any, Any, dict, torch.device], Any]  # (config, data or None, frame, device) -> task
+    # dotted config fields -> the value runs saved before that field existed were trained with
+    saved_run_defaults: dict[str, Any] = field(default_factory=dict)
 
     def default_config(self) -> Any:
         return self.config_cls()
+
+    def upgrade_saved_config(self, values: dict) -> dict:
+        """A run's saved config with the fields it predates set as it was trained (`saved_run_defaults`)."""
+        values = copy.deepcopy(values)
+        for dotted, value in self.saved_run_defaults.items():
+            *sections, name = dotted.split(".")
+            node = values
+            for section in sections:
+                node = node.setdefault(section, {})
+            node.setdefault(name, value)
+        return values
 
 
 # --- radiance fields --------------------------------------------------------------------------
@@ -73,7 +87,8 @@ def _radiance(name: str, summary: str, module: str, config_cls: str, task_cls: s
             return getattr(mod, task_cls)(scene, config, device)
 
         return Method(name, summary, "radiance", getattr(mod, config_cls), mod.PRESETS,
-                      getattr(mod, "ABLATIONS", {}), load_radiance_scene, frame, build)
+                      getattr(mod, "ABLATIONS", {}), load_radiance_scene, frame, build,
+                      getattr(mod, "SAVED_RUN_DEFAULTS", {}))
 
     return factory
 

@@ -188,6 +188,7 @@ RULES: dict[str, Rule] = {
     "proposal_n_max": at_least(1, each=True, min_len=1),
     "samples_per_ray": at_least(1),
     "proposal_loss": at_least(0),
+    "proposal_min_near": at_least(0),
     "alpha_threshold": between(0, 1, open_high=True),
     "render_alpha_threshold": between(0, 1, open_high=True),
     "distortion": at_least(0),
