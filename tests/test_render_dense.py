@@ -5,7 +5,8 @@ import math
 import pytest
 import torch
 
-from ngpkit.render.dense import composite_dense, render_weights
+from ngpkit.ops.composite import composite
+from ngpkit.render.dense import composite_dense, composite_intervals, render_weights
 
 f64 = torch.float64
 
@@ -105,3 +106,25 @@ def test_shape_errors():
         composite_dense(torch.zeros(2, 4), torch.zeros(2, 4), torch.zeros(2, 4))
     with pytest.raises(ValueError, match="dirs_norm"):
         composite_dense(torch.zeros(2, 4), torch.zeros(2, 4, 3), torch.zeros(2, 4), dirs_norm=torch.ones(3))
+
+
+def test_composite_intervals_matches_the_packed_compositor():
+    """The dense twin of the packed renderer's quadrature (proposal sampling's inference): the same
+    colour, opacity and depth, including the samples dropped behind T < 1e-4."""
+    g = torch.Generator().manual_seed(4)
+    n_rays, k = 7, 12
+    edges = torch.cumsum(torch.rand(n_rays, k + 1, generator=g, dtype=f64) * 0.3, dim=1)
+    sigma = torch.rand(n_rays, k, generator=g, dtype=f64) * 6
+    sigma[0, 2] = 1e3  # an opaque sample: everything behind it falls under the threshold
+    rgb = torch.rand(n_rays, k, 3, generator=g, dtype=f64)
+    t_mids, deltas = 0.5 * (edges[:, 1:] + edges[:, :-1]), edges[:, 1:] - edges[:, :-1]
+    background = torch.tensor([0.2, 0.5, 0.9], dtype=f64)
+    dense = composite_intervals(sigma, rgb, t_mids, deltas, background=background)
+    rays = torch.arange(n_rays).repeat_interleave(k)
+    packed = composite(sigma.reshape(-1), rgb.reshape(-1, 3), deltas.reshape(-1), t_mids.reshape(-1), rays, n_rays)
+    torch.testing.assert_close(dense["opacity"], packed.opacity, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(dense["depth"], packed.depth, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(dense["rgb"], packed.rgb + (1 - packed.opacity)[:, None] * background,
+                               rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="composite_intervals"):
+        composite_intervals(sigma, rgb[:, :-1], t_mids, deltas)

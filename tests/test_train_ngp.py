@@ -12,6 +12,7 @@ import torch
 from tiny_run import build_task, trainer, validator
 
 from ngpkit.cli import main as ngp
+from ngpkit.data.background import render_color
 from ngpkit.data.synthetic import generate
 from ngpkit.errors import NgpError
 from ngpkit.metrics import psnr
@@ -64,6 +65,14 @@ def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir
         o, d, t_near, t_far, _ = task._marched_rays(batch.origins, batch.directions, batch.near)
         samples = task._proposed(o, d, t_near, t_far).samples
     assert samples.packed_info[:, 1].eq(8).all()
+    # inference renders those samples densely (NgpTask._render_proposed): the pixels of the packed renderer
+    with torch.no_grad():
+        out = task.render_rays(batch.origins, batch.directions, batch.near, None)
+        background = torch.tensor(render_color(task.scene.background))
+        ref = render_packed(task._field_fn, o, d, samples, background=background)
+    torch.testing.assert_close(out.rgb, ref.rgb, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(out.opacity, ref.opacity, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(out.depth, ref.depth, rtol=1e-4, atol=1e-5)
 
 
 def test_inference_rendering_matches_the_training_render(scene_dir, tmp_path):

@@ -132,3 +132,25 @@ class NgpField(nn.Module):
         if self.appearance_dim:
             parts.append(appearance.to(h.dtype))
         return self.color_mlp(torch.cat(parts, dim=-1)).float()
+
+    def color_per_ray(self, h: torch.Tensor, ray_dirs: torch.Tensor, samples_per_ray: int,
+                      appearance: torch.Tensor | None = None) -> torch.Tensor:
+        """Inference RGB of samples that come K = `samples_per_ray` per ray, ray after ray (a
+        proposal sampler's): `h` (R K, F) from `geometry`, one direction per ray `ray_dirs` (R, 3)
+        whose spherical harmonics are computed once and shared by the ray's samples, and one
+        appearance vector (appearance_dim,) for every sample. The numbers of `color` with each
+        ray's direction repeated K times."""
+        n_rays, width = ray_dirs.shape[0], h.shape[1]
+        if h.shape[0] != n_rays * samples_per_ray or torch.is_grad_enabled():
+            raise ValueError(f"NgpField.color_per_ray: inference only, for {n_rays} x {samples_per_ray} samples, "
+                             f"got {h.shape[0]} (gradients {'on' if torch.is_grad_enabled() else 'off'})")
+        if self.appearance_dim and (appearance is None or appearance.shape != (self.appearance_dim,)):
+            raise ValueError(f"NgpField: expected one appearance vector ({self.appearance_dim},), got "
+                             f"{None if appearance is None else tuple(appearance.shape)}")
+        inp = torch.empty(n_rays, samples_per_ray, width + 16 + self.appearance_dim, dtype=torch.float32,
+                          device=h.device)
+        inp[:, :, :width] = h.view(n_rays, samples_per_ray, width)
+        inp[:, :, width:width + 16] = sh_encode(ray_dirs.float())[:, None, :]
+        if self.appearance_dim:
+            inp[:, :, width + 16:] = appearance
+        return self.color_mlp(inp.view(n_rays * samples_per_ray, -1)).float()

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import torch
 
+from ngpkit.samplers.proposal import dense_weights
+
 TRANSMITTANCE_EPS = 1e-10
 
 
@@ -66,3 +68,21 @@ def composite_dense(
     if background is not None:
         color = color + (1.0 - opacity)[:, None] * background.to(color)
     return {"rgb": color, "depth": depth, "opacity": opacity, "weights": weights}
+
+
+def composite_intervals(sigma: torch.Tensor, rgb: torch.Tensor, t_mids: torch.Tensor, deltas: torch.Tensor, *,
+                        background: torch.Tensor | None = None,
+                        transmittance_threshold: float = 1e-4) -> dict[str, torch.Tensor]:
+    """The quadrature of `ngpkit.render.packed` (T_i = exp(-sum_{j<i} sigma_j delta_j), alpha_i =
+    1 - exp(-sigma_i delta_i), samples at T_i < `transmittance_threshold` dropped) over intervals
+    that come a fixed K per ray, as (R, K) tensors: a proposal sampler's, with no packing to walk.
+    Returns rgb (R, 3), depth (R,) (sum_i w_i t_i, not divided by the opacity), opacity (R,)."""
+    if rgb.shape != (*sigma.shape, 3) or t_mids.shape != sigma.shape or deltas.shape != sigma.shape:
+        raise ValueError(f"composite_intervals: need sigma, t_mids, deltas (R, K) and rgb (R, K, 3), got "
+                         f"{tuple(sigma.shape)}, {tuple(t_mids.shape)}, {tuple(deltas.shape)}, {tuple(rgb.shape)}")
+    weights = dense_weights(sigma, deltas, transmittance_threshold)
+    color = torch.einsum("rk,rkc->rc", weights, rgb)
+    opacity = weights.sum(dim=-1)
+    if background is not None:
+        color = color + (1.0 - opacity)[:, None] * background.to(color)
+    return {"rgb": color, "depth": (weights * t_mids).sum(dim=-1), "opacity": opacity}

@@ -78,11 +78,13 @@ def _piecewise(t: torch.Tensor) -> torch.Tensor:
     return torch.where(t < 1.0, t, 2.0 - 1.0 / t.clamp_min(1.0))
 
 
-def dense_weights(sigma: torch.Tensor, deltas: torch.Tensor) -> torch.Tensor:
-    """Volume-rendering weights (R, K) of densities and interval lengths (R, K) along each ray."""
+def dense_weights(sigma: torch.Tensor, deltas: torch.Tensor, transmittance_threshold: float = 0.0) -> torch.Tensor:
+    """Volume-rendering weights (R, K) of densities and interval lengths (R, K) along each ray;
+    samples whose transmittance is below `transmittance_threshold` get none (as the packed renderer's)."""
     tau = sigma * deltas
-    optical_depth = torch.cumsum(tau, dim=-1) - tau  # exclusive: the depth in front of each sample
-    return torch.exp(-optical_depth) * -torch.expm1(-tau)
+    transmittance = torch.exp(-(torch.cumsum(tau, dim=-1) - tau))  # exclusive: the depth in front of each sample
+    weights = transmittance * -torch.expm1(-tau)
+    return weights * (transmittance >= transmittance_threshold) if transmittance_threshold > 0 else weights
 
 
 def packed_from_edges(t_edges: torch.Tensor) -> PackedSamples:
