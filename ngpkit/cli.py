@@ -65,6 +65,9 @@ def _run(command) -> int:
     """Run a command; user-facing errors print as one line (exit 2), and so do system errors the
     command did not name itself (a full disk, a permission, a missing file: OSError), with the
     file; Ctrl-C exits 130 (an interrupted training run saves its checkpoint first)."""
+    from ngpkit.heap import retain_freed_memory
+
+    retain_freed_memory()  # training steps and render chunks reuse their memory instead of page-faulting it
     try:
         result = command()
     except NgpError as exc:

@@ -3,9 +3,10 @@
 A training step allocates and frees the same large activation tensors every time. glibc serves
 blocks above its mmap threshold with fresh mmap()s and trims the heap on free, so each step pays
 page faults on tens of megabytes (docs/design.md, "Hardware": a fresh tensor is written ~5x slower than a
-reused one); measured on a 2-core CPU, a NeRF step got 25-35 % faster with the heap kept. This
-is a process-wide setting, so only the command-line entry points call it; memory then stays
-with the process until it exits (the peak is unchanged).
+reused one); measured on a 2-core CPU, a NeRF step got 25-35 % faster with the heap kept, and a
+fern frame with proposal sampling (chunks of 4,096 rays) 1.95 s instead of 2.3 s. This is a
+process-wide setting, so only the command-line entry point calls it, for every command; memory
+then stays with the process until it exits (the peak is unchanged).
 """
 
 from __future__ import annotations
