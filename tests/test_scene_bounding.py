@@ -146,3 +146,42 @@ def test_colour_per_ray_is_the_colour_of_each_sample_with_its_rays_direction():
             field.color_per_ray(h, dirs, k, None)
         with pytest.raises(ValueError, match="6 x 3"):
             field.color_per_ray(h, dirs, 3, code)
+
+
+def test_contraction_keeps_the_subject_cube_and_maps_all_of_space_into_the_encoding():
+    """mip-NeRF 360's contraction in the L-infinity norm (eq. 10): the subject's cube [0, 1]^3
+    fills the middle half of the encoding unchanged, a point at L-infinity distance r > 1 (in units
+    of the cube's half side) lands at 2 - 1/r, infinity on the encoding's faces; continuous at the
+    cube and monotone along every ray leaving it."""
+    from ngpkit.fields.ngp import contract, domain_resolution, to_domain
+
+    inside = torch.rand(100, 3, dtype=torch.float64)
+    torch.testing.assert_close(contract(inside), 0.5 * inside + 0.25)
+    direction = torch.nn.functional.normalize(torch.randn(50, 3, dtype=torch.float64), dim=1)
+    unit = direction / direction.abs().amax(dim=1, keepdim=True)  # L-infinity norm 1
+    for r in (1.0, 1.5, 4.0, 1e6):
+        y = 4.0 * (contract(0.5 + 0.5 * r * unit) - 0.5)  # back to the contracted [-2, 2]^3
+        torch.testing.assert_close(y.abs().amax(dim=1), torch.full((50,), 2.0 - 1.0 / r, dtype=torch.float64))
+        torch.testing.assert_close(y / y.abs().amax(dim=1, keepdim=True), unit)  # the direction is kept
+    far = contract(0.5 + 0.5 * torch.linspace(1.0, 1e4, 200, dtype=torch.float64)[:, None] * unit[:1])
+    assert bool((far.diff(dim=0) * unit[:1].sign() >= 0).all()) and bool(((far >= 0) & (far <= 1)).all())
+    assert torch.equal(to_domain(inside, 8.0, contracted=True), contract(inside))
+    assert domain_resolution(2048, 8.0) == 16384 and domain_resolution(2048, 8.0, contracted=True) == 4096
+
+
+def test_contraction_is_for_unbounded_scenes_and_reaches_the_field_and_the_proposals():
+    from ngpkit.errors import NgpError
+    from ngpkit.tasks.ngp import NgpConfig, NgpTask
+
+    config = NgpConfig()
+    config.model.contraction = True
+    task = NgpTask(normalized(surround_scene()), config, torch.device("cpu"))
+    assert task.field.contracted and all(network.contracted for network in task.proposal.networks)
+    assert task.field.encoding.n_max == 2 * config.model.n_max  # the subject's cube keeps n_max cells
+    assert [network.encoding.n_max for network in task.proposal.networks] == [2 * m for m in config.sampler.proposal_n_max]
+    far_point = torch.tensor([[40.0, 0.5, 0.5]])  # beyond the cascaded box: still its own features
+    with torch.no_grad():
+        task.field.encoding.table.uniform_(-1, 1)
+        assert not torch.allclose(task.field._encode(far_point), task.field._encode(torch.tensor([[4.0, 0.5, 0.5]])))
+    with pytest.raises(NgpError, match="model.contraction applies to unbounded scenes"):
+        NgpTask(normalized(surround_scene(kind="forward-facing")), config, torch.device("cpu"))

@@ -67,24 +67,45 @@ def make_position_encoding(kind: str, n_levels: int, n_features: int, log2_T: in
     raise ValueError(f"unknown position encoding '{kind}' (hash, dense, frequency)")
 
 
-def to_domain(x: torch.Tensor, domain_scale: float) -> torch.Tensor:
+def to_domain(x: torch.Tensor, domain_scale: float, contracted: bool = False) -> torch.Tensor:
     """Points of the box 0.5 +- 0.5 domain_scale (the outermost of `log2(domain_scale) + 1`
     occupancy cascades) onto the encoding's [0, 1]^3, as Instant-NGP encodes its whole aabb: the
     grid encodings clamp to [0, 1], so without it everything beyond the unit cube would read the
-    features of the cube's faces."""
+    features of the cube's faces. `contracted`: all of space through `contract` instead."""
+    if contracted:
+        return contract(x)
     return x if domain_scale == 1 else (x - 0.5) / domain_scale + 0.5
+
+
+def contract(x: torch.Tensor) -> torch.Tensor:
+    """mip-NeRF 360's contraction of space (Barron et al. 2022, eq. 10) in the L-infinity norm
+    (nerfacto's choice for grids, whose cells are cubes), about the subject's cube [0, 1]^3: with
+    y = 2x - 1, y stays where max|y_i| <= 1 and becomes (2 - 1/|y|) y/|y| beyond, and y/4 + 1/2
+    is encoded. The cube fills the middle half of the encoding's [0, 1]^3 unchanged; everything
+    beyond it, up to infinity, the shell around it, at a resolution falling as 1/distance."""
+    y = 2.0 * x - 1.0
+    norm = y.abs().amax(dim=-1, keepdim=True).clamp_min(1e-12)
+    y = torch.where(norm > 1.0, (2.0 - 1.0 / norm) * (y / norm), y)
+    return 0.25 * y + 0.5
+
+
+def domain_resolution(n_max: int, domain_scale: float, contracted: bool = False) -> int:
+    """The finest encoding resolution that gives the subject's cube `n_max` cells per side: the
+    cube is 1/domain_scale of the encoded box, or half of the contracted domain."""
+    return int(n_max * (2 if contracted else domain_scale))
 
 
 class NgpField(nn.Module):
     """density(x) and (density, rgb)(x, d) for points x in the box 0.5 +- 0.5 `domain_scale`
-    ([0, 1]^3 by default) and unit directions d."""
+    ([0, 1]^3 by default), or anywhere with `contracted` (`contract`), and unit directions d."""
 
     def __init__(self, encoding: str = "hash", n_levels: int = 16, n_features: int = 2, log2_T: int = 19,
                  n_min: int = 16, n_max: int = 2048, hidden: int = 64, density_layers: int = 1,
                  color_layers: int = 2, geo_features: int = 16, freq_bands: int = 12, appearance_dim: int = 0,
-                 domain_scale: float = 1.0):
+                 domain_scale: float = 1.0, contracted: bool = False):
         super().__init__()
         self.domain_scale = float(domain_scale)
+        self.contracted = bool(contracted)
         self.encoding = make_position_encoding(encoding, n_levels, n_features, log2_T, n_min, n_max, freq_bands)
         self.frequency = encoding == "frequency"
         self.density_mlp = MLP(self.encoding.output_dim, hidden, density_layers, geo_features)
@@ -96,7 +117,7 @@ class NgpField(nn.Module):
         self.color_mlp.precision = precision
 
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
-        x = to_domain(x, self.domain_scale)
+        x = to_domain(x, self.domain_scale, self.contracted)
         # The frequency encoding expects coordinates in [-1, 1].
         return self.encoding(x * 2.0 - 1.0) if self.frequency else self.encoding(x)
 

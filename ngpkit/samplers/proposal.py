@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from ngpkit.encodings.hashgrid import HashGridEncoding
-from ngpkit.fields.ngp import MLP, to_domain, trunc_exp
+from ngpkit.fields.ngp import MLP, domain_resolution, to_domain, trunc_exp
 from ngpkit.ops.raymarch import PackedSamples
 from ngpkit.samplers.pdf import sample_pdf
 
@@ -32,19 +32,20 @@ SpacingKind = Literal["linear", "disparity", "piecewise"]
 
 
 class ProposalDensity(nn.Module):
-    """density(x) of points x in the box 0.5 +- 0.5 `domain_scale` (`to_domain`): a coarse hash grid and one
-    narrow hidden layer."""
+    """density(x) of points x in the box 0.5 +- 0.5 `domain_scale`, or anywhere with `contracted`
+    (`to_domain`): a coarse hash grid and one narrow hidden layer."""
 
     def __init__(self, n_levels: int = 5, n_features: int = 2, log2_T: int = 17, n_min: int = 16,
-                 n_max: int = 128, hidden: int = 16, domain_scale: float = 1.0):
+                 n_max: int = 128, hidden: int = 16, domain_scale: float = 1.0, contracted: bool = False):
         super().__init__()
         self.domain_scale = float(domain_scale)
+        self.contracted = bool(contracted)
         self.encoding = HashGridEncoding(dim=3, n_levels=n_levels, n_features=n_features, log2_T=log2_T,
                                          n_min=n_min, n_max=n_max)
         self.mlp = MLP(self.encoding.output_dim, hidden, 1, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return trunc_exp(self.mlp(self.encoding(to_domain(x, self.domain_scale)))[:, 0].float())
+        return trunc_exp(self.mlp(self.encoding(to_domain(x, self.domain_scale, self.contracted)))[:, 0].float())
 
 
 @dataclass(frozen=True)
@@ -148,7 +149,7 @@ class ProposalSampler(nn.Module):
 
     def __init__(self, n_samples: tuple[int, ...] = (64, 32), n_max: tuple[int, ...] = (128, 256),
                  n_levels: int = 5, log2_T: int = 17, hidden: int = 16, padding: float = 1e-3,
-                 domain_scale: float = 1.0):
+                 domain_scale: float = 1.0, contracted: bool = False):
         super().__init__()
         if not n_samples or len(n_samples) != len(n_max) or min(n_samples) < 2:
             raise ValueError(f"ProposalSampler: need one n_max per round and >= 2 samples each, got "
@@ -156,8 +157,8 @@ class ProposalSampler(nn.Module):
         self.n_samples = tuple(n_samples)
         self.padding = padding
         self.networks = nn.ModuleList(
-            ProposalDensity(n_levels=n_levels, log2_T=log2_T, n_max=int(m * domain_scale), hidden=hidden,
-                            domain_scale=domain_scale) for m in n_max)
+            ProposalDensity(n_levels=n_levels, log2_T=log2_T, n_max=domain_resolution(m, domain_scale, contracted),
+                            hidden=hidden, domain_scale=domain_scale, contracted=contracted) for m in n_max)
 
     def forward(self, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing, n_final: int,
                 generator: torch.Generator | None = None) -> ProposalSamples:

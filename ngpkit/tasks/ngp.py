@@ -29,7 +29,7 @@ from ngpkit.distributed import current as current_comm
 from ngpkit.distributed import shard_dataclass
 from ngpkit.errors import NgpError
 from ngpkit.fields.appearance import HELD_OUT, AppearanceEmbedding, appearance_dim_for
-from ngpkit.fields.ngp import NgpField
+from ngpkit.fields.ngp import NgpField, domain_resolution
 from ngpkit.metrics import mse_to_psnr
 from ngpkit.ops.mlp import resolve_precision
 from ngpkit.ops.raymarch import PackedSamples
@@ -95,18 +95,22 @@ class NgpTask(RadianceTask):
                                   resolution=sampler.grid_resolution, decay=sampler.grid_decay,
                                   threshold=sampler.grid_threshold, warmup_steps=sampler.grid_warmup,
                                   update_interval=sampler.grid_every)
+        if model.contraction and scene.kind != "unbounded":
+            raise NgpError(f"{scene.root}: model.contraction applies to unbounded scenes (this one is {scene.kind})")
+        domain_scale, contracted = 2 ** (n_cascades - 1), model.contraction
         self.field = NgpField(encoding=model.encoding, n_levels=model.n_levels, n_features=model.n_features,
-                              log2_T=model.log2_T, n_min=model.n_min, n_max=model.n_max * 2 ** (n_cascades - 1),
+                              log2_T=model.log2_T, n_min=model.n_min,
+                              n_max=domain_resolution(model.n_max, domain_scale, contracted),
                               hidden=model.hidden, density_layers=model.density_layers,
                               color_layers=model.color_layers, freq_bands=model.freq_bands,
                               appearance_dim=appearance_dim_for(scene.kind, model.appearance_dim),
-                              domain_scale=2 ** (n_cascades - 1)).to(device)
+                              domain_scale=domain_scale, contracted=contracted).to(device)
         self.appearance = AppearanceEmbedding(scene.train_indices(), self.field.appearance_dim).to(device) \
             if self.field.appearance_dim else None  # one vector per training image
         self.field.set_precision(resolve_precision(model.precision, device))
         use_proposal = sampler.proposal if sampler.proposal is not None else scene.kind != "object"
         self.proposal = ProposalSampler(sampler.proposal_samples, sampler.proposal_n_max,
-                                        domain_scale=2 ** (n_cascades - 1)).to(device) \
+                                        domain_scale=domain_scale, contracted=contracted).to(device) \
             if use_proposal else None  # with proposal networks the occupancy grid stays unused
         if self.proposal is not None:
             self.chunk = self.proposal_chunk

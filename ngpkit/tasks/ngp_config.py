@@ -39,6 +39,12 @@ class NgpModel:
     views use the mean of the training embeddings."""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """MLP matrix products; auto: bf16 where the CPU has AMX (lego 10 min: 30.08 dB vs 29.66 fp32), else fp32."""
+    contraction: bool = False
+    """Unbounded scenes: encode points through mip-NeRF 360's contraction of space (L-infinity
+    norm, `ngpkit.fields.ngp.contract`; the subject's cube fills the middle half of the encoding)
+    instead of the whole cascaded box linearly (Instant-NGP's aabb). The field and the proposal
+    networks keep n_max cells per side over the subject's cube either way; rays are bounded by
+    the cascaded box either way."""
 
 
 @dataclass

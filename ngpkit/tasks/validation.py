@@ -167,6 +167,7 @@ RULES: dict[str, Rule] = {
     "appearance_dim": between(0, 256),
     "freq_bands": between(0, 32),
     "precision": ANY,
+    "contraction": ANY,
     "pos_freqs": between(0, 32),
     "dir_freqs": between(0, 32),
     "depth": at_least(1),
