@@ -11,6 +11,7 @@ import pytest
 import torch
 from tiny_run import build_task, trainer, validator
 
+from ngpkit.cameras import generate_rays
 from ngpkit.cli import main as ngp
 from ngpkit.data.background import render_color
 from ngpkit.data.synthetic import generate
@@ -73,6 +74,29 @@ def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir
     torch.testing.assert_close(out.rgb, ref.rgb, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(out.opacity, ref.opacity, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(out.depth, ref.depth, rtol=1e-4, atol=1e-5)
+    # whole images share the first network's histograms over cells of render_proposal_stride pixels:
+    # a pixel on the cell lattice keeps its own (the same pixel exactly), the others the maximum of their
+    # cell's corners (close, not equal); stride 1 is the per-pixel render
+    view = int(task.scene.train_indices()[0])
+    images = {}
+    for stride in (1, 3, 64):
+        task.config.sampler.render_proposal_stride = stride
+        images[stride] = task.render_view(task.scene, view)["rgb"]
+    per_pixel = [task.render_rays(*_pixel_ray(task, view, x, y), None).rgb for x, y in ((0, 0), (5, 7))]
+    torch.testing.assert_close(torch.as_tensor(images[1][0, 0]), per_pixel[0][0], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(torch.as_tensor(images[1][7, 5]), per_pixel[1][0], rtol=1e-4, atol=1e-5)
+    lattice = images[3][::3, ::3]
+    np.testing.assert_allclose(lattice, images[1][::3, ::3], rtol=1e-4, atol=1e-5)
+    assert psnr(images[3], images[1]) > 30.0 and not np.allclose(images[3], images[1], atol=1e-5)
+    # a stride beyond the image: the lattice is the last row and column too, so the four corners are their own
+    corners = (slice(None, None, 31), slice(None, None, 31))
+    np.testing.assert_allclose(images[64][corners], images[1][corners], rtol=1e-4, atol=1e-5)
+
+
+def _pixel_ray(task, view: int, x: int, y: int):
+    """The ray (origin, unit direction, near) through the centre of pixel (x, y) of a view."""
+    o, d = generate_rays(task.scene.cameras, view, torch.tensor([x + 0.5]), torch.tensor([y + 0.5]), normalize=True)
+    return o, d, torch.tensor([float(task.scene.near[view])])
 
 
 def test_inference_rendering_matches_the_training_render(scene_dir, tmp_path):

@@ -161,22 +161,40 @@ class ProposalSampler(nn.Module):
                             hidden=hidden, domain_scale=domain_scale, contracted=contracted) for m in n_max)
 
     def forward(self, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing, n_final: int,
-                generator: torch.Generator | None = None) -> ProposalSamples:
+                generator: torch.Generator | None = None,
+                first_weights: torch.Tensor | None = None) -> ProposalSamples:
         """`n_final` samples per ray of rays x = o + t d (t in `spacing`); with `generator` (training)
-        the partitions are jittered and the proposal weights keep their gradients."""
+        the partitions are jittered and the proposal weights keep their gradients. `first_weights`
+        (R, n_samples[0]) (inference): the first network's histogram over the uniform partition,
+        given instead of evaluated (e.g. shared by neighbouring pixels, `first_histogram`)."""
         n_rays = origins.shape[0]
         s_edges = _uniform_edges(n_rays, self.n_samples[0], generator, origins.device)
         histograms = []
         for i, network in enumerate(self.networks):
-            t_edges = spacing.to_t(s_edges)
-            t_mids = 0.5 * (t_edges[:, 1:] + t_edges[:, :-1])
-            points = origins[:, None, :] + dirs[:, None, :] * t_mids[..., None]
-            sigma = network(points.reshape(-1, 3)).reshape(t_mids.shape)
-            weights = dense_weights(sigma, t_edges[:, 1:] - t_edges[:, :-1])
+            if i == 0 and first_weights is not None:
+                weights = first_weights
+            else:
+                weights = _histogram(network, origins, dirs, spacing, s_edges)
             histograms.append((s_edges, weights))
             n_next = self.n_samples[i + 1] if i + 1 < len(self.n_samples) else n_final
             s_edges = _quantile_edges(s_edges, weights.detach(), n_next, self.padding, generator)
         return ProposalSamples(packed_from_edges(spacing.to_t(s_edges)), s_edges, histograms)
+
+    @torch.no_grad()
+    def first_histogram(self, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing) -> torch.Tensor:
+        """(R, n_samples[0]) the first network's weights over the uniform partition of s (inference)."""
+        s_edges = _uniform_edges(origins.shape[0], self.n_samples[0], None, origins.device)
+        return _histogram(self.networks[0], origins, dirs, spacing, s_edges)
+
+
+def _histogram(network: ProposalDensity, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing,
+               s_edges: torch.Tensor) -> torch.Tensor:
+    """(R, M) a proposal network's weights over the partition `s_edges` (R, M + 1) of each ray."""
+    t_edges = spacing.to_t(s_edges)
+    t_mids = 0.5 * (t_edges[:, 1:] + t_edges[:, :-1])
+    points = origins[:, None, :] + dirs[:, None, :] * t_mids[..., None]
+    sigma = network(points.reshape(-1, 3)).reshape(t_mids.shape)
+    return dense_weights(sigma, t_edges[:, 1:] - t_edges[:, :-1])
 
 
 def _outer_bound(s_final: torch.Tensor, s_proposal: torch.Tensor, w_proposal: torch.Tensor) -> torch.Tensor:

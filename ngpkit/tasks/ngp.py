@@ -114,6 +114,8 @@ class NgpTask(RadianceTask):
             if use_proposal else None  # with proposal networks the occupancy grid stays unused
         if self.proposal is not None:
             self.chunk = self.proposal_chunk
+        # (histograms, lattice rows, lattice columns) while render_camera shares the first proposal's histograms
+        self._shared_first: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         ignored = [f"sampler.{name}" for name in ("render_alpha_threshold", "render_grid_threshold")
                    if getattr(sampler, name) is not None] + (["sampler.compact"] if sampler.compact else [])
         if self.proposal is not None and ignored:
@@ -294,13 +296,14 @@ class NgpTask(RadianceTask):
         return 0.05 if self.compact else sampler.grid_threshold
 
     @torch.no_grad()
-    def render_rays(self, origins, dirs, near, far) -> RenderOutput:
-        """Inference: march in rounds and retire rays whose transmittance fell below 1e-4."""
+    def render_rays(self, origins, dirs, near, far, first_weights: torch.Tensor | None = None) -> RenderOutput:
+        """Inference: march in rounds and retire rays whose transmittance fell below 1e-4; with
+        proposal networks, `first_weights` gives the first network's histograms (`render_pixels`)."""
         world_o, world_d = origins.cpu(), dirs.cpu()
         origins, dirs, t_near, t_far, view_dirs = self._marched_rays(world_o, world_d, torch.as_tensor(near).cpu())
         background = torch.tensor(render_color(self.scene.background))
         if self.proposal is not None:
-            out = self._render_proposed(origins, dirs, t_near, t_far, view_dirs, background)
+            out = self._render_proposed(origins, dirs, t_near, t_far, view_dirs, background, first_weights)
         else:
             out = self._render_marched(origins, dirs, t_near, t_far, view_dirs, background)
         depth = out.depth
@@ -323,12 +326,13 @@ class NgpTask(RadianceTask):
                              alpha_threshold=self.render_alpha_threshold, view_dirs=view_dirs,
                              split_field=SplitField(self._geometry_fn, self._color_fn))
 
-    def _render_proposed(self, origins, dirs, t_near, t_far, view_dirs, background) -> RenderOutput:
+    def _render_proposed(self, origins, dirs, t_near, t_far, view_dirs, background,
+                         first_weights: torch.Tensor | None = None) -> RenderOutput:
         """Inference with proposal networks: every ray has the same K samples, so the field and
         compositing work on dense (R, K) tensors (no packing), and the view direction's encoding
         is computed once per ray."""
         device, k = self.device, self.config.sampler.samples_per_ray
-        samples = self._proposed(origins, dirs, t_near, t_far).samples
+        samples = self._proposed(origins, dirs, t_near, t_far, first_weights=first_weights).samples
         origins, dirs = origins.to(device), dirs.to(device)
         n_rays = origins.shape[0]
         t_mids, deltas = samples.t_mids.view(n_rays, k), samples.deltas.view(n_rays, k)
@@ -340,15 +344,70 @@ class NgpTask(RadianceTask):
                                   background=background.to(device))
         return RenderOutput(rgb=out["rgb"].cpu(), depth=out["depth"].cpu(), opacity=out["opacity"].cpu())
 
-    def _proposed(self, origins, dirs, t_near, t_far, generator: torch.Generator | None = None) -> ProposalSamples:
+    def _proposed(self, origins, dirs, t_near, t_far, generator: torch.Generator | None = None,
+                  first_weights: torch.Tensor | None = None) -> ProposalSamples:
         """The proposal networks' samples of marched rays (jittered, with gradients, given a
-        generator), from at least `proposal_min_near` for unbounded scenes."""
+        generator; `first_weights`: the first network's histograms, given)."""
         device = self.device
+        return self.proposal(origins.to(device), dirs.to(device), self._spacing(t_near, t_far),
+                             self.config.sampler.samples_per_ray, generator, first_weights)
+
+    def _spacing(self, t_near: torch.Tensor, t_far: torch.Tensor) -> Spacing:
+        """The proposal partition of marched rays, from at least `proposal_min_near` for unbounded scenes."""
         if self.scene.kind == "unbounded":
             t_near = torch.minimum(t_near.clamp_min(self.config.sampler.proposal_min_near), t_far)
-        spacing = Spacing(self.spacing, t_near.to(device), torch.maximum(t_far, t_near).to(device))
-        return self.proposal(origins.to(device), dirs.to(device), spacing, self.config.sampler.samples_per_ray,
-                             generator)
+        return Spacing(self.spacing, t_near.to(self.device), torch.maximum(t_far, t_near).to(self.device))
+
+    @torch.no_grad()
+    def render_camera(self, cameras, index: int, near: float, far: float) -> dict[str, np.ndarray]:
+        """A whole image; with proposal networks and `sampler.render_proposal_stride` s > 1, the
+        first network is evaluated on every s-th pixel of each row and column only, and each
+        pixel takes the maximum of the histograms at the corners of its s x s cell
+        (`render_pixels`): an upper bound of what lies along any of those rays, which the later
+        networks refine per pixel."""
+        stride = self.config.sampler.render_proposal_stride
+        if self.proposal is None or stride == 1:
+            return super().render_camera(cameras, index, near, far)
+        self._shared_first = self._coarse_first_histograms(cameras, index, near, stride)
+        try:
+            return super().render_camera(cameras, index, near, far)
+        finally:
+            self._shared_first = None
+
+    def _coarse_first_histograms(self, cameras, index: int, near: float,
+                                 stride: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(rows, columns, n) the first proposal network's weights at every `stride`-th pixel and
+        the last one of each row and column (the far corners of the last, partial cells), with the
+        pixel-centre coordinates of those rows and columns."""
+
+        def lattice(size: int) -> torch.Tensor:
+            ticks = torch.arange(0, size, stride)
+            return (ticks if int(ticks[-1]) == size - 1 else torch.cat([ticks, torch.tensor([size - 1])])).float() + 0.5
+
+        width, height = int(cameras.width[index]), int(cameras.height[index])
+        xs, ys = lattice(width), lattice(height)
+        px, py = xs.repeat(len(ys)), ys.repeat_interleave(len(xs))
+        weights = []
+        for start in range(0, px.numel(), self.chunk):
+            sl = slice(start, start + self.chunk)
+            o, d = generate_rays(cameras, index, px[sl], py[sl], normalize=self.normalize_dirs)
+            o, d, t_near, t_far, _ = self._marched_rays(o, d, torch.full((o.shape[0],), float(near)))
+            weights.append(self.proposal.first_histogram(o.to(self.device), d.to(self.device),
+                                                         self._spacing(t_near, t_far)))
+        return torch.cat(weights).view(len(ys), len(xs), -1), ys, xs
+
+    def render_pixels(self, cameras, index: int, px: torch.Tensor, py: torch.Tensor, near: float,
+                      far: float) -> RenderOutput:
+        if self._shared_first is None:
+            return super().render_pixels(cameras, index, px, py, near, far)
+        coarse, ys, xs = self._shared_first
+        # the lattice rows and columns at or before, and at or after, each pixel: its cell's corners
+        r0, r1 = torch.searchsorted(ys, py, right=True) - 1, torch.searchsorted(ys, py)
+        c0, c1 = torch.searchsorted(xs, px, right=True) - 1, torch.searchsorted(xs, px)
+        first = torch.maximum(torch.maximum(coarse[r0, c0], coarse[r0, c1]), torch.maximum(coarse[r1, c0], coarse[r1, c1]))
+        o, d = generate_rays(cameras, index, px, py, normalize=self.normalize_dirs)
+        n, f = torch.full((o.shape[0],), float(near)), torch.full((o.shape[0],), float(far))
+        return self.render_rays(o, d, n, f, first_weights=first)
 
     def _clip_to_occupied(self, origins, dirs, t_near, t_far):
         """The marching intervals cut to the box of the occupied cells: the same samples (up to the

@@ -124,6 +124,11 @@ class NgpSampler:
     15.50 with the occupancy grid)."""
     proposal_loss: float = 1.0
     """With proposal: weight of the interlevel loss that trains the proposal networks."""
+    render_proposal_stride: int = 4
+    """With proposal, rendering whole images: the first proposal network runs on every this-many-th
+    pixel of each row and column, each pixel taking the maximum of the histograms at the corners
+    of its cell (fern test views: 26.591 dB against 26.586 per pixel, for about a quarter less
+    time); 1: every pixel."""
     distortion: float | None = None
     """Weight of mip-NeRF 360's distortion loss on the training weights (`ngpkit.render.losses`),
     which clears semi-transparent fog; None: 1e-3 for real captures (forward-facing, unbounded), 0 for objects."""

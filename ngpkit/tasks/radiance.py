@@ -55,10 +55,7 @@ class RadianceTask:
         rgb, depth, opacity = [], [], []
         for start in range(0, px.numel(), self.chunk):
             sl = slice(start, start + self.chunk)
-            o, d = generate_rays(cameras, index, px[sl], py[sl], normalize=self.normalize_dirs)
-            n = torch.full((o.shape[0],), float(near))
-            f = torch.full((o.shape[0],), float(far))
-            out = self.render_rays(o.to(self.device), d.to(self.device), n.to(self.device), f.to(self.device))
+            out = self.render_pixels(cameras, index, px[sl], py[sl], near, far)
             rgb.append(out.rgb.float().cpu())
             depth.append(out.depth.float().cpu())
             opacity.append(out.opacity.float().cpu())
@@ -67,6 +64,14 @@ class RadianceTask:
             "depth": (torch.cat(depth) / self.frame.scale).reshape(height, width).numpy(),
             "opacity": torch.cat(opacity).reshape(height, width).numpy(),
         }
+
+    def render_pixels(self, cameras: Cameras, index: int, px: torch.Tensor, py: torch.Tensor, near: float,
+                      far: float) -> RenderOutput:
+        """Render the pixels (px, py) (centres, one chunk of `render_camera`) of camera `index`."""
+        o, d = generate_rays(cameras, index, px, py, normalize=self.normalize_dirs)
+        n = torch.full((o.shape[0],), float(near))
+        f = torch.full((o.shape[0],), float(far))
+        return self.render_rays(o.to(self.device), d.to(self.device), n.to(self.device), f.to(self.device))
 
     def render_view(self, scene: Scene, index: int) -> dict[str, np.ndarray]:
         """Render view `index` of `scene` (method frame) with its own camera and bounds."""

@@ -190,6 +190,7 @@ RULES: dict[str, Rule] = {
     "samples_per_ray": at_least(1),
     "proposal_loss": at_least(0),
     "proposal_min_near": at_least(0),
+    "render_proposal_stride": at_least(1),
     "alpha_threshold": between(0, 1, open_high=True),
     "render_alpha_threshold": between(0, 1, open_high=True),
     "distortion": at_least(0),
