@@ -82,6 +82,9 @@ def _run(command) -> int:
     except OSError as exc:
         print(f"ngp: error: {os_error_line(exc)}", file=sys.stderr)
         return 2
+    from ngpkit.distributed import shutdown
+
+    shutdown()  # a worker of --nproc / torchrun leaves its process group before exiting
     return int(result or 0)
 
 

@@ -197,6 +197,22 @@ def exit_now_if_broken(code: int) -> None:
         os._exit(code)
 
 
+def shutdown() -> None:
+    """Tear this worker's process group down once its command has finished (a barrier first, so
+    no worker leaves while another still needs it): left to the interpreter's exit, the group's
+    threads can abort it ("terminate called without an active exception"), which once failed a
+    finished two-worker run. A group whose collectives failed is left to `exit_now_if_broken`."""
+    if not (dist.is_available() and dist.is_initialized()) or _broken:
+        return
+    try:
+        dist.barrier()
+        dist.destroy_process_group()
+    except RuntimeError:  # another worker has already failed (and said so): leave at once, as it did
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(1)
+
+
 def current() -> Comm:
     """This process's Comm (one process: rank 0 of 1)."""
     return _current
