@@ -24,7 +24,7 @@ class NgpModel:
     n_min: int = 16
     """Coarsest grid resolution."""
     n_max: int = 2048
-    """Finest grid resolution in the unit cube (times 2^(cascades - 1) for larger scenes)."""
+    """Finest grid resolution in the unit cube (times 2^(cascades - 1) for larger scenes, 2 with contraction)."""
     hidden: int = 64
     """Width of the MLPs' hidden layers."""
     density_layers: int = 1
