@@ -4,6 +4,7 @@ training step's renders agree with inference rendering, resume is exact, precisi
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +92,26 @@ def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir
     # a stride beyond the image: the lattice is the last row and column too, so the four corners are their own
     corners = (slice(None, None, 31), slice(None, None, 31))
     np.testing.assert_allclose(images[64][corners], images[1][corners], rtol=1e-4, atol=1e-5)
+    # nothing of one image's sharing is kept on the task: two threads rendering two views at once
+    # (the viewer and validation do) get the pixels of one after the other
+    task.config.sampler.render_proposal_stride, task.chunk = 3, 64  # 16 chunks an image: room to interleave
+    views = [int(v) for v in task.scene.train_indices()[:2]]
+    alone = [task.render_view(task.scene, v)["rgb"] for v in views]
+    together: dict[int, list] = {v: [] for v in views}
+
+    def render_repeatedly(v: int) -> None:
+        for _ in range(4):
+            together[v].append(task.render_view(task.scene, v)["rgb"])
+
+    threads = [threading.Thread(target=render_repeatedly, args=(v,)) for v in views]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for v, expected in zip(views, alone):
+        assert len(together[v]) == 4
+        for image in together[v]:
+            np.testing.assert_allclose(image, expected, rtol=1e-4, atol=1e-5)
 
 
 def _pixel_ray(task, view: int, x: int, y: int):

@@ -13,6 +13,7 @@ ray count adapts each step toward a target number of samples.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -114,8 +115,6 @@ class NgpTask(RadianceTask):
             if use_proposal else None  # with proposal networks the occupancy grid stays unused
         if self.proposal is not None:
             self.chunk = self.proposal_chunk
-        # (histograms, lattice rows, lattice columns) while render_camera shares the first proposal's histograms
-        self._shared_first: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         ignored = [f"sampler.{name}" for name in ("render_alpha_threshold", "render_grid_threshold")
                    if getattr(sampler, name) is not None] + (["sampler.compact"] if sampler.compact else [])
         if self.proposal is not None and ignored:
@@ -298,7 +297,7 @@ class NgpTask(RadianceTask):
     @torch.no_grad()
     def render_rays(self, origins, dirs, near, far, first_weights: torch.Tensor | None = None) -> RenderOutput:
         """Inference: march in rounds and retire rays whose transmittance fell below 1e-4; with
-        proposal networks, `first_weights` gives the first network's histograms (`render_pixels`)."""
+        proposal networks, `first_weights` gives the first network's histograms (`render_camera`)."""
         world_o, world_d = origins.cpu(), dirs.cpu()
         origins, dirs, t_near, t_far, view_dirs = self._marched_rays(world_o, world_d, torch.as_tensor(near).cpu())
         background = torch.tensor(render_color(self.scene.background))
@@ -363,16 +362,13 @@ class NgpTask(RadianceTask):
         """A whole image; with proposal networks and `sampler.render_proposal_stride` s > 1, the
         first network is evaluated on every s-th pixel of each row and column only, and each
         pixel takes the maximum of the histograms at the corners of its s x s cell
-        (`render_pixels`): an upper bound of what lies along any of those rays, which the later
-        networks refine per pixel."""
+        (`_render_shared_pixels`): an upper bound of what lies along any of those rays, which the
+        later networks refine per pixel."""
         stride = self.config.sampler.render_proposal_stride
         if self.proposal is None or stride == 1:
             return super().render_camera(cameras, index, near, far)
-        self._shared_first = self._coarse_first_histograms(cameras, index, near, stride)
-        try:
-            return super().render_camera(cameras, index, near, far)
-        finally:
-            self._shared_first = None
+        shared = self._coarse_first_histograms(cameras, index, near, stride)
+        return self.render_camera_with(functools.partial(self._render_shared_pixels, shared), cameras, index, near, far)
 
     def _coarse_first_histograms(self, cameras, index: int, near: float,
                                  stride: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -396,11 +392,11 @@ class NgpTask(RadianceTask):
                                                          self._spacing(t_near, t_far)))
         return torch.cat(weights).view(len(ys), len(xs), -1), ys, xs
 
-    def render_pixels(self, cameras, index: int, px: torch.Tensor, py: torch.Tensor, near: float,
-                      far: float) -> RenderOutput:
-        if self._shared_first is None:
-            return super().render_pixels(cameras, index, px, py, near, far)
-        coarse, ys, xs = self._shared_first
+    def _render_shared_pixels(self, shared: tuple[torch.Tensor, torch.Tensor, torch.Tensor], cameras, index: int,
+                              px: torch.Tensor, py: torch.Tensor, near: float, far: float) -> RenderOutput:
+        """A chunk of pixels whose first proposal histograms are the maxima over their cells' corners
+        in `shared` (`_coarse_first_histograms`)."""
+        coarse, ys, xs = shared
         # the lattice rows and columns at or before, and at or after, each pixel: its cell's corners
         r0, r1 = torch.searchsorted(ys, py, right=True) - 1, torch.searchsorted(ys, py)
         c0, c1 = torch.searchsorted(xs, px, right=True) - 1, torch.searchsorted(xs, px)

@@ -4,6 +4,8 @@ with depth in the dataset's units, and the query protocol export and the viewer 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 
@@ -12,6 +14,9 @@ from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Scene
 from ngpkit.errors import NgpError
 from ngpkit.tasks.protocol import RenderOutput
+
+# (cameras, index, pixel-centre xs, ys, near, far) -> the chunk's render
+PixelRenderer = Callable[[Cameras, int, torch.Tensor, torch.Tensor, float, float], RenderOutput]
 
 
 class RadianceTask:
@@ -50,12 +55,19 @@ class RadianceTask:
         """Render camera `index` of `cameras` (method frame) in chunks of rays, so memory stays
         bounded for any image size: rgb (H, W, 3), depth (H, W: expected distance along each
         pixel's ray in the dataset's units) and opacity (H, W) as numpy."""
+        return self.render_camera_with(self.render_pixels, cameras, index, near, far)
+
+    def render_camera_with(self, render_pixels: PixelRenderer, cameras: Cameras, index: int, near: float,
+                           far: float) -> dict[str, np.ndarray]:
+        """`render_camera` with `render_pixels(cameras, index, px, py, near, far)` rendering each
+        chunk (a subclass's, with what it computed for the whole image bound to it: no state on
+        the task, which a viewer and validation may render from two threads)."""
         width, height = int(cameras.width[index]), int(cameras.height[index])
         px, py = image_pixels(width, height)
         rgb, depth, opacity = [], [], []
         for start in range(0, px.numel(), self.chunk):
             sl = slice(start, start + self.chunk)
-            out = self.render_pixels(cameras, index, px[sl], py[sl], near, far)
+            out = render_pixels(cameras, index, px[sl], py[sl], near, far)
             rgb.append(out.rgb.float().cpu())
             depth.append(out.depth.float().cpu())
             opacity.append(out.opacity.float().cpu())
