@@ -84,8 +84,9 @@ def _run(command) -> int:
         return 2
     from ngpkit.distributed import shutdown
 
-    shutdown()  # a worker of --nproc / torchrun leaves its process group before exiting
-    return int(result or 0)
+    code = int(result or 0)
+    shutdown(code)  # a worker of --nproc / torchrun leaves its process group before exiting
+    return code
 
 
 def os_error_line(exc: OSError) -> str:

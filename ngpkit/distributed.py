@@ -197,20 +197,22 @@ def exit_now_if_broken(code: int) -> None:
         os._exit(code)
 
 
-def shutdown() -> None:
-    """Tear this worker's process group down once its command has finished (a barrier first, so
-    no worker leaves while another still needs it): left to the interpreter's exit, the group's
-    threads can abort it ("terminate called without an active exception"), which once failed a
-    finished two-worker run. A group whose collectives failed is left to `exit_now_if_broken`."""
+def shutdown(code: int = 0) -> None:
+    """Tear this worker's process group down once its command has finished with exit status
+    `code` (a barrier first, so no worker leaves while another still needs it): left to the
+    interpreter's exit, the group's threads can abort it ("terminate called without an active
+    exception"), which once failed a finished two-worker run. When another worker has already
+    failed (and said so), this one leaves at once with its own status, so that the launcher names
+    the worker that failed. A group whose collectives failed is left to `exit_now_if_broken`."""
     if not (dist.is_available() and dist.is_initialized()) or _broken:
         return
     try:
         dist.barrier()
         dist.destroy_process_group()
-    except RuntimeError:  # another worker has already failed (and said so): leave at once, as it did
+    except RuntimeError:
         sys.stdout.flush()
         sys.stderr.flush()
-        os._exit(1)
+        os._exit(code)
 
 
 def current() -> Comm:
