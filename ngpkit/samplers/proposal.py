@@ -17,6 +17,7 @@ gets no gradient from the proposals (the edges are detached).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Literal
 
@@ -128,9 +129,24 @@ def _quantile_edges(s_edges: torch.Tensor, weights: torch.Tensor, n_bins: int, p
 class ProposalSamples:
     """The radiance field's samples of a batch of rays and the proposal histograms that placed them."""
 
-    samples: PackedSamples  # K per ray
-    s_edges: torch.Tensor  # (R, K + 1) the final partition of s
+    t_edges: torch.Tensor  # (R, K + 1) the final partition of each ray, in t
+    s_edges: torch.Tensor  # (R, K + 1) the same in s
     histograms: list[tuple[torch.Tensor, torch.Tensor]]  # per proposal network: (s edges (R, M + 1), weights (R, M))
+
+    @functools.cached_property
+    def samples(self) -> PackedSamples:
+        """The K samples per ray, packed (for the packed renderer; dense inference reads `t_edges`)."""
+        return packed_from_edges(self.t_edges)
+
+    @property
+    def t_mids(self) -> torch.Tensor:
+        """(R, K) midpoints in t, as the packed samples' `t_mids`."""
+        return (self.t_edges[:, :-1] + self.t_edges[:, 1:]) * 0.5
+
+    @property
+    def t_deltas(self) -> torch.Tensor:
+        """(R, K) interval lengths in t, as the packed samples' `deltas`."""
+        return self.t_edges[:, 1:] - self.t_edges[:, :-1]
 
     @property
     def s_mids(self) -> torch.Tensor:
@@ -178,7 +194,7 @@ class ProposalSampler(nn.Module):
             histograms.append((s_edges, weights))
             n_next = self.n_samples[i + 1] if i + 1 < len(self.n_samples) else n_final
             s_edges = _quantile_edges(s_edges, weights.detach(), n_next, self.padding, generator)
-        return ProposalSamples(packed_from_edges(spacing.to_t(s_edges)), s_edges, histograms)
+        return ProposalSamples(spacing.to_t(s_edges), s_edges, histograms)
 
     @torch.no_grad()
     def first_histogram(self, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing) -> torch.Tensor:

@@ -331,10 +331,10 @@ class NgpTask(RadianceTask):
         compositing work on dense (R, K) tensors (no packing), and the view direction's encoding
         is computed once per ray."""
         device, k = self.device, self.config.sampler.samples_per_ray
-        samples = self._proposed(origins, dirs, t_near, t_far, first_weights=first_weights).samples
+        proposed = self._proposed(origins, dirs, t_near, t_far, first_weights=first_weights)
         origins, dirs = origins.to(device), dirs.to(device)
         n_rays = origins.shape[0]
-        t_mids, deltas = samples.t_mids.view(n_rays, k), samples.deltas.view(n_rays, k)
+        t_mids, deltas = proposed.t_mids, proposed.t_deltas
         points = origins[:, None, :] + dirs[:, None, :] * t_mids[..., None]  # sample_points' rounding
         sigma, features = self.field.geometry(points.view(-1, 3))
         appearance = self.appearance.held_out(1)[0] if self.appearance is not None else None
@@ -401,9 +401,7 @@ class NgpTask(RadianceTask):
         r0, r1 = torch.searchsorted(ys, py, right=True) - 1, torch.searchsorted(ys, py)
         c0, c1 = torch.searchsorted(xs, px, right=True) - 1, torch.searchsorted(xs, px)
         first = torch.maximum(torch.maximum(coarse[r0, c0], coarse[r0, c1]), torch.maximum(coarse[r1, c0], coarse[r1, c1]))
-        o, d = generate_rays(cameras, index, px, py, normalize=self.normalize_dirs)
-        n, f = torch.full((o.shape[0],), float(near)), torch.full((o.shape[0],), float(far))
-        return self.render_rays(o, d, n, f, first_weights=first)
+        return self.render_pixels(cameras, index, px, py, near, far, first_weights=first)
 
     def _clip_to_occupied(self, origins, dirs, t_near, t_far):
         """The marching intervals cut to the box of the occupied cells: the same samples (up to the

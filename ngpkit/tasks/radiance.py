@@ -78,12 +78,14 @@ class RadianceTask:
         }
 
     def render_pixels(self, cameras: Cameras, index: int, px: torch.Tensor, py: torch.Tensor, near: float,
-                      far: float) -> RenderOutput:
-        """Render the pixels (px, py) (centres, one chunk of `render_camera`) of camera `index`."""
+                      far: float, **render_options) -> RenderOutput:
+        """Render the pixels (px, py) (centres, one chunk of `render_camera`) of camera `index`;
+        `render_options` go to the subclass's `render_rays`."""
         o, d = generate_rays(cameras, index, px, py, normalize=self.normalize_dirs)
         n = torch.full((o.shape[0],), float(near))
         f = torch.full((o.shape[0],), float(far))
-        return self.render_rays(o.to(self.device), d.to(self.device), n.to(self.device), f.to(self.device))
+        return self.render_rays(o.to(self.device), d.to(self.device), n.to(self.device), f.to(self.device),
+                                **render_options)
 
     def render_view(self, scene: Scene, index: int) -> dict[str, np.ndarray]:
         """Render view `index` of `scene` (method frame) with its own camera and bounds."""
