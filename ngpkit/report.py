@@ -43,36 +43,51 @@ def record_evaluation(run_dir: Path, result: dict, out_dir: Path, data: str | No
     returns the entry: split, label, views, every, mean, the data and folder, the date."""
     import time
 
-    entry = {"split": result["split"], "label": result["label"], "held_out": result["held_out"],
-             "views": len(result["views"]), "every": every, "mean": result["mean"], "data": data,
-             "out": str(out_dir), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    settings = result.get("render_settings") or {}
+    shown = ", ".join(f"{key}={value}" for key, value in settings.items())
+    entry = {"split": result["split"], "label": result["label"] + (f" ({shown})" if shown else ""),
+             "held_out": result["held_out"], "views": len(result["views"]), "every": every, "mean": result["mean"],
+             "data": data, "out": str(out_dir), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    if settings:
+        entry["render_settings"] = settings
     path = Path(run_dir) / EVALUATIONS
     try:
         recorded = read_json(path) if path.is_file() else {}
     except RunError:
         recorded = {}
     recorded = recorded if isinstance(recorded, dict) else {}
-    recorded[result["split"]] = entry
+    recorded[result["split"] + (f" ({shown})" if shown else "")] = entry  # a preview never replaces the full figure
     write_json(path, recorded)
     return entry
 
 
+def eval_dir(run_dir: Path, split: str, render_settings: dict | None = None) -> Path:
+    """`ngp eval`'s default folder: RUN/eval_<split>, with the render settings' values in its name
+    (RUN/eval_test_samples_per_ray16) so that a preview does not overwrite the full evaluation."""
+    tag = "".join(f"_{key.split('.')[-1].removeprefix('render_')}"
+                  f"{'-'.join(map(str, value)) if isinstance(value, (list, tuple)) else value}"
+                  for key, value in sorted((render_settings or {}).items()))
+    return Path(run_dir) / f"eval_{split}{tag}"
+
+
 def evaluate_run(run_dir: Path, split: str = "auto", every: int = 1, data: Path | None = None,
                  out_dir: Path | None = None, with_lpips: bool = True, strict: bool = False,
-                 device: str = "cpu") -> dict:
+                 device: str = "cpu", render_settings: dict | None = None) -> dict:
     """`ngp eval` as a function: score a radiance run by the evaluation protocol on `split` (auto:
     test, else val, else the training views, labelled so unless `strict`), write the renders,
-    comparisons and metrics.json to `out_dir` (default RUN/eval_<split>), record the result in
-    RUN/evaluations.json and refresh the report. Returns the result (`ngpkit.evaluation`)."""
+    comparisons and metrics.json to `out_dir` (default `eval_dir`), record the result in
+    RUN/evaluations.json and refresh the report. Returns the result (`ngpkit.evaluation`), with the
+    `render_settings` it was rendered with (`ngpkit.runs.open_run`) under "render_settings"."""
     from ngpkit.evaluation import HeldOut, evaluate_views, held_out
     from ngpkit.lpips import lpips_available
     from ngpkit.progress import phase
     from ngpkit.runs import open_run
+    from ngpkit.tasks.config import resolve_key
 
     if every < 1:
         raise NgpError(f"--every must be at least 1, got {every}")
     run_dir = Path(run_dir)
-    opened = open_run(run_dir, data, device)
+    opened = open_run(run_dir, data, device, render_settings=render_settings)
     if opened.info.method.family != "radiance":
         raise NgpError(f"{run_dir}: `ngp eval` scores radiance fields; this is a {opened.info.method.name} run "
                        f"(see `ngp {opened.info.method.name} --help`)")
@@ -82,11 +97,15 @@ def evaluate_run(run_dir: Path, split: str = "auto", every: int = 1, data: Path 
         print(f"note: {scene.root} has no test or val split: scoring TRAINING views (labelled 'training views'; "
               "--strict refuses)")
     views = HeldOut(views.split, views.indices[::every])
-    out_dir = Path(out_dir) if out_dir is not None else run_dir / f"eval_{views.split}"
+    if render_settings:
+        render_settings = {resolve_key(opened.info.config, k): v for k, v in render_settings.items()}
+    out_dir = Path(out_dir) if out_dir is not None else eval_dir(run_dir, views.split, render_settings)
     with phase(f"rendering and scoring {len(views.indices)} {views.label} views"):
         result = evaluate_views(opened.task, scene, views, out_dir, with_lpips=with_lpips and lpips_available())
     if result is None:  # a data-parallel worker other than rank 0: its views went to rank 0
         return {}
+    if render_settings:
+        result["render_settings"] = render_settings
     write_json(out_dir / "metrics.json", result)
     record_evaluation(run_dir, result, out_dir, str(scene.root), every)
     write_report(run_dir, fresh=False)

@@ -41,7 +41,7 @@ def test_defaults_presets_and_ablations_are_valid(method):
 
 
 def _replace_element(default, value):
-    return [value, *list(default)[1:]]
+    return [value, *list(default or ())[1:]]  # an optional list (None by default): a list of one
 
 
 @pytest.mark.parametrize("method", METHOD_NAMES)

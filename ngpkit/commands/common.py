@@ -100,12 +100,27 @@ def reject(args: argparse.Namespace, names: list[str], why: str) -> None:
         raise NgpError(f"{', '.join(given)}: {why}")
 
 
-def open_radiance_run(run: Path, data: Path | None, device: str, command: str):
-    """(task, scene in the method's frame) of a NeRF / Instant-NGP run; a clear error for other methods."""
+def add_render_settings(p: argparse.ArgumentParser) -> None:
+    """--set for the config fields that only rendering reads (`ngpkit.runs.open.RENDER_SETTINGS`)."""
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a render-time setting of the run's config (sampler.render_*), e.g. --set "
+                        "sampler.render_samples_per_ray=16 for a faster, coarser render; repeatable")
+
+
+def render_settings(args: argparse.Namespace) -> dict[str, Any]:
+    from ngpkit.tasks.config import parse_set
+
+    return parse_set(args.set)
+
+
+def open_radiance_run(run: Path, data: Path | None, device: str, command: str,
+                      settings: dict[str, Any] | None = None):
+    """(task, scene in the method's frame) of a NeRF / Instant-NGP run, with render-time `settings`
+    (`add_render_settings`); a clear error for other methods."""
     from ngpkit.runs import open_run
 
     check_device(device)
-    opened = open_run(run, data, device, images=False)  # cameras from RUN/scene.json: no pixels needed
+    opened = open_run(run, data, device, images=False, render_settings=settings)  # cameras from RUN/scene.json
     if opened.info.method.family != "radiance":
         name = opened.info.method.name
         raise NgpError(f"{run}: `ngp {command}` works on radiance fields; this is a {name} run (see `ngp {name} --help`)")

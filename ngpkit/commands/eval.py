@@ -7,7 +7,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ngpkit.commands.common import add_device, add_json, check_device, json_or_text, print_json, reject
+from ngpkit.commands.common import (
+    add_device,
+    add_json,
+    add_render_settings,
+    check_device,
+    json_or_text,
+    print_json,
+    reject,
+    render_settings,
+)
 from ngpkit.commands.parallel import add_nproc, start
 
 
@@ -27,8 +36,9 @@ def register(subparsers) -> None:
                                                          "views when the scene has no held-out split")
     p.add_argument("--every", type=int, default=1, help="evaluate every K-th view of the split (default 1)")
     p.add_argument("--out", type=Path, help="folder for the renders, comparisons and metrics.json "
-                                            "(default RUN/eval_<split>)")
+                                            "(default RUN/eval_<split>, with --set: RUN/eval_<split>_<the settings' values>)")
     p.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
+    add_render_settings(p)
     add_json(p)
     add_device(p)
     add_nproc(p, "views")
@@ -37,7 +47,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ngpkit.lpips import lpips_available
-    from ngpkit.report import evaluate_run
+    from ngpkit.report import eval_dir, evaluate_run
 
     if args.split != "auto":
         reject(args, ["strict"], f"only applies to --split auto (--split {args.split} never falls back to training "
@@ -48,11 +58,11 @@ def run(args: argparse.Namespace) -> int:
         return launched
     with json_or_text(args.json):  # with --json, what is printed here goes to stderr
         result = evaluate_run(args.run, args.split, args.every, args.data, args.out, not args.no_lpips, args.strict,
-                              args.device)
+                              args.device, render_settings(args))
         if not result:  # a worker other than rank 0 (--nproc, torchrun): rank 0 prints and writes
             return 0
         show(result, with_lpips=not args.no_lpips and lpips_available(), asked_lpips=not args.no_lpips)
-        out_dir = args.out or args.run / f"eval_{result['split']}"
+        out_dir = args.out or eval_dir(args.run, result["split"], result.get("render_settings"))
         print(f"renders and comparisons: {out_dir}; report: {args.run / 'report.md'}")
     if args.json:
         print_json(result)

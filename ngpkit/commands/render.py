@@ -8,7 +8,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from ngpkit.commands.common import add_device, open_radiance_run, reject
+from ngpkit.commands.common import add_device, add_render_settings, open_radiance_run, reject, render_settings
 from ngpkit.commands.parallel import add_nproc, start
 
 
@@ -30,6 +30,7 @@ def register(subparsers) -> None:
     p.add_argument("--views", help="without --path: positions in the split to render, e.g. 0,3,5; "
                                    "--path interp: training views to pass through")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (or progress lines in a log)")
+    add_render_settings(p)
     s = p.add_argument_group("views of a split (without --path)")
     s.add_argument("--split", help="split whose cameras to render (default test)")
     s.add_argument("--every", type=int, help="render every K-th view of the split (default 1)")
@@ -81,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         raise NgpError(f"--every must be at least 1, got {every}")
     outputs = parse_outputs(args.outputs or "rgb,depth,opacity")
     views = parse_views(args.views)
-    task, scene = open_radiance_run(args.run, args.data, args.device, "render")
+    task, scene = open_radiance_run(args.run, args.data, args.device, "render", render_settings(args))
     indices = select_views(scene.split_indices(split), split, views, every)
     out_dir = args.out or args.run / f"render_{split}"
     comm = current()  # data-parallel workers render their share of the views; rank 0 writes them all
@@ -137,7 +138,7 @@ def run_path(args: argparse.Namespace) -> int:
     views = parse_views(args.views)
     out = args.out or args.run / f"render_{args.path}.mp4"
     video = Path(out).suffix.lower() == ".mp4"
-    task, scene = open_radiance_run(args.run, args.data, args.device, "render")
+    task, scene = open_radiance_run(args.run, args.data, args.device, "render", render_settings(args))
     rig = scene.rig()
     cameras, fps = make_path(args.path, rig, args.frames, args.width, args.height, args.res, views,
                              args.camera_path, args.fps, even=video)

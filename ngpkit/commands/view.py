@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ngpkit.commands.common import DEVICE_HELP, default_device
+from ngpkit.commands.common import DEVICE_HELP, add_render_settings, default_device
 
 
 def add_server_args(p: argparse.ArgumentParser, with_flag: bool = False) -> None:
@@ -27,6 +27,7 @@ def register(subparsers) -> None:
     p.add_argument("--data", type=Path, help="another copy of the same scene")
     p.add_argument("--device", default=default_device(), help=DEVICE_HELP)
     add_server_args(p)
+    add_render_settings(p)
     p.set_defaults(func=run)
 
 
@@ -59,11 +60,11 @@ def wait_until_interrupted(viewer, training: str | None = None) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ngpkit.commands.common import open_radiance_run
+    from ngpkit.commands.common import open_radiance_run, render_settings
     from ngpkit.runs import read_run
     from ngpkit.viewer.thumbnails import dataset_train_images
 
-    task, scene = open_radiance_run(args.run, args.data, args.device, "view")  # cameras only, unless --data
+    task, scene = open_radiance_run(args.run, args.data, args.device, "view", render_settings(args))  # cameras only, unless --data
     viewer = start_viewer(task, scene, args.host, args.port, Path(args.run), title=Path(args.run).resolve().name,
                           method=read_run(args.run).method.name,
                           thumbnails=lambda: dataset_train_images(Path(args.run), args.data, scene))

@@ -15,6 +15,7 @@ from ngpkit.runio import load_checkpoint
 from ngpkit.runs.layout import RunInfo, read_run
 from ngpkit.runs.scene_file import read_scene
 from ngpkit.tasks import Method
+from ngpkit.tasks.config import apply_overrides, field_paths, resolve_key
 
 
 @dataclass
@@ -28,16 +29,24 @@ class OpenRun:
         return self.data
 
 
+RENDER_SETTINGS = "sampler.render_"  # the config fields that only rendering reads
+
+
 def open_run(run_dir: Path, data: Path | None = None, device: str = "cpu", with_data: bool | None = None,
-             downscale: int | None = None, images: bool = True) -> OpenRun:
+             downscale: int | None = None, images: bool = True,
+             render_settings: dict[str, Any] | None = None) -> OpenRun:
     """The run's task with its trained weights. Radiance runs load their scene (from `data`, another
     copy of the same dataset, or the path in the config) and reuse the stored normalisation; with
     `images=False` and no `data`, from RUN/scene.json instead (cameras, splits and semantics, no
     pixels: enough to render, export and view, even after the dataset moved). Image and SDF runs
-    load their data only when `with_data` (e.g. to score against the mesh)."""
+    load their data only when `with_data` (e.g. to score against the mesh). `render_settings`:
+    {key: value} of the config fields that only rendering reads (`sampler.render_*`, e.g. fewer
+    samples per ray for a fast preview), set on the reopened run; any other key is an error."""
     info = read_run(run_dir)
     state = load_checkpoint(run_dir)
     config = info.config
+    if render_settings:
+        config = apply_render_settings(config, render_settings)
     if data is not None or downscale is not None:
         section = dataclasses.replace(config.data, path=str(data) if data is not None else config.data.path)
         if downscale is not None:
@@ -52,6 +61,18 @@ def open_run(run_dir: Path, data: Path | None = None, device: str = "cpu", with_
     task = info.method.build(config, loaded, info.frame, torch.device(device))
     task.load_state_dict(state["task"])
     return OpenRun(info, task, task.scene if radiance else loaded)
+
+
+def apply_render_settings(config: Any, settings: dict[str, Any]) -> Any:
+    """`config` with render-time fields (`sampler.render_*`) set, type-checked; other keys are errors
+    (they shaped the trained model, so changing them would not be what was trained)."""
+    allowed = sorted(p for p in field_paths(config) if p.startswith(RENDER_SETTINGS))
+    for key in settings:
+        path = resolve_key(config, key)
+        if not path.startswith(RENDER_SETTINGS):
+            raise RunError(f"--set {key}: not a render-time setting; a trained run takes "
+                           f"{', '.join(allowed) if allowed else 'none'}")
+    return apply_overrides(config, settings)
 
 
 def _load_data(info: RunInfo, config: Any, run_dir: Path, stored_path: bool) -> Any:

@@ -177,14 +177,16 @@ class ProposalSampler(nn.Module):
                             hidden=hidden, domain_scale=domain_scale, contracted=contracted) for m in n_max)
 
     def forward(self, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing, n_final: int,
-                generator: torch.Generator | None = None,
-                first_weights: torch.Tensor | None = None) -> ProposalSamples:
+                generator: torch.Generator | None = None, first_weights: torch.Tensor | None = None,
+                n_samples: tuple[int, ...] | None = None) -> ProposalSamples:
         """`n_final` samples per ray of rays x = o + t d (t in `spacing`); with `generator` (training)
         the partitions are jittered and the proposal weights keep their gradients. `first_weights`
         (R, n_samples[0]) (inference): the first network's histogram over the uniform partition,
-        given instead of evaluated (e.g. shared by neighbouring pixels, `first_histogram`)."""
+        given instead of evaluated (e.g. shared by neighbouring pixels, `first_histogram`).
+        `n_samples`: each network's samples per ray, if not the trained ones (inference)."""
+        n_samples = self._counts(n_samples)
         n_rays = origins.shape[0]
-        s_edges = _uniform_edges(n_rays, self.n_samples[0], generator, origins.device)
+        s_edges = _uniform_edges(n_rays, n_samples[0], generator, origins.device)
         histograms = []
         for i, network in enumerate(self.networks):
             if i == 0 and first_weights is not None:
@@ -192,15 +194,24 @@ class ProposalSampler(nn.Module):
             else:
                 weights = _histogram(network, origins, dirs, spacing, s_edges)
             histograms.append((s_edges, weights))
-            n_next = self.n_samples[i + 1] if i + 1 < len(self.n_samples) else n_final
+            n_next = n_samples[i + 1] if i + 1 < len(n_samples) else n_final
             s_edges = _quantile_edges(s_edges, weights.detach(), n_next, self.padding, generator)
         return ProposalSamples(spacing.to_t(s_edges), s_edges, histograms)
 
     @torch.no_grad()
-    def first_histogram(self, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing) -> torch.Tensor:
+    def first_histogram(self, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing,
+                        n_samples: tuple[int, ...] | None = None) -> torch.Tensor:
         """(R, n_samples[0]) the first network's weights over the uniform partition of s (inference)."""
-        s_edges = _uniform_edges(origins.shape[0], self.n_samples[0], None, origins.device)
+        s_edges = _uniform_edges(origins.shape[0], self._counts(n_samples)[0], None, origins.device)
         return _histogram(self.networks[0], origins, dirs, spacing, s_edges)
+
+    def _counts(self, n_samples: tuple[int, ...] | None) -> tuple[int, ...]:
+        if n_samples is None:
+            return self.n_samples
+        if len(n_samples) != len(self.networks) or min(n_samples) < 2:
+            raise ValueError(f"ProposalSampler: need >= 2 samples for each of {len(self.networks)} networks, "
+                             f"got {tuple(n_samples)}")
+        return tuple(n_samples)
 
 
 def _histogram(network: ProposalDensity, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing,

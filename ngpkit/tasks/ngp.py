@@ -120,6 +120,11 @@ class NgpTask(RadianceTask):
         if self.proposal is not None and ignored:
             raise NgpError(f"{scene.root}: {', '.join(ignored)} apply to occupancy-grid marching, but this "
                            f"{scene.kind} scene is sampled by proposal networks (set sampler.proposal=false)")
+        unused = [f"sampler.{name}" for name in ("render_proposal_samples", "render_samples_per_ray")
+                  if getattr(sampler, name) is not None]
+        if self.proposal is None and unused:
+            raise NgpError(f"{scene.root}: {', '.join(unused)} apply to proposal sampling, but this {scene.kind} "
+                           "scene marches the occupancy grid (set sampler.proposal=true)")
         # proposal partitions: linear in the marched t for NDC (already linear in disparity) and
         # objects; in disparity from the near bound in the box of forward-facing frusta; for unbounded
         # scenes (cameras inside the grid, near bounds of almost 0) linear over the first unit and in
@@ -330,7 +335,7 @@ class NgpTask(RadianceTask):
         """Inference with proposal networks: every ray has the same K samples, so the field and
         compositing work on dense (R, K) tensors (no packing), and the view direction's encoding
         is computed once per ray."""
-        device, k = self.device, self.config.sampler.samples_per_ray
+        device, k = self.device, self.render_samples[1]
         proposed = self._proposed(origins, dirs, t_near, t_far, first_weights=first_weights)
         origins, dirs = origins.to(device), dirs.to(device)
         n_rays = origins.shape[0]
@@ -347,9 +352,19 @@ class NgpTask(RadianceTask):
                   first_weights: torch.Tensor | None = None) -> ProposalSamples:
         """The proposal networks' samples of marched rays (jittered, with gradients, given a
         generator; `first_weights`: the first network's histograms, given)."""
-        device = self.device
-        return self.proposal(origins.to(device), dirs.to(device), self._spacing(t_near, t_far),
-                             self.config.sampler.samples_per_ray, generator, first_weights)
+        device, sampler = self.device, self.config.sampler
+        proposal_samples, samples_per_ray = (sampler.proposal_samples, sampler.samples_per_ray) \
+            if generator is not None else self.render_samples
+        return self.proposal(origins.to(device), dirs.to(device), self._spacing(t_near, t_far), samples_per_ray,
+                             generator, first_weights, proposal_samples)
+
+    @property
+    def render_samples(self) -> tuple[tuple[int, ...], int]:
+        """(each proposal network's, the field's) samples per ray at inference: the trained counts
+        unless `sampler.render_proposal_samples` / `render_samples_per_ray` say otherwise."""
+        sampler = self.config.sampler
+        return (tuple(sampler.render_proposal_samples or sampler.proposal_samples),
+                sampler.render_samples_per_ray or sampler.samples_per_ray)
 
     def _spacing(self, t_near: torch.Tensor, t_far: torch.Tensor) -> Spacing:
         """The proposal partition of marched rays, from at least `proposal_min_near` for unbounded scenes."""
@@ -389,7 +404,7 @@ class NgpTask(RadianceTask):
             o, d = generate_rays(cameras, index, px[sl], py[sl], normalize=self.normalize_dirs)
             o, d, t_near, t_far, _ = self._marched_rays(o, d, torch.full((o.shape[0],), float(near)))
             weights.append(self.proposal.first_histogram(o.to(self.device), d.to(self.device),
-                                                         self._spacing(t_near, t_far)))
+                                                         self._spacing(t_near, t_far), self.render_samples[0]))
         return torch.cat(weights).view(len(ys), len(xs), -1), ys, xs
 
     def _render_shared_pixels(self, shared: tuple[torch.Tensor, torch.Tensor, torch.Tensor], cameras, index: int,

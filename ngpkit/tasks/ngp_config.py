@@ -129,6 +129,13 @@ class NgpSampler:
     pixel of each row and column, each pixel taking the maximum of the histograms at the corners
     of its cell (fern test views: 26.591 dB against 26.586 per pixel, for about a quarter less
     time); 1: every pixel."""
+    render_proposal_samples: tuple[int, ...] | None = None
+    """With proposal, rendering: samples per ray of each proposal network; None: proposal_samples.
+    Fewer render faster at some cost in quality (`render_samples_per_ray`)."""
+    render_samples_per_ray: int | None = None
+    """With proposal, rendering: the radiance field's samples per ray; None: samples_per_ray. A
+    10-minute fern model's test views with (64, 32) / 32, (48, 24) / 24, (32, 16) / 16: 26.59 /
+    26.48 / 26.02 dB in 1 / 0.77 / 0.52 of the frame time (docs/design.md)."""
     distortion: float | None = None
     """Weight of mip-NeRF 360's distortion loss on the training weights (`ngpkit.render.losses`),
     which clears semi-transparent fog; None: 1e-3 for real captures (forward-facing, unbounded), 0 for objects."""

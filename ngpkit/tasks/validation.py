@@ -191,6 +191,8 @@ RULES: dict[str, Rule] = {
     "proposal_loss": at_least(0),
     "proposal_min_near": at_least(0),
     "render_proposal_stride": at_least(1),
+    "render_proposal_samples": at_least(2, each=True, min_len=1),
+    "render_samples_per_ray": at_least(1),
     "alpha_threshold": between(0, 1, open_high=True),
     "render_alpha_threshold": between(0, 1, open_high=True),
     "distortion": at_least(0),
@@ -259,6 +261,10 @@ RELATIONS: tuple[Relation, ...] = (
      "skip_layer ({skip_layer}) must be below depth ({depth}), or -1 for none"),
     (("proposal_samples", "proposal_n_max"), lambda s: len(s.proposal_samples) == len(s.proposal_n_max),
      "proposal_samples {proposal_samples} and proposal_n_max {proposal_n_max} need one entry per proposal network"),
+    (("render_proposal_samples", "proposal_n_max"),
+     lambda s: s.render_proposal_samples is None or len(s.render_proposal_samples) == len(s.proposal_n_max),
+     "render_proposal_samples {render_proposal_samples} and proposal_n_max {proposal_n_max} need one entry per "
+     "proposal network"),
     (("crop",), lambda s: s.crop[2] > 0 and s.crop[0] + s.crop[2] <= 1 and s.crop[1] + s.crop[2] <= 1,
      "crop {crop}: the square (left, top, size) must have a size above 0 and lie inside the image"),
 )

@@ -1,0 +1,93 @@
+"""Render-time settings of a trained run (`--set sampler.render_*` on ngp render / eval / view):
+they change what inference samples, nothing else of the run, are recorded with the evaluation,
+and any other key, or one the scene's sampler would ignore, is a clear error."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from ngpkit.cli import main as ngp
+from ngpkit.data.synthetic import generate
+from ngpkit.runs import open_run
+
+TINY = dict(n_levels=4, log2_T=12, n_max=64, target_samples=1 << 11, grid_resolution=16, grid_warmup=8,
+            grid_every=4, val_views=1)
+COMMON = [*(f"--set={k}={json.dumps(v)}" for k, v in TINY.items()), "--method", "ngp", "--no-progress",
+          "--val-every", "0", "--steps", "12"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, Path]:
+    """A forward-facing run (proposal networks, 64 / 32 then 32 samples per ray) and an object run
+    (the occupancy grid)."""
+    root = tmp_path_factory.mktemp("render_settings")
+    out = {}
+    for layout in ("forward-facing", "object"):
+        scene = generate(root / f"{layout}_scene", res=16, views=8, layout=layout)
+        assert ngp(["train", str(scene), *COMMON, "--out", str(root / layout)]) == 0
+        out[layout] = root / layout
+    return out
+
+
+def test_fewer_samples_reach_the_field_and_the_trained_counts_stay(runs):
+    settings = {"render_proposal_samples": [8, 4], "sampler.render_samples_per_ray": 4}
+    task = open_run(runs["forward-facing"], render_settings=settings).task
+    assert task.render_samples == ((8, 4), 4)
+    assert tuple(task.config.sampler.proposal_samples) == (64, 32) and task.config.sampler.samples_per_ray == 32
+    seen = []
+    geometry = task.field.geometry
+
+    def counting(points):
+        seen.append(points.shape[0])
+        return geometry(points)
+
+    task.field.geometry = counting
+    o, d = torch.zeros(10, 3), torch.nn.functional.normalize(torch.randn(10, 3) * 0.1 + torch.tensor([0.0, 0.0, -1.0]),
+                                                            dim=-1)
+    task.render_rays(o, d, torch.full((10,), 0.5), None)
+    assert seen == [10 * 4]
+    with torch.no_grad():  # training draws the trained counts whatever the render settings
+        _, _, t_near, t_far, _ = task._marched_rays(o, d, torch.full((10,), 0.5))
+        proposed = task._proposed(o, d, t_near, t_far, torch.Generator().manual_seed(0))
+    assert proposed.t_edges.shape == (10, 33) and [h[1].shape[1] for h in proposed.histograms] == [64, 32]
+
+
+def test_eval_records_its_render_settings_beside_the_full_evaluation(runs):
+    run = runs["forward-facing"]
+    assert ngp(["eval", str(run), "--no-lpips"]) == 0
+    assert ngp(["eval", str(run), "--no-lpips", "--set", "render_samples_per_ray=4",
+                "--set", "sampler.render_proposal_samples=[8, 4]"]) == 0
+    recorded = json.loads((run / "evaluations.json").read_text())
+    split = next(key for key in recorded if " " not in key)
+    full = json.loads((run / f"eval_{split}" / "metrics.json").read_text())
+    fast = json.loads((run / f"eval_{split}_proposal_samples8-4_samples_per_ray4" / "metrics.json").read_text())
+    settings = {"sampler.render_samples_per_ray": 4, "sampler.render_proposal_samples": [8, 4]}
+    assert "render_settings" not in full and fast["render_settings"] == settings
+    assert fast["mean"]["psnr"] != full["mean"]["psnr"]  # another image: the setting took effect
+    # the preview is recorded under its own name, labelled with its settings; the full figure stays
+    shown = f"{split} (sampler.render_samples_per_ray=4, sampler.render_proposal_samples=[8, 4])"
+    assert set(recorded) == {split, shown}
+    assert recorded[split]["mean"] == full["mean"] and recorded[shown]["render_settings"] == settings
+    assert "sampler.render_samples_per_ray=4" in recorded[shown]["label"]
+    assert "sampler.render_samples_per_ray=4" in (run / "report.md").read_text()
+
+
+@pytest.mark.parametrize("layout, key, message", [
+    ("forward-facing", "model.n_levels=3", "--set model.n_levels: not a render-time setting; a trained run takes "
+                                           "sampler.render_alpha_threshold"),
+    ("forward-facing", "sampler.render_samples_per_ray=0", "--set sampler.render_samples_per_ray: must be at least 1"),
+    ("forward-facing", "render_proposal_samples=[8]", "render_proposal_samples (8,) and proposal_n_max (128, 256) "
+                                                      "need one entry per proposal network"),
+    ("object", "render_samples_per_ray=8", "sampler.render_samples_per_ray apply to proposal sampling, but this "
+                                           "object scene marches the occupancy grid"),
+])
+def test_other_keys_and_ignored_settings_are_errors(runs, tmp_path, capsys, layout, key, message):
+    out = tmp_path / "renders"
+    assert ngp(["render", str(runs[layout]), "--views", "0", "--out", str(out), "--set", key]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ngp: error: ") and message in err, err
+    assert not out.exists()
