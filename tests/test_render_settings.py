@@ -91,3 +91,16 @@ def test_other_keys_and_ignored_settings_are_errors(runs, tmp_path, capsys, layo
     err = capsys.readouterr().err
     assert err.startswith("ngp: error: ") and message in err, err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["eval", "render"])
+def test_workers_get_every_render_setting(command):
+    """--nproc relaunches the command line that parses back to the same options, repeated --set included."""
+    from ngpkit.cli import build_parser
+    from ngpkit.commands.parallel import worker_argv
+
+    sets = ["--set", "render_samples_per_ray=4", "--set", "sampler.render_proposal_samples=[8, 4]"]
+    args = build_parser().parse_args([command, "RUN", *sets, "--nproc", "2"])
+    again = build_parser().parse_args([command, *worker_argv(args)])
+    assert again.set == ["render_samples_per_ray=4", "sampler.render_proposal_samples=[8, 4]"]
+    assert again.nproc == 1 and str(again.run) == "RUN"

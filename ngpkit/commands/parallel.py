@@ -29,6 +29,9 @@ def worker_argv(args: argparse.Namespace) -> list[str]:
         elif isinstance(action, argparse._StoreTrueAction):
             if value:
                 argv.append(action.option_strings[-1])
+        elif isinstance(action, argparse._AppendAction):
+            for item in value or ():
+                argv += [action.option_strings[-1], str(item)]
         elif value is not None and value != action.default:
             argv += [action.option_strings[-1], str(value)]
     return argv

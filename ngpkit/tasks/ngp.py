@@ -350,8 +350,9 @@ class NgpTask(RadianceTask):
 
     def _proposed(self, origins, dirs, t_near, t_far, generator: torch.Generator | None = None,
                   first_weights: torch.Tensor | None = None) -> ProposalSamples:
-        """The proposal networks' samples of marched rays (jittered, with gradients, given a
-        generator; `first_weights`: the first network's histograms, given)."""
+        """The proposal networks' samples of marched rays: given a generator (training) jittered,
+        with gradients, at the trained counts; else at `render_samples`. `first_weights`: the first
+        network's histograms, given."""
         device, sampler = self.device, self.config.sampler
         proposal_samples, samples_per_ray = (sampler.proposal_samples, sampler.samples_per_ray) \
             if generator is not None else self.render_samples
