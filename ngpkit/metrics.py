@@ -37,6 +37,8 @@ def mse_to_psnr(mse: float | torch.Tensor) -> float | torch.Tensor:
     """PSNR (dB) of a mean squared error for data range 1."""
     if isinstance(mse, torch.Tensor):
         return -10.0 * torch.log10(mse)
+    if math.isnan(mse):
+        return math.nan  # a render holding NaN scores NaN, not "identical"
     return -10.0 * math.log10(mse) if mse > 0 else math.inf
 
 

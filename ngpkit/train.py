@@ -37,6 +37,7 @@ import torch
 
 from ngpkit.distributed import current as current_comm
 from ngpkit.errors import NgpError, RunError
+from ngpkit.nonfinite import NonFiniteGuard, TrainingDiverged
 from ngpkit.progress import TrainProgress
 from ngpkit.runio import (
     CHECKPOINT,
@@ -127,6 +128,7 @@ class Trainer:
         self._clock_start: float | None = None  # perf_counter() at wall_seconds 0 (while fitting)
         self._reserve = self._val_seconds = self._save_seconds = 0.0  # the final validation and save's cost
         self.samples_seen = 0  # field samples (rays x samples, or points) trained on, for samples/s
+        self.nonfinite = NonFiniteGuard()  # steps with a NaN / infinite loss or gradient are skipped
         self.history: list[dict] = []  # validation results with step and time
         self._writer = None
         self._purge_step: int | None = None  # TensorBoard: hide events logged after the checkpoint
@@ -322,7 +324,13 @@ class Trainer:
                             out.rays, loss, out.samples = self.comm.average_gradients(
                                 params, out.rays, float(out.loss.detach()), out.samples)
                             out.loss = torch.tensor(loss)
-                        self.optimizer.step()
+                        try:
+                            finite = self.nonfinite.ok(self.step + 1, out.loss, params)
+                        except TrainingDiverged:
+                            self.save(stop)  # the weights of the last finite update
+                            raise
+                        if finite:
+                            self.optimizer.step()
                         self.step += 1
                         self.task.after_step(self.step, self.generator)
                         if stop.synced:
@@ -339,6 +347,8 @@ class Trainer:
                                       "train_seconds": round(self.train_seconds, 3),
                                       "loss": float(out.loss.detach()), "lr": lr, "rays_per_s": rays_per_s,
                                       "samples": out.samples, **out.log}
+                            if self.nonfinite.skipped:
+                                record["skipped_steps"] = self.nonfinite.skipped
                             self._log(record)
                             progress.logged(record, self.budget_used(), self.train_seconds)
                             window_rays, window_seconds = 0, 0.0

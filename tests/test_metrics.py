@@ -38,6 +38,9 @@ def test_psnr_closed_form():
     assert psnr(gt + 0.1, gt) == pytest.approx(20.0, abs=1e-9)  # MSE = 0.01
     assert psnr(torch.from_numpy(gt + 0.01), torch.from_numpy(gt)) == pytest.approx(40.0, abs=1e-9)
     assert psnr(gt, gt) == math.inf
+    broken = gt.copy()
+    broken[3, 4, 1] = math.nan
+    assert math.isnan(psnr(broken, gt)) and math.isnan(mse_to_psnr(math.nan))  # NaN, not "identical"
     assert float(mse_to_psnr(torch.tensor(1e-3))) == pytest.approx(30.0, abs=1e-5)
     with pytest.raises(ValueError, match="shape"):
         psnr(gt, gt[:10])

@@ -19,19 +19,28 @@ from ngpkit.encodings.hashgrid import HashGridEncoding
 from ngpkit.encodings.sh import sh_encode
 from ngpkit.ops.mlp import fused_mlp
 
+TRUNC_EXP_MAX = 15.0  # exp(15) = 3.3e6: opaque over any interval longer than 1e-5
+
 
 class TruncExp(torch.autograd.Function):
-    """exp(x) whose gradient is clamped at exp(15), as the official Instant-NGP code, so one bad step cannot explode."""
+    """exp(min(x, 15)), with the gradient exp(min(x, 15)) everywhere: clamped at exp(15) as in the
+    official Instant-NGP code, so one bad step cannot explode, and nonzero above 15, so an
+    over-dense point can still be pulled back. The forward is capped too: a real capture's field
+    once drove densities past 1e30 (then to inf and NaN) in the near-zero intervals where a
+    proposal histogram's quantiles meet, each of them taking a whole ray's weight; a density of
+    exp(15) already makes every interval of the scenes' scale opaque (lego and fern never exceed
+    exp(13.5) where they are rendered), so the cap changes no pixel there."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(x)
-        return torch.exp(x)
+        out = torch.exp(x.clamp(max=TRUNC_EXP_MAX))
+        ctx.save_for_backward(out)
+        return out
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        (x,) = ctx.saved_tensors
-        return grad * torch.exp(x.clamp(max=15.0))
+        (out,) = ctx.saved_tensors
+        return grad * out
 
 
 def trunc_exp(x: torch.Tensor) -> torch.Tensor:
