@@ -192,27 +192,37 @@ def exit_now_if_broken(code: int) -> None:
     exit ("terminate called without an active exception") after the one-line error. Called once
     the command has returned or raised, so its files are closed and its outputs renamed."""
     if _broken:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
+        _leave(code)
 
 
 def shutdown(code: int = 0) -> None:
-    """Tear this worker's process group down once its command has finished with exit status
-    `code` (a barrier first, so no worker leaves while another still needs it): left to the
-    interpreter's exit, the group's threads can abort it ("terminate called without an active
-    exception"), which once failed a finished two-worker run. When another worker has already
-    failed (and said so), this one leaves at once with its own status, so that the launcher names
-    the worker that failed. A group whose collectives failed is left to `exit_now_if_broken`."""
+    """End this worker once its command has finished with exit status `code`: a barrier (no
+    worker leaves while another still needs it), the process group torn down, then `_leave`.
+    The interpreter's own exit can abort a worker after its work is done ("terminate called
+    without an active exception": static C++ objects of torch.distributed whose threads are
+    still joinable), which failed about one finished two-worker run in ten even with the group
+    destroyed. When another worker has already failed (and said so), this one leaves at once with
+    its own status, so that the launcher names the worker that failed. A group whose collectives
+    failed is left to `exit_now_if_broken`. Nothing to do in a single process."""
     if not (dist.is_available() and dist.is_initialized()) or _broken:
         return
     try:
         dist.barrier()
         dist.destroy_process_group()
     except RuntimeError:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
+        pass
+    _leave(code)
+
+
+def _leave(code: int) -> None:
+    """Exit now with `code`, skipping the interpreter's teardown: the command has returned, its
+    outputs are written and renamed and its files closed; stdio and logging are flushed here."""
+    import logging
+
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def current() -> Comm:
@@ -317,9 +327,15 @@ def launch(nproc: int, words: list[str], argv: list[str]) -> int:
     except SignalException:  # Ctrl-C / SIGTERM reached every worker too: rank 0 saved and said so
         return 130
     except ChildFailedError as exc:
-        rank, failure = min(exc.failures.items())
+        rank, failure = first_failure(exc.failures)
         if failure.exitcode == 130:  # interrupted (checkpoint saved), not failed
             return 130
         how = f"signal {failure.signal_name()}" if failure.exitcode < 0 else f"exit status {failure.exitcode}"
         raise NgpError(f"worker rank {rank} of {nproc} failed ({how}); the other workers were stopped") from None
     return 0
+
+
+def first_failure(failures: dict) -> tuple[int, Any]:
+    """(rank, failure) of the elastic launcher's failed workers that failed first by itself: not one
+    the launcher stopped with SIGTERM after another failed, then the earliest, then the lowest rank."""
+    return min(failures.items(), key=lambda item: (item[1].signal_name() == "SIGTERM", item[1].timestamp, item[0]))

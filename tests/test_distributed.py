@@ -125,6 +125,22 @@ def test_two_nerf_workers_with_unequal_shares_match_one_process(scene_dir, tmp_p
         assert torch.equal(ranks[0][k], ranks[1][k]), k
 
 
+def test_the_launcher_names_the_worker_that_failed_not_the_ones_it_stopped(tmp_path):
+    """A worker that aborts (SIGABRT) or exits with an error is named, not rank 0 that the launcher
+    then stopped with SIGTERM; among equals the lowest rank."""
+    from torch.distributed.elastic.multiprocessing.errors import ProcessFailure
+
+    from ngpkit.distributed import first_failure
+
+    def failure(rank: int, exitcode: int) -> ProcessFailure:
+        return ProcessFailure(local_rank=rank, pid=100 + rank, exitcode=exitcode, error_file=str(tmp_path / "none"))
+
+    assert first_failure({0: failure(0, -15), 1: failure(1, -6)})[0] == 1
+    assert first_failure({0: failure(0, -15), 1: failure(1, 2), 2: failure(2, -15)})[0] == 1
+    assert first_failure({0: failure(0, 2), 1: failure(1, 2)})[0] == 0
+    assert first_failure({0: failure(0, -15), 1: failure(1, -15)})[0] == 0
+
+
 def test_shards_cover_the_batch_once():
     for world in (1, 2, 3, 5):
         parts = [distributed.Comm(rank=r, world=world).shard(17) for r in range(world)]
