@@ -20,16 +20,18 @@ TINY = dict(n_levels=4, log2_T=12, n_max=64, target_samples=1 << 11, grid_resolu
 
 
 def test_trunc_exp_is_capped_and_its_gradient_clamped():
-    """exp(x) up to 15, exp(15) above (an overflow to inf is impossible), the gradient exp(min(x, 15))."""
-    from ngpkit.fields.ngp import TRUNC_EXP_MAX, trunc_exp
+    """exp(x) up to 30, exp(30) above (an overflow to inf is impossible), the gradient exp(min(x, 15))."""
+    from ngpkit.fields.ngp import TRUNC_EXP_GRAD_MAX, TRUNC_EXP_MAX, trunc_exp
 
-    x = torch.tensor([-3.0, 0.0, 14.0, 15.0, 40.0, 1e4], dtype=torch.float64, requires_grad=True)
+    assert (TRUNC_EXP_MAX, TRUNC_EXP_GRAD_MAX) == (30.0, 15.0)
+    x = torch.tensor([-3.0, 0.0, 14.0, 20.0, 40.0, 1e4], dtype=torch.float64, requires_grad=True)
     y = trunc_exp(x)
-    expected = torch.exp(torch.tensor([-3.0, 0.0, 14.0, 15.0, 15.0, 15.0], dtype=torch.float64))
-    torch.testing.assert_close(y.detach(), expected, rtol=1e-12, atol=0)
+    torch.testing.assert_close(y.detach(), torch.exp(torch.tensor([-3.0, 0.0, 14.0, 20.0, 30.0, 30.0],
+                                                                  dtype=torch.float64)), rtol=1e-12, atol=0)
     y.sum().backward()
-    torch.testing.assert_close(x.grad, expected, rtol=1e-12, atol=0)
-    assert TRUNC_EXP_MAX == 15.0 and torch.isfinite(trunc_exp(torch.tensor([1e30]))).all()
+    torch.testing.assert_close(x.grad, torch.exp(torch.tensor([-3.0, 0.0, 14.0, 15.0, 15.0, 15.0],
+                                                              dtype=torch.float64)), rtol=1e-12, atol=0)
+    assert torch.isfinite(trunc_exp(torch.tensor([1e30]))).all()
 
 
 def test_the_guard_skips_nan_and_infinite_losses_and_gradients():

@@ -19,28 +19,26 @@ from ngpkit.encodings.hashgrid import HashGridEncoding
 from ngpkit.encodings.sh import sh_encode
 from ngpkit.ops.mlp import fused_mlp
 
-TRUNC_EXP_MAX = 15.0  # exp(15) = 3.3e6: opaque over any interval longer than 1e-5
+TRUNC_EXP_MAX = 30.0  # exp(30) = 1.1e13: opaque over any interval longer than 1e-11
+TRUNC_EXP_GRAD_MAX = 15.0
 
 
 class TruncExp(torch.autograd.Function):
-    """exp(min(x, 15)), with the gradient exp(min(x, 15)) everywhere: clamped at exp(15) as in the
-    official Instant-NGP code, so one bad step cannot explode, and nonzero above 15, so an
-    over-dense point can still be pulled back. The forward is capped too: a real capture's field
-    once drove densities past 1e30 (then to inf and NaN) in the near-zero intervals where a
-    proposal histogram's quantiles meet, each of them taking a whole ray's weight; a density of
-    exp(15) already makes every interval of the scenes' scale opaque (lego and fern never exceed
-    exp(13.5) where they are rendered), so the cap changes no pixel there."""
+    """exp(min(x, 30)) whose gradient is exp(min(x, 15)): clamped at exp(15) as in the official
+    Instant-NGP code, so one bad step cannot explode. The forward cap is far above what a trained
+    field reaches (lego and fern stay below exp(13.5), a 1920x1080 capture below exp(21) where
+    rendered); it stops a runaway that once drove a capture's densities past 1e30, then to inf
+    and NaN, in the near-zero intervals where a proposal histogram's quantiles meet."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        out = torch.exp(x.clamp(max=TRUNC_EXP_MAX))
-        ctx.save_for_backward(out)
-        return out
+        ctx.save_for_backward(x)
+        return torch.exp(x.clamp(max=TRUNC_EXP_MAX))
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        (out,) = ctx.saved_tensors
-        return grad * out
+        (x,) = ctx.saved_tensors
+        return grad * torch.exp(x.clamp(max=TRUNC_EXP_GRAD_MAX))
 
 
 def trunc_exp(x: torch.Tensor) -> torch.Tensor:
