@@ -7,7 +7,7 @@
 //   dW_l += dZ_{l+1}^T A_l  (thread-private, summed after the parallel loop; no atomics)
 //   dA_l  = dZ_{l+1} W_l,  dZ_l = dA_l * act_hid'(A_l)
 // Two engines (this file: the fp32 engine, the threading and the bindings; mlp_amx.h: the AMX engine):
-//   fp32: a register-blocked GEMM micro-kernel (AVX-512 FMA, or a portable loop) on fp32 buffers.
+//   fp32: a register-blocked GEMM micro-kernel (AVX-512 FMA, AVX2 FMA, or a portable loop) on fp32 buffers.
 //         With bf16 emulation it rounds every matmul operand to bf16, as the AMX engine does.
 //   AMX (bf16 precision, where the CPU and OS allow tiles): bf16 operands, fp32 accumulation.
 //         Rows are sample-major; dW needs dZ transposed (16x16 fp32 shuffles) and the activations in
@@ -81,6 +81,54 @@ void gemm(int M, int N, int K, const float* A, long ars, long acs, const float* 
       case 2: gemm_cols<2, ACC>(M, K, A, ars, acs, B + n, ldb, C + n, ldc); break;
       default: gemm_cols<1, ACC>(M, K, A, ars, acs, B + n, ldb, C + n, ldc); break;
     }
+  }
+}
+#elif defined(__AVX2__) && defined(__FMA__)
+// AVX2 (8 lanes, 16 vector registers): a 6-row x 16-column block, 12 accumulators, 2 B vectors
+// and 1 broadcast. Written by hand for the same reason as the AVX-512 kernel: the compiler's
+// vectorisation of the portable loop loads and stores C once per FMA (about a third the speed).
+template <int MR, bool ACC>
+inline void ukernel8(int K, const float* __restrict A, long ars, long acs, const float* __restrict B, long ldb,
+                     float* __restrict C, long ldc) {
+  __m256 c[MR][2];
+#pragma GCC unroll 8
+  for (int r = 0; r < MR; ++r) {
+    c[r][0] = ACC ? _mm256_loadu_ps(C + r * ldc) : _mm256_setzero_ps();
+    c[r][1] = ACC ? _mm256_loadu_ps(C + r * ldc + 8) : _mm256_setzero_ps();
+  }
+  for (int k = 0; k < K; ++k) {
+    const __m256 b0 = _mm256_loadu_ps(B + k * ldb), b1 = _mm256_loadu_ps(B + k * ldb + 8);
+#pragma GCC unroll 8
+    for (int r = 0; r < MR; ++r) {
+      const __m256 a = _mm256_broadcast_ss(A + r * ars + k * acs);
+      c[r][0] = _mm256_fmadd_ps(a, b0, c[r][0]);
+      c[r][1] = _mm256_fmadd_ps(a, b1, c[r][1]);
+    }
+  }
+#pragma GCC unroll 8
+  for (int r = 0; r < MR; ++r) {
+    _mm256_storeu_ps(C + r * ldc, c[r][0]);
+    _mm256_storeu_ps(C + r * ldc + 8, c[r][1]);
+  }
+}
+
+template <bool ACC, int R>
+inline void tail8(int rem, int K, const float* A, long ars, long acs, const float* B, long ldb, float* C, long ldc) {
+  if constexpr (R > 0) {
+    if (rem == R)
+      ukernel8<R, ACC>(K, A, ars, acs, B, ldb, C, ldc);
+    else
+      tail8<ACC, R - 1>(rem, K, A, ars, acs, B, ldb, C, ldc);
+  }
+}
+
+template <bool ACC>
+void gemm(int M, int N, int K, const float* A, long ars, long acs, const float* B, long ldb, float* C, long ldc) {
+  constexpr int MR = 6;
+  for (int n = 0; n < N; n += 16) {
+    int m = 0;
+    for (; m + MR <= M; m += MR) ukernel8<MR, ACC>(K, A + m * ars, ars, acs, B + n, ldb, C + m * ldc + n, ldc);
+    if (m < M) tail8<ACC, MR - 1>(M - m, K, A + m * ars, ars, acs, B + n, ldb, C + m * ldc + n, ldc);
   }
 }
 #else
