@@ -200,8 +200,8 @@ def shutdown(code: int = 0) -> None:
     worker leaves while another still needs it), the process group torn down, then `_leave`.
     The interpreter's own exit can abort a worker after its work is done ("terminate called
     without an active exception": static C++ objects of torch.distributed whose threads are
-    still joinable), which failed about one finished two-worker run in ten even with the group
-    destroyed. When another worker has already failed (and said so), this one leaves at once with
+    still joinable), which failed finished two-worker runs in CI twice, once with the group
+    already destroyed (how often is not measured). When another worker has already failed (and said so), this one leaves at once with
     its own status, so that the launcher names the worker that failed. A group whose collectives
     failed is left to `exit_now_if_broken`. Nothing to do in a single process."""
     if not (dist.is_available() and dist.is_initialized()) or _broken:

@@ -82,7 +82,6 @@ def evaluate_run(run_dir: Path, split: str = "auto", every: int = 1, data: Path 
     from ngpkit.lpips import lpips_available
     from ngpkit.progress import phase
     from ngpkit.runs import open_run
-    from ngpkit.tasks.config import resolve_key
 
     if every < 1:
         raise NgpError(f"--every must be at least 1, got {every}")
@@ -97,8 +96,7 @@ def evaluate_run(run_dir: Path, split: str = "auto", every: int = 1, data: Path 
         print(f"note: {scene.root} has no test or val split: scoring TRAINING views (labelled 'training views'; "
               "--strict refuses)")
     views = HeldOut(views.split, views.indices[::every])
-    if render_settings:
-        render_settings = {resolve_key(opened.info.config, k): v for k, v in render_settings.items()}
+    render_settings = opened.render_settings
     out_dir = Path(out_dir) if out_dir is not None else eval_dir(run_dir, views.split, render_settings)
     with phase(f"rendering and scoring {len(views.indices)} {views.label} views"):
         result = evaluate_views(opened.task, scene, views, out_dir, with_lpips=with_lpips and lpips_available())

@@ -253,3 +253,46 @@ def test_unsupported_shape_falls_back_or_raises(ext):
             fused_mlp(x, ws)
     finally:
         set_backend(previous)
+
+
+@pytest.mark.parametrize("widths,out_act", SHAPES)
+@pytest.mark.parametrize("n,groups", [(37, 37), (300, 20), (1000, 8), (1000, 1)])
+def test_group_bias_parity(ext, native_backend, widths, out_act, n, groups):
+    """Inference with a first-layer offset per group of rows: native = reference = the plain MLP of
+    the rows with the shared columns appended, on fresh random inputs."""
+    gen = torch.Generator().manual_seed(n + groups + len(widths))
+    x, ws, _ = _problem(widths, n, seed=n + 3 * groups)
+    shared = torch.randn(groups, 5, generator=gen)
+    w_shared = torch.randn(widths[1], 5, generator=gen) * 0.4
+    with torch.no_grad():
+        bias = shared @ w_shared.t()
+        y = fused_mlp(x, ws, output_activation=out_act, group_bias=bias)
+        yr = fused_mlp_torch(x, ws, output_activation=out_act, group_bias=bias)
+        joined = torch.cat([x, shared.repeat_interleave(n // groups, dim=0)], dim=1)
+        plain = fused_mlp_torch(joined, [torch.cat([ws[0], w_shared], dim=1), *ws[1:]], output_activation=out_act)
+    assert _rel(y, yr) <= 1e-5, f"native vs reference: {_rel(y, yr):.2e}"
+    assert _rel(yr, plain) <= 1e-5, f"reference vs the joined input: {_rel(yr, plain):.2e}"
+    assert _rel(y, fused_mlp_torch(x, ws, output_activation=out_act).detach()) > 1e-3  # the bias is applied
+
+
+def test_group_bias_gradients_use_the_reference(ext):
+    """With gradients (training), the group bias runs the reference, whose gradient reaches the bias."""
+    x, ws, grad = _problem((16, 32, 4), 40, seed=11)
+    bias = torch.randn(8, 32, requires_grad=True)
+    y = fused_mlp(x, ws, group_bias=bias)
+    (g_bias,) = torch.autograd.grad(y, [bias], grad)
+    expected = fused_mlp_torch(x, ws, group_bias=bias)
+    torch.testing.assert_close(y, expected)
+    # closed form of d/d bias: the first layer's pre-activation gradient, summed over each group's 5 rows
+    z = x.detach() @ ws[0].detach().t() + bias.detach().repeat_interleave(5, dim=0)
+    dz = (grad @ ws[1].detach()) * (z > 0)
+    torch.testing.assert_close(g_bias, dz.view(8, 5, 32).sum(dim=1), rtol=1e-5, atol=1e-5)
+
+
+def test_group_bias_bad_shapes():
+    x = torch.randn(12, 8)
+    ws = [torch.randn(16, 8), torch.randn(3, 16)]
+    with pytest.raises(NgpError, match="group_bias"):
+        fused_mlp(x, ws, group_bias=torch.randn(5, 16))  # 5 does not divide 12
+    with pytest.raises(NgpError, match="group_bias"):
+        fused_mlp(x, ws, group_bias=torch.randn(4, 8))  # not the first layer's width

@@ -28,7 +28,8 @@ class TruncExp(torch.autograd.Function):
     Instant-NGP code, so one bad step cannot explode. The forward cap is far above what a trained
     field reaches (lego and fern stay below exp(13.5), a 1920x1080 capture below exp(21) where
     rendered); it stops a runaway that once drove a capture's densities past 1e30, then to inf
-    and NaN, in the near-zero intervals where a proposal histogram's quantiles meet."""
+    and NaN (seen where a proposal histogram's quantiles meet, in near-zero intervals: where the
+    step-by-step trace found it, not a proven mechanism)."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor) -> torch.Tensor:
@@ -62,6 +63,15 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return fused_mlp(x, list(self.weights), hidden_activation="relu",
                          output_activation=self.output_activation, precision=self.precision)
+
+    def forward_grouped(self, x: torch.Tensor, group_input: torch.Tensor) -> torch.Tensor:
+        """The MLP of the rows [x_i | group_input[i // (N / G)]] (x (N, A), group_input (G, B)):
+        the first layer's product with the columns shared by a group is computed once per group
+        (`fused_mlp`'s group_bias) instead of once per row."""
+        split, w0 = x.shape[1], self.weights[0]
+        bias = group_input.to(w0.dtype) @ w0[:, split:].t()
+        return fused_mlp(x, [w0[:, :split].contiguous(), *self.weights[1:]], hidden_activation="relu",
+                         output_activation=self.output_activation, precision=self.precision, group_bias=bias)
 
 
 def make_position_encoding(kind: str, n_levels: int, n_features: int, log2_T: int, n_min: int, n_max: int,
@@ -167,7 +177,8 @@ class NgpField(nn.Module):
         proposal sampler's): `h` (R K, F) from `geometry`, one direction per ray `ray_dirs` (R, 3)
         whose spherical harmonics are computed once and shared by the ray's samples, and one
         appearance vector (appearance_dim,) for every sample. The numbers of `color` with each
-        ray's direction repeated K times."""
+        ray's direction repeated K times (in fp32, up to rounding: the colour MLP's first-layer
+        product with the direction and appearance columns is computed once per ray)."""
         n_rays, width = ray_dirs.shape[0], h.shape[1]
         if h.shape[0] != n_rays * samples_per_ray or torch.is_grad_enabled():
             raise ValueError(f"NgpField.color_per_ray: inference only, for {n_rays} x {samples_per_ray} samples, "
@@ -175,6 +186,11 @@ class NgpField(nn.Module):
         if self.appearance_dim and (appearance is None or appearance.shape != (self.appearance_dim,)):
             raise ValueError(f"NgpField: expected one appearance vector ({self.appearance_dim},), got "
                              f"{None if appearance is None else tuple(appearance.shape)}")
+        if self.color_mlp.precision == "fp32":  # the direction's and appearance's product once per ray
+            per_ray = sh_encode(ray_dirs.float())
+            if self.appearance_dim:
+                per_ray = torch.cat([per_ray, appearance.float().expand(n_rays, -1)], dim=1)
+            return self.color_mlp.forward_grouped(h.float().contiguous(), per_ray).float()
         inp = torch.empty(n_rays, samples_per_ray, width + 16 + self.appearance_dim, dtype=torch.float32,
                           device=h.device)
         inp[:, :, :width] = h.view(n_rays, samples_per_ray, width)

@@ -40,7 +40,8 @@ OUTPUT_ACTIVATIONS = ("none", "relu", "sigmoid", "exp")
 PRECISIONS = ("fp32", "bf16")
 
 
-def _check(x: torch.Tensor, weights: Sequence[torch.Tensor], hidden: str, output: str, precision: str) -> None:
+def _check(x: torch.Tensor, weights: Sequence[torch.Tensor], hidden: str, output: str, precision: str,
+           group_bias: torch.Tensor | None = None) -> None:
     if hidden not in HIDDEN_ACTIVATIONS:
         raise NgpError(f"fused_mlp: hidden_activation must be one of {HIDDEN_ACTIVATIONS}, got {hidden!r}")
     if output not in OUTPUT_ACTIVATIONS:
@@ -56,6 +57,10 @@ def _check(x: torch.Tensor, weights: Sequence[torch.Tensor], hidden: str, output
         if w.dim() != 2 or w.shape[1] != width:
             raise NgpError(f"fused_mlp: weights[{k}] must be (out, {width}), got shape {tuple(w.shape)}")
         width = w.shape[0]
+    if group_bias is not None and (group_bias.dim() != 2 or group_bias.shape[1] != weights[0].shape[0]
+                                   or group_bias.shape[0] == 0 or x.shape[0] % group_bias.shape[0]):
+        raise NgpError(f"fused_mlp: group_bias must be (G, {weights[0].shape[0]}) with G dividing the "
+                       f"{x.shape[0]} rows, got shape {tuple(group_bias.shape)}")
 
 
 class _RoundBF16(torch.autograd.Function):
@@ -98,9 +103,10 @@ def fused_mlp_torch(
     hidden_activation: str = "relu",
     output_activation: str = "none",
     precision: str = "fp32",
+    group_bias: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Reference: plain torch matmuls with exactly the math of the native kernel."""
-    _check(x, weights, hidden_activation, output_activation, precision)
+    _check(x, weights, hidden_activation, output_activation, precision, group_bias)
     bf16 = precision == "bf16"
     h = x
     last = len(weights) - 1
@@ -109,6 +115,8 @@ def fused_mlp_torch(
             z = _RoundGradBF16.apply(_RoundBF16.apply(h) @ _RoundBF16.apply(w).t())
         else:
             z = h @ w.t()
+        if k == 0 and group_bias is not None:
+            z = z + group_bias.repeat_interleave(x.shape[0] // group_bias.shape[0], dim=0)
         h = _activation(z, output_activation if k == last else hidden_activation)
     return h
 
@@ -155,13 +163,21 @@ def fused_mlp(
     hidden_activation: str = "relu",
     output_activation: str = "none",
     precision: str = "fp32",
+    group_bias: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """(N, in) -> (N, out) through the bias-free MLP ``weights``; differentiable w.r.t. x and weights.
+
+    ``group_bias`` (G, out_0): added to the first layer's pre-activations, row i taking row
+    i // (N / G), i.e. one vector per group of N / G consecutive rows. It is the product of input
+    columns that are constant over each group (a ray's direction over its samples), computed once
+    per group by the caller; the native kernel runs it for fp32 inference (no gradients).
 
     Dispatches to the native fused kernel where it is built and supports the call (see module doc),
     else to ``fused_mlp_torch``; both compute the same math.
     """
-    _check(x, weights, hidden_activation, output_activation, precision)
+    _check(x, weights, hidden_activation, output_activation, precision, group_bias)
+    if group_bias is not None:
+        return _grouped(x, weights, hidden_activation, output_activation, precision, group_bias)
     if use_native("mlp", x, *weights):
         reason = native_supports(x, weights)
         if reason is None:
@@ -172,6 +188,25 @@ def fused_mlp(
         if get_backend() == "native":
             raise NgpError(f"fused_mlp: backend 'native' cannot run this call: {reason}")
     return fused_mlp_torch(x, weights, hidden_activation, output_activation, precision)
+
+
+def _grouped(x: torch.Tensor, weights: Sequence[torch.Tensor], hidden_activation: str, output_activation: str,
+             precision: str, group_bias: torch.Tensor) -> torch.Tensor:
+    """`fused_mlp` with a group bias: native for fp32 inference, else the reference."""
+    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (x, group_bias, *weights))
+    if use_native("mlp", x, group_bias, *weights):
+        reason = native_supports(x, weights)
+        if reason is None and (needs_grad or precision != "fp32" or group_bias.dtype != torch.float32):
+            reason = "the native kernel takes a group bias for fp32 inference only (no gradients)"
+        if reason is None:
+            from ngpkit.ops.native import load
+
+            return load("mlp").forward_grouped(x.contiguous(), [w.contiguous() for w in weights],
+                                               group_bias.contiguous(), x.shape[0] // group_bias.shape[0],
+                                               _HID_CODE[hidden_activation], _OUT_CODE[output_activation])
+        if get_backend() == "native":
+            raise NgpError(f"fused_mlp: backend 'native' cannot run this call: {reason}")
+    return fused_mlp_torch(x, weights, hidden_activation, output_activation, precision, group_bias)
 
 
 def resolve_precision(precision: str, device: torch.device | None = None) -> str:

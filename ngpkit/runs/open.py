@@ -23,6 +23,7 @@ class OpenRun:
     info: RunInfo
     task: Any
     data: Any  # radiance: the Scene in the method's frame; image / SDF: None unless loaded
+    render_settings: dict[str, Any] = dataclasses.field(default_factory=dict)  # set on it, by dotted path
 
     @property
     def scene(self):
@@ -45,8 +46,9 @@ def open_run(run_dir: Path, data: Path | None = None, device: str = "cpu", with_
     info = read_run(run_dir)
     state = load_checkpoint(run_dir)
     config = info.config
+    resolved = {}
     if render_settings:
-        config = apply_render_settings(config, render_settings)
+        config, resolved = apply_render_settings(config, render_settings)
     if data is not None or downscale is not None:
         section = dataclasses.replace(config.data, path=str(data) if data is not None else config.data.path)
         if downscale is not None:
@@ -60,19 +62,22 @@ def open_run(run_dir: Path, data: Path | None = None, device: str = "cpu", with_
         loaded = _load_data(info, config, Path(run_dir), data is None)
     task = info.method.build(config, loaded, info.frame, torch.device(device))
     task.load_state_dict(state["task"])
-    return OpenRun(info, task, task.scene if radiance else loaded)
+    return OpenRun(info, task, task.scene if radiance else loaded, resolved)
 
 
-def apply_render_settings(config: Any, settings: dict[str, Any]) -> Any:
-    """`config` with render-time fields (`sampler.render_*`) set, type-checked; other keys are errors
-    (they shaped the trained model, so changing them would not be what was trained)."""
+def apply_render_settings(config: Any, settings: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """(`config` with render-time fields (`sampler.render_*`) set, type-checked; the settings by their
+    dotted paths); other keys are errors (they shaped the trained model, so changing them would not
+    be what was trained)."""
     allowed = sorted(p for p in field_paths(config) if p.startswith(RENDER_SETTINGS))
-    for key in settings:
+    resolved = {}
+    for key, value in settings.items():
         path = resolve_key(config, key)
         if not path.startswith(RENDER_SETTINGS):
             raise RunError(f"--set {key}: not a render-time setting; a trained run takes "
                            f"{', '.join(allowed) if allowed else 'none'}")
-    return apply_overrides(config, settings)
+        resolved[path] = value
+    return apply_overrides(config, settings), resolved
 
 
 def _load_data(info: RunInfo, config: Any, run_dir: Path, stored_path: bool) -> Any:

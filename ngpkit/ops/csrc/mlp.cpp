@@ -207,8 +207,18 @@ struct WorkF32 {
   }
 };
 
-// Forward of one block of `rows` rows starting at x. Writes y (rows, w[L]) unless hidden_only.
-void f32_forward_block(const NetF32& n, WorkF32& wk, const float* x, int rows, float* y, bool hidden_only) {
+// Rows sharing one first-layer offset: row i of the batch adds bias[i / group_rows] (w[1] floats) to
+// its first layer's pre-activation (inference of inputs whose columns are constant over groups of
+// rows, e.g. a ray's direction over its samples: that part of the product is computed once per group).
+struct GroupBias {
+  const float* bias = nullptr;
+  int64_t group_rows = 1;
+};
+
+// Forward of one block of `rows` rows starting at x (row `row0` of the batch). Writes y (rows, w[L])
+// unless hidden_only.
+void f32_forward_block(const NetF32& n, WorkF32& wk, const float* x, int rows, float* y, bool hidden_only,
+                       int64_t row0 = 0, GroupBias gb = {}) {
   const Geometry& g = n.g;
   const int w0 = g.w[0], p0 = g.p16[0];
   for (int r = 0; r < rows; ++r) {
@@ -225,6 +235,14 @@ void f32_forward_block(const NetF32& n, WorkF32& wk, const float* x, int rows, f
     float* c = last ? wk.ob : wk.h[l];
     const int N = g.p16[l + 1];
     gemm<false>(rows, N, g.w[l], a, lda, 1, n.wt[l].data(), N, c, N);
+    if (l == 0 && gb.bias != nullptr) {
+      const int w1 = g.w[1];
+      for (int r = 0; r < rows; ++r) {
+        const float* b = gb.bias + (row0 + r) / gb.group_rows * w1;
+        float* cr = c + static_cast<long>(r) * N;
+        for (int j = 0; j < w1; ++j) cr[j] += b[j];
+      }
+    }
     if (!last) {
       const long cnt = static_cast<long>(rows) * N;
       if (n.hid == kRelu)
@@ -365,6 +383,27 @@ torch::Tensor forward(const torch::Tensor& x, const std::vector<torch::Tensor>& 
   return y;
 }
 
+// fp32 forward with a first-layer offset per group of rows (GroupBias): bias (N / group_rows, w[1]).
+torch::Tensor forward_grouped(const torch::Tensor& x, const std::vector<torch::Tensor>& ws, const torch::Tensor& bias,
+                              int64_t group_rows, int64_t hid, int64_t out) {
+  const Geometry g = check(x, ws, hid, out);
+  const int64_t N = x.size(0);
+  TORCH_CHECK(group_rows >= 1 && N % group_rows == 0, "fused_mlp: ", N, " rows are not groups of ", group_rows);
+  TORCH_CHECK(bias.dim() == 2 && bias.size(0) == N / group_rows && bias.size(1) == g.w[1] &&
+                  bias.scalar_type() == torch::kFloat32 && bias.is_contiguous() && bias.device().is_cpu(),
+              "fused_mlp: group bias must be a contiguous float32 CPU tensor (", N / group_rows, ", ", g.w[1], ")");
+  auto y = torch::empty({N, g.w[g.L]}, x.options());
+  if (N == 0) return y;
+  const float* xp = x.data_ptr<float>();
+  float* yp = y.data_ptr<float>();
+  const GroupBias gb{bias.data_ptr<float>(), group_rows};
+  const NetF32 n = pack_f32(g, ws, static_cast<int>(hid), static_cast<int>(out), false);
+  run_blocks<WorkF32>(n, N, kBlockF32, false, nullptr, [&](WorkF32& wk, int64_t r0, int rows) {
+    f32_forward_block(n, wk, xp + r0 * g.w[0], rows, yp + r0 * g.w[g.L], false, r0, gb);
+  });
+  return y;
+}
+
 std::tuple<torch::Tensor, std::vector<torch::Tensor>> backward(const torch::Tensor& x,
                                                                const std::vector<torch::Tensor>& ws,
                                                                const torch::Tensor& y, const torch::Tensor& dy,
@@ -403,6 +442,9 @@ std::tuple<torch::Tensor, std::vector<torch::Tensor>> backward(const torch::Tens
 void bind_mlp(pybind11::module_& m) {
   m.doc() = "ngpkit fused tiny MLP (fp32 AVX-512 / portable, bf16 AMX)";
   m.def("forward", &ngp_mlp::forward, "y = MLP(x); (x, weights, hidden_act, output_act, bf16)");
+  m.def("forward_grouped", &ngp_mlp::forward_grouped,
+        "y = MLP(x) with bias[i / group_rows] added to row i's first layer; fp32 inference "
+        "(x, weights, bias, group_rows, hidden_act, output_act)");
   m.def("backward", &ngp_mlp::backward, "(dx, dWs) from (x, weights, y, dy, hidden_act, output_act, bf16, need_dx)");
   m.def("amx_available", &ngp_mlp::amx_ok, "whether bf16 runs on AMX tiles on this machine");
   m.def("set_amx_enabled", &ngp_mlp::set_amx_enabled, "allow (default) or forbid the AMX engine (for tests)");
