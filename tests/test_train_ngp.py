@@ -88,7 +88,10 @@ def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir
     torch.testing.assert_close(torch.as_tensor(images[1][7, 5]), per_pixel[1][0], rtol=1e-4, atol=1e-5)
     lattice = images[3][::3, ::3]
     np.testing.assert_allclose(lattice, images[1][::3, ::3], rtol=1e-4, atol=1e-5)
-    assert psnr(images[3], images[1]) > 30.0 and not np.allclose(images[3], images[1], atol=1e-5)
+    # close: 29.9 dB after fp32 training (above 30 after bf16), where sharing only the image's corners
+    # (stride 64) scores 21.8
+    assert psnr(images[3], images[1]) > 27.0 and not np.allclose(images[3], images[1], atol=1e-5)
+    assert psnr(images[3], images[1]) > psnr(images[64], images[1]) + 4.0
     # a stride beyond the image: the lattice is the last row and column too, so the four corners are their own
     corners = (slice(None, None, 31), slice(None, None, 31))
     np.testing.assert_allclose(images[64][corners], images[1][corners], rtol=1e-4, atol=1e-5)

@@ -9,7 +9,7 @@ L1/L2 cache, with the packed weights resident; the backward pass recomputes the 
 each block instead of storing them, and accumulates dW per thread (no atomics), reduced at the end.
 
 Precision:
-- ``"fp32"``: fp32 everywhere (AVX-512 FMA, or a portable loop elsewhere).
+- ``"fp32"``: fp32 everywhere (AVX-512 FMA, AVX2 FMA, or a portable loop elsewhere).
 - ``"bf16"``: the operands of every matmul (inputs, weights, hidden activations, and the gradients
   flowing back into each layer) are rounded to bfloat16, products are accumulated in fp32, and
   outputs, dx and dW are fp32. On CPUs with AMX this runs on the tile unit; elsewhere the fp32 kernel
