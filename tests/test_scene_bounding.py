@@ -129,11 +129,14 @@ def test_the_field_encodes_the_whole_cascaded_box():
         assert torch.equal(unit._encode(inside_box), unit._encode(on_face))  # the unit cube's field clamps
 
 
-def test_colour_per_ray_is_the_colour_of_each_sample_with_its_rays_direction():
-    """`color_per_ray` (proposal inference: one direction encoding per ray) gives the colours of
-    `color` with each ray's direction and the one appearance vector repeated for its samples."""
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_colour_per_ray_is_the_colour_of_each_sample_with_its_rays_direction(precision):
+    """`color_per_ray` (proposal inference: one direction encoding per ray; in fp32 its share of the
+    first layer once per ray, in bf16 one input buffer) gives the colours of `color` with each ray's
+    direction and the one appearance vector repeated for its samples."""
     torch.manual_seed(1)
     field = NgpField(n_levels=4, log2_T=12, n_min=4, n_max=64, appearance_dim=5)
+    field.color_mlp.precision = precision
     n_rays, k = 6, 4
     dirs = torch.nn.functional.normalize(torch.randn(n_rays, 3), dim=-1)
     code = torch.randn(5)
@@ -142,6 +145,7 @@ def test_colour_per_ray_is_the_colour_of_each_sample_with_its_rays_direction():
         _, h = field.geometry(torch.rand(n_rays * k, 3))
         expected = field.color(h, dirs.repeat_interleave(k, 0), code.expand(n_rays * k, 5))
         torch.testing.assert_close(field.color_per_ray(h, dirs, k, code), expected, rtol=1e-6, atol=1e-6)
+        assert not torch.allclose(field.color_per_ray(h, dirs.flip(0), k, code), expected, atol=1e-4)
         with pytest.raises(ValueError, match="appearance"):
             field.color_per_ray(h, dirs, k, None)
         with pytest.raises(ValueError, match="6 x 3"):
