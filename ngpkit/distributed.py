@@ -201,9 +201,10 @@ def shutdown(code: int = 0) -> None:
     The interpreter's own exit can abort a worker after its work is done ("terminate called
     without an active exception": static C++ objects of torch.distributed whose threads are
     still joinable), which failed finished two-worker runs in CI twice, once with the group
-    already destroyed (how often is not measured). When another worker has already failed (and said so), this one leaves at once with
-    its own status, so that the launcher names the worker that failed. A group whose collectives
-    failed is left to `exit_now_if_broken`. Nothing to do in a single process."""
+    already destroyed (how often is not measured). When another worker has already failed (and
+    said so), this one leaves at once with its own status, so that the launcher names the worker
+    that failed. A group whose collectives failed is left to `exit_now_if_broken`. Nothing to do
+    in a single process."""
     if not (dist.is_available() and dist.is_initialized()) or _broken:
         return
     try:

@@ -147,13 +147,18 @@ class _FusedMLPFunction(torch.autograd.Function):
         return (dx if ctx.needs_input_grad[0] else None, None, None, None, *dws)
 
 
-def native_supports(x: torch.Tensor, weights: Sequence[torch.Tensor]) -> str | None:
+def native_supports(x: torch.Tensor, weights: Sequence[torch.Tensor], precision: str = "fp32",
+                    group_bias: torch.Tensor | None = None) -> str | None:
     """None when the native kernel can run this call, else the reason it cannot."""
     if x.dtype != torch.float32 or any(w.dtype != torch.float32 for w in weights):
         return "the native kernel takes float32 x and weights"
     bad = [w.shape[0] for w in weights[:-1] if w.shape[0] % 16]
     if bad:
         return f"the native kernel needs hidden widths that are multiples of 16, got {bad}"
+    if group_bias is not None:
+        needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (x, group_bias, *weights))
+        if needs_grad or precision != "fp32" or group_bias.dtype != torch.float32:
+            return "the native kernel takes a group bias for fp32 inference only (no gradients)"
     return None
 
 
@@ -176,34 +181,17 @@ def fused_mlp(
     else to ``fused_mlp_torch``; both compute the same math.
     """
     _check(x, weights, hidden_activation, output_activation, precision, group_bias)
-    if group_bias is not None:
-        return _grouped(x, weights, hidden_activation, output_activation, precision, group_bias)
-    if use_native("mlp", x, *weights):
-        reason = native_supports(x, weights)
+    if use_native("mlp", x, *weights, *([] if group_bias is None else [group_bias])):
+        reason = native_supports(x, weights, precision, group_bias)
         if reason is None:
             ws = [w.contiguous() for w in weights]
-            return _FusedMLPFunction.apply(
-                x.contiguous(), _HID_CODE[hidden_activation], _OUT_CODE[output_activation], precision == "bf16", *ws
-            )
-        if get_backend() == "native":
-            raise NgpError(f"fused_mlp: backend 'native' cannot run this call: {reason}")
-    return fused_mlp_torch(x, weights, hidden_activation, output_activation, precision)
-
-
-def _grouped(x: torch.Tensor, weights: Sequence[torch.Tensor], hidden_activation: str, output_activation: str,
-             precision: str, group_bias: torch.Tensor) -> torch.Tensor:
-    """`fused_mlp` with a group bias: native for fp32 inference, else the reference."""
-    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (x, group_bias, *weights))
-    if use_native("mlp", x, group_bias, *weights):
-        reason = native_supports(x, weights)
-        if reason is None and (needs_grad or precision != "fp32" or group_bias.dtype != torch.float32):
-            reason = "the native kernel takes a group bias for fp32 inference only (no gradients)"
-        if reason is None:
+            hid, out = _HID_CODE[hidden_activation], _OUT_CODE[output_activation]
+            if group_bias is None:
+                return _FusedMLPFunction.apply(x.contiguous(), hid, out, precision == "bf16", *ws)
             from ngpkit.ops.native import load
 
-            return load("mlp").forward_grouped(x.contiguous(), [w.contiguous() for w in weights],
-                                               group_bias.contiguous(), x.shape[0] // group_bias.shape[0],
-                                               _HID_CODE[hidden_activation], _OUT_CODE[output_activation])
+            return load("mlp").forward_grouped(x.contiguous(), ws, group_bias.contiguous(),
+                                               x.shape[0] // group_bias.shape[0], hid, out)
         if get_backend() == "native":
             raise NgpError(f"fused_mlp: backend 'native' cannot run this call: {reason}")
     return fused_mlp_torch(x, weights, hidden_activation, output_activation, precision, group_bias)

@@ -359,6 +359,15 @@ void run_blocks(const Net& n, int64_t N, int block, bool amx, std::vector<torch:
   }
 }
 
+// The fp32 engine's forward of all N rows of xp into yp (with `gb`, a first-layer offset per group).
+void f32_forward(const Geometry& g, const std::vector<torch::Tensor>& ws, int64_t hid, int64_t out, bool emu,
+                 const float* xp, float* yp, int64_t N, GroupBias gb = {}) {
+  const NetF32 n = pack_f32(g, ws, static_cast<int>(hid), static_cast<int>(out), emu);
+  run_blocks<WorkF32>(n, N, kBlockF32, false, nullptr, [&](WorkF32& wk, int64_t r0, int rows) {
+    f32_forward_block(n, wk, xp + r0 * g.w[0], rows, yp + r0 * g.w[g.L], false, r0, gb);
+  });
+}
+
 torch::Tensor forward(const torch::Tensor& x, const std::vector<torch::Tensor>& ws, int64_t hid, int64_t out,
                       bool bf16) {
   const Geometry g = check(x, ws, hid, out);
@@ -376,10 +385,7 @@ torch::Tensor forward(const torch::Tensor& x, const std::vector<torch::Tensor>& 
     return y;
   }
 #endif
-  const NetF32 n = pack_f32(g, ws, static_cast<int>(hid), static_cast<int>(out), bf16);
-  run_blocks<WorkF32>(n, N, kBlockF32, false, nullptr, [&](WorkF32& wk, int64_t r0, int rows) {
-    f32_forward_block(n, wk, xp + r0 * g.w[0], rows, yp + r0 * g.w[g.L], false);
-  });
+  f32_forward(g, ws, hid, out, bf16, xp, yp, N);
   return y;
 }
 
@@ -393,14 +399,9 @@ torch::Tensor forward_grouped(const torch::Tensor& x, const std::vector<torch::T
                   bias.scalar_type() == torch::kFloat32 && bias.is_contiguous() && bias.device().is_cpu(),
               "fused_mlp: group bias must be a contiguous float32 CPU tensor (", N / group_rows, ", ", g.w[1], ")");
   auto y = torch::empty({N, g.w[g.L]}, x.options());
-  if (N == 0) return y;
-  const float* xp = x.data_ptr<float>();
-  float* yp = y.data_ptr<float>();
-  const GroupBias gb{bias.data_ptr<float>(), group_rows};
-  const NetF32 n = pack_f32(g, ws, static_cast<int>(hid), static_cast<int>(out), false);
-  run_blocks<WorkF32>(n, N, kBlockF32, false, nullptr, [&](WorkF32& wk, int64_t r0, int rows) {
-    f32_forward_block(n, wk, xp + r0 * g.w[0], rows, yp + r0 * g.w[g.L], false, r0, gb);
-  });
+  if (N > 0)
+    f32_forward(g, ws, hid, out, false, x.data_ptr<float>(), y.data_ptr<float>(), N,
+                GroupBias{bias.data_ptr<float>(), group_rows});
   return y;
 }
 
@@ -440,7 +441,7 @@ std::tuple<torch::Tensor, std::vector<torch::Tensor>> backward(const torch::Tens
 }  // namespace ngp_mlp
 
 void bind_mlp(pybind11::module_& m) {
-  m.doc() = "ngpkit fused tiny MLP (fp32 AVX-512 / portable, bf16 AMX)";
+  m.doc() = "ngpkit fused tiny MLP (fp32 AVX-512 / AVX2 / portable, bf16 AMX)";
   m.def("forward", &ngp_mlp::forward, "y = MLP(x); (x, weights, hidden_act, output_act, bf16)");
   m.def("forward_grouped", &ngp_mlp::forward_grouped,
         "y = MLP(x) with bias[i / group_rows] added to row i's first layer; fp32 inference "
