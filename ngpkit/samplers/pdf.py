@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import torch
 
+from ngpkit.ops.pdf import invert_cdf_torch
+
 
 def sample_pdf(
     bins: torch.Tensor,
@@ -31,12 +33,7 @@ def sample_pdf(
     if n_samples < 1:
         raise ValueError(f"sample_pdf: n_samples must be >= 1, got {n_samples}")
     bins, weights = bins.detach(), weights.detach()
-    n_rays, n_bins = weights.shape
-    w = weights + weight_eps
-    pdf = w / w.sum(dim=-1, keepdim=True)
-    cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, dim=-1)], dim=-1)  # (R, M + 1)
-    cdf[:, -1] = 1.0  # remove the cumulative rounding error at the top
-
+    n_rays = weights.shape[0]
     if u is not None:
         u = u.to(device=bins.device, dtype=bins.dtype).expand(n_rays, n_samples)
     elif deterministic:
@@ -44,17 +41,7 @@ def sample_pdf(
     else:
         u = torch.rand(n_rays, n_samples, generator=generator, device=bins.device, dtype=bins.dtype)
         u = torch.sort(u, dim=-1).values
-    u = u.contiguous()
-
-    # bin k holds u in [cdf[k], cdf[k+1]); right=True puts u == cdf[k] into bin k
-    above = torch.searchsorted(cdf, u, right=True).clamp(1, n_bins)
-    below = above - 1
-    cdf_lo, cdf_hi = torch.gather(cdf, 1, below), torch.gather(cdf, 1, above)
-    bin_lo, bin_hi = torch.gather(bins, 1, below), torch.gather(bins, 1, above)
-    denom = cdf_hi - cdf_lo
-    denom = torch.where(denom < 1e-12, torch.ones_like(denom), denom)
-    frac = ((u - cdf_lo) / denom).clamp(0.0, 1.0)
-    return bin_lo + frac * (bin_hi - bin_lo)
+    return invert_cdf_torch(bins, weights, u, weight_eps)
 
 
 def hierarchical_samples(

@@ -26,6 +26,7 @@ from torch import nn
 
 from ngpkit.encodings.hashgrid import HashGridEncoding
 from ngpkit.fields.ngp import MLP, domain_resolution, to_domain, trunc_exp
+from ngpkit.ops.pdf import invert_cdf
 from ngpkit.ops.raymarch import PackedSamples
 from ngpkit.samplers.pdf import sample_pdf
 
@@ -112,15 +113,15 @@ def _uniform_edges(n_rays: int, n_bins: int, generator: torch.Generator | None, 
 def _quantile_edges(s_edges: torch.Tensor, weights: torch.Tensor, n_bins: int, padding: float,
                     generator: torch.Generator | None) -> torch.Tensor:
     """(R, n_bins + 1) edges at the quantiles of the histogram `weights` over `s_edges`: exact
-    quantiles including 0 and 1 at inference, stratified ones in training; the end edges are 0 and 1
+    quantiles including 0 and 1 at inference (`invert_cdf`, native where it runs), stratified ones
+    in training (`sample_pdf`, the reference with training's numerics); the end edges are 0 and 1
     either way (the whole ray stays covered)."""
     n_rays = s_edges.shape[0]
     if generator is None:
-        u = torch.linspace(0.0, 1.0, n_bins + 1).expand(n_rays, n_bins + 1)
+        edges = invert_cdf(s_edges, weights, torch.linspace(0.0, 1.0, n_bins + 1, device=weights.device), padding)
     else:
         u = (torch.arange(n_bins + 1) + torch.rand(n_rays, n_bins + 1, generator=generator)) / (n_bins + 1)
-    edges = sample_pdf(s_edges, weights, n_bins + 1, deterministic=generator is None, generator=None,
-                       weight_eps=padding, u=u)
+        edges = sample_pdf(s_edges, weights, n_bins + 1, deterministic=False, weight_eps=padding, u=u)
     edges[:, 0], edges[:, -1] = 0.0, 1.0
     return edges
 

@@ -9,6 +9,7 @@ void bind_composite(pybind11::module_& m);
 void bind_hashgrid(pybind11::module_& m);
 void bind_mesh_sdf(pybind11::module_& m);
 void bind_mlp(pybind11::module_& m);
+void bind_pdf(pybind11::module_& m);
 void bind_raymarch(pybind11::module_& m);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -18,7 +19,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     void (*bind)(pybind11::module_&);
   };
   const Entry entries[] = {{"composite", bind_composite}, {"hashgrid", bind_hashgrid}, {"mesh_sdf", bind_mesh_sdf},
-                           {"mlp", bind_mlp},             {"raymarch", bind_raymarch}};
+                           {"mlp", bind_mlp},             {"pdf", bind_pdf},           {"raymarch", bind_raymarch}};
   for (const Entry& e : entries) {
     pybind11::module_ sub = m.def_submodule(e.name);
     e.bind(sub);
