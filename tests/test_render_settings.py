@@ -104,3 +104,43 @@ def test_workers_get_every_render_setting(command):
     again = build_parser().parse_args([command, *worker_argv(args)])
     assert again.set == ["render_samples_per_ray=4", "sampler.render_proposal_samples=[8, 4]"]
     assert again.nproc == 1 and str(again.run) == "RUN"
+
+
+def bench_frames_json(argv: list[str], capsys) -> dict:
+    assert ngp(["bench", "frames", *argv, "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_bench_frames_times_and_scores_each_variant(runs, capsys):
+    """`ngp bench frames`: every variant renders every chosen view once per round, and its PSNR is
+    that of the same view rendered on its own with the same settings."""
+    run = runs["forward-facing"]
+    result = bench_frames_json([str(run), "--samples", "trained", "--samples", "8,4/4", "--split", "train",
+                                "--views", "0,2", "--repeats", "2"], capsys)
+    trained, fast = result["variants"]
+    assert [trained["label"], fast["label"]] == ["trained", "8,4/4"] and result["repeats"] == 2
+    assert len(trained["seconds"]) == len(fast["seconds"]) == 4 and trained["ratio"] == 1.0
+    assert fast["settings"] == {"sampler.render_proposal_samples": [8, 4], "sampler.render_samples_per_ray": 4}
+    for row, settings in ((trained, None), (fast, fast["settings"])):
+        opened = open_run(run, render_settings=settings)
+        scene = opened.scene
+        for view, psnr in zip(result["views"], row["psnr"]):
+            rgb = opened.task.render_view(scene, view)["rgb"]
+            mse = float(((rgb - scene.image_float(view)) ** 2).mean())
+            assert psnr == pytest.approx(-10 * torch.log10(torch.tensor(mse)).item(), abs=1e-4)
+    assert fast["psnr"] != trained["psnr"]  # the variant's setting took effect
+    assert result["views"] == [int(i) for i in open_run(run).scene.split_indices("train")[0:3:2]]
+
+
+@pytest.mark.parametrize("layout, argv, message", [
+    ("forward-facing", ["--samples", "8,4"], "--samples expects 'trained' or proposal counts and the field's"),
+    ("forward-facing", ["--samples", "8,x/4"], "--samples expects 'trained'"),
+    ("forward-facing", ["--repeats", "0"], "--repeats must be at least 1, got 0"),
+    ("forward-facing", ["--views", "99"], "--views [99] outside the test split"),
+    ("object", ["--samples", "8,4/4"], "apply to proposal sampling, but this object scene marches the occupancy grid"),
+    ("object", ["--samples", "8,4/4"], "ngp: error: --samples 8,4/4: "),
+])
+def test_bench_frames_bad_input_is_one_line(runs, capsys, layout, argv, message):
+    assert ngp(["bench", "frames", str(runs[layout]), *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ngp: error: ") and message in err and "Traceback" not in err, err

@@ -66,7 +66,8 @@ def test_help_shows_the_value_of_defaults(capsys):
 
 def test_one_meaning_and_spelling_per_flag(commands):
     with_json = [words for words, p in commands.items() if "--json" in options(p)]
-    assert {("eval",), ("runs",), ("data", "info"), ("sdf", "eval"), ("bench",), ("build-kernels",),
+    assert {("eval",), ("runs",), ("data", "info"), ("sdf", "eval"), ("bench", "ngp"), ("bench", "frames"),
+            ("build-kernels",),
             ("process", "images"), ("process", "video"), ("process", "colmap")} <= set(with_json)
     for words in with_json:
         action = options(commands[words])["--json"]
@@ -78,7 +79,7 @@ def test_one_meaning_and_spelling_per_flag(commands):
         assert not any("log2_t" in f.lower().replace("-", "_") and f != "--log2-T" for f in flags), words
         if "--out" in flags:
             assert flags["--out"].help and len(flags["--out"].help) > 10, words
-    for words in (("demo",), ("bench",)):
+    for words in (("demo",), ("bench", "ngp")):
         assert "--max-minutes" in options(commands[words])
     for words in (("render",), ("export", "mesh"), ("sdf", "eval"), ("sdf", "mesh"), ("sdf", "render"),
                   ("data", "synth"), ("demo",)):

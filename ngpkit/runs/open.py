@@ -24,6 +24,8 @@ class OpenRun:
     task: Any
     data: Any  # radiance: the Scene in the method's frame; image / SDF: None unless loaded
     render_settings: dict[str, Any] = dataclasses.field(default_factory=dict)  # set on it, by dotted path
+    config: Any = None  # the config the task was built with
+    loaded: Any = None  # the method's data before the run's frame is applied (what the task was built on)
 
     @property
     def scene(self):
@@ -62,7 +64,18 @@ def open_run(run_dir: Path, data: Path | None = None, device: str = "cpu", with_
         loaded = _load_data(info, config, Path(run_dir), data is None)
     task = info.method.build(config, loaded, info.frame, torch.device(device))
     task.load_state_dict(state["task"])
-    return OpenRun(info, task, task.scene if radiance else loaded, resolved)
+    return OpenRun(info, task, task.scene if radiance else loaded, resolved, config, loaded)
+
+
+def reopen_with_render_settings(opened: OpenRun, render_settings: dict[str, Any]) -> OpenRun:
+    """The same run with other render-time settings (as `open_run`'s): a new task with the same
+    weights, built on the data already loaded (the images are not read or held twice)."""
+    config, resolved = apply_render_settings(opened.config, render_settings)
+    device = getattr(opened.task, "device", torch.device("cpu"))
+    task = opened.info.method.build(config, opened.loaded, opened.info.frame, device)
+    task.load_state_dict(opened.task.state_dict())
+    radiance = opened.info.method.family == "radiance"
+    return OpenRun(opened.info, task, task.scene if radiance else opened.loaded, resolved, config, opened.loaded)
 
 
 def apply_render_settings(config: Any, settings: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
