@@ -69,6 +69,10 @@ def _spawned(rank: int, world: int, port: int, method: str, data: str, overrides
     os.environ.update(_worker_env(rank, world, port))
     distributed.init_from_env("cpu")
     torch.save(_train(method, Path(data), overrides, Path(out) / "run"), Path(out) / f"rank{rank}.pt")
+    # leave as the CLI's workers do (a barrier, the group torn down, no interpreter teardown): a
+    # worker that returned into the interpreter's exit was once aborted there in CI ("terminate
+    # called without an active exception", SIGABRT) after its work was saved
+    distributed.shutdown(0)
 
 
 def _two_workers(tmp_path: Path, method: str, data: Path, overrides: dict) -> list[dict[str, torch.Tensor]]:
