@@ -83,10 +83,10 @@ def bench_frames(run_dir: Path, data: Path | None, variants: Sequence[FrameVaria
         report(f"round {round_index + 1}/{repeats}: " + ", ".join(
             f"{variants[v].label} {statistics.median(seconds[v][-len(indices):]):.2f} s" for v in range(len(variants))))
     width, height = (int(d) for d in truth[indices[0]].shape[1::-1])
-    base = statistics.median(seconds[0])
+    first_median = statistics.median(seconds[0])
     rows = [{"label": variant.label, "settings": {**common, **variant.settings},
              "seconds_median": statistics.median(s), "seconds_min": min(s), "seconds": s,
-             "ratio": statistics.median(s) / base, "psnr_mean": float(np.mean(p)), "psnr": p}
+             "ratio": statistics.median(s) / first_median, "psnr_mean": float(np.mean(p)), "psnr": p}
             for variant, s, p in zip(variants, seconds, psnr)]
     return {"run": str(run_dir), "split": split, "views": indices, "width": width, "height": height,
             "repeats": repeats, "variants": rows}

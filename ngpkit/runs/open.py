@@ -62,9 +62,7 @@ def open_run(run_dir: Path, data: Path | None = None, device: str = "cpu", with_
         loaded = read_scene(run_dir)
     if loaded is None and (radiance if with_data is None else with_data):
         loaded = _load_data(info, config, Path(run_dir), data is None)
-    task = info.method.build(config, loaded, info.frame, torch.device(device))
-    task.load_state_dict(state["task"])
-    return OpenRun(info, task, task.scene if radiance else loaded, resolved, config, loaded)
+    return _built(info, config, loaded, torch.device(device), state["task"], resolved)
 
 
 def reopen_with_render_settings(opened: OpenRun, render_settings: dict[str, Any]) -> OpenRun:
@@ -72,10 +70,15 @@ def reopen_with_render_settings(opened: OpenRun, render_settings: dict[str, Any]
     weights, built on the data already loaded (the images are not read or held twice)."""
     config, resolved = apply_render_settings(opened.config, render_settings)
     device = getattr(opened.task, "device", torch.device("cpu"))
-    task = opened.info.method.build(config, opened.loaded, opened.info.frame, device)
-    task.load_state_dict(opened.task.state_dict())
-    radiance = opened.info.method.family == "radiance"
-    return OpenRun(opened.info, task, task.scene if radiance else opened.loaded, resolved, config, opened.loaded)
+    return _built(opened.info, config, opened.loaded, device, opened.task.state_dict(), resolved)
+
+
+def _built(info: RunInfo, config: Any, loaded: Any, device: torch.device, task_state: dict,
+           resolved: dict[str, Any]) -> OpenRun:
+    """The run's task built from `config` on `loaded` with the weights `task_state`."""
+    task = info.method.build(config, loaded, info.frame, device)
+    task.load_state_dict(task_state)
+    return OpenRun(info, task, task.scene if info.method.family == "radiance" else loaded, resolved, config, loaded)
 
 
 def apply_render_settings(config: Any, settings: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
