@@ -392,13 +392,13 @@ def _markdown(r: dict) -> str:
             lines.append(f"| final validation {key} | {_fmt(value)} |")
     lines.append("")
     if r["evaluations"]:
-        lines += ["## Evaluation (`ngp eval`)", "", "| split | views | PSNR | SSIM | LPIPS | date |",
-                  "|---|---|---|---|---|---|"]
+        lines += ["## Evaluation (`ngp eval`)", "", "| split | views | PSNR | SSIM | LPIPS | near weight | date |",
+                  "|---|---|---|---|---|---|---|"]
         for split, ev in r["evaluations"].items():
             m = ev["mean"]
             views = f"{ev['views']}" + (f" (every {ev['every']})" if ev.get("every", 1) > 1 else "")
             lines.append(f"| {ev.get('label', split)} | {views} | {_fmt(m.get('psnr'))} | {_fmt(m.get('ssim'))} | "
-                         f"{_fmt(m.get('lpips'))} | {ev.get('date', 'n/a')} |")
+                         f"{_fmt(m.get('lpips'))} | {_fmt(m.get('near_weight'))} | {ev.get('date', 'n/a')} |")
         lines.append("")
     lines += ["## Evaluation protocol", "", r["protocol"], ""]
     plots = r["plots"]

@@ -54,10 +54,11 @@ def register(subparsers) -> None:
     synth.add_argument("--textured", action="store_true",
                        help="high-frequency texture on every surface and an opaque textured backdrop "
                             "(enough features for structure from motion: `ngp process`)")
-    synth.add_argument("--layout", choices=("object", "forward-facing", "360"), default="object",
+    synth.add_argument("--layout", choices=("object", "forward-facing", "360", "handheld"), default="object",
                        help="camera layout: object (Blender format, cameras around the subject on a transparent "
                             "background; default), forward-facing or 360 (LLFF poses_bounds.npy, opaque images "
-                            "with a far textured sky)")
+                            "with a far textured sky), handheld (instant-ngp transforms.json: a phone's arc "
+                            "close to the subject before a textured wall; --res is the width of portrait images)")
     synth.set_defaults(func=synth_handler)
 
 
@@ -180,5 +181,6 @@ def synth_handler(args: argparse.Namespace) -> int:
 
     path = generate(args.out, res=args.res, views=args.views, seed=args.seed, textured=args.textured,
                     layout=args.layout)
-    print(f"wrote a synthetic {args.layout} scene ({args.views} views, {args.res}x{args.res}) to {path}")
+    height = round(args.res * 16 / 9) if args.layout == "handheld" else args.res
+    print(f"wrote a synthetic {args.layout} scene ({args.views} views, {args.res}x{height}) to {path}")
     return 0

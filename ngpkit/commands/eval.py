@@ -74,11 +74,18 @@ def show(result: dict, with_lpips: bool, asked_lpips: bool) -> None:
     def shown(value, missing: str = "n/a") -> str:
         return missing if value is None else f"{value:.4f}"
 
+    def near(value) -> str:  # the floater report, where the method gives one
+        return "" if value is None else f"  near weight {100 * value:4.1f} %"
+
     for v in result["views"]:
-        print(f"{v['name']:<32} PSNR {v['psnr']:6.2f}  SSIM {shown(v['ssim'])}  LPIPS {shown(v['lpips'])}")
+        print(f"{v['name']:<32} PSNR {v['psnr']:6.2f}  SSIM {shown(v['ssim'])}  LPIPS {shown(v['lpips'])}"
+              f"{near(v.get('near_weight'))}")
     m = result["mean"]
     print(f"mean over {len(result['views'])} views ({result['label']}): PSNR {m['psnr']:.2f}  SSIM {shown(m['ssim'])}  "
-          f"LPIPS {shown(m['lpips'], 'unavailable')}")
+          f"LPIPS {shown(m['lpips'], 'unavailable')}{near(m.get('near_weight'))}")
+    if m.get("near_weight") is not None:
+        print("near weight: the share of the rendered weight closer than a tenth of each view's depth range "
+              "(fog or floaters in front of the camera when it is large)")
     if m["ssim"] is None:
         print("SSIM skipped: its 11x11 window needs views of at least 11 pixels on each side.")
     if not with_lpips and asked_lpips:

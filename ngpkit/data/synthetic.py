@@ -430,14 +430,23 @@ def generate(out: Path, res: int = 64, views: int = 24, seed: int = 0, textured:
 
     textured: the noise-textured scene inside a backdrop (see the module docstring), for tests
     of structure from motion. layout: "object" (Blender format, cameras on a sphere, transparent
-    background), or "forward-facing" / "360" (`ngpkit.data.synthetic_layouts`: LLFF format, opaque
-    images with a far textured sky).
+    background), "forward-facing" / "360" (`ngpkit.data.synthetic_layouts`: LLFF format, opaque
+    images with a far textured sky), or "handheld" (`ngpkit.data.synthetic_handheld`: a phone's
+    arc close to a subject before a wall, instant-ngp format; `res` is the image width).
 
     Everything is written into a temporary sibling directory that is renamed into place at the
     end, so an interrupted run never leaves a partial dataset. Same arguments, same bytes.
     """
     if res < 1:
         raise NgpError(f"synthetic dataset: resolution must be positive, got {res}")
+    if layout == "handheld":
+        from ngpkit.data.synthetic_handheld import write_handheld
+
+        if textured:
+            raise NgpError("synthetic dataset: --textured does not apply to the handheld layout (its wall and room "
+                           "are textured already)")
+        split_views(views, seed)
+        return write_replacing(out, lambda tmp: write_handheld(tmp, res, views, seed))
     if layout != "object":
         from ngpkit.data.synthetic_layouts import LAYOUTS, write_llff_layout
 

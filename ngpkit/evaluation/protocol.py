@@ -23,10 +23,23 @@ PROTOCOL = ("Held-out views (the dataset's val or test split; figures on trainin
             "backbone where its weights are present. Masked pixels (a scene's per-image masks) count in no "
             "figure: PSNR is over the kept pixels, SSIM and LPIPS see the masked pixels filled with the ground "
             "truth. Methods with per-image appearance embeddings render every held-out view with the mean of "
-            "the training images' embeddings (reported as 'appearance'). Validation during training scores a "
+            "the training images' embeddings (reported as 'appearance'); pose corrections learned in training "
+            "(model.pose_refine) apply to training images only, so held-out views are rendered with their "
+            "given poses. 'near_weight' (the floater report) is the share of a view's rendered weight closer "
+            "than a tenth of its depth range (near + 0.1 (far - near), on every 4th pixel of each row and "
+            "column). Validation during training scores a "
             "few views of the same split (PSNR only; under --max-minutes at a downscale that keeps one round "
             "within 5% of the budget, recorded as 'downscale'); `ngp eval` applies the full protocol to a "
             "whole split at full resolution.")
+
+
+def _rendered(task, scene: Scene, index: int) -> dict:
+    """`task.render_view` with the floater report (`near_weight`: the share of the rendered
+    weight closer than a tenth of the view's depth range) where the task gives one."""
+    out = task.render_view(scene, index)
+    share = getattr(task, "near_weight_share", None)
+    out["near_weight"] = share(scene, index, out["opacity"]) if share is not None else None
+    return out
 
 
 def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips: bool = True) -> dict | None:
@@ -39,7 +52,7 @@ def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips
 
     scored = []
     comm = current_comm()
-    for index, out in comm.sharded_map(lambda i: task.render_view(scene, i), views.indices):
+    for index, out in comm.sharded_map(lambda i: _rendered(task, scene, i), views.indices):
         gt = scene.image_float(index)
         name = scene.names[index]
         stem = name.replace("/", "_")
@@ -53,11 +66,12 @@ def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips
         save_comparison(out_dir / f"{stem}_compare.png", gt, out["rgb"], out["depth"], out["opacity"],
                         f"ours, {entry['psnr']:.2f} dB")
         entry["lpips"] = lpips_alex(whole, gt) if with_lpips and min(gt.shape[:2]) >= MIN_SIZE else None
+        entry["near_weight"] = out.get("near_weight")
         scored.append(entry)
     if not comm.is_main:
         return None
     mean = {}
-    for key in ("psnr", "ssim", "lpips"):
+    for key in ("psnr", "ssim", "lpips", "near_weight"):
         vals = [v[key] for v in scored if v[key] is not None]
         mean[key] = float(np.mean(vals)) if vals and len(vals) == len(scored) else None
     return {"split": views.split, "label": views.label, "held_out": views.honest, "mean": mean, "views": scored,

@@ -179,12 +179,15 @@ class ProposalSampler(nn.Module):
 
     def forward(self, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing, n_final: int,
                 generator: torch.Generator | None = None, first_weights: torch.Tensor | None = None,
-                n_samples: tuple[int, ...] | None = None) -> ProposalSamples:
+                n_samples: tuple[int, ...] | None = None, anneal: float = 1.0) -> ProposalSamples:
         """`n_final` samples per ray of rays x = o + t d (t in `spacing`); with `generator` (training)
         the partitions are jittered and the proposal weights keep their gradients. `first_weights`
         (R, n_samples[0]) (inference): the first network's histogram over the uniform partition,
         given instead of evaluated (e.g. shared by neighbouring pixels, `first_histogram`).
-        `n_samples`: each network's samples per ray, if not the trained ones (inference)."""
+        `n_samples`: each network's samples per ray, if not the trained ones (inference). `anneal`
+        in [0, 1]: the next partition follows the histograms raised to this power (nerfacto's
+        annealing: 0 samples uniformly in s, 1 follows the proposals; the interlevel loss sees the
+        histograms themselves)."""
         n_samples = self._counts(n_samples)
         n_rays = origins.shape[0]
         s_edges = _uniform_edges(n_rays, n_samples[0], generator, origins.device)
@@ -196,7 +199,8 @@ class ProposalSampler(nn.Module):
                 weights = _histogram(network, origins, dirs, spacing, s_edges)
             histograms.append((s_edges, weights))
             n_next = n_samples[i + 1] if i + 1 < len(n_samples) else n_final
-            s_edges = _quantile_edges(s_edges, weights.detach(), n_next, self.padding, generator)
+            follow = weights.detach() if anneal >= 1.0 else weights.detach().clamp_min(0.0).pow(anneal)
+            s_edges = _quantile_edges(s_edges, follow, n_next, self.padding, generator)
         return ProposalSamples(spacing.to_t(s_edges), s_edges, histograms)
 
     @torch.no_grad()
@@ -213,6 +217,15 @@ class ProposalSampler(nn.Module):
             raise ValueError(f"ProposalSampler: need >= 2 samples for each of {len(self.networks)} networks, "
                              f"got {tuple(n_samples)}")
         return tuple(n_samples)
+
+
+def anneal_factor(step: int, steps: int, slope: float = 10.0) -> float:
+    """nerfacto's schedule of the proposal annealing exponent: b x / ((b - 1) x + 1) of the
+    fraction x = step / steps of its span (1 from `steps` on, and always with steps = 0)."""
+    if steps <= 0:
+        return 1.0
+    x = min(max(step / steps, 0.0), 1.0)
+    return slope * x / ((slope - 1.0) * x + 1.0)
 
 
 def _histogram(network: ProposalDensity, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing,

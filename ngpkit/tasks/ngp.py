@@ -22,6 +22,7 @@ from torch.profiler import record_function
 
 from ngpkit.cameras import generate_rays, ndc_rays, ray_aabb
 from ngpkit.cameras.rays import ndc_to_distance
+from ngpkit.cameras.refinement import PoseRefinement
 from ngpkit.data.background import render_color, training_colors, training_targets
 from ngpkit.data.normalize import surround_extent
 from ngpkit.data.pixels import PixelSampler
@@ -35,10 +36,11 @@ from ngpkit.metrics import mse_to_psnr
 from ngpkit.ops.mlp import resolve_precision
 from ngpkit.ops.raymarch import PackedSamples
 from ngpkit.render.dense import composite_intervals
+from ngpkit.render.gradient_scaling import near_camera_scale, scale_gradient
 from ngpkit.render.losses import distortion_loss, packed_weights
 from ngpkit.render.packed import SplitField, render_packed, render_rounds, visible_samples_in_rounds
 from ngpkit.samplers.occupancy import OccupancyGrid
-from ngpkit.samplers.proposal import ProposalSampler, ProposalSamples, Spacing, interlevel_loss
+from ngpkit.samplers.proposal import ProposalSampler, ProposalSamples, Spacing, anneal_factor, interlevel_loss
 from ngpkit.tasks.config import budget_decay
 from ngpkit.tasks.ngp_config import PRESETS, SAVED_RUN_DEFAULTS, NgpConfig, NgpModel, NgpOptim, NgpSampler
 from ngpkit.tasks.protocol import RenderOutput, StepOutput
@@ -47,6 +49,9 @@ from ngpkit.tasks.radiance import RadianceTask
 # the method's module (ngpkit.tasks.registry) offers its configuration beside the task
 __all__ = ["PRESETS", "SAVED_RUN_DEFAULTS", "NgpConfig", "NgpModel", "NgpOptim", "NgpSampler", "NgpTask",
            "n_cascades_for", "uses_ndc"]
+
+
+NEAR_GRADIENT_DISTANCE = 1.0  # unbounded scenes' default sampler.near_gradient_distance (the subject cube's side)
 
 
 def uses_ndc(scene: Scene, ndc: bool = False) -> bool:
@@ -87,6 +92,13 @@ class NgpTask(RadianceTask):
             0.0 if scene.kind == "object" else 1e-3)
         # (NDC steps already grow with distance)
         self.ndc = uses_ndc(scene, sampler.ndc)
+        self.near_gradient_distance = sampler.near_gradient_distance if sampler.near_gradient_distance is not None \
+            else (NEAR_GRADIENT_DISTANCE if scene.kind == "unbounded" else 0.0)
+        if self.near_gradient_distance < 0 or (self.ndc and sampler.near_gradient_distance):
+            raise NgpError(f"{scene.root}: sampler.near_gradient_distance must be >= 0 and applies to rays "
+                           "marched in the scene frame (not NDC)")
+        if self.ndc:
+            self.near_gradient_distance = 0.0  # NDC's t is not a distance from the camera
         self.compact = sampler.compact if sampler.compact is not None else scene.kind == "object"
         self.trained_alpha_threshold = 0.0  # what the last training step compacted with (see _march_visible)
         self.cone_angle = sampler.cone_angle if sampler.cone_angle is not None else (
@@ -108,6 +120,11 @@ class NgpTask(RadianceTask):
                               domain_scale=domain_scale, contracted=contracted).to(device)
         self.appearance = AppearanceEmbedding(scene.train_indices(), self.field.appearance_dim).to(device) \
             if self.field.appearance_dim else None  # one vector per training image
+        refine = model.pose_refine if model.pose_refine is not None else False
+        if refine and self.ndc:
+            raise NgpError(f"{scene.root}: model.pose_refine corrects rays in the scene frame, not in NDC "
+                           "(set sampler.ndc=false)")
+        self.pose_refinement = PoseRefinement(scene.train_indices()).to(device) if refine else None
         self.field.set_precision(resolve_precision(model.precision, device))
         use_proposal = sampler.proposal if sampler.proposal is not None else scene.kind != "object"
         self.proposal = ProposalSampler(sampler.proposal_samples, sampler.proposal_n_max,
@@ -149,9 +166,12 @@ class NgpTask(RadianceTask):
         if self.proposal is not None:
             tables += [network.encoding.table for network in self.proposal.networks]
             mlp += [weight for network in self.proposal.networks for weight in network.mlp.parameters()]
+        optim = self.config.optim
         return [{"params": tables, "weight_decay": 0.0},
-                {"params": mlp, "weight_decay": self.config.optim.weight_decay}] + \
-            ([{"params": [self.appearance.codes], "weight_decay": 0.0}] if self.appearance is not None else [])
+                {"params": mlp, "weight_decay": optim.weight_decay}] + \
+            ([{"params": [self.appearance.codes], "weight_decay": 0.0}] if self.appearance is not None else []) + \
+            ([{"params": [self.pose_refinement.delta], "weight_decay": 0.0, "lr_scale": optim.pose_lr / optim.lr}]
+             if self.pose_refinement is not None else [])
 
     def lr_factor(self, step: int, progress: float) -> float:
         optim = self.config.optim
@@ -175,6 +195,7 @@ class NgpTask(RadianceTask):
                 "grid": self.grid.state_dict(), "n_rays": self.n_rays,
                 "alpha_threshold": self.trained_alpha_threshold,
                 **({"appearance": self.appearance.state_dict()} if self.appearance is not None else {}),
+                **({"pose_refinement": self.pose_refinement.state_dict()} if self.pose_refinement is not None else {}),
                 **({"proposal": self.proposal.state_dict()} if self.proposal is not None else {})}
 
     def load_state_dict(self, state: dict) -> None:
@@ -185,6 +206,8 @@ class NgpTask(RadianceTask):
             self.appearance.load_state_dict(state["appearance"])
         if self.proposal is not None:
             self.proposal.load_state_dict(state["proposal"])
+        if self.pose_refinement is not None:
+            self.pose_refinement.load_state_dict(state["pose_refinement"])
         self.grid.load_state_dict(state["grid"])
         self.n_rays = int(state["n_rays"])
         # checkpoints from before the mean clamp compacted with the fixed threshold
@@ -211,11 +234,19 @@ class NgpTask(RadianceTask):
         return self.field(points.to(self.device), dirs.to(self.device), appearance)
 
     def _training_field_fn(self, views: torch.Tensor, samples):
-        """The field for a training batch: each sample sees its ray's image's embedding."""
-        if self.appearance is None:
-            return self._field_fn
-        codes = self.appearance.for_samples(views, samples.ray_indices)
-        return lambda points, dirs: self._field_fn(points, dirs, codes)
+        """The field for a training batch: each sample sees its ray's image's embedding, and with
+        `near_gradient_distance` its outputs' gradients are scaled by min(1, (t / d)^2)
+        (`ngpkit.render.gradient_scaling`: fewer floaters in front of the training cameras)."""
+        codes = self.appearance.for_samples(views, samples.ray_indices) if self.appearance is not None else None
+        if not self.near_gradient_distance:
+            return self._field_fn if codes is None else (lambda points, dirs: self._field_fn(points, dirs, codes))
+        scale = near_camera_scale(samples.t_mids.to(self.device), self.near_gradient_distance)
+
+        def field_fn(points, dirs):
+            sigma, rgb = self._field_fn(points, dirs, codes)
+            return scale_gradient(sigma.reshape(-1), scale), scale_gradient(rgb, scale)
+
+        return field_fn
 
     def _density_fn(self, points: torch.Tensor) -> torch.Tensor:
         return self.field.density(points.to(self.device)).float().cpu()
@@ -299,12 +330,23 @@ class NgpTask(RadianceTask):
             return sampler.render_grid_threshold
         return 0.05 if self.compact else sampler.grid_threshold
 
+    @property
+    def cut_options(self) -> dict | None:
+        return None if self.ndc else {"cut_at_far": True}  # NDC's t is no distance
+
     @torch.no_grad()
-    def render_rays(self, origins, dirs, near, far, first_weights: torch.Tensor | None = None) -> RenderOutput:
+    def render_rays(self, origins, dirs, near, far, first_weights: torch.Tensor | None = None,
+                    cut_at_far: bool = False) -> RenderOutput:
         """Inference: march in rounds and retire rays whose transmittance fell below 1e-4; with
-        proposal networks, `first_weights` gives the first network's histograms (`render_camera`)."""
+        proposal networks, `first_weights` gives the first network's histograms (`render_camera`).
+        Rays end where they leave the grid's box, or with `cut_at_far` at `far` if that is sooner
+        (in the scene frame; the floater report, `near_weight_share`)."""
         world_o, world_d = origins.cpu(), dirs.cpu()
         origins, dirs, t_near, t_far, view_dirs = self._marched_rays(world_o, world_d, torch.as_tensor(near).cpu())
+        if cut_at_far:
+            if self.ndc:
+                raise NgpError("render_rays: cut_at_far is for rays marched in the scene frame, not NDC")
+            t_far = torch.maximum(torch.minimum(t_far, torch.as_tensor(far).cpu().to(t_far)), t_near)
         background = torch.tensor(render_color(self.scene.background))
         if self.proposal is not None:
             out = self._render_proposed(origins, dirs, t_near, t_far, view_dirs, background, first_weights)
@@ -349,15 +391,17 @@ class NgpTask(RadianceTask):
         return RenderOutput(rgb=out["rgb"].cpu(), depth=out["depth"].cpu(), opacity=out["opacity"].cpu())
 
     def _proposed(self, origins, dirs, t_near, t_far, generator: torch.Generator | None = None,
-                  first_weights: torch.Tensor | None = None) -> ProposalSamples:
+                  first_weights: torch.Tensor | None = None, step: int | None = None) -> ProposalSamples:
         """The proposal networks' samples of marched rays: given a generator (training) jittered,
         with gradients, at the trained counts; else at `render_samples`. `first_weights`: the first
-        network's histograms, given."""
+        network's histograms, given; `step` (training): the step, for the proposals' annealing
+        (`sampler.proposal_anneal_steps`)."""
         device, sampler = self.device, self.config.sampler
+        anneal = anneal_factor(step, sampler.proposal_anneal_steps) if step is not None else 1.0
         proposal_samples, samples_per_ray = (sampler.proposal_samples, sampler.samples_per_ray) \
             if generator is not None else self.render_samples
         return self.proposal(origins.to(device), dirs.to(device), self._spacing(t_near, t_far), samples_per_ray,
-                             generator, first_weights, proposal_samples)
+                             generator, first_weights, proposal_samples, anneal)
 
     @property
     def render_samples(self) -> tuple[tuple[int, ...], int]:
@@ -496,10 +540,15 @@ class NgpTask(RadianceTask):
             part = self.comm.shard(n_global)
             batch, jitter, target, bg = shard_dataclass(batch, part), jitter[part], target[part], bg[part]
         origins, dirs, t_near, t_far, view_dirs = self._marched_rays(batch.origins, batch.directions, batch.near)
+        render_o, render_d = origins, dirs  # what the differentiable pass renders from
+        if self.pose_refinement is not None:  # corrected rays; the samplers see them without gradients
+            render_o, render_d = self.pose_refinement(batch.view, origins.to(self.device), dirs.to(self.device))
+            origins, dirs = render_o.detach().cpu(), render_d.detach().cpu()
+            _, _, t_near, t_far, _ = self._marched_rays(origins, dirs, batch.near)
         proposed = None
         if self.proposal is not None:
             with record_function("proposal"):
-                proposed = self._proposed(origins, dirs, t_near, t_far, generator)
+                proposed = self._proposed(origins, dirs, t_near, t_far, generator, step=step)
             samples, marched = proposed.samples, sum(sampler.proposal_samples) * origins.shape[0]
         elif self.compact:
             samples, marched = self._march_visible(step, origins, dirs, jitter, t_near, t_far)
@@ -509,8 +558,8 @@ class NgpTask(RadianceTask):
             marched = samples.n_samples
         with record_function("render"):
             packed = samples.to(self.device)
-            out = render_packed(self._training_field_fn(batch.view, samples), origins.to(self.device), dirs.to(self.device),
-                                packed, background=bg,
+            out = render_packed(self._training_field_fn(batch.view, samples), render_o.to(self.device),
+                                render_d.to(self.device), packed, background=bg,
                                 view_dirs=None if view_dirs is None else view_dirs.to(self.device))
         with record_function("loss"):
             mse_loss = torch.mean((out.rgb - target) ** 2)
@@ -526,6 +575,9 @@ class NgpTask(RadianceTask):
             if proposed is not None:
                 weights = out.weights.reshape(origins.shape[0], sampler.samples_per_ray)
                 loss = loss + sampler.proposal_loss * interlevel_loss(proposed.s_edges, weights, proposed.histograms)
+            if self.pose_refinement is not None:
+                loss = loss + self.pose_refinement.penalty(self.config.optim.pose_rotation_l2,
+                                                           self.config.optim.pose_translation_l2)
         n_samples = samples.n_samples
         # Adapt the ray count toward the target sample count (the paper's batch-size rule), over all workers.
         total = self.comm.sum([n_samples], "summing sample counts")[0] if self.comm.distributed else n_samples

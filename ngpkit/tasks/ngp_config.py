@@ -39,6 +39,10 @@ class NgpModel:
     views use the mean of the training embeddings."""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """MLP matrix products; auto: bf16 where the CPU has AMX (lego 10 min: 30.08 dB vs 29.66 fp32), else fp32."""
+    pose_refine: bool | None = None
+    """Learn a per-training-image SE(3) correction of the camera poses (nerfacto's camera
+    optimiser; `ngpkit.cameras.refinement`) with its own learning rate (`optim.pose_lr`); held-out
+    views are rendered with their given poses. None: off."""
     contraction: bool = False
     """Unbounded scenes: encode points through mip-NeRF 360's contraction of space (L-infinity
     norm, `ngpkit.fields.ngp.contract`; the subject's cube fills the middle half of the encoding)
@@ -122,6 +126,10 @@ class NgpSampler:
     diagonal), where the proposals let each view explain itself with floaters in front of it (a
     1920x1080 capture, 2 minutes at 1/4 resolution: 12.27 dB from that near bound, 22.86 from 0.2,
     15.50 with the occupancy grid)."""
+    proposal_anneal_steps: int = 0
+    """With proposal: over the first this many steps, the samples follow the proposal histograms
+    raised to a power rising from 0 (uniform in the ray coordinate) to 1 (nerfacto's annealing,
+    slope 10; `ngpkit.samplers.proposal.anneal_factor`). 0: no annealing."""
     proposal_loss: float = 1.0
     """With proposal: weight of the interlevel loss that trains the proposal networks."""
     render_proposal_stride: int = 4
@@ -136,6 +144,13 @@ class NgpSampler:
     """With proposal, rendering: the radiance field's samples per ray; None: samples_per_ray. A
     10-minute fern model's test views with (64, 32) / 32, (48, 24) / 24, (32, 16) / 16: 26.59 /
     26.48 / 26.02 dB in 1 / 0.77 / 0.52 of the frame time (docs/design.md)."""
+    near_gradient_distance: float | None = None
+    """Training: scale the gradient of the field's density and colour at each sample by
+    min(1, (t / this)^2), t its distance from the camera, in units of the subject's cube ("Floaters
+    No More"; `ngpkit.render.gradient_scaling`): space right in front of a camera is seen by that
+    camera's rays alone, many of them, and without this it takes floaters that fit that view only.
+    0: off; None: 1 for unbounded scenes (cameras among the content: the fox, 2 minutes, 24.4 dB on
+    held-out views at 1/4 resolution against 14.6 without), 0 for objects and forward-facing scenes."""
     distortion: float | None = None
     """Weight of mip-NeRF 360's distortion loss on the training weights (`ngpkit.render.losses`),
     which clears semi-transparent fog; None: 1e-3 for real captures (forward-facing, unbounded), 0 for objects."""
@@ -153,6 +168,12 @@ class NgpOptim(Optim):
     """Steps between decays."""
     decay_factor: float = 0.33
     """Learning-rate factor per decay."""
+    pose_lr: float = 1e-3
+    """Learning rate of the pose corrections (`model.pose_refine`), scheduled as the others."""
+    pose_rotation_l2: float = 1e-3
+    """Loss weight of the corrections' mean squared rotation (radians^2)."""
+    pose_translation_l2: float = 1e-2
+    """Loss weight of the corrections' mean squared translation (scene units^2)."""
     budget_decay_start: float = 0.5
     """Under a time budget (--max-minutes), where the step schedule above cannot see the end, the
     learning rate also decays exponentially from this fraction of the budget ..."""

@@ -87,6 +87,41 @@ class RadianceTask:
         return self.render_rays(o.to(self.device), d.to(self.device), n.to(self.device), f.to(self.device),
                                 **render_options)
 
+    # the floater report of `ngp eval`: weight in the first tenth of each view's depth range
+    NEAR_FRACTION = 0.1
+    NEAR_STRIDE = 4  # every 4th pixel of each row and column (1/16 of a frame's rays)
+
+    @torch.no_grad()
+    def near_weight_share(self, scene: Scene, index: int, opacity: np.ndarray) -> float | None:
+        """The share of view `index`'s rendered weight that lies closer than a tenth of its depth
+        range, near + 0.1 (far - near) with the view's bounds: fog and floaters in front of the
+        camera as a number. The rays of every NEAR_STRIDE-th pixel are rendered again, cut at that
+        distance (`render_rays` honouring its far bound: every weight before the cut is the same as
+        in the whole ray), and their opacity is divided by the whole render's `opacity` (H, W) at
+        the same pixels; 0 for a view that renders empty, None where the renderer cannot cut its
+        rays (`cut_options`)."""
+        if self.cut_options is None:
+            return None
+        cameras = scene.cameras
+        near, far = float(scene.near[index]), float(scene.far[index])
+        cut = near + self.NEAR_FRACTION * (far - near)
+        stride = self.NEAR_STRIDE
+        ys, xs = torch.arange(0, opacity.shape[0], stride), torch.arange(0, opacity.shape[1], stride)
+        px, py = (xs.float() + 0.5).repeat(len(ys)), (ys.float() + 0.5).repeat_interleave(len(xs))
+        cut_opacity = []
+        for start in range(0, px.numel(), self.chunk):
+            sl = slice(start, start + self.chunk)
+            cut_opacity.append(self.render_pixels(cameras, index, px[sl], py[sl], near, cut, **self.cut_options)
+                               .opacity.float().cpu())
+        whole = float(opacity[::stride, ::stride].astype(np.float64).sum())
+        return float(torch.cat(cut_opacity).double().sum()) / whole if whole > 0 else 0.0
+
+    @property
+    def cut_options(self) -> dict | None:
+        """What `render_rays` needs to stop its rays at their `far` argument (nothing: the default
+        renderers use it as the end of the ray; None: it cannot)."""
+        return {}
+
     def render_view(self, scene: Scene, index: int) -> dict[str, np.ndarray]:
         """Render view `index` of `scene` (method frame) with its own camera and bounds."""
         return self.render_camera(scene.cameras, index, float(scene.near[index]), float(scene.far[index]))
