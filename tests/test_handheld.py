@@ -142,3 +142,14 @@ def test_eval_reports_the_near_weight_per_view(handheld, tmp_path, capsys):
     assert len(shares) == 2 and all(0.0 <= s <= 1.0 + 1e-6 for s in shares)
     assert result["mean"]["near_weight"] == pytest.approx(float(np.mean(shares)))
     assert "near_weight" in result["protocol"] and "| near weight |" in (run / "report.md").read_text()
+
+
+def test_rays_start_part_of_the_way_to_the_subject_cube(handheld):
+    task = build_task("ngp", handheld, proposal_near_fraction=0.5, proposal_min_near=0.2, **TINY)[0]
+    origins = torch.tensor([[0.5, -1.5, 0.5], [0.5, 0.4, 0.5], [2.5, -1.5, 0.5]])  # 1.5 before, inside, 2.5 away
+    t_near, t_far = torch.zeros(3), torch.full((3,), 4.0)
+    spacing = task._spacing(t_near, t_far, origins)
+    expected = torch.tensor([0.75, 0.2, 0.5 * math.hypot(1.5, 1.5)])
+    torch.testing.assert_close(spacing.t_near, expected)
+    task.config.sampler.proposal_near_fraction = 0.0
+    torch.testing.assert_close(task._spacing(t_near, t_far, origins).t_near, torch.full((3,), 0.2))

@@ -16,6 +16,7 @@ from ngpkit.samplers.proposal import (
     Spacing,
     _outer_bound,
     _quantile_edges,
+    anneal_factor,
     dense_weights,
     interlevel_loss,
     packed_from_edges,
@@ -161,3 +162,33 @@ def test_sampler_learns_to_concentrate_on_a_surface():
         optimizer.step()
     after = slab_fraction()
     assert before < 0.2 and after > 0.5, (before, after)
+
+
+def test_anneal_factor_is_nerfactos_schedule():
+    assert anneal_factor(0, 1000) == 0.0 and anneal_factor(1000, 1000) == 1.0 and anneal_factor(5000, 1000) == 1.0
+    x = 0.1
+    assert anneal_factor(100, 1000) == pytest.approx(10 * x / (9 * x + 1))
+    assert anneal_factor(0, 0) == 1.0  # no annealing
+
+
+def test_annealed_sampling_starts_uniform_and_ends_at_the_proposals():
+    """With anneal 0 the final partition is uniform in s whatever the proposals say; with 1 it is
+    the proposals' quantiles; the histograms handed to the interlevel loss are the same either way."""
+    torch.manual_seed(0)
+    sampler = ProposalSampler((16, 8), (32, 64), n_levels=2, log2_T=10, hidden=8)
+    with torch.no_grad():  # proposals with structure: random tables of a large scale
+        for network in sampler.networks:
+            network.encoding.table.normal_(0.0, 3.0, generator=torch.Generator().manual_seed(1))
+    g = torch.Generator().manual_seed(5)
+    origins = torch.rand(6, 3, generator=g) * 0.2 + 0.4
+    dirs = torch.nn.functional.normalize(torch.randn(6, 3, generator=g), dim=-1)
+    spacing = Spacing("linear", torch.full((6,), 0.05), torch.full((6,), 0.5))
+    with torch.no_grad():
+        flat = sampler(origins, dirs, spacing, 12, anneal=0.0)
+        followed = sampler(origins, dirs, spacing, 12, anneal=1.0)
+        default = sampler(origins, dirs, spacing, 12)
+    uniform = torch.linspace(0.0, 1.0, 13, dtype=flat.s_edges.dtype).expand(6, 13)
+    torch.testing.assert_close(flat.s_edges, uniform, rtol=0, atol=1e-6)
+    assert not torch.allclose(followed.s_edges, uniform, atol=1e-3)
+    assert torch.equal(followed.s_edges, default.s_edges)
+    torch.testing.assert_close(flat.histograms[0][1], followed.histograms[0][1])

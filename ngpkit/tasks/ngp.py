@@ -400,7 +400,7 @@ class NgpTask(RadianceTask):
         anneal = anneal_factor(step, sampler.proposal_anneal_steps) if step is not None else 1.0
         proposal_samples, samples_per_ray = (sampler.proposal_samples, sampler.samples_per_ray) \
             if generator is not None else self.render_samples
-        return self.proposal(origins.to(device), dirs.to(device), self._spacing(t_near, t_far), samples_per_ray,
+        return self.proposal(origins.to(device), dirs.to(device), self._spacing(t_near, t_far, origins), samples_per_ray,
                              generator, first_weights, proposal_samples, anneal)
 
     @property
@@ -411,10 +411,17 @@ class NgpTask(RadianceTask):
         return (tuple(sampler.render_proposal_samples or sampler.proposal_samples),
                 sampler.render_samples_per_ray or sampler.samples_per_ray)
 
-    def _spacing(self, t_near: torch.Tensor, t_far: torch.Tensor) -> Spacing:
-        """The proposal partition of marched rays, from at least `proposal_min_near` for unbounded scenes."""
+    def _spacing(self, t_near: torch.Tensor, t_far: torch.Tensor, origins: torch.Tensor) -> Spacing:
+        """The proposal partition of marched rays; for unbounded scenes from at least
+        `proposal_min_near`, and `proposal_near_fraction` of the way from each ray's origin to the
+        subject's cube (the unit cube)."""
         if self.scene.kind == "unbounded":
-            t_near = torch.minimum(t_near.clamp_min(self.config.sampler.proposal_min_near), t_far)
+            sampler = self.config.sampler
+            near = torch.full_like(t_near, sampler.proposal_min_near)
+            if sampler.proposal_near_fraction:
+                outside = ((origins.to(t_near) - 0.5).abs() - 0.5).clamp_min(0.0)  # per axis, beyond the cube
+                near = torch.maximum(near, sampler.proposal_near_fraction * outside.norm(dim=-1))
+            t_near = torch.minimum(torch.maximum(t_near, near), t_far)
         return Spacing(self.spacing, t_near.to(self.device), torch.maximum(t_far, t_near).to(self.device))
 
     @torch.no_grad()
@@ -449,7 +456,7 @@ class NgpTask(RadianceTask):
             o, d = generate_rays(cameras, index, px[sl], py[sl], normalize=self.normalize_dirs)
             o, d, t_near, t_far, _ = self._marched_rays(o, d, torch.full((o.shape[0],), float(near)))
             weights.append(self.proposal.first_histogram(o.to(self.device), d.to(self.device),
-                                                         self._spacing(t_near, t_far), self.render_samples[0]))
+                                                         self._spacing(t_near, t_far, o), self.render_samples[0]))
         return torch.cat(weights).view(len(ys), len(xs), -1), ys, xs
 
     def _render_shared_pixels(self, shared: tuple[torch.Tensor, torch.Tensor, torch.Tensor], cameras, index: int,

@@ -130,6 +130,12 @@ class NgpSampler:
     """With proposal: over the first this many steps, the samples follow the proposal histograms
     raised to a power rising from 0 (uniform in the ray coordinate) to 1 (nerfacto's annealing,
     slope 10; `ngpkit.samplers.proposal.anneal_factor`). 0: no annealing."""
+    proposal_near_fraction: float = 0.5
+    """With proposal, unbounded scenes: rays also start at least this fraction of the way from
+    the camera to the subject's cube (the region of interest, the unit cube): a handheld capture
+    looks at its subject across empty air, and the space right in front of each camera, seen by
+    that camera alone, is where floaters grow (the fox, 2 minutes: 26.1 dB on held-out views at
+    1/4 resolution with 0.5, 24.4 without, both with the near-camera gradient scaling). 0: off."""
     proposal_loss: float = 1.0
     """With proposal: weight of the interlevel loss that trains the proposal networks."""
     render_proposal_stride: int = 4
@@ -203,5 +209,8 @@ PRESETS: dict[str, dict] = {
 }
 
 
-# runs saved before proposal sampling existed marched the occupancy grid
-SAVED_RUN_DEFAULTS = {"sampler.proposal": False}
+# runs saved before these fields existed were trained (and render) as they were: before proposal
+# sampling the occupancy grid marched; before the handheld-capture defaults nothing scaled
+# near-camera gradients or moved the rays' start towards the subject
+SAVED_RUN_DEFAULTS = {"sampler.proposal": False, "sampler.near_gradient_distance": 0.0,
+                      "sampler.proposal_near_fraction": 0.0}

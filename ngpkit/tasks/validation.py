@@ -195,6 +195,7 @@ RULES: dict[str, Rule] = {
     "proposal_loss": at_least(0),
     "proposal_anneal_steps": at_least(0),
     "proposal_min_near": at_least(0),
+    "proposal_near_fraction": between(0, 1, open_high=True),
     "render_proposal_stride": at_least(1),
     "render_proposal_samples": at_least(2, each=True, min_len=1),
     "render_samples_per_ray": at_least(1),
