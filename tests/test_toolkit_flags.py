@@ -161,7 +161,7 @@ def test_json_means_json_on_stdout(tmp_path, capsys):
     assert main(["eval", str(run), "--no-lpips", "--json"]) == 0
     out = capsys.readouterr()
     result = json.loads(out.out)  # nothing but the JSON on stdout
-    assert result["split"] == "test" and set(result["mean"]) == {"psnr", "ssim", "lpips"}
+    assert result["split"] == "test" and set(result["mean"]) == {"psnr", "ssim", "lpips", "near_weight"}
     assert "mean over 1 views (test)" in out.err  # the text went to stderr
     assert main(["runs", str(tmp_path), "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)

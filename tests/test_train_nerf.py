@@ -250,13 +250,14 @@ def test_presets_and_fewer_images(scene_dir):
 def test_eval_json_schema_and_values(trained_run, tmp_path):
     assert ngp(["eval", str(trained_run), "--split", "test"]) == 0
     result = json.loads((trained_run / "eval_test" / "metrics.json").read_text())
-    assert set(result["mean"]) == {"psnr", "ssim", "lpips"}
+    assert set(result["mean"]) == {"psnr", "ssim", "lpips", "near_weight"}
+    assert 0.0 <= result["mean"]["near_weight"] <= 1.0  # NeRF's rays end at their far bound: it cuts them there
     opened = open_run(trained_run)
     scene = opened.scene
     test = scene.splits["test"]
     assert [v["name"] for v in result["views"]] == [scene.names[i] for i in test]
     for view, index in zip(result["views"], test):
-        assert set(view) == {"name", "psnr", "ssim", "lpips"}
+        assert set(view) == {"name", "psnr", "ssim", "lpips", "near_weight"}
         stem = view["name"].replace("/", "_")
         render = np.asarray(Image.open(trained_run / "eval_test" / f"{stem}.png"), np.float32) / 255
         gt = np.asarray(Image.open(trained_run / "eval_test" / f"{stem}_gt.png"), np.float32) / 255
