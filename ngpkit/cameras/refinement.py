@@ -38,17 +38,24 @@ def so3_exp(w: torch.Tensor) -> torch.Tensor:
     return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
 
 
+def view_rows(train_views: torch.Tensor) -> torch.Tensor:
+    """The row of each scene view among `train_views` (-1 for views that are not among them), for
+    tables of one learned entry per training image."""
+    train_views = torch.as_tensor(train_views, dtype=torch.int64).reshape(-1)
+    rows = torch.full((int(train_views.max()) + 1 if train_views.numel() else 0,), -1, dtype=torch.int64)
+    rows[train_views] = torch.arange(train_views.numel())
+    return rows
+
+
 class PoseRefinement(nn.Module):
     """One (rotation vector, translation) per training image; `train_views` maps scene view
     indices to rows (every other view keeps its given pose)."""
 
     def __init__(self, train_views: torch.Tensor):
         super().__init__()
-        train_views = torch.as_tensor(train_views, dtype=torch.int64).reshape(-1)
-        rows = torch.full((int(train_views.max()) + 1 if train_views.numel() else 0,), -1, dtype=torch.int64)
-        rows[train_views] = torch.arange(train_views.numel())
+        rows = view_rows(train_views)
         self.register_buffer("rows", rows, persistent=False)
-        self.delta = nn.Parameter(torch.zeros(train_views.numel(), 6))  # (w, u) per training image
+        self.delta = nn.Parameter(torch.zeros(int((rows >= 0).sum()), 6))  # (w, u) per training image
 
     def rows_of(self, views: torch.Tensor) -> torch.Tensor:
         """Rows of scene views `views`; -1 for views that are not training images."""
@@ -73,15 +80,6 @@ class PoseRefinement(nn.Module):
         poses, so that the corrections do not drift with the scene)."""
         return rotation_l2 * self.delta[:, :3].square().sum(-1).mean() + \
             translation_l2 * self.delta[:, 3:].square().sum(-1).mean()
-
-    def pose_matrices(self) -> torch.Tensor:
-        """(n, 4, 4) the corrections as matrices acting on world points about each camera's centre:
-        rotation exp([w]x), translation u (for reports and exports)."""
-        with torch.no_grad():
-            out = torch.eye(4, dtype=self.delta.dtype).repeat(len(self.delta), 1, 1)
-            out[:, :3, :3] = so3_exp(self.delta[:, :3])
-            out[:, :3, 3] = self.delta[:, 3:]
-        return out
 
     def magnitudes(self) -> tuple[float, float]:
         """(mean rotation in degrees, mean translation) of the corrections."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ngpkit.cameras.refinement import view_rows
 from ngpkit.errors import NgpError
 
 HELD_OUT = "mean of the training images' appearance embeddings"
@@ -24,11 +25,9 @@ class AppearanceEmbedding(nn.Module):
     def __init__(self, train_views: torch.Tensor, dim: int):
         super().__init__()
         self.dim = int(dim)
-        train_views = torch.as_tensor(train_views, dtype=torch.int64).reshape(-1)
-        rows = torch.full((int(train_views.max()) + 1 if train_views.numel() else 0,), -1, dtype=torch.int64)
-        rows[train_views] = torch.arange(train_views.numel())
+        rows = view_rows(train_views)
         self.register_buffer("rows", rows, persistent=False)
-        self.codes = nn.Parameter(torch.zeros(train_views.numel(), self.dim))
+        self.codes = nn.Parameter(torch.zeros(int((rows >= 0).sum()), self.dim))
 
     def for_samples(self, views: torch.Tensor, ray_indices: torch.Tensor) -> torch.Tensor:
         """(n_samples, dim): each sample's ray's image's vector. A one-hot product rather than a
