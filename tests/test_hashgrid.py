@@ -143,7 +143,8 @@ def test_native_matches_reference(native, dim, n_features, log2_T, kind):
     generator = torch.Generator().manual_seed(dim * 100 + n_features * 10 + log2_T)
     n_max = 64 if kind == "dense" and dim == 3 else 256
     meta = HashGridMeta.create(dim, 8, n_features, log2_T, 4, n_max, kind)
-    # More points than the native backward's chunk (16384) in the first case, and not a multiple of its blocks.
+    # More points than the native kernels' chunks (backward 16384, forward 32768) in the first case, and not a
+    # multiple of their blocks.
     x = _test_points(meta, 40011 if (dim, n_features, kind) == (3, 2, "hash") else 3001, generator)
     table = torch.randn(meta.total_entries, n_features, generator=generator)
     grad_out = torch.randn(x.shape[0], meta.output_dim, generator=generator)

@@ -4,6 +4,7 @@
 //
 // Points are processed in blocks of kBlock: a vectorisable pass computes the 2^d corner rows and
 // weights of a block for one level, then a second pass gathers (forward) or scatters (backward).
+// The forward pass walks the points in chunks, level by level within each chunk (see forward_impl).
 // Rows of hashed levels (random access into megabytes) are prefetched: in the forward pass all
 // rows of a block right before its gather, in the backward pass the next block's during a scatter.
 // The table backward gives each thread whole levels, so no two threads write the same rows and no
@@ -26,6 +27,7 @@ namespace {
 
 constexpr int kBlock = 64;         // points per corner pass
 constexpr int64_t kChunk = 16384;  // points per backward chunk (one barrier each)
+constexpr int64_t kForwardChunk = 32768;  // points per level-major forward pass (its output: 4 MiB at L F = 32)
 constexpr uint32_t kPrime1 = 2654435761u;
 constexpr uint32_t kPrime2 = 805459861u;
 
@@ -234,20 +236,27 @@ void forward_impl(const T* x, const T* table, T* out, int64_t n, int F_rt, const
   const int F = FC > 0 ? FC : F_rt;
   const int L = static_cast<int>(levels.size());
   const int64_t LF = int64_t(L) * F;
-  const int64_t n_blocks = (n + kBlock - 1) / kBlock;
 #pragma omp parallel num_threads(threads)
   {
     Block<T, D> b;
-#pragma omp for schedule(static)
-    for (int64_t blk = 0; blk < n_blocks; ++blk) {
-      const int64_t n0 = blk * kBlock;
-      const int count = static_cast<int>(std::min<int64_t>(kBlock, n - n0));
+    // Level-major within chunks: all points of a chunk read one level's table before the next
+    // level's, so the working set is one level's rows (4 MiB at T = 2^19, F = 2), which stays in
+    // the last-level cache, instead of every level's at once (64 MiB for 16 levels), which does
+    // not. Levels write disjoint columns, so no barrier is needed between them.
+    for (int64_t c0 = 0; c0 < n; c0 += kForwardChunk) {
+      const int64_t c1 = std::min(n, c0 + kForwardChunk);
+      const int64_t n_blocks = (c1 - c0 + kBlock - 1) / kBlock;
       for (int l = 0; l < L; ++l) {
         const Level& lv = levels[l];
-        corners<T, D, false>(x, n0, count, lv, b);
         const T* tab = table + lv.offset * F;
-        if (!lv.dense) prefetch_rows(tab, F, count, b);
-        gather_block<T, D, FC>(tab, out + n0 * LF + int64_t(l) * F, LF, F, count, b);
+#pragma omp for schedule(static) nowait
+        for (int64_t blk = 0; blk < n_blocks; ++blk) {
+          const int64_t n0 = c0 + blk * kBlock;
+          const int count = static_cast<int>(std::min<int64_t>(kBlock, c1 - n0));
+          corners<T, D, false>(x, n0, count, lv, b);
+          if (!lv.dense) prefetch_rows(tab, F, count, b);
+          gather_block<T, D, FC>(tab, out + n0 * LF + int64_t(l) * F, LF, F, count, b);
+        }
       }
     }
   }
