@@ -8,7 +8,7 @@ import math
 import torch
 
 from ngpkit.ops.composite import composite_torch, packed_info_from_indices, transmittance
-from ngpkit.ops.raymarch import PackedSamples
+from ngpkit.ops.packed_samples import PackedSamples
 from ngpkit.render.packed import SplitField, render_packed, render_rounds, visible_samples, visible_samples_in_rounds
 from ngpkit.samplers import OccupancyGrid
 

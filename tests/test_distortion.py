@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from ngpkit.ops.composite import packed_info_from_indices
-from ngpkit.render.losses import distortion_loss, packed_weights
+from ngpkit.render.losses import distortion_loss
+from ngpkit.volume import packed_weights
 
 
 def brute_force(weights, t0, t1, ray_indices, n_rays):

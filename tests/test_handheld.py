@@ -18,6 +18,7 @@ from ngpkit.data import load_scene
 from ngpkit.data.synthetic import generate
 from ngpkit.errors import NgpError
 from ngpkit.runio import load_checkpoint
+from ngpkit.tasks.ngp_rays import MarchedRays
 from ngpkit.tasks.protocol import RenderOutput
 from ngpkit.tasks.radiance import RadianceTask
 
@@ -148,8 +149,8 @@ def test_rays_start_part_of_the_way_to_the_subject_cube(handheld):
     task = build_task("ngp", handheld, proposal_near_fraction=0.5, proposal_min_near=0.2, **TINY)[0]
     origins = torch.tensor([[0.5, -1.5, 0.5], [0.5, 0.4, 0.5], [2.5, -1.5, 0.5]])  # 1.5 before, inside, 2.5 away
     t_near, t_far = torch.zeros(3), torch.full((3,), 4.0)
-    spacing = task._spacing(t_near, t_far, origins)
+    spacing = task.sampling.spacing_of(MarchedRays(origins, origins, t_near, t_far))
     expected = torch.tensor([0.75, 0.2, 0.5 * math.hypot(1.5, 1.5)])
     torch.testing.assert_close(spacing.t_near, expected)
     task.config.sampler.proposal_near_fraction = 0.0
-    torch.testing.assert_close(task._spacing(t_near, t_far, origins).t_near, torch.full((3,), 0.2))
+    torch.testing.assert_close(task.sampling.spacing_of(MarchedRays(origins, origins, t_near, t_far)).t_near, torch.full((3,), 0.2))

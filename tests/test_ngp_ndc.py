@@ -34,19 +34,19 @@ def ndc_config() -> NgpConfig:
 
 def test_marched_points_are_the_ndc_images_of_the_world_points():
     task = NgpTask(forward_scene(), ndc_config(), torch.device("cpu"))
-    assert task.ndc and task.grid.meta.n_cascades == 1 and task.cone_angle == 0.0
+    assert task.ndc and task.n_cascades == 1 and task.sampling.cone_angle == 0.0
     g = torch.Generator().manual_seed(0)
     origins = torch.randn(64, 3, generator=g) * 0.1
     dirs = torch.nn.functional.normalize(torch.randn(64, 3, generator=g) * 0.3 + torch.tensor([0.0, 0.0, -1.0]), dim=-1)
-    o, d, t_near, t_far, view_dirs = task._marched_rays(origins, dirs)
+    o, d, t_near, t_far, view_dirs = task.rays.march(origins, dirs)
     assert torch.equal(view_dirs, dirs)
     torch.testing.assert_close(d.norm(dim=-1), torch.ones(64))
     distance = torch.rand(64, generator=g) * 20 + 1.5  # world points beyond the near plane (z < -1)
     world = origins + distance[:, None] * dirs
-    grid, seen = task._grid_points(world)
+    grid, seen = task.rays.grid_points(world)
     assert bool(seen.all())
     # the same point on the marched ray: its NDC parameter from the world distance
-    length = task._ndc_length(origins, dirs)
+    length = task.rays.length(origins, dirs)
     t_n = -(1.0 + origins[:, 2]) / dirs[:, 2]
     oz = origins[:, 2] + t_n * dirs[:, 2]
     t_ndc = 1.0 - oz / (oz + (distance - t_n) * dirs[:, 2])  # inverse of ndc_to_distance
@@ -68,7 +68,7 @@ def test_a_wall_renders_at_its_world_distance():
         rgb = (dirs * 0.5 + 0.5).clamp(0, 1)  # the colour shows which directions the field saw
         return density(points), rgb
 
-    task._field_fn, task._density_fn = field, density
+    task._field_fn = field
     task._geometry_fn = lambda points: (density(points), torch.zeros(points.shape[0], 1))
     task._color_fn = lambda features, dirs: (dirs * 0.5 + 0.5).clamp(0, 1)
     origins = torch.tensor([[0.0, 0.0, 0.0], [0.05, -0.02, 0.0]])
@@ -94,9 +94,9 @@ def test_every_training_view_lies_inside_the_ndc_cube():
 
     scene = forward_scene(n=3)
     task = NgpTask(scene, ndc_config(), torch.device("cpu"))
-    assert task.ndc_extent[0] > task.ndc_extent[1] >= 1.0  # the cameras lie along x: x' widens
+    assert task.rays.extent[0] > task.rays.extent[1] >= 1.0  # the cameras lie along x: x' widens
     for view in range(3):
         origins, dirs = (a.reshape(-1, 3) for a in all_pixel_rays(scene.cameras, view))
-        o, d = task._ndc_cube_rays(origins, dirs)
+        o, d = task.rays.cube_rays(origins, dirs)
         for end in (o, o + d):  # the near plane, infinity
             assert bool(((end >= 0) & (end <= 1)).all()), f"view {view} leaves the cube"

@@ -9,7 +9,6 @@ import math
 import pytest
 import torch
 
-from ngpkit.render.losses import packed_weights
 from ngpkit.samplers.pdf import sample_pdf
 from ngpkit.samplers.proposal import (
     ProposalSampler,
@@ -17,10 +16,10 @@ from ngpkit.samplers.proposal import (
     _outer_bound,
     _quantile_edges,
     anneal_factor,
-    dense_weights,
     interlevel_loss,
     packed_from_edges,
 )
+from ngpkit.volume import dense_weights, packed_weights
 
 
 def _random_edges(n_rays: int, n_bins: int, generator: torch.Generator) -> torch.Tensor:

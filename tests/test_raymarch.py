@@ -9,7 +9,8 @@ import torch
 
 from ngpkit.errors import NgpError
 from ngpkit.ops import set_backend
-from ngpkit.ops.raymarch import BLOCK_SIDES, GridMeta, PackedSamples, block_radius, march_rays
+from ngpkit.ops.packed_samples import PackedSamples
+from ngpkit.ops.raymarch import BLOCK_SIDES, GridMeta, block_radius, march_rays
 from ngpkit.samplers.occupancy import pack_bits
 
 AABB = torch.tensor([[-1.5, -1.0, -1.5], [1.5, 1.0, 1.5]])

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from ngpkit.ops.composite import composite
-from ngpkit.render.dense import composite_dense, composite_intervals, render_weights
+from ngpkit.volume import composite_dense, composite_intervals, render_weights
 
 f64 = torch.float64
 

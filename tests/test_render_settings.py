@@ -36,7 +36,7 @@ def runs(tmp_path_factory) -> dict[str, Path]:
 def test_fewer_samples_reach_the_field_and_the_trained_counts_stay(runs):
     settings = {"render_proposal_samples": [8, 4], "sampler.render_samples_per_ray": 4}
     task = open_run(runs["forward-facing"], render_settings=settings).task
-    assert task.render_samples == ((8, 4), 4)
+    assert task.sampling.render_samples == ((8, 4), 4)
     assert tuple(task.config.sampler.proposal_samples) == (64, 32) and task.config.sampler.samples_per_ray == 32
     seen = []
     geometry = task.field.geometry
@@ -51,8 +51,7 @@ def test_fewer_samples_reach_the_field_and_the_trained_counts_stay(runs):
     task.render_rays(o, d, torch.full((10,), 0.5), None)
     assert seen == [10 * 4]
     with torch.no_grad():  # training draws the trained counts whatever the render settings
-        _, _, t_near, t_far, _ = task._marched_rays(o, d, torch.full((10,), 0.5))
-        proposed = task._proposed(o, d, t_near, t_far, torch.Generator().manual_seed(0))
+        proposed = task.sampling.proposed(task.rays.march(o, d, torch.full((10,), 0.5)), torch.Generator().manual_seed(0))
     assert proposed.t_edges.shape == (10, 33) and [h[1].shape[1] for h in proposed.histograms] == [64, 32]
 
 

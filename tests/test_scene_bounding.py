@@ -16,6 +16,7 @@ from ngpkit.cameras.poses import look_at
 from ngpkit.data.normalize import apply_normalization, surround_extent, unit_cube_normalization
 from ngpkit.data.scene import Scene
 from ngpkit.fields.ngp import NgpField
+from ngpkit.render.shading import color_per_ray
 from ngpkit.tasks.ngp import n_cascades_for
 
 
@@ -66,7 +67,7 @@ def test_forward_facing_scenes_have_one_cascade():
 
 def test_ndc_and_compaction_follow_the_kind_unless_set():
     from ngpkit.errors import NgpError
-    from ngpkit.tasks.ngp import NgpConfig, NgpTask, uses_ndc
+    from ngpkit.tasks.ngp import NgpConfig, NgpSampler, NgpTask, uses_ndc
 
     forward = surround_scene(kind="forward-facing")
     assert uses_ndc(forward, True) and not uses_ndc(forward)
@@ -74,42 +75,45 @@ def test_ndc_and_compaction_follow_the_kind_unless_set():
         uses_ndc(surround_scene(), True)
     config = NgpConfig()
     task = NgpTask(normalized(surround_scene(kind="object", extent_scale=1.0)), config, torch.device("cpu"))
-    assert task.compact and not task.ndc and task.distortion == 0.0 and task.proposal is None
+    assert task.sampling.name == "grid" and task.sampling.compact and task.sampling.cone_angle == 0.0
+    assert not task.ndc and task.distortion == 0.0
     task = NgpTask(normalized(surround_scene()), config, torch.device("cpu"))
-    assert not task.compact and not task.ndc and task.distortion > 0 and task.cone_angle > 0
-    assert task.proposal is not None and task.spacing == "piecewise"  # real captures: proposal sampling
-    assert task.field.domain_scale == 2 ** (task.grid.meta.n_cascades - 1) > 1
+    assert not task.ndc and task.distortion > 0
+    assert task.sampling.name == "proposal" and task.sampling.spacing == "piecewise"  # real captures: proposals
+    assert task.field.domain_scale == 2 ** (task.n_cascades - 1) > 1
+    grid = NgpTask(normalized(surround_scene()), NgpConfig(sampler=NgpSampler(proposal=False)), torch.device("cpu"))
+    assert not grid.sampling.compact and grid.sampling.cone_angle > 0  # the grid in real surroundings: growing steps
     task = NgpTask(normalized(forward), config, torch.device("cpu"))  # bounded by the training frusta
-    assert not task.ndc and not task.compact and task.grid.meta.n_cascades == 1 and task.cone_angle > 0
-    assert task.proposal is not None and task.field.domain_scale == 1 and task.spacing == "disparity"
+    assert not task.ndc and task.n_cascades == 1 and task.sampling.name == "proposal"
+    assert task.field.domain_scale == 1 and task.sampling.spacing == "disparity"
     config.sampler.ndc, config.sampler.compact = True, True
     with pytest.raises(NgpError, match="sampler.compact apply to occupancy-grid marching"):
         NgpTask(normalized(forward), config, torch.device("cpu"))
     config.sampler.proposal = False
     task = NgpTask(normalized(forward), config, torch.device("cpu"))
-    assert task.ndc and task.compact and task.grid.meta.n_cascades == 1 and task.cone_angle == 0.0
+    assert task.ndc and task.sampling.compact and task.n_cascades == 1 and task.sampling.cone_angle == 0.0
     config.sampler.compact = None
     task = NgpTask(normalized(forward), NgpConfig(sampler=dataclasses.replace(config.sampler, proposal=None)),
                    torch.device("cpu"))
-    assert task.ndc and task.proposal is not None and task.spacing == "linear"  # NDC is linear in disparity
+    assert task.ndc and task.sampling.name == "proposal" and task.sampling.spacing == "linear"  # NDC: linear in disparity
 
 
 def test_rays_of_cameras_inside_the_grid_start_at_their_near_bound():
     """In a capture around a subject the cameras lie inside the outer cascades: marching starts at
     each view's near bound, not at the camera (where floaters would grow), and never before the box."""
-    from ngpkit.tasks.ngp import NgpConfig, NgpTask
+    from ngpkit.tasks.ngp import NgpConfig, NgpSampler, NgpTask
 
     scene = normalized(surround_scene(far=40.0))
-    task = NgpTask(scene, NgpConfig(), torch.device("cpu"))
+    task = NgpTask(scene, NgpConfig(sampler=NgpSampler(proposal=False)), torch.device("cpu"))  # the grid marches
     eyes = scene.cameras.c2w[:, :3, 3].float()
     dirs = torch.nn.functional.normalize(-scene.cameras.c2w[:, :3, 2].float(), dim=1)
     near = torch.as_tensor(scene.near, dtype=torch.float32) * 3.0
-    _, _, free, _, _ = task._marched_rays(eyes, dirs)
+    _, _, free, _, _ = task.rays.march(eyes, dirs)
     assert bool((free == 0).all())  # inside the grid: the box alone would start at the camera
-    _, _, t_near, t_far, _ = task._marched_rays(eyes, dirs, near)
+    _, _, t_near, t_far, _ = task.rays.march(eyes, dirs, near)
     torch.testing.assert_close(t_near, near)
     assert bool((t_far > t_near).all())
-    samples = task._march(eyes, dirs, None, t_near=t_near, t_far=t_far)
+    samples = task.sampling.march(eyes, dirs, None, t_near=t_near, t_far=t_far)
     assert samples.n_samples > 0 and bool((samples.t0 >= near[samples.ray_indices]).all())
 
 
@@ -131,7 +135,7 @@ def test_the_field_encodes_the_whole_cascaded_box():
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_colour_per_ray_is_the_colour_of_each_sample_with_its_rays_direction(precision):
-    """`color_per_ray` (proposal inference: one direction encoding per ray; in fp32 its share of the
+    """`ngpkit.render.shading.color_per_ray` (proposal inference: one direction encoding per ray; in fp32 its share of the
     first layer once per ray, in bf16 one input buffer) gives the colours of `color` with each ray's
     direction and the one appearance vector repeated for its samples."""
     torch.manual_seed(1)
@@ -144,12 +148,12 @@ def test_colour_per_ray_is_the_colour_of_each_sample_with_its_rays_direction(pre
         field.encoding.table.uniform_(-1, 1)
         _, h = field.geometry(torch.rand(n_rays * k, 3))
         expected = field.color(h, dirs.repeat_interleave(k, 0), code.expand(n_rays * k, 5))
-        torch.testing.assert_close(field.color_per_ray(h, dirs, k, code), expected, rtol=1e-6, atol=1e-6)
-        assert not torch.allclose(field.color_per_ray(h, dirs.flip(0), k, code), expected, atol=1e-4)
+        torch.testing.assert_close(color_per_ray(field, h, dirs, k, code), expected, rtol=1e-6, atol=1e-6)
+        assert not torch.allclose(color_per_ray(field, h, dirs.flip(0), k, code), expected, atol=1e-4)
         with pytest.raises(ValueError, match="appearance"):
-            field.color_per_ray(h, dirs, k, None)
+            color_per_ray(field, h, dirs, k, None)
         with pytest.raises(ValueError, match="6 x 3"):
-            field.color_per_ray(h, dirs, 3, code)
+            color_per_ray(field, h, dirs, 3, code)
 
 
 def test_contraction_keeps_the_subject_cube_and_maps_all_of_space_into_the_encoding():
@@ -180,9 +184,9 @@ def test_contraction_is_for_unbounded_scenes_and_reaches_the_field_and_the_propo
     config = NgpConfig()
     config.model.contraction = True
     task = NgpTask(normalized(surround_scene()), config, torch.device("cpu"))
-    assert task.field.contracted and all(network.contracted for network in task.proposal.networks)
+    assert task.field.contracted and all(network.contracted for network in task.sampling.proposal.networks)
     assert task.field.encoding.n_max == 2 * config.model.n_max  # the subject's cube keeps n_max cells
-    assert [network.encoding.n_max for network in task.proposal.networks] == [2 * m for m in config.sampler.proposal_n_max]
+    assert [network.encoding.n_max for network in task.sampling.proposal.networks] == [2 * m for m in config.sampler.proposal_n_max]
     far_point = torch.tensor([[40.0, 0.5, 0.5]])  # beyond the cascaded box: still its own features
     with torch.no_grad():
         task.field.encoding.table.uniform_(-1, 1)

@@ -68,7 +68,7 @@ def test_360_capture_is_detected_unbounded_and_learned(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["kind"] == "unbounded"
     psnr, samples = train_and_score(data, tmp_path / "run", steps=STEPS_360, views=64)
     task = ngpkit.open_run(tmp_path / "run", images=False).task
-    assert task.grid.meta.n_cascades > 1  # the sky lies beyond the subject's cube: cascades reach it
-    assert task.field.domain_scale == 2 ** (task.grid.meta.n_cascades - 1)  # and the field spans them
+    assert task.n_cascades > 1  # the sky lies beyond the subject's cube: cascades reach it
+    assert task.field.domain_scale == 2 ** (task.n_cascades - 1)  # and the field spans them
     assert psnr >= PSNR_FLOOR_360, f"test PSNR {psnr:.2f} dB below the floor {PSNR_FLOOR_360}"
     assert samples <= MOST_SAMPLES, f"{samples:.1f} samples per ray"

@@ -47,7 +47,7 @@ def test_training_beats_a_constant_colour_on_held_out_views(scene_dir, tmp_path)
                              scene.image_float(i)) for i in check.views.indices])
     assert after > before + 5.0 and after > constant + 3.0, (before, after, constant)
     # the occupancy grid has learnt where the objects are: most cells are empty
-    assert float(task.grid.occupancy.float().mean()) < 0.5
+    assert float(task.sampling.grid.occupancy.float().mean()) < 0.5
 
 
 def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir, tmp_path):
@@ -64,10 +64,11 @@ def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir
     assert last["samples_per_ray"] == 8 and last["marched_per_ray"] == 24 and "occupied" not in last
     batch = task.sampler.sample(64, torch.Generator().manual_seed(3))
     with torch.no_grad():
-        o, d, t_near, t_far, _ = task._marched_rays(batch.origins, batch.directions, batch.near)
-        samples = task._proposed(o, d, t_near, t_far).samples
+        rays = task.rays.march(batch.origins, batch.directions, batch.near)
+        o, d = rays.origins, rays.dirs
+        samples = task.sampling.proposed(rays).samples
     assert samples.packed_info[:, 1].eq(8).all()
-    # inference renders those samples densely (NgpTask._render_proposed): the pixels of the packed renderer
+    # inference renders those samples densely (ProposalSampling.render): the pixels of the packed renderer
     with torch.no_grad():
         out = task.render_rays(batch.origins, batch.directions, batch.near, None)
         background = torch.tensor(render_color(task.scene.background))
@@ -130,8 +131,8 @@ def test_inference_rendering_matches_the_training_render(scene_dir, tmp_path):
     batch = task.sampler.sample(256, torch.Generator().manual_seed(3))
     bg = torch.ones(3)  # the synthetic scene's white background
     with torch.no_grad():
-        o, d, t_near, t_far, _ = task._marched_rays(batch.origins, batch.directions, batch.near)
-        samples = task._march(o, d, None, t_near=t_near, t_far=t_far)
+        o, d, t_near, t_far, _ = task.rays.march(batch.origins, batch.directions, batch.near)
+        samples = task.sampling.march(o, d, None, t_near=t_near, t_far=t_far)
         full = render_packed(task._field_fn, o, d, samples, background=bg)
         rounds = task.render_rays(batch.origins, batch.directions, batch.near, batch.far)
     full_rgb = full.rgb
@@ -147,27 +148,28 @@ def test_compaction_clamps_its_alpha_threshold_to_the_mean_alpha(scene_dir, tmp_
     task = _task(scene_dir)
     warmup = task.config.sampler.grid_warmup
     batch = task.sampler.sample(256, torch.Generator().manual_seed(5))
-    o, d, t_near, t_far, _ = task._marched_rays(batch.origins, batch.directions)
-    samples = task._march(o, d, None, t_near=t_near, t_far=t_far)
+    rays = task.rays.march(batch.origins, batch.directions)
+    o, d, t_near, t_far, _ = rays
+    samples = task.sampling.march(o, d, None, t_near=t_near, t_far=t_far)
     with torch.no_grad():
         sigma = task.field.density(sample_points(o, d, samples)[0]).float().reshape(-1)
     alpha = -torch.expm1(-sigma * samples.deltas)
     assert float(alpha.max()) < 1e-2  # a fixed threshold would keep nothing
 
     def visible(step):
-        return task._march_visible(step, o, d, None, t_near, t_far)
+        return task.sampling._march_visible(step, rays, None)
 
     kept, marched = visible(warmup - 1)
-    assert task.trained_alpha_threshold == 0.0 and kept.n_samples == marched  # nothing opaque yet: all kept
+    assert task.sampling.trained_alpha_threshold == 0.0 and kept.n_samples == marched  # nothing opaque yet: all kept
     assert abs(marched - samples.n_samples) <= samples.n_samples // 1000  # the lattice's rounding where rays resume
     kept, _ = visible(warmup)
-    assert task.trained_alpha_threshold == pytest.approx(float(alpha.double().mean()), rel=1e-5)
+    assert task.sampling.trained_alpha_threshold == pytest.approx(float(alpha.double().mean()), rel=1e-5)
     assert 0 < kept.n_samples < samples.n_samples
-    assert task.render_alpha_threshold == task.trained_alpha_threshold
+    assert task.sampling.render_alpha_threshold == task.sampling.trained_alpha_threshold
     other = _task(scene_dir)
     other.load_state_dict(task.state_dict())
-    assert other.render_alpha_threshold == task.trained_alpha_threshold
-    assert _task(scene_dir, render_alpha_threshold=0.0).render_alpha_threshold == 0.0
+    assert other.sampling.render_alpha_threshold == task.sampling.trained_alpha_threshold
+    assert _task(scene_dir, render_alpha_threshold=0.0).sampling.render_alpha_threshold == 0.0
 
 
 @pytest.mark.parametrize("sampler", ["occupancy", "proposal"])
@@ -181,9 +183,9 @@ def test_resume_is_exact(scene_dir, tmp_path, sampler):
     assert a["step"] == b["step"] == 40
     for key, value in a["task"]["field"].items():
         assert torch.equal(value, b["task"]["field"][key]), key
-    for key, value in a["task"]["grid"].items():
+    assert ("grid" in a["task"]) == (sampler == "occupancy") and ("proposal" in a["task"]) == (sampler == "proposal")
+    for key, value in a["task"].get("grid", {}).items():
         assert torch.equal(value, b["task"]["grid"][key]), key
-    assert ("proposal" in a["task"]) == (sampler == "proposal")
     for key, value in a["task"].get("proposal", {}).items():
         assert torch.equal(value, b["task"]["proposal"][key]), key
     assert a["task"]["n_rays"] == b["task"]["n_rays"]

@@ -157,44 +157,11 @@ class NgpField(nn.Module):
         if self.appearance_dim and (appearance is None or appearance.shape != (h.shape[0], self.appearance_dim)):
             raise ValueError(f"NgpField: expected appearance vectors ({h.shape[0]}, {self.appearance_dim}), got "
                              f"{None if appearance is None else tuple(appearance.shape)}")
-        if not torch.is_grad_enabled() and h.dtype == torch.float32 and not d.requires_grad:
-            # inference: one input buffer filled in place (features | SH | appearance), no concatenation
-            width = h.shape[1]
-            inp = torch.empty(h.shape[0], width + 16 + self.appearance_dim, dtype=h.dtype, device=h.device)
-            inp[:, :width] = h
-            sh_encode(d, out=inp[:, width:width + 16])
-            if self.appearance_dim:
-                inp[:, width + 16:] = appearance
-            return self.color_mlp(inp).float()
-        parts = [h, sh_encode(d).to(h.dtype)]
+        # one input buffer (features | SH | appearance), filled by slices (differentiable copies)
+        width = h.shape[1]
+        inp = torch.empty(h.shape[0], width + 16 + self.appearance_dim, dtype=h.dtype, device=h.device)
+        inp[:, :width] = h
+        inp[:, width:width + 16] = sh_encode(d)
         if self.appearance_dim:
-            parts.append(appearance.to(h.dtype))
-        return self.color_mlp(torch.cat(parts, dim=-1)).float()
-
-    def color_per_ray(self, h: torch.Tensor, ray_dirs: torch.Tensor, samples_per_ray: int,
-                      appearance: torch.Tensor | None = None) -> torch.Tensor:
-        """Inference RGB of samples that come K = `samples_per_ray` per ray, ray after ray (a
-        proposal sampler's): `h` (R K, F) from `geometry`, one direction per ray `ray_dirs` (R, 3)
-        whose spherical harmonics are computed once and shared by the ray's samples, and one
-        appearance vector (appearance_dim,) for every sample. The numbers of `color` with each
-        ray's direction repeated K times (in fp32, up to rounding: the colour MLP's first-layer
-        product with the direction and appearance columns is computed once per ray)."""
-        n_rays, width = ray_dirs.shape[0], h.shape[1]
-        if h.shape[0] != n_rays * samples_per_ray or torch.is_grad_enabled():
-            raise ValueError(f"NgpField.color_per_ray: inference only, for {n_rays} x {samples_per_ray} samples, "
-                             f"got {h.shape[0]} (gradients {'on' if torch.is_grad_enabled() else 'off'})")
-        if self.appearance_dim and (appearance is None or appearance.shape != (self.appearance_dim,)):
-            raise ValueError(f"NgpField: expected one appearance vector ({self.appearance_dim},), got "
-                             f"{None if appearance is None else tuple(appearance.shape)}")
-        if self.color_mlp.precision == "fp32":  # the direction's and appearance's product once per ray
-            per_ray = sh_encode(ray_dirs.float())
-            if self.appearance_dim:
-                per_ray = torch.cat([per_ray, appearance.float().expand(n_rays, -1)], dim=1)
-            return self.color_mlp.forward_grouped(h.float().contiguous(), per_ray).float()
-        inp = torch.empty(n_rays, samples_per_ray, width + 16 + self.appearance_dim, dtype=torch.float32,
-                          device=h.device)
-        inp[:, :, :width] = h.view(n_rays, samples_per_ray, width)
-        inp[:, :, width:width + 16] = sh_encode(ray_dirs.float())[:, None, :]
-        if self.appearance_dim:
-            inp[:, :, width + 16:] = appearance
-        return self.color_mlp(inp.view(n_rays * samples_per_ray, -1)).float()
+            inp[:, width + 16:] = appearance
+        return self.color_mlp(inp).float()

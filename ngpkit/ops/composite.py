@@ -7,7 +7,7 @@ sample's ray, `packed_info[R, 2] = (start, count)` is the same layout per ray. W
     rgb = sum_i w_i c_i,  opacity = sum_i w_i,  depth = sum_i w_i t_i
 
 The threshold implements Instant-NGP's early ray termination (a sample whose transmittance has already
-fallen below 1e-4 contributes nothing); threshold 0 gives the plain quadrature (the native kernel stops
+fallen below TRANSMITTANCE_CUTOFF = 1e-4 contributes nothing); threshold 0 gives the plain quadrature (the native kernel stops
 at T < 1e-30 even then, which changes nothing measurable and keeps it out of denormal arithmetic). Gradients flow to sigmas
 and rgbs (deltas and t_mids are treated as constants by both implementations). The native backward is one
 reverse pass per ray:
@@ -28,6 +28,10 @@ from torch.autograd.function import once_differentiable
 
 from ngpkit.errors import NgpError
 from ngpkit.ops.backend import use_native
+
+# A sample whose transmittance has fallen below this adds nothing (Instant-NGP's early ray termination):
+# no pixel changes by more than this much of its colour.
+TRANSMITTANCE_CUTOFF = 1e-4
 
 
 class Composited(NamedTuple):
@@ -90,7 +94,7 @@ def composite_torch(
     t_mids: torch.Tensor,
     ray_indices: torch.Tensor,
     n_rays: int,
-    transmittance_threshold: float = 1e-4,
+    transmittance_threshold: float = TRANSMITTANCE_CUTOFF,
 ) -> Composited:
     """Pure-PyTorch reference: exclusive optical depth per ray = global cumsum minus the ray's start value."""
     deltas, t_mids = deltas.detach(), t_mids.detach()
@@ -147,7 +151,7 @@ def composite(
     n_rays: int,
     *,
     packed_info: torch.Tensor | None = None,
-    transmittance_threshold: float = 1e-4,
+    transmittance_threshold: float = TRANSMITTANCE_CUTOFF,
 ) -> Composited:
     """Composite packed samples into per-ray colour, opacity and depth (see the module docstring).
 

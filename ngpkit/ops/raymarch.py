@@ -35,6 +35,7 @@ import torch
 
 from ngpkit.errors import NgpError
 from ngpkit.ops.backend import use_native
+from ngpkit.ops.packed_samples import PackedSamples
 
 _TINY_DIR = 1e-9
 _MAX_CASCADES = 24
@@ -71,44 +72,6 @@ class GridMeta:
         of the coarsest cascade."""
         side = 2.0 * max(self.half)
         return math.sqrt(3.0) / 1024.0 * side, math.sqrt(3.0) * side * 2 ** (self.n_cascades - 1) / self.resolution
-
-
-@dataclass
-class PackedSamples:
-    """Samples of R rays, packed: samples of ray r are ray_indices == r, at [t0, t1], ordered along the ray."""
-
-    ray_indices: torch.Tensor  # (S,) int64, sorted
-    t0: torch.Tensor  # (S,)
-    t1: torch.Tensor  # (S,)
-    packed_info: torch.Tensor  # (R, 2) int64: (start, count)
-    t_resume: torch.Tensor  # (R,): where each ray stopped (continue marching from here)
-
-    @property
-    def n_rays(self) -> int:
-        return int(self.packed_info.shape[0])
-
-    @property
-    def n_samples(self) -> int:
-        return int(self.t0.shape[0])
-
-    @property
-    def deltas(self) -> torch.Tensor:
-        return self.t1 - self.t0
-
-    @property
-    def t_mids(self) -> torch.Tensor:
-        return (self.t0 + self.t1) * 0.5
-
-    def select(self, keep: torch.Tensor) -> PackedSamples:
-        """The samples where `keep` (bool [S]) is set, still packed and ordered; every ray stays (with
-        fewer or no samples) and keeps its t_resume."""
-        ray_indices = self.ray_indices[keep]
-        counts = torch.bincount(ray_indices, minlength=self.n_rays)
-        packed_info = torch.stack([torch.cumsum(counts, 0) - counts, counts], dim=1)
-        return PackedSamples(ray_indices, self.t0[keep], self.t1[keep], packed_info, self.t_resume)
-
-    def to(self, device: torch.device | str) -> PackedSamples:
-        return PackedSamples(*(t.to(device) for t in (self.ray_indices, self.t0, self.t1, self.packed_info, self.t_resume)))
 
 
 def _f32(value: float) -> torch.Tensor:

@@ -18,13 +18,6 @@ import torch
 from ngpkit.ops.composite import exclusive_optical_depth
 
 
-def packed_weights(sigmas: torch.Tensor, deltas: torch.Tensor, ray_indices: torch.Tensor,
-                   packed_info: torch.Tensor) -> torch.Tensor:
-    """Volume-rendering weights T_i (1 - exp(-sigma_i d_i)) per packed sample, differentiable."""
-    tau = sigmas * deltas
-    return torch.exp(-exclusive_optical_depth(tau, ray_indices, packed_info)) * -torch.expm1(-tau)
-
-
 def distortion_loss(weights: torch.Tensor, t_mids: torch.Tensor, deltas: torch.Tensor, ray_indices: torch.Tensor,
                     packed_info: torch.Tensor) -> torch.Tensor:
     """Per-ray distortion loss (n_rays,) of packed samples sorted by t within each ray."""

@@ -3,7 +3,7 @@ every marching radiance method, in training (`render_packed`) and inference (`re
 which calls `render_packed` once per round).
 
 `field_fn(points[S,3], dirs[S,3]) -> (sigma[S], rgb[S,3])` evaluates the radiance field; samples come from a
-sampler (e.g. OccupancyGrid.march) as ngpkit.ops.raymarch.PackedSamples. Fields are evaluated at the
+sampler (e.g. OccupancyGrid.march) as ngpkit.ops.packed_samples.PackedSamples. Fields are evaluated at the
 midpoint of each sample interval. Depth is the expected ray parameter sum_i w_i t_i (not divided by the
 opacity): a distance in the frame of the rays when their directions are unit length. The background
 colour fills the remaining transmittance.
@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import torch
 
 from ngpkit.errors import NgpError
-from ngpkit.ops.composite import composite, transmittance
-from ngpkit.ops.raymarch import PackedSamples
+from ngpkit.ops.packed_samples import PackedSamples
+from ngpkit.volume import TRANSMITTANCE_CUTOFF, composite, transmittance
 
 FieldFn = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 DensityFn = Callable[[torch.Tensor], torch.Tensor]  # points [S,3] -> sigma [S]
@@ -83,7 +83,7 @@ def _evaluate(field_fn: FieldFn, points: torch.Tensor, dirs: torch.Tensor) -> tu
 
 @torch.no_grad()
 def visible_samples(density_fn: DensityFn, origins: torch.Tensor, dirs: torch.Tensor, samples: PackedSamples, *,
-                    alpha_threshold: float = 1e-2, transmittance_threshold: float = 1e-4,
+                    alpha_threshold: float = 1e-2, transmittance_threshold: float = TRANSMITTANCE_CUTOFF,
                     transmittance_in: torch.Tensor | None = None) -> PackedSamples:
     """The samples that matter (nerfacc's two-pass estimator): densities of every candidate without
     gradients, then only the samples whose alpha is at least `alpha_threshold` and that lie before
@@ -99,7 +99,7 @@ def visible_samples(density_fn: DensityFn, origins: torch.Tensor, dirs: torch.Te
 
 @torch.no_grad()
 def visible_mask(sigma: torch.Tensor, samples: PackedSamples, alpha_threshold: float = 1e-2,
-                 transmittance_threshold: float = 1e-4, transmittance_in: torch.Tensor | None = None) -> torch.Tensor:
+                 transmittance_threshold: float = TRANSMITTANCE_CUTOFF, transmittance_in: torch.Tensor | None = None) -> torch.Tensor:
     """Which packed samples of densities `sigma` are visible (see `visible_samples`)."""
     sigma = sigma.detach().reshape(-1).to(samples.t0.dtype)
     deltas = samples.deltas
@@ -115,7 +115,7 @@ def visible_samples_in_rounds(march_fn: JitteredMarchFn, density_fn: DensityFn, 
                               dirs: torch.Tensor, t_near: torch.Tensor, t_far: torch.Tensor, *,
                               jitter: torch.Tensor | None, round_samples: int, max_samples_per_ray: int,
                               alpha_threshold: Callable[[torch.Tensor], float],
-                              transmittance_threshold: float = 1e-4) -> tuple[PackedSamples, int]:
+                              transmittance_threshold: float = TRANSMITTANCE_CUTOFF) -> tuple[PackedSamples, int]:
     """The visible samples of `visible_samples`, marched in rounds of `round_samples` per ray that
     stop a ray once it is opaque: the samples behind an opaque point, which the one-pass
     estimator marches and evaluates only to drop (on a trained lego grid 71 % of them: a ray that
@@ -174,7 +174,7 @@ def render_packed(
     samples: PackedSamples,
     *,
     background: torch.Tensor | None = None,
-    transmittance_threshold: float = 1e-4,
+    transmittance_threshold: float = TRANSMITTANCE_CUTOFF,
     view_dirs: torch.Tensor | None = None,
 ) -> Rendered:
     """Differentiable render of all given samples (training): one field call, one compositing pass
@@ -202,7 +202,7 @@ def render_rounds(
     samples_per_round: int = 1 << 18,
     max_steps_per_round: int = 16,
     max_samples_per_ray: int = 1024,
-    transmittance_threshold: float = 1e-4,
+    transmittance_threshold: float = TRANSMITTANCE_CUTOFF,
     density_fn: DensityFn | None = None,
     alpha_threshold: float = 0.0,
     view_dirs: torch.Tensor | None = None,

@@ -28,7 +28,8 @@ import torch
 from torch import nn
 
 from ngpkit.errors import NgpError
-from ngpkit.ops.raymarch import GridMeta, PackedSamples, block_radius, march_rays
+from ngpkit.ops.packed_samples import PackedSamples
+from ngpkit.ops.raymarch import GridMeta, block_radius, march_rays
 
 DensityFn = Callable[[torch.Tensor], torch.Tensor]
 

@@ -26,9 +26,10 @@ from torch import nn
 
 from ngpkit.encodings.hashgrid import HashGridEncoding
 from ngpkit.fields.ngp import MLP, domain_resolution, to_domain, trunc_exp
+from ngpkit.ops.packed_samples import PackedSamples
 from ngpkit.ops.pdf import invert_cdf
-from ngpkit.ops.raymarch import PackedSamples
 from ngpkit.samplers.pdf import sample_pdf
+from ngpkit.volume import dense_weights
 
 SpacingKind = Literal["linear", "disparity", "piecewise"]
 
@@ -79,15 +80,6 @@ class Spacing:
 def _piecewise(t: torch.Tensor) -> torch.Tensor:
     """g(t) = t below 1, 2 - 1/t above (continuous, slope 1 at 1, bounded by 2)."""
     return torch.where(t < 1.0, t, 2.0 - 1.0 / t.clamp_min(1.0))
-
-
-def dense_weights(sigma: torch.Tensor, deltas: torch.Tensor, transmittance_threshold: float = 0.0) -> torch.Tensor:
-    """Volume-rendering weights (R, K) of densities and interval lengths (R, K) along each ray;
-    samples whose transmittance is below `transmittance_threshold` get none (as the packed renderer's)."""
-    tau = sigma * deltas
-    transmittance = torch.exp(-(torch.cumsum(tau, dim=-1) - tau))  # exclusive: the depth in front of each sample
-    weights = transmittance * -torch.expm1(-tau)
-    return weights * (transmittance >= transmittance_threshold) if transmittance_threshold > 0 else weights
 
 
 def packed_from_edges(t_edges: torch.Tensor) -> PackedSamples:

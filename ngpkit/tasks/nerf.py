@@ -25,7 +25,7 @@ from ngpkit.distributed import shard_dataclass
 from ngpkit.errors import NgpError
 from ngpkit.fields.nerf import NeRFField
 from ngpkit.metrics import mse_to_psnr
-from ngpkit.render.dense import composite_dense
+from ngpkit.volume import composite_dense
 from ngpkit.samplers.pdf import hierarchical_samples
 from ngpkit.samplers.stratified import stratified_samples
 from ngpkit.tasks.config import Loop, Optim, SceneData

@@ -109,6 +109,10 @@ class NgpSampler:
     """March forward-facing scenes in NeRF's NDC instead of the box of the training frusta (fern,
     10 minutes: 25.13 dB on the test views in NDC, 24.34 in the box at the same step count; the
     small synthetic forward-facing scene of the tests: 19.17 in NDC, 23.21 in the box)."""
+    strategy: str | None = None
+    """How samples are placed along the rays (`ngpkit.tasks.ngp_samplings`): grid (march the
+    occupancy grid), proposal (proposal networks), uniform (stratified, uniform in t: the worked
+    example of a strategy). None: `proposal` decides."""
     proposal: bool | None = None
     """Place each ray's samples with mip-NeRF 360's proposal networks (`ngpkit.samplers.proposal`)
     instead of marching the occupancy grid: `samples_per_ray` samples on every ray however much

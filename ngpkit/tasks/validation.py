@@ -188,6 +188,7 @@ RULES: dict[str, Rule] = {
     "compact": ANY,
     "compact_round": at_least(1),
     "ndc": ANY,
+    "strategy": ANY,  # one of ngpkit.tasks.ngp_samplings.SAMPLINGS, checked when the task is built
     "proposal": ANY,
     "proposal_samples": at_least(2, each=True, min_len=1),
     "proposal_n_max": at_least(1, each=True, min_len=1),

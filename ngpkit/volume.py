@@ -1,5 +1,7 @@
-"""Volume rendering over dense (R, S) samples, the quadrature of NeRF eq. 3 with the numerics of
-the original code:
+"""Volume rendering's quadrature, the one module that samplers and renderers share: weights,
+transmittance and compositing, for dense (R, K) samples and for packed ones.
+
+Dense samples, NeRF's (R, S) per ray, with the numerics of the original code:
 
     delta_i = t_{i+1} - t_i  (the last one is ``far_delta``, 1e10 = "to infinity"), times |d|
     alpha_i = 1 - exp(-sigma_i delta_i)
@@ -7,8 +9,10 @@ the original code:
     w_i     = T_i alpha_i,   C = sum_i w_i c_i,   depth = sum_i w_i t_i,   opacity = sum_i w_i
 
 and a background colour b composited as C + (1 - opacity) b (e.g. white for objects rendered on white).
-This is NeRF's dense path ((R, S) samples per ray); packed samples of marching samplers go
-through `ngpkit.render.packed` (both implement the same quadrature).
+Intervals that come a fixed K per ray (a proposal sampler's, `composite_intervals`) and packed
+samples (marching samplers', `composite`, `packed_weights`, `transmittance`) use
+T_i = exp(-sum_{j<i} sigma_j delta_j), and drop samples whose transmittance fell below
+`TRANSMITTANCE_CUTOFF` (Instant-NGP's early ray termination).
 ``depth`` is the expected termination depth without renormalisation (as in the original code);
 divide by ``opacity`` for the depth of the visible surface.
 """
@@ -17,7 +21,11 @@ from __future__ import annotations
 
 import torch
 
-from ngpkit.samplers.proposal import dense_weights
+from ngpkit.ops.composite import TRANSMITTANCE_CUTOFF, Composited, composite, exclusive_optical_depth, transmittance
+
+__all__ = ["TRANSMITTANCE_CUTOFF", "TRANSMITTANCE_EPS", "Composited", "composite", "composite_dense",
+           "composite_intervals", "dense_weights", "packed_weights", "render_weights", "sample_deltas",
+           "transmittance"]
 
 TRANSMITTANCE_EPS = 1e-10
 
@@ -72,7 +80,7 @@ def composite_dense(
 
 def composite_intervals(sigma: torch.Tensor, rgb: torch.Tensor, t_mids: torch.Tensor, deltas: torch.Tensor, *,
                         background: torch.Tensor | None = None,
-                        transmittance_threshold: float = 1e-4) -> dict[str, torch.Tensor]:
+                        transmittance_threshold: float = TRANSMITTANCE_CUTOFF) -> dict[str, torch.Tensor]:
     """The quadrature of `ngpkit.render.packed` (T_i = exp(-sum_{j<i} sigma_j delta_j), alpha_i =
     1 - exp(-sigma_i delta_i), samples at T_i < `transmittance_threshold` dropped) over intervals
     that come a fixed K per ray, as (R, K) tensors: a proposal sampler's, with no packing to walk.
@@ -86,3 +94,19 @@ def composite_intervals(sigma: torch.Tensor, rgb: torch.Tensor, t_mids: torch.Te
     if background is not None:
         color = color + (1.0 - opacity)[:, None] * background.to(color)
     return {"rgb": color, "depth": (weights * t_mids).sum(dim=-1), "opacity": opacity}
+
+
+def dense_weights(sigma: torch.Tensor, deltas: torch.Tensor, transmittance_threshold: float = 0.0) -> torch.Tensor:
+    """Volume-rendering weights (R, K) of densities and interval lengths (R, K) along each ray;
+    samples whose transmittance is below `transmittance_threshold` get none (as the packed renderer's)."""
+    tau = sigma * deltas
+    transmittance = torch.exp(-(torch.cumsum(tau, dim=-1) - tau))  # exclusive: the depth in front of each sample
+    weights = transmittance * -torch.expm1(-tau)
+    return weights * (transmittance >= transmittance_threshold) if transmittance_threshold > 0 else weights
+
+
+def packed_weights(sigmas: torch.Tensor, deltas: torch.Tensor, ray_indices: torch.Tensor,
+                   packed_info: torch.Tensor) -> torch.Tensor:
+    """Volume-rendering weights T_i (1 - exp(-sigma_i d_i)) per packed sample, differentiable."""
+    tau = sigmas * deltas
+    return torch.exp(-exclusive_optical_depth(tau, ray_indices, packed_info)) * -torch.expm1(-tau)

@@ -1,0 +1,168 @@
+"""Sampling by mip-NeRF 360's proposal networks (`ngpkit.samplers.proposal`): every ray gets the
+same `sampler.samples_per_ray` samples however much fog the scene holds; the networks learn from
+the field's weights through the interlevel loss. Inference renders the fixed K samples per ray
+densely, and a whole image shares the first network's histograms between neighbouring pixels."""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+from torch.profiler import record_function
+
+from ngpkit.cameras import generate_rays
+from ngpkit.render.shading import color_per_ray
+from ngpkit.samplers.proposal import ProposalSampler, ProposalSamples, Spacing, anneal_factor, interlevel_loss
+from ngpkit.tasks.ngp_rays import MarchedRays
+from ngpkit.tasks.ngp_sampling import Drawn, Sampling, SamplingContext, Shading
+from ngpkit.tasks.protocol import RenderOutput
+from ngpkit.volume import composite_intervals
+
+
+class ProposalSampling(Sampling):
+    name = "proposal"
+    description = "proposal sampling"
+    verb = "is sampled by proposal networks"
+    own_options = ("render_proposal_samples", "render_samples_per_ray")
+    chunk = 1 << 12  # rays per rendering chunk (a fixed 32 samples per ray): fern's fastest of 2^11..2^14
+
+    def __init__(self, context: SamplingContext):
+        super().__init__(context)
+        scene, config = context.scene, context.config
+        self.proposal = ProposalSampler(config.proposal_samples, config.proposal_n_max,
+                                        domain_scale=context.domain_scale,
+                                        contracted=context.contracted).to(context.device)
+        # partitions: linear in the marched t for NDC (already linear in disparity) and objects; in
+        # disparity from the near bound in the box of forward-facing frusta; for unbounded scenes
+        # (cameras inside the grid, near bounds of almost 0) linear over the first unit and in
+        # disparity beyond
+        self.spacing = "linear" if context.ndc or scene.kind == "object" else \
+            "disparity" if scene.kind == "forward-facing" else "piecewise"
+
+    # --- training -------------------------------------------------------------------------
+    def train_samples(self, rays: MarchedRays, step: int, generator: torch.Generator,
+                      jitter: torch.Tensor) -> Drawn:
+        with record_function("proposal"):
+            proposed = self.proposed(rays, generator, step=step)
+        # the distortion loss measures in the normalised ray coordinate s, as mip-NeRF 360 (in t,
+        # far intervals of an unbounded scene's background pay for their length)
+        return Drawn(proposed.samples, sum(self.context.config.proposal_samples) * len(rays),
+                     (proposed.s_mids, proposed.s_deltas), proposed)
+
+    def loss(self, drawn: Drawn, weights: torch.Tensor) -> torch.Tensor:
+        config, proposed = self.context.config, drawn.extra
+        weights = weights.reshape(proposed.s_edges.shape[0], config.samples_per_ray)
+        return config.proposal_loss * interlevel_loss(proposed.s_edges, weights, proposed.histograms)
+
+    def parameters_by_kind(self):
+        networks = self.proposal.networks
+        return ([network.encoding.table for network in networks],
+                [weight for network in networks for weight in network.mlp.parameters()])
+
+    def state(self) -> dict:
+        return {"proposal": self.proposal.state_dict()}
+
+    def load(self, state: dict) -> None:
+        self.proposal.load_state_dict(state["proposal"])
+
+    def proposed(self, rays: MarchedRays, generator: torch.Generator | None = None,
+                 first_weights: torch.Tensor | None = None, step: int | None = None) -> ProposalSamples:
+        """The proposal networks' samples of marched rays: given a generator (training) jittered,
+        with gradients, at the trained counts; else at `render_samples`. `first_weights`: the first
+        network's histograms, given; `step` (training): the step, for the proposals' annealing
+        (`sampler.proposal_anneal_steps`)."""
+        device, config = self.context.device, self.context.config
+        anneal = anneal_factor(step, config.proposal_anneal_steps) if step is not None else 1.0
+        proposal_samples, samples_per_ray = (config.proposal_samples, config.samples_per_ray) \
+            if generator is not None else self.render_samples
+        return self.proposal(rays.origins.to(device), rays.dirs.to(device), self.spacing_of(rays), samples_per_ray,
+                             generator, first_weights, proposal_samples, anneal)
+
+    def spacing_of(self, rays: MarchedRays) -> Spacing:
+        """The proposal partition of marched rays; for unbounded scenes from at least
+        `proposal_min_near`, and `proposal_near_fraction` of the way from each ray's origin to the
+        subject's cube (the unit cube)."""
+        t_near, t_far = rays.t_near, rays.t_far
+        if self.context.scene.kind == "unbounded":
+            config = self.context.config
+            near = torch.full_like(t_near, config.proposal_min_near)
+            if config.proposal_near_fraction:
+                outside = ((rays.origins.to(t_near) - 0.5).abs() - 0.5).clamp_min(0.0)  # per axis, beyond the cube
+                near = torch.maximum(near, config.proposal_near_fraction * outside.norm(dim=-1))
+            t_near = torch.minimum(torch.maximum(t_near, near), t_far)
+        device = self.context.device
+        return Spacing(self.spacing, t_near.to(device), torch.maximum(t_far, t_near).to(device))
+
+    # --- rendering ------------------------------------------------------------------------
+    @property
+    def render_samples(self) -> tuple[tuple[int, ...], int]:
+        """(each proposal network's, the field's) samples per ray at inference: the trained counts
+        unless `sampler.render_proposal_samples` / `render_samples_per_ray` say otherwise."""
+        config = self.context.config
+        return (tuple(config.render_proposal_samples or config.proposal_samples),
+                config.render_samples_per_ray or config.samples_per_ray)
+
+    @torch.no_grad()
+    def render(self, rays: MarchedRays, background: torch.Tensor, shading: Shading,
+               first_weights: torch.Tensor | None = None) -> RenderOutput:
+        """Every ray has the same K samples, so the field and compositing work on dense (R, K)
+        tensors (no packing), and the view direction's encoding is computed once per ray;
+        `first_weights`: the first network's histograms (`camera_renderer`)."""
+        device, k, field = self.context.device, self.render_samples[1], self.context.field
+        proposed = self.proposed(rays, first_weights=first_weights)
+        origins, dirs = rays.origins.to(device), rays.dirs.to(device)
+        n_rays = origins.shape[0]
+        t_mids, deltas = proposed.t_mids, proposed.t_deltas
+        points = origins[:, None, :] + dirs[:, None, :] * t_mids[..., None]  # sample_points' rounding
+        sigma, features = field.geometry(points.view(-1, 3))
+        view_dirs = dirs if rays.view_dirs is None else rays.view_dirs.to(device)
+        rgb = color_per_ray(field, features, view_dirs, k, shading.appearance)
+        out = composite_intervals(sigma.view(n_rays, k).to(t_mids), rgb.view(n_rays, k, 3).to(t_mids), t_mids, deltas,
+                                  background=background.to(device))
+        return RenderOutput(rgb=out["rgb"].cpu(), depth=out["depth"].cpu(), opacity=out["opacity"].cpu())
+
+    def camera_renderer(self, task, cameras, index: int, near: float):
+        """With `sampler.render_proposal_stride` s > 1, the first network is evaluated on every s-th
+        pixel of each row and column only, and each pixel takes the maximum of the histograms at
+        the corners of its s x s cell (`_render_shared_pixels`): an upper bound of what lies along
+        any of those rays, which the later networks refine per pixel."""
+        stride = self.context.config.render_proposal_stride
+        if stride == 1:
+            return None
+        shared = self._coarse_first_histograms(task, cameras, index, near, stride)
+        return functools.partial(self._render_shared_pixels, task, shared)
+
+    def _coarse_first_histograms(self, task, cameras, index: int, near: float,
+                                 stride: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(rows, columns, n) the first proposal network's weights at every `stride`-th pixel and
+        the last one of each row and column (the far corners of the last, partial cells), with the
+        pixel-centre coordinates of those rows and columns."""
+
+        def lattice(size: int) -> torch.Tensor:
+            ticks = torch.arange(0, size, stride)
+            return (ticks if int(ticks[-1]) == size - 1 else torch.cat([ticks, torch.tensor([size - 1])])).float() + 0.5
+
+        width, height = int(cameras.width[index]), int(cameras.height[index])
+        xs, ys = lattice(width), lattice(height)
+        px, py = xs.repeat(len(ys)), ys.repeat_interleave(len(xs))
+        weights = []
+        device = self.context.device
+        for start in range(0, px.numel(), task.chunk):
+            sl = slice(start, start + task.chunk)
+            o, d = generate_rays(cameras, index, px[sl], py[sl], normalize=task.normalize_dirs)
+            rays = task.rays.march(o, d, torch.full((o.shape[0],), float(near)))
+            weights.append(self.proposal.first_histogram(rays.origins.to(device), rays.dirs.to(device),
+                                                         self.spacing_of(rays), self.render_samples[0]))
+        return torch.cat(weights).view(len(ys), len(xs), -1), ys, xs
+
+    @staticmethod
+    def _render_shared_pixels(task, shared: tuple[torch.Tensor, torch.Tensor, torch.Tensor], cameras, index: int,
+                              px: torch.Tensor, py: torch.Tensor, near: float, far: float) -> RenderOutput:
+        """A chunk of pixels whose first proposal histograms are the maxima over their cells' corners
+        in `shared` (`_coarse_first_histograms`)."""
+        coarse, ys, xs = shared
+        # the lattice rows and columns at or before, and at or after, each pixel: its cell's corners
+        r0, r1 = torch.searchsorted(ys, py, right=True) - 1, torch.searchsorted(ys, py)
+        c0, c1 = torch.searchsorted(xs, px, right=True) - 1, torch.searchsorted(xs, px)
+        first = torch.maximum(torch.maximum(coarse[r0, c0], coarse[r0, c1]), torch.maximum(coarse[r1, c0], coarse[r1, c1]))
+        return task.render_pixels(cameras, index, px, py, near, far, first_weights=first)

@@ -1,0 +1,54 @@
+"""The worked example of a sampling strategy (docs/design.md, "Samplers"): `sampler.samples_per_ray`
+stratified samples between each ray's bounds, uniform in t, jittered in training, with no state
+to learn or update: NeRF's coarse sampling under Instant-NGP's field. Slower to converge than the
+grid or the proposals (every sample costs the same, in empty space too); it exists to show what a
+strategy is made of: this file and one line in `ngpkit.tasks.ngp_samplings`."""
+
+from __future__ import annotations
+
+import torch
+
+from ngpkit.render.shading import color_per_ray
+from ngpkit.samplers.proposal import packed_from_edges
+from ngpkit.tasks.ngp_rays import MarchedRays
+from ngpkit.tasks.ngp_sampling import Drawn, Sampling, Shading
+from ngpkit.tasks.protocol import RenderOutput
+from ngpkit.volume import composite_intervals
+
+
+class UniformSampling(Sampling):
+    name = "uniform"
+    description = "uniform sampling"
+    verb = "is sampled uniformly"
+    own_options = ("render_samples_per_ray",)
+    chunk = 1 << 12
+
+    def edges(self, rays: MarchedRays, k: int, generator: torch.Generator | None) -> torch.Tensor:
+        """(R, k + 1) interval edges: k equal strata of [t_near, t_far], shifted by one jitter per
+        stratum in training (the strata stay contiguous: edge i moves by a fraction of its stratum)."""
+        t_near, t_far = rays.t_near.float(), torch.maximum(rays.t_far, rays.t_near).float()
+        u = torch.linspace(0.0, 1.0, k + 1).expand(len(rays), k + 1)
+        if generator is not None:  # move the inner edges inside their strata
+            shift = (torch.rand(len(rays), k - 1, generator=generator) - 0.5) / k
+            u = torch.cat([u[:, :1], u[:, 1:-1] + shift, u[:, -1:]], dim=1)
+        return t_near[:, None] + (t_far - t_near)[:, None] * u
+
+    def train_samples(self, rays: MarchedRays, step: int, generator: torch.Generator,
+                      jitter: torch.Tensor) -> Drawn:
+        k = self.context.config.samples_per_ray
+        return Drawn(packed_from_edges(self.edges(rays, k, generator)), k * len(rays))
+
+    @torch.no_grad()
+    def render(self, rays: MarchedRays, background: torch.Tensor, shading: Shading, **options) -> RenderOutput:
+        config, device, field = self.context.config, self.context.device, self.context.field
+        k = config.render_samples_per_ray or config.samples_per_ray
+        edges = self.edges(rays, k, None).to(device)
+        t_mids, deltas = 0.5 * (edges[:, 1:] + edges[:, :-1]), edges[:, 1:] - edges[:, :-1]
+        origins, dirs = rays.origins.to(device), rays.dirs.to(device)
+        points = origins[:, None, :] + dirs[:, None, :] * t_mids[..., None]
+        sigma, features = field.geometry(points.view(-1, 3))
+        view_dirs = dirs if rays.view_dirs is None else rays.view_dirs.to(device)
+        rgb = color_per_ray(field, features, view_dirs, k, shading.appearance)
+        out = composite_intervals(sigma.view(len(rays), k).to(t_mids), rgb.view(len(rays), k, 3).to(t_mids),
+                                  t_mids, deltas, background=background.to(device))
+        return RenderOutput(rgb=out["rgb"].cpu(), depth=out["depth"].cpu(), opacity=out["opacity"].cpu())
