@@ -154,7 +154,8 @@ class NgpSampler:
     render_samples_per_ray: int | None = None
     """With proposal, rendering: the radiance field's samples per ray; None: samples_per_ray. A
     10-minute fern model's test views with (64, 32) / 32, (48, 24) / 24, (32, 16) / 16: 26.59 /
-    26.48 / 26.02 dB in 1 / 0.77 / 0.52 of the frame time (docs/design.md)."""
+    26.48 / 26.02 dB in 1 / 0.77 / 0.52 of the frame time (docs/measurements.md, "Render-time
+    sample counts")."""
     near_gradient_distance: float | None = None
     """Training: scale the gradient of the field's density and colour at each sample by
     min(1, (t / this)^2), t its distance from the camera, in units of the subject's cube ("Floaters
