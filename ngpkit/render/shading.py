@@ -1,7 +1,8 @@
-"""Colour of samples that come K per ray, ray after ray (a proposal sampler's, a uniform one's),
-for inference: the view direction's encoding, and in fp32 the colour MLP's first-layer product
-with it and the appearance vector, computed once per ray instead of once per sample. A renderer's
-shortcut over `NgpField.color`; the field itself sees samples only."""
+"""Inference over samples that come K per ray, ray after ray (a proposal sampler's, a uniform
+one's): dense (R, K) tensors, no packing (`render_intervals`), and their colour with the view
+direction's encoding, and in fp32 the colour MLP's first-layer product with it and the appearance
+vector, computed once per ray instead of once per sample (`color_per_ray`). A renderer's shortcut
+over `NgpField.color`; the field itself sees samples only."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import torch
 
 from ngpkit.encodings.sh import sh_encode
 from ngpkit.fields.ngp import NgpField
+from ngpkit.volume import composite_intervals
 
 
 def color_per_ray(field: NgpField, h: torch.Tensor, ray_dirs: torch.Tensor, samples_per_ray: int,
@@ -36,3 +38,17 @@ def color_per_ray(field: NgpField, h: torch.Tensor, ray_dirs: torch.Tensor, samp
     if field.appearance_dim:
         inp[:, :, width + 16:] = appearance
     return mlp(inp.view(n_rays * samples_per_ray, -1)).float()
+
+
+def render_intervals(field: NgpField, origins: torch.Tensor, dirs: torch.Tensor, view_dirs: torch.Tensor | None,
+                     t_mids: torch.Tensor, deltas: torch.Tensor, appearance: torch.Tensor | None,
+                     background: torch.Tensor) -> dict[str, torch.Tensor]:
+    """rgb (R, 3), depth (R,), opacity (R,) of rays o + t d with K intervals each (midpoints and
+    lengths (R, K)), the colour seen along `view_dirs` where given (NDC) else `dirs`
+    (`volume.composite_intervals`' quadrature)."""
+    n_rays, k = t_mids.shape
+    points = origins[:, None, :] + dirs[:, None, :] * t_mids[..., None]  # sample_points' rounding
+    sigma, features = field.geometry(points.view(-1, 3))
+    rgb = color_per_ray(field, features, dirs if view_dirs is None else view_dirs, k, appearance)
+    return composite_intervals(sigma.view(n_rays, k).to(t_mids), rgb.view(n_rays, k, 3).to(t_mids), t_mids, deltas,
+                               background=background)

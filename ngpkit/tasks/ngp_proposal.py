@@ -11,12 +11,11 @@ import torch
 from torch.profiler import record_function
 
 from ngpkit.cameras import generate_rays
-from ngpkit.render.shading import color_per_ray
+from ngpkit.render.shading import render_intervals
 from ngpkit.samplers.proposal import ProposalSampler, ProposalSamples, Spacing, anneal_factor, interlevel_loss
 from ngpkit.tasks.ngp_rays import MarchedRays
 from ngpkit.tasks.ngp_sampling import Drawn, Sampling, SamplingContext, Shading
 from ngpkit.tasks.protocol import RenderOutput
-from ngpkit.volume import composite_intervals
 
 
 class ProposalSampling(Sampling):
@@ -108,17 +107,11 @@ class ProposalSampling(Sampling):
         """Every ray has the same K samples, so the field and compositing work on dense (R, K)
         tensors (no packing), and the view direction's encoding is computed once per ray;
         `first_weights`: the first network's histograms (`camera_renderer`)."""
-        device, k, field = self.context.device, self.render_samples[1], self.context.field
+        device = self.context.device
         proposed = self.proposed(rays, first_weights=first_weights)
-        origins, dirs = rays.origins.to(device), rays.dirs.to(device)
-        n_rays = origins.shape[0]
-        t_mids, deltas = proposed.t_mids, proposed.t_deltas
-        points = origins[:, None, :] + dirs[:, None, :] * t_mids[..., None]  # sample_points' rounding
-        sigma, features = field.geometry(points.view(-1, 3))
-        view_dirs = dirs if rays.view_dirs is None else rays.view_dirs.to(device)
-        rgb = color_per_ray(field, features, view_dirs, k, shading.appearance)
-        out = composite_intervals(sigma.view(n_rays, k).to(t_mids), rgb.view(n_rays, k, 3).to(t_mids), t_mids, deltas,
-                                  background=background.to(device))
+        out = render_intervals(self.context.field, rays.origins.to(device), rays.dirs.to(device),
+                               None if rays.view_dirs is None else rays.view_dirs.to(device),
+                               proposed.t_mids, proposed.t_deltas, shading.appearance, background.to(device))
         return RenderOutput(rgb=out["rgb"].cpu(), depth=out["depth"].cpu(), opacity=out["opacity"].cpu())
 
     def camera_renderer(self, task, cameras, index: int, near: float):

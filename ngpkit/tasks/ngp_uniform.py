@@ -8,12 +8,11 @@ from __future__ import annotations
 
 import torch
 
-from ngpkit.render.shading import color_per_ray
+from ngpkit.render.shading import render_intervals
 from ngpkit.samplers.proposal import packed_from_edges
 from ngpkit.tasks.ngp_rays import MarchedRays
 from ngpkit.tasks.ngp_sampling import Drawn, Sampling, Shading
 from ngpkit.tasks.protocol import RenderOutput
-from ngpkit.volume import composite_intervals
 
 
 class UniformSampling(Sampling):
@@ -40,15 +39,10 @@ class UniformSampling(Sampling):
 
     @torch.no_grad()
     def render(self, rays: MarchedRays, background: torch.Tensor, shading: Shading, **options) -> RenderOutput:
-        config, device, field = self.context.config, self.context.device, self.context.field
-        k = config.render_samples_per_ray or config.samples_per_ray
-        edges = self.edges(rays, k, None).to(device)
-        t_mids, deltas = 0.5 * (edges[:, 1:] + edges[:, :-1]), edges[:, 1:] - edges[:, :-1]
-        origins, dirs = rays.origins.to(device), rays.dirs.to(device)
-        points = origins[:, None, :] + dirs[:, None, :] * t_mids[..., None]
-        sigma, features = field.geometry(points.view(-1, 3))
-        view_dirs = dirs if rays.view_dirs is None else rays.view_dirs.to(device)
-        rgb = color_per_ray(field, features, view_dirs, k, shading.appearance)
-        out = composite_intervals(sigma.view(len(rays), k).to(t_mids), rgb.view(len(rays), k, 3).to(t_mids),
-                                  t_mids, deltas, background=background.to(device))
+        config, device = self.context.config, self.context.device
+        edges = self.edges(rays, config.render_samples_per_ray or config.samples_per_ray, None).to(device)
+        out = render_intervals(self.context.field, rays.origins.to(device), rays.dirs.to(device),
+                               None if rays.view_dirs is None else rays.view_dirs.to(device),
+                               0.5 * (edges[:, 1:] + edges[:, :-1]), edges[:, 1:] - edges[:, :-1], shading.appearance,
+                               background.to(device))
         return RenderOutput(rgb=out["rgb"].cpu(), depth=out["depth"].cpu(), opacity=out["opacity"].cpu())
