@@ -54,7 +54,8 @@ class NgpModel:
 
 @dataclass
 class NgpSampler:
-    """Training rays, the occupancy grid and marching."""
+    """Training rays and the sampling strategies: the occupancy grid and its march, the proposal
+    networks, NDC."""
 
     target_samples: int | None = None
     """Samples per step that the differentiable pass sees (after compaction); the ray count adapts
@@ -195,7 +196,8 @@ class NgpOptim(Optim):
 
 @dataclass
 class NgpConfig:
-    """Instant-NGP (Müller et al. 2022): hash encoding, tiny MLPs, occupancy-grid marching."""
+    """Instant-NGP (Müller et al. 2022): hash encoding, tiny MLPs; samples placed by the occupancy grid
+    (objects) or proposal networks (real captures), `sampler.strategy`."""
 
     data: SceneData = field(default_factory=SceneData)
     model: NgpModel = field(default_factory=NgpModel)
