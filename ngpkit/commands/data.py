@@ -54,11 +54,12 @@ def register(subparsers) -> None:
     synth.add_argument("--textured", action="store_true",
                        help="high-frequency texture on every surface and an opaque textured backdrop "
                             "(enough features for structure from motion: `ngp process`)")
-    synth.add_argument("--layout", choices=("object", "forward-facing", "360", "handheld"), default="object",
+    synth.add_argument("--layout", choices=("object", "forward-facing", "360", "handheld", "turntable"), default="object",
                        help="camera layout: object (Blender format, cameras around the subject on a transparent "
                             "background; default), forward-facing or 360 (LLFF poses_bounds.npy, opaque images "
                             "with a far textured sky), handheld (instant-ngp transforms.json: a phone's arc "
-                            "close to the subject before a textured wall; --res is the width of portrait images)")
+                            "close to the subject before a textured wall; --res is the width of portrait images), "
+                            "turntable (LLFF: the subject turning before a fixed camera and a still backdrop)")
     synth.set_defaults(func=synth_handler)
 
 
@@ -158,17 +159,21 @@ def _text(d: dict, seconds: float) -> str:
         + "[" + ", ".join(f"{v:.4g}" for v in d["normalization"]["offset"]) + "] (dataset -> scene)",
         f"loaded in   {seconds:.2f} s",
     ]
+    if d.get("poses_report"):
+        lines.insert(-1, f"poses       {d['poses_report']}")
     return "\n".join(lines)
 
 
 def info_handler(args: argparse.Namespace) -> int:
     from ngpkit.data import load_scene
+    from ngpkit.process.report import pose_summary
 
     start = time.perf_counter()
     scene = load_scene(args.path, downscale=args.downscale, strict=args.strict, format=args.format,
                        kind=args.scene_kind, background=args.background)
     seconds = time.perf_counter() - start
     summary = describe(scene)
+    summary["poses_report"] = pose_summary(scene.root)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

@@ -432,7 +432,9 @@ def generate(out: Path, res: int = 64, views: int = 24, seed: int = 0, textured:
     of structure from motion. layout: "object" (Blender format, cameras on a sphere, transparent
     background), "forward-facing" / "360" (`ngpkit.data.synthetic_layouts`: LLFF format, opaque
     images with a far textured sky), or "handheld" (`ngpkit.data.synthetic_handheld`: a phone's
-    arc close to a subject before a wall, instant-ngp format; `res` is the image width).
+    arc close to a subject before a wall, instant-ngp format; `res` is the image width), or
+    "turntable" (`ngpkit.data.synthetic_turntable`: the textured subject turning before a fixed
+    camera and backdrop, LLFF format).
 
     Everything is written into a temporary sibling directory that is renamed into place at the
     end, so an interrupted run never leaves a partial dataset. Same arguments, same bytes.
@@ -447,6 +449,13 @@ def generate(out: Path, res: int = 64, views: int = 24, seed: int = 0, textured:
                            "are textured already)")
         split_views(views, seed)
         return write_replacing(out, lambda tmp: write_handheld(tmp, res, views, seed))
+    if layout == "turntable":
+        from ngpkit.data.synthetic_turntable import write_turntable
+
+        if textured:
+            raise NgpError("synthetic dataset: --textured does not apply to the turntable layout (it is textured already)")
+        split_views(views, seed)
+        return write_replacing(out, lambda tmp: write_turntable(tmp, res, views))
     if layout != "object":
         from ngpkit.data.synthetic_layouts import LAYOUTS, write_llff_layout
 

@@ -30,7 +30,7 @@ from PIL import Image
 
 from ngpkit.data import synthetic
 
-LAYOUTS = ("object", "forward-facing", "360", "handheld")  # handheld: ngpkit.data.synthetic_handheld
+LAYOUTS = ("object", "forward-facing", "360", "handheld", "turntable")  # handheld, turntable: their own modules
 CAMERA_DISTANCE = synthetic.CAMERA_RADIUS  # camera centres from the subject's centre
 FORWARD_SPREAD = 0.6  # forward-facing: radius of the disc the camera centres lie on
 SKY_RADIUS = 16.0  # the sky sphere: about 15x the subject's radius, 4x the cameras' distance

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from ngpkit.errors import DatasetError, NgpError
 from ngpkit.process.images import MIN_IMAGES, camera_groups, list_images, prepare_images
-from ngpkit.process.report import build_report
+from ngpkit.process.report import STAGES, build_report
 from ngpkit.process.sfm import ADVICE, SfmOptions, run_sfm
 from ngpkit.process.writer import IMAGES_DIR, write_scene
 from ngpkit.runio import temp_sibling, write_json
@@ -103,19 +103,38 @@ def _messages(caught: list) -> list[str]:
     return [str(w.message) for w in caught]
 
 
+def _warn_quality(result) -> None:
+    """The warnings of the model's quality section and of a still background, for process.json."""
+    from ngpkit.process.quality import warnings_of
+
+    still = result.static_background
+    if still.get("removed"):
+        warnings.warn(
+            f"{still['images_with_static_keypoints']} of {still['images']} images share a background that stays still "
+            f"while the subject turns (a turntable, or crops of a fixed camera's frames): {still['no_parallax_pairs']} "
+            f"of {still['verified_pairs']} image pairs matched only by it; its matches ({still['removed_matches']}) "
+            "were dropped (--static-background keep keeps them)",
+            stacklevel=2,
+        )  # fmt: skip
+    for text in warnings_of(result.quality):
+        warnings.warn(text, stacklevel=2)
+
+
 def _finish(command, source, out, tmp, given, result, seconds, found, **extra) -> dict:
+    _warn_quality(result)
     with _timed(seconds, "write"):
         written = write_scene(result.reconstruction, tmp)
         shutil.rmtree(tmp / WORK_DIR, ignore_errors=True)
     seconds.update({k: v for k, v in result.seconds.items()})
-    order = ("frames", "images", "features", "matching", "mapping", "write")
-    seconds = {k: seconds[k] for k in order if k in seconds}
+    seconds = {k: seconds[k] for k in STAGES if k in seconds}
     report = build_report(
         command, source, out, given, result.reconstruction, seconds,
         matcher=result.matcher, camera_model=result.camera_model, pairs=result.pairs,
         verified_pairs=result.verified_pairs, mean_keypoints=round(result.mean_keypoints, 1),
-        model_sizes=result.model_sizes, aabb_scale=written["transforms"]["aabb_scale"],
-        world_from_colmap=written["world_from_colmap"].tolist(), warnings=_messages(found), **extra,
+        model_sizes=result.model_sizes, mapper=result.mapper, mapping_attempts=result.attempts,
+        static_background=result.static_background, aabb_scale=written["transforms"]["aabb_scale"],
+        world_from_colmap=written["world_from_colmap"].tolist(), warnings=_messages(found),
+        quality=result.quality, **extra,
     )  # fmt: skip
     write_json(tmp / "process.json", report)
     return report

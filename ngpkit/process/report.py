@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-STAGES = ("frames", "images", "features", "matching", "mapping", "write")
+STAGES = ("frames", "images", "features", "matching", "background", "mapping", "write")
 
 
 def model_stats(rec) -> dict:
@@ -60,6 +60,25 @@ def summary(report: dict) -> str:
             f"matching    {r['matcher']}: {r['verified_pairs']} of {r['pairs']} pairs verified, "
             f"{r['mean_keypoints']:.0f} SIFT features per image"
         )
+        still = r.get("static_background") or {}
+        if still.get("removed"):
+            lines.append(
+                f"background  still in {still['images_with_static_keypoints']} images (turntable): "
+                f"{still['removed_matches']} matches dropped, {still['verified_pairs_after']} pairs verified after"
+            )
+    if "mapper" in r:
+        tries = ", ".join(f"{a['mapper']} {a['images']} images" + (" (degenerate)" if a["degenerate"] else "")
+                          for a in r.get("mapping_attempts", []))
+        lines.append(f"mapping     {r['mapper']} kept" + (f" (tried {tries})" if len(r.get("mapping_attempts", [])) > 1 else ""))
+    q = r.get("quality")
+    if q:
+        weak = f"; weakly tied: {_names(q['weak_images'])}" if q["weak_images"] else ""
+        lines.append(
+            f"poses       per image: median {q['median_observations']:.0f} observations, "
+            f"{q['median_reprojection_error_px']:.2f} px; "
+            + ("DEGENERATE: " + "; ".join(q["problems"] or ["images not registered"]) if q["degenerate"] else "no sign of a degenerate model")
+            + weak + " (process.json: quality)"
+        )
     lines += [
         f"cameras     {r['cameras']} ({r.get('camera_model', 'from the model')})",
         f"points      {r['points3D']} sparse points, mean track length {r['mean_track_length']:.2f}, "
@@ -69,3 +88,31 @@ def summary(report: dict) -> str:
         + f"; total {r['seconds']['total']:.1f} s",
     ]
     return "\n".join(lines)
+
+
+REPORT_NAME = "process.json"
+
+
+def pose_summary(root) -> str | None:
+    """One line on the poses of a scene `ngp process` wrote (its process.json beside the data),
+    for `ngp data info`; None when there is no such report. An unreadable report says so."""
+    import json
+    from pathlib import Path
+
+    path = Path(root) / REPORT_NAME
+    if not path.is_file():
+        return None
+    try:
+        r = json.loads(path.read_text())
+        q = r.get("quality") or {}
+        text = f"{r['images_registered']} of {r['images_given']} images registered"
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        return f"{path}: unreadable ngp process report ({exc})"
+    if q:
+        text += f", median {q['median_observations']:.0f} observations and {q['median_reprojection_error_px']:.2f} px per image"
+        if q.get("degenerate"):
+            text += "; the model looks DEGENERATE"
+        if q.get("weak_images"):
+            text += f"; {len(q['weak_images'])} weakly tied"
+    warned = len(r.get("warnings") or [])
+    return text + (f"; {warned} warning(s)" if warned else "") + f" (per image: {path}, 'quality')"

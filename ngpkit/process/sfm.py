@@ -1,6 +1,9 @@
 """Structure from motion in-process with pycolmap (pinned 4.2.1): SIFT features on the CPU,
-exhaustive or sequential matching with geometric verification, incremental mapping, the largest
-model kept. Each stage runs in chunks so that it can show a progress bar.
+exhaustive or sequential matching with geometric verification, the matches of a background that
+stays still while the subject turns dropped (`ngpkit.process.background`), then mapping
+(`ngpkit.process.mapping`): the model is checked (`ngpkit.process.quality`) and, when it looks
+degenerate, mapped again with the other mapper, the better model kept. Each stage shows a
+progress bar.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ngpkit.errors import DatasetError
+from ngpkit.process.mapping import MAPPERS, MIN_MODEL_SIZE, run_mapper
 
 MATCHERS = ("auto", "exhaustive", "sequential")
 CAMERA_MODELS = {
@@ -20,7 +24,7 @@ CAMERA_MODELS = {
     "opencv_fisheye": "OPENCV_FISHEYE",
 }
 AUTO_EXHAUSTIVE_MAX = 200  # auto matches unordered sets up to this size exhaustively
-MIN_MODEL_SIZE = 3
+STATIC_BACKGROUND = ("auto", "keep")  # auto: drop a still background's matches when one is found
 
 
 @dataclass
@@ -34,6 +38,9 @@ class SfmOptions:
     max_features: int = 4096  # SIFT features per image (largest scales kept)
     overlap: int = 10  # sequential matcher: neighbours each frame is matched with
     ransac_trials: int = 2000  # geometric verification: RANSAC iterations at most per pair
+    static_background: str = "auto"  # auto: drop the matches of a background that does not turn with the subject
+    mapper: str = "auto"  # auto: global, then incremental when the global model looks degenerate
+    mapper_seconds: float = 480.0  # the incremental mapper stops after this long
     seed: int = 0
     threads: int = -1  # -1: all cores
 
@@ -49,6 +56,10 @@ class SfmResult:
     verified_pairs: int
     mean_keypoints: float
     model_sizes: list[int]
+    mapper: str = ""
+    quality: dict = field(default_factory=dict)  # ngpkit.process.quality.assess of the model kept
+    static_background: dict = field(default_factory=dict)
+    attempts: list[dict] = field(default_factory=list)  # each mapper run: mapper, images, degenerate, seconds
     seconds: dict[str, float] = field(default_factory=dict)
 
 
@@ -118,9 +129,7 @@ def _pairs(pycolmap, db: Path, matcher: str, opt: SfmOptions) -> list[tuple[str,
 def _match(pycolmap, db: Path, work: Path, pairs: list[tuple[str, str]], opt: SfmOptions, progress: bool) -> int:
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = opt.threads
-    verification = pycolmap.TwoViewGeometryOptions()
-    verification.ransac.max_num_trials = int(opt.ransac_trials)
-    verification.ransac.random_seed = int(opt.seed)
+    verification = _verification(pycolmap, opt)
     chunk = max(100, len(pairs) // 25)  # big enough that per-call overhead stays small
     listing = work / "pairs.txt"
     with _bar(len(pairs), "matching", "pair", progress) as bar:
@@ -139,26 +148,60 @@ def _match(pycolmap, db: Path, work: Path, pairs: list[tuple[str, str]], opt: Sf
         return sum(1 for g in geometries if len(g.inlier_matches) > 0)
 
 
-def _map(pycolmap, db: Path, image_dir: Path, work: Path, count: int, opt: SfmOptions, progress: bool) -> list:
-    options = pycolmap.IncrementalPipelineOptions()
-    options.min_model_size = MIN_MODEL_SIZE
-    options.num_threads = opt.threads
-    options.random_seed = int(opt.seed)
-    options.extract_colors = True
-    out = work / "models"
-    out.mkdir(parents=True, exist_ok=True)
-    with _bar(count, "mapping", "img", progress) as bar:
+def _static_background(pycolmap, db: Path, work: Path, opt: SfmOptions, progress: bool) -> dict:
+    """Find a still background; drop its matches unless opt.static_background is "keep"."""
+    from ngpkit.process.background import MIN_IMAGES_SHARE, find_static_keypoints, remove_static_matches
 
-        def first_pair() -> None:
-            bar.update(2)
+    with _bar(1, "still background", "step", progress) as bar:
+        static, found = find_static_keypoints(pycolmap, db, int(opt.seed))
+        if found.images_with_static_keypoints >= MIN_IMAGES_SHARE * found.images and opt.static_background != "keep":
+            found = remove_static_matches(pycolmap, db, work, static, _verification(pycolmap, opt), found)
+        bar.update(1)
+    return found.to_dict()
 
-        def next_image() -> None:
-            bar.update(1)
 
-        models = pycolmap.incremental_mapping(
-            db, image_dir, out, options, initial_image_pair_callback=first_pair, next_image_callback=next_image
-        )
-    return sorted(models.values(), key=lambda r: r.num_reg_images(), reverse=True)
+def _prior_focals(pycolmap, db: Path) -> dict[int, float]:
+    """The focal length COLMAP read from EXIF, per camera id (cameras without one are left out)."""
+    with pycolmap.Database.open(db) as database:
+        return {int(c.camera_id): float(c.mean_focal_length()) for c in database.read_all_cameras() if c.has_prior_focal_length}
+
+
+def _mappers(opt: SfmOptions) -> list[str]:
+    if opt.mapper not in MAPPERS:
+        raise DatasetError(f"unknown mapper '{opt.mapper}' (have {', '.join(MAPPERS)})")
+    return ["global", "incremental"] if opt.mapper == "auto" else [opt.mapper]
+
+
+def _map(pycolmap, db: Path, image_dir: Path, names: list[str], opt: SfmOptions, progress: bool):
+    """Map with the first mapper; while the model kept looks degenerate, with the next one.
+    Returns the best model's Mapped result, its quality and every attempt."""
+    from ngpkit.process.quality import assess, better
+
+    priors = _prior_focals(pycolmap, db)
+    best, attempts = None, []
+    for name in _mappers(opt):
+        mapped = run_mapper(pycolmap, name, db, image_dir, len(names), opt, progress)
+        quality = assess(mapped.models[0], names, priors) if mapped.models else None
+        attempts.append({
+            "mapper": name, "images": len(quality["images"]) if quality else 0,
+            "models": [int(m.num_reg_images()) for m in mapped.models],
+            "degenerate": quality["degenerate"] if quality else True,
+            "problems": (quality["problems"] + ([f"{len(quality['not_registered'])} images not registered"]
+                         if quality["not_registered"] else [])) if quality else ["no model"],
+            "stopped_at_time_limit": mapped.stopped_at_limit, "seconds": round(mapped.seconds, 3),
+        })  # fmt: skip
+        if quality is not None and (best is None or better(quality, best[1])):
+            best = (mapped, quality)
+        if best is not None and not best[1]["degenerate"]:
+            break
+    return best, attempts
+
+
+def _verification(pycolmap, opt: SfmOptions):
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.max_num_trials = int(opt.ransac_trials)
+    verification.ransac.random_seed = int(opt.seed)
+    return verification
 
 
 def run_sfm(
@@ -170,7 +213,8 @@ def run_sfm(
     progress: bool = True,
     source: Path | None = None,
 ) -> SfmResult:
-    """Features, matches and the largest incremental model of the images in `image_dir`.
+    """Features, matches, a still background's matches dropped, and the best model of the images
+    in `image_dir`.
 
     groups: image names, one list per camera (the images of a list share their intrinsics).
     work: a scratch folder (the COLMAP database and pair lists go there). ordered: the names are
@@ -182,6 +226,9 @@ def run_sfm(
 
     if opt.camera_model not in CAMERA_MODELS:
         raise DatasetError(f"unknown camera model '{opt.camera_model}' (have {', '.join(CAMERA_MODELS)})")
+    if opt.static_background not in STATIC_BACKGROUND:
+        raise DatasetError(f"unknown static background choice '{opt.static_background}' (have {', '.join(STATIC_BACKGROUND)})")
+    _mappers(opt)
     pycolmap.logging.minloglevel = 2  # errors only: stages report through the progress bars
     pycolmap.set_random_seed(int(opt.seed))
     source = image_dir if source is None else source
@@ -199,22 +246,30 @@ def run_sfm(
     verified = _match(pycolmap, db, work, pairs, opt, progress)
     seconds["matching"] = time.perf_counter() - start
     start = time.perf_counter()
-    models = _map(pycolmap, db, image_dir, work, len(names), opt, progress) if verified else []
+    background = _static_background(pycolmap, db, work, opt, progress) if verified else {}
+    seconds["background"] = time.perf_counter() - start
+    start = time.perf_counter()
+    best, attempts = _map(pycolmap, db, image_dir, names, opt, progress) if verified else (None, [])
     seconds["mapping"] = time.perf_counter() - start
-    if not models:
+    if best is None:
         raise DatasetError(
             f"{source}: structure from motion found no model of {MIN_MODEL_SIZE} or more images "
             f"({verified} of {len(pairs)} image pairs matched with {matcher} matching); "
             + ADVICE
         )
+    mapped, quality = best
     return SfmResult(
-        reconstruction=models[0],
+        reconstruction=mapped.models[0],
         matcher=matcher,
         camera_model=CAMERA_MODELS[opt.camera_model],
         pairs=len(pairs),
         verified_pairs=verified,
         mean_keypoints=float(mean_kp),
-        model_sizes=[int(m.num_reg_images()) for m in models],
+        model_sizes=[int(m.num_reg_images()) for m in mapped.models],
+        mapper=mapped.mapper,
+        quality=quality,
+        static_background=background,
+        attempts=attempts,
         seconds=seconds,
     )
 
