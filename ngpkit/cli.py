@@ -74,7 +74,7 @@ def _run(command) -> int:
         print(f"ngp: error: {exc}", file=sys.stderr)
         from ngpkit.distributed import exit_now_if_broken
 
-        exit_now_if_broken(2)
+        exit_now_if_broken(exc, 2)
         return 2
     except KeyboardInterrupt:
         print("ngp: interrupted", file=sys.stderr)

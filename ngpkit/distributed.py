@@ -1,17 +1,19 @@
 """Data-parallel training and sharded rendering on torch.distributed (docs/design.md, "Distribution").
 
-One `Comm` per process says which worker it is (rank, world size) and does the few collectives
+A `Comm` says which worker this process is (rank, world size) and does the few collectives
 ngpkit needs: the weighted average of gradients, sums of counts, the agreement on when to stop,
 a module's buffers computed on rank 0 and broadcast, and views or frames rendered in shards and
-gathered on rank 0. In one process (`current()` before `init_from_env`) every collective is the
-identity, so the single-process code path is unchanged.
+gathered on rank 0. A command joins the workers (`init_from_env`) and passes the Comm it gets to
+what needs it (the Trainer, the task, evaluation, rendering); nothing reads it from a global. In
+one process (`Comm()`) every collective is the identity, so the single-process code path is
+unchanged.
 
 Workers are started by torch.distributed's elastic launcher (`launch`, what `--nproc N` uses) or
 by `torchrun` across hosts; both set RANK, WORLD_SIZE, LOCAL_RANK, LOCAL_WORLD_SIZE, MASTER_ADDR
 and MASTER_PORT, which `init_from_env` reads. Backend: gloo on CPU, NCCL for CUDA tensors (with
 gloo beside it for CPU tensors). Collectives time out after `NGP_DIST_TIMEOUT` seconds (default
 1800: rank 0's validation of a large split runs while the others wait); a failed or timed-out
-collective is one NgpError naming this worker's rank, never a hang.
+collective is one `CollectiveError` naming this worker's rank, never a hang.
 """
 
 from __future__ import annotations
@@ -46,6 +48,11 @@ def _timeout_seconds() -> float:
     if value <= 0:
         raise NgpError(f"{TIMEOUT_ENV}={text!r}: give the collective timeout in seconds (a positive number)")
     return value
+
+
+class CollectiveError(NgpError):
+    """A collective failed: another worker stopped or cannot be reached. The process group is
+    broken; `exit_now_if_broken` ends the process once the error is said."""
 
 
 @dataclasses.dataclass
@@ -86,13 +93,11 @@ class Comm:
 
     # --- collectives -----------------------------------------------------------------------
     def _run(self, what: str, fn: Callable[[], T]) -> T:
-        global _broken
         try:
             return fn()
         except (RuntimeError, ValueError) as exc:  # DistBackendError and gloo's socket errors are RuntimeErrors
-            _broken = True
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
-            raise NgpError(f"rank {self.rank} of {self.world}: {what} failed: another worker stopped or cannot be "
+            raise CollectiveError(f"rank {self.rank} of {self.world}: {what} failed: another worker stopped or cannot be "
                            f"reached ({first})") from None
 
     def _tensor(self, values: list[float]) -> torch.Tensor:
@@ -182,16 +187,12 @@ class Comm:
                         yield items[start + k], value
 
 
-_current = Comm()
-_broken = False  # a collective of this process failed (see exit_now_if_broken)
-
-
-def exit_now_if_broken(code: int) -> None:
-    """End this process with `code` at once if one of its collectives failed: the process group's
+def exit_now_if_broken(error: BaseException, code: int) -> None:
+    """End this process with `code` at once if `error` is a failed collective: the process group's
     threads, still tied to the dead worker's sockets, would otherwise abort the interpreter's
     exit ("terminate called without an active exception") after the one-line error. Called once
-    the command has returned or raised, so its files are closed and its outputs renamed."""
-    if _broken:
+    the command has raised, so its files are closed and its outputs renamed."""
+    if isinstance(error, CollectiveError):
         _leave(code)
 
 
@@ -203,9 +204,9 @@ def shutdown(code: int = 0) -> None:
     still joinable), which failed finished two-worker runs in CI twice, once with the group
     already destroyed (how often is not measured). When another worker has already failed (and
     said so), this one leaves at once with its own status, so that the launcher names the worker
-    that failed. A group whose collectives failed is left to `exit_now_if_broken`. Nothing to do
-    in a single process."""
-    if not (dist.is_available() and dist.is_initialized()) or _broken:
+    that failed. A group whose collectives failed is left to `exit_now_if_broken` (the command
+    raised). Nothing to do in a single process."""
+    if not (dist.is_available() and dist.is_initialized()):
         return
     try:
         dist.barrier()
@@ -224,11 +225,6 @@ def _leave(code: int) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
-
-
-def current() -> Comm:
-    """This process's Comm (one process: rank 0 of 1)."""
-    return _current
 
 
 def shard_dataclass(obj: T, part: slice) -> T:
@@ -251,12 +247,10 @@ def _cores() -> int:
 def init_from_env(device: torch.device | str = "cpu") -> Comm:
     """Join the workers described by the launcher's environment (nothing to do in one process):
     the process group (gloo; NCCL too for CUDA), this worker's GPU, its share of the machine's
-    cores (torch.set_num_threads), and silence on stdout for every rank but 0."""
-    global _current
+    cores (torch.set_num_threads), and silence on stdout for every rank but 0. The Comm it
+    returns is the caller's to pass on; joined already, it describes the same group again."""
     if not in_worker():
-        return _current
-    if _current.distributed:
-        return _current
+        return Comm()
     env = os.environ
     try:
         rank, world = int(env["RANK"]), int(env["WORLD_SIZE"])
@@ -274,6 +268,8 @@ def init_from_env(device: torch.device | str = "cpu") -> Comm:
         collective_device = torch.device("cuda", index)
         backend = "cpu:gloo,cuda:nccl"
     comm = Comm(rank, world, local_rank, local_world, collective_device)
+    if dist.is_initialized():
+        return comm
     torch.set_num_threads(max(1, _cores() // max(local_world, 1)))
     timeout = datetime.timedelta(seconds=_timeout_seconds())
     comm._run("joining the other workers", lambda: dist.init_process_group(
@@ -281,13 +277,12 @@ def init_from_env(device: torch.device | str = "cpu") -> Comm:
         device_id=collective_device if device.type == "cuda" else None))
     if rank > 0:
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (for the life of the process) rank 0 alone prints
-    _current = comm
     return comm
 
 
-def environment() -> dict:
+def environment(comm: Comm) -> dict:
     """What a run records about its workers (config.json's environment)."""
-    return {"world_size": _current.world, "threads_per_worker": torch.get_num_threads()}
+    return {"world_size": comm.world, "threads_per_worker": torch.get_num_threads()}
 
 
 def strip_nproc(argv: list[str]) -> list[str]:

@@ -7,8 +7,8 @@ line. Three shapes:
 - `phase(what)`: a stretch of work with no steps of its own (compiling, loading images,
   validating): announced when it starts, kept alive while it lasts, timed when it ends;
 - `bar(iterable, desc)`: a loop over known items (rendering views or frames);
-- `TrainProgress`: the Trainer's display: step, the time budget (with `--max-minutes`), loss, the
-  training-batch PSNR, rays/s, the last validation PSNR and the time left.
+- `TrainProgress`: the Trainer's display: step, the run clock (of the `--max-minutes` budget),
+  loss, the training-batch PSNR, rays/s, the last validation PSNR and the time left.
 
 Everything goes to stderr, so a command's results (and its --json) on stdout stay clean.
 """
@@ -21,6 +21,8 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any, TextIO
+
+from ngpkit.clock import TimeBudget, TimeSource
 
 
 def format_duration(seconds: float) -> str:
@@ -67,14 +69,18 @@ ANNOUNCE_AFTER = 2.0  # seconds a phase runs before it is announced (quick ones 
 
 @contextlib.contextmanager
 def phase(what: str, total: int | None = None, count: Callable[[], int] | None = None, unit: str = "",
-          every: float = 30.0, delay: float | None = None, stream: TextIO | None = None) -> Iterator[None]:
+          every: float = 30.0, delay: float | None = None, stream: TextIO | None = None,
+          clock: TimeSource = time.perf_counter, ticker: Callable[[float, Callable[[], None]], Any] | None = None
+          ) -> Iterator[None]:
     """Say that `what` is being done once the body has run for `delay` seconds (default
     ANNOUNCE_AFTER; 0: at once). A terminal then shows a live line with the elapsed time (and
     `count()` of `total` when given); a log gets "what ...", a line every `every` seconds while it
-    lasts, and "what: done in M:SS" (or "failed after") at the end."""
+    lasts, and "what: done in M:SS" (or "failed after") at the end. `clock` times it; `ticker(interval,
+    tick)` (default a thread calling `tick` every `interval` seconds; it is stopped by `.stop()`)
+    makes the checks while the body runs (tests give a fake clock and call `tick` themselves)."""
     stream = sys.stderr if stream is None else stream
     delay = ANNOUNCE_AFTER if delay is None else delay
-    start = time.perf_counter()
+    start = clock()
     terminal = is_terminal(stream)
     state: dict[str, Any] = {"announced": False, "live": None, "last": 0.0}
     lock = threading.Lock()
@@ -84,7 +90,7 @@ def phase(what: str, total: int | None = None, count: Callable[[], int] | None =
 
     def tick() -> None:
         with lock:
-            now = time.perf_counter()
+            now = clock()
             if not state["announced"]:
                 if now - start < delay:
                     return
@@ -108,7 +114,7 @@ def phase(what: str, total: int | None = None, count: Callable[[], int] | None =
                            stream)
 
     tick()
-    ticker = _Ticker(min(0.5, every) if delay <= 0 else min(0.5, every, delay), tick)
+    ticker = (ticker or _Ticker)(min(0.5, every) if delay <= 0 else min(0.5, every, delay), tick)
     ok = False
     try:
         yield
@@ -116,7 +122,7 @@ def phase(what: str, total: int | None = None, count: Callable[[], int] | None =
     finally:
         ticker.stop()
         with lock:
-            seconds = time.perf_counter() - start
+            seconds = clock() - start
             if state["live"] is not None:
                 if count is not None:
                     state["live"].n = count()
@@ -181,20 +187,21 @@ def bar(iterable: Iterable | None = None, total: int | None = None, desc: str = 
 
 
 class TrainProgress:
-    """The Trainer's display of a run: step, budget, loss, training-batch PSNR, rays/s, the last
-    validation PSNR (from `history`, the Trainer's validation list, read as it grows) and the time
-    left in the whole budget (steps or minutes). A bar in a terminal (over the time budget when
-    `max_minutes` is set, else over the steps); elsewhere a plain line every `log_seconds`."""
+    """The Trainer's display of a run: step, the run clock (against the time budget when there is
+    one), loss, training-batch PSNR, rays/s, the last validation PSNR (from `history`, the
+    Trainer's validation list, read as it grows) and the time left in the whole budget (steps or
+    minutes). A bar in a terminal (over the time budget when it has a limit, else over the steps);
+    elsewhere a plain line every `log_seconds` of the budget's clock."""
 
-    def __init__(self, total_steps: int, initial_step: int, enabled: bool = True, max_minutes: float | None = None,
+    def __init__(self, total_steps: int, initial_step: int, enabled: bool, budget: TimeBudget,
                  log_seconds: float = 30.0, history: list[dict] | None = None, stream: TextIO | None = None):
-        self.total_steps, self.step, self.max_minutes = total_steps, initial_step, max_minutes
+        self.total_steps, self.step, self.budget = total_steps, initial_step, budget
         self.log_seconds = max(float(log_seconds), 0.0)
         self.history = history if history is not None else []
         self.stream = sys.stderr if stream is None else stream
         self.enabled = enabled
         self.record: dict = {}
-        self.train_seconds, self.budget_used = 0.0, 0.0
+        self.budget_used = 0.0
         self.bar = None
         self.lines = enabled and not is_terminal(self.stream)
         self._last_line: float | None = None
@@ -202,30 +209,29 @@ class TrainProgress:
         if enabled and not self.lines:
             from tqdm import tqdm
 
-            total = 1000 if max_minutes else total_steps
-            self.bar = tqdm(total=total, initial=0 if max_minutes else initial_step, dynamic_ncols=True, desc="train",
-                            file=self.stream, bar_format="{desc} {percentage:3.0f}%|{bar}| {postfix}")
+            timed = budget.limit is not None
+            self.bar = tqdm(total=1000 if timed else total_steps, initial=0 if timed else initial_step,
+                            dynamic_ncols=True, desc="train", file=self.stream,
+                            bar_format="{desc} {percentage:3.0f}%|{bar}| {postfix}")
 
     # --- what the Trainer reports ---------------------------------------------------------------
-    def logged(self, record: dict, budget_used: float, train_seconds: float) -> None:
+    def logged(self, record: dict) -> None:
         """A metrics record was written (train kind: loss, rays_per_s, psnr, ...)."""
-        self.record, self.budget_used, self.train_seconds = record, budget_used, train_seconds
+        self.record = record
 
-    def stepped(self, train_seconds: float | None = None, budget_used: float | None = None) -> None:
-        """One optimizer step is done (with the training clock and the fraction of the budget used)."""
+    def stepped(self, budget_used: float | None = None) -> None:
+        """One optimizer step is done (with the fraction of the whole budget used)."""
         self.step += 1
-        if train_seconds is not None:
-            self.train_seconds = train_seconds
         if budget_used is not None:
             self.budget_used = budget_used
         if self.bar is not None:
             self.bar.set_postfix_str(self.status(), refresh=False)
-            if self.max_minutes:
+            if self.budget.limit is not None:
                 self.bar.update(int(self.budget_used * 1000) - self.bar.n)
             else:
                 self.bar.update(1)
         elif self.lines:
-            now = time.perf_counter()
+            now = self.budget.clock.now()
             if self._last_line is None or now - self._last_line >= self.log_seconds:
                 self._print_line(now)
 
@@ -234,12 +240,13 @@ class TrainProgress:
         self._last_line, self._line_step = now, self.step
 
     def status(self, plain: bool = False) -> str:
-        """The figures as one line: step, budget, loss, batch PSNR, rays/s, last validation, ETA."""
-        parts = [f"step {self.step:,}" + (f"/{self.total_steps:,}" if not self.max_minutes else "")]
-        if self.max_minutes:
-            parts.append(f"{format_duration(self.train_seconds)} of {format_duration(self.max_minutes * 60)}")
+        """The figures as one line: step, run clock, loss, batch PSNR, rays/s, last validation, ETA."""
+        limit, elapsed = self.budget.limit, self.budget.elapsed()
+        parts = [f"step {self.step:,}" + (f"/{self.total_steps:,}" if limit is None else "")]
+        if limit is not None:
+            parts.append(f"{format_duration(elapsed)} of {format_duration(limit)}")
         elif plain:
-            parts.append(f"{format_duration(self.train_seconds)} training")
+            parts.append(f"{format_duration(elapsed)} elapsed")
         r = self.record
         if "loss" in r:
             parts.append(f"loss {r['loss']:.4g}")
@@ -256,8 +263,7 @@ class TrainProgress:
         if val is not None:
             parts.append(f"val PSNR {val['psnr']:.2f} ({val.get('split', 'val')}, step {val.get('step', '?')})")
         used = self.budget_used
-        eta = "?" if used <= 0.0 or self.train_seconds <= 0.0 else format_duration(
-            self.train_seconds * (1.0 - used) / used)
+        eta = "?" if used <= 0.0 or elapsed <= 0.0 else format_duration(elapsed * (1.0 - used) / used)
         parts.append(f"{used * 100:.0f}% of budget, eta {eta}" if plain else f"eta {eta}")
         return " | ".join(parts) if plain else " · ".join(parts)
 
@@ -274,4 +280,4 @@ class TrainProgress:
             self.bar.close()
             self.bar = None
         elif self.lines and self.step != self._line_step:
-            self._print_line(time.perf_counter())
+            self._print_line(self.budget.clock.now())

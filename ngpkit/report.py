@@ -12,12 +12,16 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ngpkit.errors import NgpError, RunError
 from ngpkit.evaluation import PROTOCOL
 from ngpkit.runio import atomic_write_text, read_json, write_json
+
+if TYPE_CHECKING:
+    from ngpkit.distributed import Comm
 
 REPORT_DIR = "report"
 
@@ -72,12 +76,13 @@ def eval_dir(run_dir: Path, split: str, render_settings: dict | None = None) -> 
 
 def evaluate_run(run_dir: Path, split: str = "auto", every: int = 1, data: Path | None = None,
                  out_dir: Path | None = None, with_lpips: bool = True, strict: bool = False,
-                 device: str = "cpu", render_settings: dict | None = None) -> dict:
+                 device: str = "cpu", render_settings: dict | None = None, comm: Comm | None = None) -> dict:
     """`ngp eval` as a function: score a radiance run by the evaluation protocol on `split` (auto:
     test, else val, else the training views, labelled so unless `strict`), write the renders,
     comparisons and metrics.json to `out_dir` (default `eval_dir`), record the result in
     RUN/evaluations.json and refresh the report. Returns the result (`ngpkit.evaluation`), with the
-    `render_settings` it was rendered with (`ngpkit.runs.open_run`) under "render_settings"."""
+    `render_settings` it was rendered with (`ngpkit.runs.open_run`) under "render_settings".
+    `comm`: data-parallel workers share the views (`ngpkit.distributed`; default one process)."""
     from ngpkit.evaluation import HeldOut, evaluate_views, held_out
     from ngpkit.lpips import lpips_available
     from ngpkit.progress import phase
@@ -99,7 +104,8 @@ def evaluate_run(run_dir: Path, split: str = "auto", every: int = 1, data: Path 
     render_settings = opened.render_settings
     out_dir = Path(out_dir) if out_dir is not None else eval_dir(run_dir, views.split, render_settings)
     with phase(f"rendering and scoring {len(views.indices)} {views.label} views"):
-        result = evaluate_views(opened.task, scene, views, out_dir, with_lpips=with_lpips and lpips_available())
+        result = evaluate_views(opened.task, scene, views, out_dir, with_lpips=with_lpips and lpips_available(),
+                                comm=comm)
     if result is None:  # a data-parallel worker other than rank 0: its views went to rank 0
         return {}
     if render_settings:

@@ -190,7 +190,7 @@ def check(run_dir: Path, timeout: float = 90.0, shots: Path | None = None) -> li
         button(driver, "Pause training").click()
         wait_for(lambda: viewer.training.paused, timeout, "the pause to take effect")
         clicked = trainer.step
-        wait_for(lambda: trainer.held, timeout, "the step in flight to finish")
+        wait_for(trainer.held.is_set, timeout, "the step in flight to finish")
         held = trainer.step
         time.sleep(2.0)
         assert trainer.step == held, f"training went on while paused ({held} -> {trainer.step})"

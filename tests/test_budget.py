@@ -1,9 +1,11 @@
-"""Honest time budgets: --max-minutes is wall-clock for the whole run, validation included, and
-validation under a budget renders a downscaled copy chosen so one round is a small share of it."""
+"""Honest time budgets: --max-minutes is the run clock (wall seconds of the whole run, validation,
+loading and resumed sessions included, the viewer's pause excluded), read by the stop rule, the
+validation schedule, the resume check and the progress line; validation under a budget renders a
+downscaled copy chosen so one round is a small share of it. Every clock here is a fake one."""
 
 from __future__ import annotations
 
-import time
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -11,20 +13,35 @@ import pytest
 import torch
 
 from ngpkit.cameras import Cameras
+from ngpkit.clock import RunClock, TimeBudget
+from ngpkit.commands.train import check_resume_limits
 from ngpkit.data.scene import Scene
+from ngpkit.errors import NgpError
 from ngpkit.evaluation.validator import VAL_BUDGET_FRACTION, ViewValidator, area_downscale
+from ngpkit.runio import CHECKPOINT, save_checkpoint
 from ngpkit.tasks.config import Loop, Optim
 from ngpkit.tasks.protocol import StepOutput
 from ngpkit.train import Trainer
 
 
-class TinyTask:
-    """One parameter, a quick step; `validate` sleeps like a slow full-resolution render."""
+class FakeClock:
+    """A time source that moves only when told to."""
 
-    def __init__(self, val_seconds: float):
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class TinyTask:
+    """One parameter; each step costs `step_seconds` of the fake clock and each validation
+    `val_seconds` (a slow full-resolution render)."""
+
+    def __init__(self, clock: FakeClock, step_seconds: float = 1.0, val_seconds: float = 0.0):
         self.w = torch.nn.Parameter(torch.zeros(1))
-        self.val_seconds = val_seconds
-        self.validations = 0
+        self.clock, self.step_seconds, self.val_seconds = clock, step_seconds, val_seconds
+        self.validated_at: list[int] = []
 
     def param_groups(self):
         return [{"params": [self.w]}]
@@ -33,7 +50,7 @@ class TinyTask:
         return 1.0
 
     def train_step(self, step, generator):
-        time.sleep(0.002)
+        self.clock.now += self.step_seconds
         return StepOutput(loss=(self.w - 1.0).pow(2).sum(), log={}, rays=1, samples=1)
 
     def after_step(self, step, generator):
@@ -46,8 +63,8 @@ class TinyTask:
         self.w.data.copy_(state["w"])
 
     def validate(self, step, out_dir):
-        self.validations += 1
-        time.sleep(self.val_seconds)
+        self.validated_at.append(step)
+        self.clock.now += self.val_seconds
         return {"psnr": 1.0}
 
 
@@ -57,42 +74,76 @@ def _loop(**kw) -> Loop:
 
 
 def test_the_budget_counts_validation_and_the_run_stops_within_it(tmp_path):
-    budget = 3.0  # seconds
-    task = TinyTask(val_seconds=0.4)
-    run = Trainer(task, _loop(max_minutes=budget / 60, val_every=100), Optim(lr=1e-3), tmp_path)
-    start = run._session_start = time.perf_counter()  # (building a Trainer can take seconds on a busy machine)
+    clock = FakeClock()
+    task = TinyTask(clock, step_seconds=1.0, val_seconds=40.0)
+    run = Trainer(task, _loop(max_minutes=5.0, val_every=50), Optim(lr=1e-3), tmp_path, clock=clock)
     summary = run.fit()
-    wall = time.perf_counter() - start
-    assert task.validations >= 3  # validation took a large share of the budget...
-    # ... and counted in it: the run, its final validation and save included, ends within the budget
-    # (before, it ran 3 s of training plus every validation: 0.4 s each, about 7 s in all)
-    assert wall <= budget + 0.3, wall
-    assert summary["train_seconds"] < summary["wall_seconds"] <= budget + 0.3
-    assert summary["wall_seconds"] - summary["train_seconds"] >= 0.4 * (task.validations - 1)
+    # steps 1-50 (t = 50 s), a round (90 s), 51-100 (140 s), a round (180 s); at step 150 (230 s) a
+    # round would leave no room for the final one (230 + 40 + 40 > 300): skipped; training stops once
+    # the final validation alone fills the rest (260 + 40 >= 300), at step 180, and ends at 300 s
+    assert task.validated_at == [50, 100, 180]
+    assert summary["step"] == 180 and summary["train_seconds"] == 180.0
+    assert summary["wall_seconds"] == 300.0 == clock.now  # the budget, validation included, to the second
+    records = [h["wall_seconds"] for h in run.history]
+    assert records == [90.0, 180.0, 300.0]
 
 
 def test_the_budget_counts_the_session_start_and_resumed_sessions(tmp_path):
-    task = TinyTask(val_seconds=0.0)
-    first = Trainer(task, _loop(max_minutes=1.5 / 60), Optim(lr=1e-3), tmp_path)
-    started = time.perf_counter() - 1.0  # a session that spent a second loading its data
-    first._session_start = started
-    first.fit()
-    assert time.perf_counter() - started <= 1.5 + 0.3
-    again = Trainer(TinyTask(0.0), _loop(max_minutes=2.5 / 60), Optim(lr=1e-3), tmp_path)
+    clock = FakeClock()
+    clock.now = 100.0
+    first = Trainer(TinyTask(clock), _loop(max_minutes=1.5), Optim(lr=1e-3), tmp_path, started_at=40.0,
+                    clock=clock)  # the session spent its first 60 s loading the data
+    assert first.fit()["step"] == 30 and first.wall_seconds == 90.0
+    clock.now += 1000.0  # between the sessions: not the run's time
+    again = Trainer(TinyTask(clock), _loop(max_minutes=2.5), Optim(lr=1e-3), tmp_path, clock=clock)
     again.resume()
-    again._session_start = time.perf_counter()  # (constructing a Trainer can take seconds on a busy machine)
-    assert again.wall_seconds >= 1.4  # the first session's time is carried over
-    start = time.perf_counter()
-    again.fit()
-    assert time.perf_counter() - start <= 1.0 + 0.3  # only what is left of 2.5 s
+    assert again.wall_seconds == 90.0  # the first session's time is carried over
+    summary = again.fit()
+    assert summary["step"] == 90 and summary["wall_seconds"] == 150.0  # only what is left of 150 s
 
 
-class FakeClock:
-    def __init__(self):
-        self.now = 0.0
+def test_the_viewer_s_pause_is_not_counted(tmp_path):
+    clock = FakeClock()
+    task = TinyTask(clock)
+    run = Trainer(task, _loop(steps=10, max_minutes=1.0), Optim(lr=1e-3), tmp_path, clock=clock)
+    run.pause = threading.Event()
+    run.pause.set()
+    worker = threading.Thread(target=run.fit)
+    worker.start()
+    try:
+        assert run.held.wait(60)  # held before its first step
+        clock.now += 3600.0  # an hour paused
+    finally:
+        run.pause.clear()
+        worker.join(120)
+    assert not worker.is_alive() and run.step == 10 and run.wall_seconds == 10.0
 
-    def __call__(self) -> float:
-        return self.now
+
+def test_the_run_clock_and_its_budget():
+    clock = FakeClock()
+    run = RunClock(carried=30.0, source=clock)
+    clock.now = 20.0
+    with run.paused():
+        clock.now = 50.0
+    assert run.elapsed() == 50.0  # 30 carried + 20 run, the 30 paused left out
+    budget = TimeBudget(1.0, run, reserve=5.0)
+    assert budget.fraction() == pytest.approx(50.0 / 60.0) and not budget.spent()
+    assert budget.fits(4.0) and not budget.fits(5.0)
+    clock.now = 55.0
+    assert budget.spent()  # 55 + the 5 s the final validation and save will take
+    assert TimeBudget(None, run).fraction() == 0.0 and not TimeBudget(None, run).spent()
+
+
+def test_resume_is_refused_once_the_run_clock_has_spent_the_budget(tmp_path):
+    # 30 s of steps in a run that took 2 minutes (loading, validation): its 1.5-minute budget is
+    # spent, whatever the steps alone took
+    save_checkpoint(tmp_path / CHECKPOINT, {"step": 10, "train_seconds": 30.0, "wall_seconds": 120.0})
+    with pytest.raises(NgpError, match="already ran 2.00 minutes .*the wall clock of the whole run"):
+        check_resume_limits(tmp_path, _loop(steps=100, max_minutes=1.5))
+    check_resume_limits(tmp_path, _loop(steps=100, max_minutes=2.5))  # room left: no error
+    save_checkpoint(tmp_path / CHECKPOINT, {"step": 10, "train_seconds": 100.0})  # before the run clock was kept
+    with pytest.raises(NgpError, match="already ran 1.67 minutes"):
+        check_resume_limits(tmp_path, _loop(steps=100, max_minutes=1.5))
 
 
 class SlowRenderer:

@@ -55,20 +55,21 @@ NGP_TIMEOUT = distributed.TIMEOUT_ENV
 def _weights(task) -> dict[str, torch.Tensor]:
     """Every trained weight of the task (NeRF's coarse and fine networks, Instant-NGP's field)."""
     state = task.state_dict()
-    nets = [n for n in ("field", "coarse", "fine") if isinstance(state.get(n), dict)]
+    nets = [n for n in ("field", "coarse", "fine", "proposal") if isinstance(state.get(n), dict)]
     return {f"{n}.{k}": v.detach().clone() for n in nets for k, v in state[n].items()}
 
 
-def _train(method: str, data: Path, overrides: dict, run_dir: Path) -> dict[str, torch.Tensor]:
-    task, _ = build_task(method, data, **overrides)
-    trainer(task, run_dir, STEPS).fit()
+def _train(method: str, data: Path, overrides: dict, run_dir: Path,
+           comm: distributed.Comm | None = None) -> dict[str, torch.Tensor]:
+    task, _ = build_task(method, data, comm, **overrides)
+    trainer(task, run_dir, STEPS, comm).fit()
     return _weights(task)
 
 
 def _spawned(rank: int, world: int, port: int, method: str, data: str, overrides: dict, out: str) -> None:
     os.environ.update(_worker_env(rank, world, port))
-    distributed.init_from_env("cpu")
-    torch.save(_train(method, Path(data), overrides, Path(out) / "run"), Path(out) / f"rank{rank}.pt")
+    comm = distributed.init_from_env("cpu")  # handed to the task and the Trainer: nothing reads it from a global
+    torch.save(_train(method, Path(data), overrides, Path(out) / "run", comm), Path(out) / f"rank{rank}.pt")
     # leave as the CLI's workers do (a barrier, the group torn down, no interpreter teardown): a
     # worker that returned into the interpreter's exit was once aborted there in CI ("terminate
     # called without an active exception", SIGABRT) after its work was saved

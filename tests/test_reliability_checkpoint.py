@@ -14,13 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from test_reliability_signals import SlowTask
+from test_reliability_signals import SignalTask
 from tiny_run import make_tiny_run
 
 from ngpkit.errors import RunError
 from ngpkit.runio import CHECKPOINT, check_plain, load_checkpoint, save_checkpoint
 from ngpkit.tasks.config import Loop, Optim
-from ngpkit.train import Trainer, _rng_state, _set_rng_state
+from ngpkit.train import Trainer
+from ngpkit.train.random_state import rng_state, set_rng_state
 
 
 class Payload:
@@ -103,10 +104,10 @@ def test_rng_state_is_plain_and_restores_every_generator():
     np.random.seed(5)
     random.seed(7)
     np.random.standard_normal()  # numpy caches a gaussian: that is part of the state too
-    state = _rng_state(generator)
+    state = rng_state(generator)
     check_plain(state)
     expected = (torch.rand(3), torch.rand(3, generator=generator), np.random.standard_normal(4), random.random())
-    _set_rng_state(generator, state)
+    set_rng_state(generator, state)
     again = (torch.rand(3), torch.rand(3, generator=generator), np.random.standard_normal(4), random.random())
     assert torch.equal(expected[0], again[0]) and torch.equal(expected[1], again[1])
     assert np.array_equal(expected[2], again[2]) and expected[3] == again[3]
@@ -115,13 +116,13 @@ def test_rng_state_is_plain_and_restores_every_generator():
 def test_trainer_checkpoints_load_with_weights_only_and_resume_exactly(tmp_path):
     loop = dataclasses.replace(Loop(), steps=6, val_every=1, checkpoint_every=0, checkpoint_minutes=0.0,
                                progress=False, tensorboard=False, log_every=1)
-    full = Trainer(SlowTask(), loop, Optim(lr=0.1), tmp_path / "full")
+    full = Trainer(SignalTask(), loop, Optim(lr=0.1), tmp_path / "full")
     full.fit()
-    half = Trainer(SlowTask(), dataclasses.replace(loop, steps=3), Optim(lr=0.1), tmp_path / "half")
+    half = Trainer(SignalTask(), dataclasses.replace(loop, steps=3), Optim(lr=0.1), tmp_path / "half")
     half.fit()
     state = torch.load(tmp_path / "half" / CHECKPOINT, weights_only=True)  # plain all the way down
     assert state["step"] == 3 and type(state["history"][0]["psnr"]) is float  # validate gave a numpy scalar
-    resumed = Trainer(SlowTask(), loop, Optim(lr=0.1), tmp_path / "half")
+    resumed = Trainer(SignalTask(), loop, Optim(lr=0.1), tmp_path / "half")
     resumed.resume()
     resumed.fit()
     assert torch.equal(resumed.task.w, full.task.w)

@@ -19,7 +19,7 @@ import torch
 from tiny_run import TINY_NERF, make_tiny_run
 
 import ngpkit.runio as runio
-import ngpkit.train as train_module
+import ngpkit.train.metrics_log as metrics_log
 from ngpkit import cli
 from ngpkit.data.synthetic import generate
 from ngpkit.errors import NgpError
@@ -112,7 +112,7 @@ def test_train_on_a_full_disk_is_one_line_and_leaves_no_run_directory(scene, tmp
 
 
 def test_metrics_log_on_a_full_disk_stops_training_with_the_file_named(scene, tmp_path, monkeypatch, capsys):
-    fill_disk(monkeypatch, train_module)  # only metrics.jsonl: the run's other files were written
+    fill_disk(monkeypatch, metrics_log)  # only metrics.jsonl: the run's other files were written
     run = tmp_path / "run"
     assert cli.main(tiny_args(scene, run, 5)) == 2
     assert errors(capsys.readouterr().err) == [f"ngp: error: {run / 'metrics.jsonl'}: cannot write: {ENOSPC}; "

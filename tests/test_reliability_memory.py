@@ -11,13 +11,13 @@ from pathlib import Path
 import pytest
 
 from ngpkit import cli
-from ngpkit.budget import Need, check_needs, format_bytes
 from ngpkit.cameras.path_file import load_camera_path
 from ngpkit.cameras.paths import H264_MAX_SIDE, check_path_size, make_path
 from ngpkit.data import load_scene
 from ngpkit.data.synthetic import generate
 from ngpkit.encodings.hashgrid import HashGridEncoding
 from ngpkit.errors import NgpError
+from ngpkit.memory import Need, check_needs, format_bytes
 from ngpkit.tasks import METHOD_NAMES, build_config, get_method
 from ngpkit.tasks.memory import TRAINING, check_training_memory, grid_entries, training_needs
 
@@ -65,7 +65,7 @@ def test_other_sizes_are_refused_by_name(method, overrides, named):
         check_training_memory(method, config, None, "cpu", available=64 * GB)
 
 
-def test_budget_message_lists_the_largest_needs():
+def test_memory_refusal_lists_the_largest_needs():
     needs = [Need("a", 5 * GB, "x=1"), Need("b", 1 * GB), Need("c", 50 * GB, "y=2"), Need("d", 10)]
     check_needs(needs, "job", available=60 * GB)  # 56 GB fit
     with pytest.raises(NgpError, match=r"^job needs at least 56.0 GB of memory but 8.0 GB is available on cpu: "

@@ -1,24 +1,21 @@
-"""Interruptions inside one process (the Trainer in the main thread, signals sent to ourselves):
-Ctrl-C and SIGTERM stop at a step boundary and save; a second signal never loses the save; a
-signal during a save waits for it; a third abandons the step; a validation is abandoned at once;
-checkpoints are also written by training time; metrics.jsonl is cut back on resume; stale
-temporaries go."""
+"""Interruptions inside one process (the Trainer in the main thread, signals sent to ourselves
+from inside the step, save or validation they are meant to land in): Ctrl-C and SIGTERM stop at a
+step boundary and save; a second signal never loses the save; a signal during a save waits for
+it; a third abandons the step; a validation is abandoned at once; checkpoints are also written by
+training time (on a fake clock); metrics.jsonl is cut back on resume; stale temporaries go."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import signal
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-import ngpkit.train as train_module
+import ngpkit.train.trainer as trainer_module
 from ngpkit.errors import NgpError
 from ngpkit.runio import CHECKPOINT, load_checkpoint, remove_stale_temporaries, truncate_jsonl
 from ngpkit.tasks.config import Loop, Optim
@@ -26,12 +23,20 @@ from ngpkit.tasks.protocol import StepOutput
 from ngpkit.train import Trainer
 
 
-class SlowTask:
-    """One parameter; each step (and validation) sleeps, so that signals land inside them."""
+def deliver(signum: int = signal.SIGINT, times: int = 1) -> None:
+    """Send `signum` to this process `times` times; in the main thread its handler runs before
+    the next line, so the signal lands where this is called."""
+    for _ in range(times):
+        signal.raise_signal(signum)
 
-    def __init__(self, step_seconds: float = 0.0, val_seconds: float = 0.0):
+
+class SignalTask:
+    """One parameter; during the step of index k (as `train_step` gets it) it sends itself the
+    signals `signals[k]`, and during each validation `validation_signals` Ctrl-Cs."""
+
+    def __init__(self, signals: dict[int, list[int]] | None = None, validation_signals: int = 0, clock=None):
         self.w = torch.nn.Parameter(torch.zeros(4))
-        self.step_seconds, self.val_seconds = step_seconds, val_seconds
+        self.signals, self.validation_signals, self.clock = signals or {}, validation_signals, clock
         self.steps_started = 0
         self.validations_finished = 0
 
@@ -43,7 +48,10 @@ class SlowTask:
 
     def train_step(self, step, generator):
         self.steps_started += 1
-        time.sleep(self.step_seconds)
+        if self.clock is not None:
+            self.clock.now += 1.0  # a second of a fake clock per step
+        for signum in self.signals.get(step, ()):
+            deliver(signum)
         return StepOutput(((self.w - torch.rand(4, generator=generator)) ** 2).sum(), {})
 
     def after_step(self, step, generator):
@@ -56,7 +64,7 @@ class SlowTask:
         self.w.data.copy_(state["w"])
 
     def validate(self, step, out_dir):
-        time.sleep(self.val_seconds)
+        deliver(signal.SIGINT, self.validation_signals)
         self.validations_finished += 1
         return {"psnr": np.float64(20.0)}  # a numpy scalar, as validators may give: stored as a plain float
 
@@ -67,67 +75,39 @@ def loop(**changes) -> Loop:
     return dataclasses.replace(Loop(), **settings)
 
 
-def send(*delays: float, signum: int = signal.SIGINT) -> list[threading.Timer]:
-    """Send `signum` to this process after each delay (seconds from now)."""
-    timers = [threading.Timer(d, os.kill, (os.getpid(), signum)) for d in delays]
-    for t in timers:
-        t.start()
-    return timers
-
-
-def finish(timers) -> None:
-    for t in timers:
-        t.join()
-
-
 @pytest.mark.parametrize("signum, name", [(signal.SIGINT, "Ctrl-C"), (signal.SIGTERM, "SIGTERM")])
 def test_a_signal_stops_at_a_step_boundary_and_saves(tmp_path, signum, name, capsys):
     before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    task = SlowTask(step_seconds=0.05)
+    task = SignalTask({3: [signum]})  # inside the fourth step
     trainer = Trainer(task, loop(), Optim(), tmp_path)
-    timers = send(0.5, signum=signum)
     summary = trainer.fit()
-    finish(timers)
     assert summary == {} and trainer.interrupted_by == name
     state = load_checkpoint(tmp_path)
-    assert state["step"] == trainer.step > 0 and task.steps_started == trainer.step
+    assert state["step"] == trainer.step == task.steps_started == 4  # that step finished, no other began
     assert torch.equal(state["task"]["w"], task.w.detach())
-    assert f"{name}: stopped at step {trainer.step}; checkpoint saved" in capsys.readouterr().out
+    assert f"{name}: stopped at step 4; checkpoint saved" in capsys.readouterr().out
     assert {s: signal.getsignal(s) for s in before} == before  # the previous handlers are back
 
 
 def test_a_second_ctrl_c_shortly_after_the_first_still_saves(tmp_path):
-    task = SlowTask(step_seconds=1.0)
+    task = SignalTask({1: [signal.SIGINT, signal.SIGINT]})  # both inside the second step
     trainer = Trainer(task, loop(), Optim(), tmp_path)
-    timers = send(1.3, 1.6)  # both inside the second step (1 s to 2 s)
     summary = trainer.fit()
-    finish(timers)
     assert summary == {} and trainer.interrupted_by == "Ctrl-C"
-    assert load_checkpoint(tmp_path)["step"] == trainer.step == task.steps_started  # the step finished, then saved
+    assert load_checkpoint(tmp_path)["step"] == trainer.step == task.steps_started == 2  # the step finished, then saved
 
 
 def test_signals_during_a_save_wait_until_it_is_written(tmp_path, monkeypatch):
-    real_save = train_module.save_checkpoint
-    in_save = threading.Event()
+    real_save = trainer_module.save_checkpoint
 
-    def slow_save(path, state):
-        in_save.set()
-        time.sleep(1.0)  # three signals arrive while this save runs
+    def interrupted_save(path, state):
+        deliver(signal.SIGINT, 3)  # three signals arrive while this save runs
         real_save(path, state)
 
-    monkeypatch.setattr(train_module, "save_checkpoint", slow_save)
-    task = SlowTask(step_seconds=0.01)
+    monkeypatch.setattr(trainer_module, "save_checkpoint", interrupted_save)
+    task = SignalTask()
     trainer = Trainer(task, loop(steps=5), Optim(), tmp_path)  # the final save is the one interrupted
-    def interrupt_the_save():
-        in_save.wait(30)
-        for _ in range(3):
-            time.sleep(0.2)
-            os.kill(os.getpid(), signal.SIGINT)
-
-    timer = threading.Thread(target=interrupt_the_save)
-    timer.start()
     summary = trainer.fit()
-    timer.join()
     assert summary == {} and trainer.interrupted_by == "Ctrl-C"  # interrupted: no final validation
     state = load_checkpoint(tmp_path)
     assert state["step"] == 5 and torch.equal(state["task"]["w"], task.w.detach())
@@ -136,50 +116,46 @@ def test_signals_during_a_save_wait_until_it_is_written(tmp_path, monkeypatch):
 
 
 def test_a_third_signal_abandons_the_step_without_saving(tmp_path, capsys):
-    task = SlowTask(step_seconds=0.05)
-    trainer = Trainer(task, loop(checkpoint_every=4), Optim(), tmp_path)
-    timers = send(0.8)
-    trainer.fit()  # a first run saves at steps 4, 8, ... and at its stop
-    finish(timers)
+    trainer = Trainer(SignalTask({5: [signal.SIGINT]}), loop(checkpoint_every=4), Optim(), tmp_path)
+    trainer.fit()  # a first run saves at step 4 and at its stop, step 6
     saved = load_checkpoint(tmp_path)["step"]
-    task.step_seconds = 3.0
+    assert saved == 6
+    task = SignalTask({saved: [signal.SIGINT] * 3})  # all inside the resumed run's first step
     resumed = Trainer(task, loop(checkpoint_every=0), Optim(), tmp_path)
     resumed.resume()
-    timers = send(0.5, 0.8, 1.1)  # all inside the first (slow) step
     summary = resumed.fit()
-    finish(timers)
-    assert summary == {} and resumed.step == saved  # the step never finished
+    assert summary == {} and resumed.step == saved and task.steps_started == 1  # the step never finished
     assert load_checkpoint(tmp_path)["step"] == saved
     assert f"abandoned step {saved + 1} without saving (the checkpoint of step {saved} stands)" in capsys.readouterr().out
 
 
 def test_ctrl_c_abandons_a_validation_at_once_and_saves(tmp_path):
-    task = SlowTask(step_seconds=0.01, val_seconds=30.0)
+    task = SignalTask(validation_signals=1)
     trainer = Trainer(task, loop(val_every=3), Optim(), tmp_path)
-    timers = send(2.0)
-    t0 = time.monotonic()
     summary = trainer.fit()
-    finish(timers)
-    assert summary == {} and time.monotonic() - t0 < 15.0 and task.validations_finished == 0
+    assert summary == {} and task.validations_finished == 0  # the first validation did not run to its end
     assert load_checkpoint(tmp_path)["step"] == trainer.step == 3
 
 
 def test_checkpoints_follow_training_time_as_well_as_steps(tmp_path, monkeypatch):
+    class FakeClock:
+        now = 0.0
+
+        def __call__(self) -> float:
+            return self.now
+
     saved_at = []
-    real_save = train_module.save_checkpoint
-    monkeypatch.setattr(train_module, "save_checkpoint", lambda p, s: (saved_at.append(s["train_seconds"]),
-                                                                      real_save(p, s)))
-    task = SlowTask(step_seconds=0.05)
-    trainer = Trainer(task, loop(steps=40, checkpoint_minutes=0.5 / 60), Optim(), tmp_path)
+    real_save = trainer_module.save_checkpoint
+    monkeypatch.setattr(trainer_module, "save_checkpoint", lambda p, s: (saved_at.append(s["train_seconds"]),
+                                                                        real_save(p, s)))
+    clock = FakeClock()
+    trainer = Trainer(SignalTask(clock=clock), loop(steps=100, checkpoint_minutes=0.5), Optim(), tmp_path, clock=clock)
     trainer.fit()
-    periodic = saved_at[:-1]  # the last one is the final save
-    assert len(periodic) >= 2
-    gaps = [b - a for a, b in zip([0.0, *periodic], periodic)]
-    assert all(0.5 <= g < 0.5 + 0.3 for g in gaps), gaps  # due after 0.5 s, written at the next step boundary
+    assert saved_at == [30.0, 60.0, 90.0, 100.0]  # every 30 s of training (a second a step), then the final save
 
 
 def test_resume_cuts_metrics_back_to_the_checkpoint_and_removes_stale_temporaries(tmp_path, capsys):
-    task = SlowTask()
+    task = SignalTask()
     Trainer(task, loop(steps=6), Optim(), tmp_path).fit()
     log = tmp_path / "metrics.jsonl"
     with open(log, "a") as f:  # steps logged after the checkpoint by a process that was then killed
@@ -188,7 +164,7 @@ def test_resume_cuts_metrics_back_to_the_checkpoint_and_removes_stale_temporarie
         f.write('{"kind": "train", "st')  # and a line cut short by the kill
     stale = tmp_path / ".checkpoint.pt.k3j2x9.tmp"
     stale.write_bytes(b"\0" * 1000)  # a save killed half way
-    resumed = Trainer(SlowTask(), loop(steps=9), Optim(), tmp_path)
+    resumed = Trainer(SignalTask(), loop(steps=9), Optim(), tmp_path)
     assert not stale.exists()
     resumed.resume()
     out = capsys.readouterr().out
@@ -216,7 +192,7 @@ def test_truncate_jsonl_and_stale_temporaries_units(tmp_path):
 
 
 def test_checkpoint_file_is_never_half_written_when_the_save_fails(tmp_path, monkeypatch):
-    task = SlowTask()
+    task = SignalTask()
     Trainer(task, loop(steps=2), Optim(), tmp_path).fit()
     before = (tmp_path / CHECKPOINT).read_bytes()
 
@@ -225,7 +201,7 @@ def test_checkpoint_file_is_never_half_written_when_the_save_fails(tmp_path, mon
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(torch, "save", exploding_save)
-    resumed = Trainer(SlowTask(), loop(steps=4), Optim(), tmp_path)
+    resumed = Trainer(SignalTask(), loop(steps=4), Optim(), tmp_path)
     resumed.resume()
     with pytest.raises(NgpError, match=f"{CHECKPOINT}: cannot write: No space left on device"):
         resumed.fit()

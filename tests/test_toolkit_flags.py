@@ -130,7 +130,8 @@ def test_resume_needs_a_limit_beyond_what_was_done(tmp_path, capsys):
         assert cli_error(["train", "--resume", str(run), "--steps", steps], capsys) == \
             f"{run}: already at step 6 (--steps {steps}); give --steps above 6 to train on"
     err = cli_error(["train", "--resume", str(run), "--steps", "100", "--max-minutes", "0.00001"], capsys)
-    assert err.startswith(f"{run}: already trained ") and "give --max-minutes above" in err
+    assert err.startswith(f"{run}: already ran ") and "the wall clock of the whole run" in err
+    assert "give --max-minutes above" in err
 
 
 def absent_device() -> tuple[str, str]:

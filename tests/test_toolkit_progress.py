@@ -1,15 +1,16 @@
-"""Progress for terminals and for log files: the Trainer's bar and plain lines, phases, loops."""
+"""Progress for terminals and for log files: the Trainer's bar and plain lines (reading the run's
+time budget), phases, loops. Every clock here is a fake one: time moves only when a test says so."""
 
 from __future__ import annotations
 
 import io
-import time
 
 import pytest
 from tiny_run import TINY_NERF
 
 from ngpkit import progress
 from ngpkit.cli import main
+from ngpkit.clock import RunClock, TimeBudget
 from ngpkit.data.synthetic import generate
 from ngpkit.progress import TrainProgress, bar, phase
 
@@ -19,41 +20,77 @@ class Terminal(io.StringIO):
         return True
 
 
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def budget(max_minutes: float | None = None) -> tuple[TimeBudget, FakeClock]:
+    clock = FakeClock()
+    return TimeBudget(max_minutes, RunClock(source=clock)), clock
+
+
+class ManualTicker:
+    """phase()'s ticker for tests: nothing runs by itself; the test calls `tick` (one check)."""
+
+    def __init__(self, interval: float, tick) -> None:
+        self.interval, self.tick = interval, tick
+
+    def stop(self) -> None:
+        pass
+
+
+def manual(tickers: list):
+    """A ticker factory that keeps what it made in `tickers`."""
+    def make(interval, tick):
+        tickers.append(ManualTicker(interval, tick))
+        return tickers[-1]
+    return make
+
+
 RECORD = {"kind": "train", "step": 1, "loss": 0.0123, "rays_per_s": 12345.6, "psnr": 24.317}
 
 
 def test_plain_lines_when_not_a_terminal():
     log = io.StringIO()
     history: list[dict] = []
-    progress = TrainProgress(100, 0, True, None, log_seconds=0.0, history=history, stream=log)
-    progress.logged(RECORD, 0.01, 1.5)
-    progress.stepped(1.5, 0.01)
+    limits, clock = budget()
+    progress = TrainProgress(100, 0, True, limits, log_seconds=0.0, history=history, stream=log)
+    progress.logged(RECORD)
+    clock.now = 1.5
+    progress.stepped(0.01)
     history.append({"kind": "val", "step": 1, "psnr": 21.5, "split": "val"})  # the Trainer appends as it validates
-    progress.stepped(3.0, 0.02)
+    clock.now = 3.0
+    progress.stepped(0.02)
     progress.close()
     text = log.getvalue()
     assert "\r" not in text
     first, second = text.splitlines()
-    assert first == ("step 1/100 | 0:01 training | loss 0.0123 | batch PSNR 24.32 | 12,346 rays/s | "
+    assert first == ("step 1/100 | 0:01 elapsed | loss 0.0123 | batch PSNR 24.32 | 12,346 rays/s | "
                      "1% of budget, eta 2:28")
-    assert second.startswith("step 2/100 | 0:03 training |") and "val PSNR 21.50 (val, step 1)" in second
+    assert second.startswith("step 2/100 | 0:03 elapsed |") and "val PSNR 21.50 (val, step 1)" in second
 
 
 def test_plain_lines_say_what_the_march_keeps():
     log = io.StringIO()
-    progress = TrainProgress(100, 0, True, None, log_seconds=0.0, history=[], stream=log)
-    progress.logged({**RECORD, "samples_per_ray": 5.46, "marched_per_ray": 30.7, "occupied": [0.081, 0.5]}, 0.01, 1.5)
-    progress.stepped(1.5, 0.01)
+    progress = TrainProgress(100, 0, True, budget()[0], log_seconds=0.0, history=[], stream=log)
+    progress.logged({**RECORD, "samples_per_ray": 5.46, "marched_per_ray": 30.7, "occupied": [0.081, 0.5]})
+    progress.stepped(0.01)
     progress.close()
     assert "| 5.5 samples/ray of 31 marched, grid 8%/50% occupied |" in log.getvalue()
 
 
 def test_lines_every_log_seconds_and_the_time_budget():
     log = io.StringIO()
-    progress = TrainProgress(10**9, 0, True, 10.0, log_seconds=3600.0, stream=log)
-    progress.logged(RECORD, 0.1, 60.0)
+    limits, clock = budget(10.0)
+    progress = TrainProgress(10**9, 0, True, limits, log_seconds=3600.0, stream=log)
+    progress.logged(RECORD)
     for k in range(50):
-        progress.stepped(60.0 + k, (60.0 + k) / 600.0)
+        clock.now = 60.0 + k  # the run clock: loading, validation and training alike
+        progress.stepped(limits.fraction())
     progress.close()
     lines = log.getvalue().splitlines()
     assert len(lines) == 2  # the first step, then the last one at close: the hour between lines never passed
@@ -63,18 +100,20 @@ def test_lines_every_log_seconds_and_the_time_budget():
 
 def test_disabled_progress_says_nothing():
     log = io.StringIO()
-    progress = TrainProgress(100, 0, False, None, stream=log)
-    progress.logged(RECORD, 0.5, 1.0)
-    progress.stepped(1.0, 0.5)
+    progress = TrainProgress(100, 0, False, budget()[0], stream=log)
+    progress.logged(RECORD)
+    progress.stepped(0.5)
     progress.close()
     assert log.getvalue() == ""
 
 
 def test_terminal_bar_shows_budget_and_batch_psnr():
     tty = Terminal()
-    progress = TrainProgress(10**9, 0, True, 10.0, stream=tty)
-    progress.logged(RECORD, 0.25, 150.0)
-    progress.stepped(150.0, 0.25)
+    limits, clock = budget(10.0)
+    progress = TrainProgress(10**9, 0, True, limits, stream=tty)
+    progress.logged(RECORD)
+    clock.now = 150.0
+    progress.stepped(limits.fraction())
     progress.close()
     shown = tty.getvalue().split("\r")[-1]
     assert "25%" in shown and "2:30 of 10:00" in shown and "batch PSNR 24.32" in shown and "eta 7:30" in shown
@@ -82,35 +121,40 @@ def test_terminal_bar_shows_budget_and_batch_psnr():
 
 
 def test_phase_in_a_log_announces_keeps_alive_and_times():
+    log, clock, tickers = io.StringIO(), FakeClock(), []
+    with phase("compiling things", total=4, count=lambda: 2, unit="files", every=0.05, delay=0.0, stream=log,
+               clock=clock, ticker=manual(tickers)):
+        for now in (0.02, 0.5, 1.1):  # the first check comes before `every` has passed: no line
+            clock.now = now
+            tickers[0].tick()
+    assert log.getvalue().splitlines() == ["compiling things ...", "compiling things: 2/4 files, 0:00 so far",
+                                           "compiling things: 2/4 files, 0:01 so far", "compiling things: done in 0:01"]
     log = io.StringIO()
-    with phase("compiling things", total=4, count=lambda: 2, unit="files", every=0.05, delay=0.0, stream=log):
-        time.sleep(1.1)
-    lines = log.getvalue().splitlines()
-    assert lines[0] == "compiling things ..."
-    assert any(line.startswith("compiling things: 2/4 files, 0:0") and line.endswith("so far") for line in lines[1:-1])
-    assert lines[-1] == "compiling things: done in 0:01"
-    log = io.StringIO()
-    with pytest.raises(ValueError), phase("doomed", delay=0.0, stream=log):
+    with pytest.raises(ValueError), phase("doomed", delay=0.0, stream=log, clock=clock, ticker=manual([])):
         raise ValueError("no")
     assert log.getvalue().splitlines() == ["doomed ...", "doomed: failed after 0:00"]
 
 
 def test_quick_phases_stay_silent_long_ones_speak():
-    log = io.StringIO()
-    with pytest.raises(ValueError), phase("quick", delay=0.5, stream=log):
+    log, clock, tickers = io.StringIO(), FakeClock(), []
+    with pytest.raises(ValueError), phase("quick", delay=0.5, stream=log, clock=clock, ticker=manual(tickers)):
+        clock.now = 0.4
+        tickers[-1].tick()
         raise ValueError("an error says it all")
-    with phase("quick too", delay=0.5, stream=log):
-        pass
+    with phase("quick too", delay=0.5, stream=log, clock=clock, ticker=manual(tickers)):
+        clock.now += 0.4
+        tickers[-1].tick()
     assert log.getvalue() == ""
-    with phase("slower", delay=0.2, stream=log):
-        time.sleep(0.5)
+    with phase("slower", delay=0.2, stream=log, clock=clock, ticker=manual(tickers)):
+        clock.now += 0.5
+        tickers[-1].tick()
     assert log.getvalue().splitlines() == ["slower ...", "slower: done in 0:00"]
 
 
 def test_phase_in_a_terminal_is_a_live_line():
     tty = Terminal()
-    with phase("validating at step 10", delay=0.0, stream=tty):
-        time.sleep(0.6)
+    with phase("validating at step 10", delay=0.0, stream=tty, clock=FakeClock(), ticker=manual([])):
+        pass
     assert "validating at step 10 [00:00]" in tty.getvalue()
 
 

@@ -1,12 +1,12 @@
 """The Trainer's pause hook (used by the viewer's pause / resume): no steps while paused, training
-resumes where it stopped, and Ctrl-C still stops (with a checkpoint) while paused."""
+resumes where it stopped, and Ctrl-C still stops (with a checkpoint) while paused. The test
+follows the loop through its `held` event and a step hook, never by sleeping."""
 
 from __future__ import annotations
 
 import os
 import signal
 import threading
-import time
 
 import pytest
 from tiny_run import make_tiny_run, trainer
@@ -20,24 +20,32 @@ def run_dir(tmp_path_factory):
 
 
 def test_no_steps_while_paused_then_resumes(run_dir, tmp_path):
-    loop = trainer(open_run(run_dir).task, tmp_path / "paused", 40)
+    task = open_run(run_dir).task
+    loop = trainer(task, tmp_path / "paused", 40)
     loop.pause = threading.Event()
     loop.pause.set()
+    train_step = task.train_step
+    in_fifth_step = threading.Event()
+
+    def pausing_step(step, generator):  # the viewer's pause pressed during the fifth step
+        if step == 4:
+            loop.pause.set()
+            in_fifth_step.set()  # the loop left its first hold before this step began
+        return train_step(step, generator)
+
+    task.train_step = pausing_step
     worker = threading.Thread(target=loop.fit)
     worker.start()
-    time.sleep(1.0)
-    assert loop.step == 0 and loop.train_seconds == 0.0  # paused before the first step
-    loop.pause.clear()
-    deadline = time.monotonic() + 60
-    while loop.step < 5 and time.monotonic() < deadline:
-        time.sleep(0.01)
-    loop.pause.set()
-    time.sleep(0.3)  # the step in flight finishes
-    held = loop.step
-    time.sleep(1.0)
-    assert 5 <= held < 40 and loop.step == held  # stopped between steps
-    loop.pause.clear()
-    worker.join(timeout=120)
+    try:
+        assert loop.held.wait(60)
+        assert loop.step == 0 and loop.train_seconds == 0.0  # paused before the first step
+        loop.pause.clear()
+        assert in_fifth_step.wait(60)
+        assert loop.held.wait(60)  # held again: after the step in flight when the pause came
+        assert loop.step == 5 and loop.pause.is_set()  # stopped between steps
+    finally:
+        loop.pause.clear()
+        worker.join(timeout=120)
     assert not worker.is_alive() and loop.step == 40
 
 
@@ -45,10 +53,14 @@ def test_ctrl_c_while_paused_saves_and_stops(run_dir, tmp_path):
     loop = trainer(open_run(run_dir).task, tmp_path / "interrupted", 40)
     loop.pause = threading.Event()
     loop.pause.set()
-    timer = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
-    timer.start()
-    t0 = time.monotonic()
+
+    def interrupt_once_held() -> None:
+        if loop.held.wait(60):
+            os.kill(os.getpid(), signal.SIGINT)
+
+    sender = threading.Thread(target=interrupt_once_held)
+    sender.start()
     summary = loop.fit()  # in the main thread, so the Trainer's SIGINT handler is installed
-    timer.join()
-    assert summary == {} and loop.step == 0 and time.monotonic() - t0 < 30
+    sender.join()
+    assert summary == {} and loop.step == 0 and loop.interrupted_by == "Ctrl-C"
     assert (tmp_path / "interrupted" / "checkpoint.pt").is_file()

@@ -25,16 +25,16 @@ def make_tiny_run(root: Path, steps: int = 30, res: int = 24, views: int = 8) ->
     return session.run_dir
 
 
-def build_task(method_name: str, data: Path, **overrides):
+def build_task(method_name: str, data: Path, comm=None, **overrides):
     """(task, config) of a method on `data` with config overrides (dotted or unique bare names),
-    built as a new run would be (initial weights from seed 0)."""
+    built as a new run would be (initial weights from seed 0); `comm`: its data-parallel workers."""
     import torch
 
     method = get_method(method_name)
     config = build_config(method, overrides={"data.path": str(data), **overrides})
     loaded = method.load_data(config)
     torch.manual_seed(0)
-    return method.build(config, loaded, method.frame(config, loaded), torch.device("cpu")), config
+    return method.build(config, loaded, method.frame(config, loaded), torch.device("cpu"), comm), config
 
 
 def validator(task, count: int | None = None):
@@ -44,8 +44,9 @@ def validator(task, count: int | None = None):
     return ViewValidator(task, task.scene, count or task.config.loop.val_views, announce=False)
 
 
-def trainer(task, run_dir: Path, steps: int, **loop):
-    """A Trainer for `task` (its own optim settings) running `steps` quiet steps."""
+def trainer(task, run_dir: Path, steps: int, comm=None, **loop):
+    """A Trainer for `task` (its own optim settings) running `steps` quiet steps (on the workers of
+    `comm`, default one process)."""
     import dataclasses
 
     from ngpkit.train import Trainer
@@ -54,4 +55,4 @@ def trainer(task, run_dir: Path, steps: int, **loop):
                 **loop}
     config = task.config
     check = validator(task) if hasattr(task, "scene") else None
-    return Trainer(task, dataclasses.replace(config.loop, **settings), config.optim, Path(run_dir), check)
+    return Trainer(task, dataclasses.replace(config.loop, **settings), config.optim, Path(run_dir), check, comm=comm)

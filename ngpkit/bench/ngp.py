@@ -56,7 +56,8 @@ def _last_train_record(run_dir: Path) -> dict:
 
 def psnr_curve(method: Method, config: Any, budgets: list[float], run_dir: Path,
                by: str = "minutes") -> tuple[list[dict], Any]:
-    """Train once, validating when the training clock passes each budget (minutes, or steps)."""
+    """Train once, validating when the run clock (`ngpkit.clock`) passes each budget (minutes), or
+    the step count each budget (steps)."""
     session = start_session(method, config, run_dir)
     trainer = session.trainer
     curve = []
@@ -65,6 +66,7 @@ def psnr_curve(method: Method, config: Any, budgets: list[float], run_dir: Path,
             trainer.config.steps, trainer.config.max_minutes = int(budget), None
         else:
             trainer.config.max_minutes = budget
+        trainer.budget.max_minutes = trainer.config.max_minutes
         summary = trainer.fit()
         last = _last_train_record(run_dir)
         point = {by: budget, "step": summary["step"], "minutes": summary["train_seconds"] / 60.0,

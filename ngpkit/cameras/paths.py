@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ngpkit.budget import Need, check_needs
 from ngpkit.cameras.poses import average_pose, focus_depth, unit
 from ngpkit.cameras.rig import CameraRig
 from ngpkit.cameras.types import Cameras
 from ngpkit.errors import NgpError
+from ngpkit.memory import Need, check_needs
 
 PATH_KINDS = ("orbit", "spiral", "interp", "file")
 DEFAULT_FPS = 30.0

@@ -53,12 +53,12 @@ def run(args: argparse.Namespace) -> int:
         reject(args, ["strict"], f"only applies to --split auto (--split {args.split} never falls back to training "
                                  "views)")
     check_device(args.device)
-    launched = start(args, ["eval"])
+    launched, comm = start(args, ["eval"])
     if launched is not None:
         return launched
     with json_or_text(args.json):  # with --json, what is printed here goes to stderr
         result = evaluate_run(args.run, args.split, args.every, args.data, args.out, not args.no_lpips, args.strict,
-                              args.device, render_settings(args))
+                              args.device, render_settings(args), comm=comm)
         if not result:  # a worker other than rank 0 (--nproc, torchrun): rank 0 prints and writes
             return 0
         show(result, with_lpips=not args.no_lpips and lpips_available(), asked_lpips=not args.no_lpips)

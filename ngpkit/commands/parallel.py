@@ -37,12 +37,12 @@ def worker_argv(args: argparse.Namespace) -> list[str]:
     return argv
 
 
-def start(args: argparse.Namespace, words: list[str]) -> int | None:
-    """With --nproc N > 1: run the command as N workers and return its exit status; else join the
-    workers this process belongs to (torchrun's, or --nproc's) and return None."""
+def start(args: argparse.Namespace, words: list[str]) -> tuple[int | None, distributed.Comm]:
+    """With --nproc N > 1: run the command as N workers: (their exit status, this process's
+    Comm); else join the workers this process belongs to (torchrun's, or --nproc's, or none):
+    (None, the Comm to do this process's share with)."""
     if args.nproc < 1:
         raise NgpError(f"--nproc must be at least 1, got {args.nproc}")
     if args.nproc > 1:
-        return distributed.launch(args.nproc, words, worker_argv(args))
-    distributed.init_from_env(args.device)
-    return None
+        return distributed.launch(args.nproc, words, worker_argv(args)), distributed.Comm()
+    return None, distributed.init_from_env(args.device)

@@ -7,9 +7,13 @@ import argparse
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ngpkit.commands.common import add_device, add_render_settings, open_radiance_run, reject, render_settings
 from ngpkit.commands.parallel import add_nproc, start
+
+if TYPE_CHECKING:
+    from ngpkit.distributed import Comm
 
 
 def register(subparsers) -> None:
@@ -65,13 +69,12 @@ def check_options(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> int:
     check_options(args)
-    launched = start(args, ["render"])
+    launched, comm = start(args, ["render"])
     if launched is not None:
         return launched
     if args.path is not None:
         args.outputs = args.outputs or "rgb"
-        return run_path(args)
-    from ngpkit.distributed import current
+        return run_path(args, comm)
     from ngpkit.errors import NgpError
     from ngpkit.export.video import parse_outputs
     from ngpkit.imsave import save_depth_png, save_png
@@ -85,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     task, scene = open_radiance_run(args.run, args.data, args.device, "render", render_settings(args))
     indices = select_views(scene.split_indices(split), split, views, every)
     out_dir = args.out or args.run / f"render_{split}"
-    comm = current()  # data-parallel workers render their share of the views; rank 0 writes them all
+    # data-parallel workers render their share of the views; rank 0 writes them all
     renders = comm.sharded_map(lambda i: task.render_view(scene, i), indices)
     for index, out in bar(renders, desc="render", unit="view", enabled=not args.no_progress and comm.is_main,
                           total=len(indices)):
@@ -123,12 +126,11 @@ def select_views(split: Sequence[int], split_name: str, views: list[int] | None,
     return [int(split[v]) for v in views]
 
 
-def run_path(args: argparse.Namespace) -> int:
+def run_path(args: argparse.Namespace, comm: Comm) -> int:
     import time
 
     from ngpkit.cameras.path_file import save_camera_path
     from ngpkit.cameras.paths import PATH_KINDS, make_path, path_bounds
-    from ngpkit.distributed import current
     from ngpkit.errors import NgpError
     from ngpkit.export.video import parse_outputs, render_path
 
@@ -143,7 +145,6 @@ def run_path(args: argparse.Namespace) -> int:
     cameras, fps = make_path(args.path, rig, args.frames, args.width, args.height, args.res, views,
                              args.camera_path, args.fps, even=video)
     near, far = path_bounds(rig, cameras)
-    comm = current()
     if comm.distributed:  # each worker renders its share of the frames; rank 0 writes them in order
         task = ShardedFrames(task, cameras, near, far, comm)
         if not comm.is_main:

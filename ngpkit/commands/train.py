@@ -169,12 +169,12 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
             raise NgpError("--resume writes into RUN itself; --out does not apply")
         overrides = {p: v for p, v in _leaf_values(request.config).items() if p in RESUMABLE}
         check_resume_limits(request.resume, request.config.loop)  # before the data is loaded
-        session = resume_session(request.resume, args.device, overrides, step_lock=lock)
+        session = resume_session(request.resume, args.device, overrides, step_lock=lock, comm=comm)
     else:
         run_dir = Path(args.out) if args.out else comm.broadcast_object(new_run_dir(request.config.data.path,
                                                                                    method.name))
         session = start_session(method, request.config, run_dir, args.device, request.preset, request.ablations,
-                                step_lock=lock)
+                                step_lock=lock, comm=comm)
     server = None
     if args.view:
         from ngpkit.commands.view import start_viewer
@@ -222,17 +222,21 @@ def launch_workers(argv: list[str], request: TrainRequest, prog: str) -> int:
 
 
 def check_resume_limits(run: Path, loop: Any) -> None:
-    """--resume trains on only up to a limit beyond what the run has done: more steps, more minutes."""
+    """--resume trains on only up to a limit beyond what the run has done: more steps, or more of
+    the time budget (the run clock, `ngpkit.clock`, over every session so far)."""
+    from ngpkit.clock import RunClock, TimeBudget, checkpoint_seconds
     from ngpkit.runio import load_checkpoint
 
     state = load_checkpoint(run)
-    step, minutes = int(state["step"]), float(state.get("train_seconds", 0.0)) / 60.0
+    step = int(state["step"])
     if step >= loop.steps:
         raise NgpError(f"{run}: already at step {step:,} (--steps {loop.steps:,}); give --steps above {step:,} to "
                        "train on")
-    if loop.max_minutes is not None and minutes >= loop.max_minutes:
-        raise NgpError(f"{run}: already trained {minutes:.2f} minutes (--max-minutes {loop.max_minutes:g}); give "
-                       f"--max-minutes above {minutes:.2f} to train on")
+    budget = TimeBudget(loop.max_minutes, RunClock(carried=checkpoint_seconds(state)))
+    if budget.spent():
+        minutes = budget.elapsed() / 60.0
+        raise NgpError(f"{run}: already ran {minutes:.2f} minutes (--max-minutes {loop.max_minutes:g}, the wall "
+                       f"clock of the whole run); give --max-minutes above {minutes:.2f} to train on")
 
 
 def _leaf_values(config: Any) -> dict[str, Any]:

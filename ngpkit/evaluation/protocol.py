@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ngpkit.data.scene import Scene
-from ngpkit.distributed import current as current_comm
+from ngpkit.distributed import Comm
 from ngpkit.evaluation.masks import fill_masked, masked_psnr, view_mask
 from ngpkit.evaluation.views import HeldOut
 from ngpkit.imsave import save_comparison, save_depth_png, save_png
@@ -42,16 +42,18 @@ def _rendered(task, scene: Scene, index: int) -> dict:
     return out
 
 
-def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips: bool = True) -> dict | None:
+def evaluate_views(task, scene: Scene, views: HeldOut, out_dir: Path, with_lpips: bool = True,
+                   comm: Comm | None = None) -> dict | None:
     """Render each view with `task.render_view`, write it (and its ground truth, depth, and the
     labelled comparison of all three with a depth colour bar) to `out_dir`, score it. SSIM is None
     for views smaller than its 11x11 window, LPIPS without its weights or for views smaller than
-    AlexNet's 31-pixel minimum. Data-parallel workers (ngpkit.distributed) render their share of
-    the views; rank 0 gathers, writes and scores them all and the others return None."""
+    AlexNet's 31-pixel minimum. Data-parallel workers (`comm`, ngpkit.distributed; default one
+    process) render their share of the views; rank 0 gathers, writes and scores them all and the
+    others return None."""
     from ngpkit.lpips import MIN_SIZE, lpips_alex
 
     scored = []
-    comm = current_comm()
+    comm = comm if comm is not None else Comm()
     for index, out in comm.sharded_map(lambda i: _rendered(task, scene, i), views.indices):
         gt = scene.image_float(index)
         name = scene.names[index]

@@ -13,6 +13,7 @@ from typing import Any
 import torch
 
 from ngpkit import distributed
+from ngpkit.distributed import Comm
 from ngpkit.progress import phase
 from ngpkit.runio import read_json, write_json
 from ngpkit.runs.layout import RunInfo, read_environment, read_run, write_run
@@ -23,6 +24,7 @@ from ngpkit.tasks.config import apply_overrides
 from ngpkit.tasks.memory import check_training_memory
 from ngpkit.tasks.validation import validate_config
 from ngpkit.train import Trainer
+from ngpkit.train.random_state import RunRandom
 
 
 def new_run_dir(data_path: str, method: str, root: Path = Path("runs")) -> Path:
@@ -77,16 +79,16 @@ def _validator(method: Method, task, config):
     return announced
 
 
-def run_details(method: Method, config: Any, data: Any, device: torch.device) -> dict:
+def run_details(method: Method, config: Any, data: Any, device: torch.device, comm: Comm) -> dict:
     """What a run records beside its config about how it ran: the resolved kernel backend and
-    MLP precision, and the resolution of its images."""
+    MLP precision, its workers, and the resolution of its images."""
     from ngpkit.ops import get_backend
     from ngpkit.ops.native import load
 
     backend = get_backend()
     if backend == "auto":
         backend = "native" if device.type == "cpu" and load("composite") is not None else "torch"
-    details: dict = {"backend": backend, "device": str(device), **distributed.environment()}
+    details: dict = {"backend": backend, "device": str(device), **distributed.environment(comm)}
     precision = getattr(getattr(config, "model", None), "precision", None)
     if isinstance(precision, str):
         from ngpkit.ops.mlp import resolve_precision
@@ -103,17 +105,18 @@ def run_details(method: Method, config: Any, data: Any, device: torch.device) ->
 
 def start_session(method: Method, config: Any, run_dir: Path, device: torch.device | str = "cpu",
                   preset: str | None = None, ablations: list[str] | None = None,
-                  step_lock: threading.Lock | None = None) -> TrainSession:
+                  step_lock: threading.Lock | None = None, comm: Comm | None = None) -> TrainSession:
     """A new run in `run_dir`: config.json and frame.json written, task built with the initial
-    weights drawn from the config's seed."""
-    started_at = time.perf_counter()  # the wall-clock budget counts loading the data
+    weights drawn from the config's seed. `comm`: the data-parallel workers (default one process)."""
+    started_at = time.perf_counter()  # the run clock counts loading the data
+    comm = comm if comm is not None else Comm()
     device = torch.device(device)
     validate_config(config)
     data = load_method_data(method, config)
     check_training_memory(method.name, config, data, device)  # before anything is allocated or written
     info = RunInfo(method, config, method.frame(config, data), preset, list(ablations or []))
     run_dir = Path(run_dir)
-    main = distributed.current().is_main  # data-parallel workers: rank 0 alone writes the run
+    main = comm.is_main  # data-parallel workers: rank 0 alone writes the run
     created = main and not run_dir.exists()
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -121,12 +124,13 @@ def start_session(method: Method, config: Any, run_dir: Path, device: torch.devi
         if main and method.family == "radiance":
             write_scene(run_dir, data)  # render / export / view reopen the run from it, without the images
         if main:
-            write_run(run_dir, info, {**run_details(method, config, data, device),
+            write_run(run_dir, info, {**run_details(method, config, data, device, comm),
                                       "started": time.strftime("%Y-%m-%d %H:%M:%S")})
-        torch.manual_seed(config.loop.seed)  # the initial weights follow the seed
-        task = method.build(config, data, info.frame, device)
+        rng = RunRandom(config.loop.seed)  # the run's one seeding: the initial weights and every draw after
+        with rng.initial_weights():
+            task = method.build(config, data, info.frame, device, comm)
         trainer = Trainer(task, config.loop, config.optim, run_dir, _validator(method, task, config),
-                          step_lock=step_lock, started_at=started_at)
+                          step_lock=step_lock, started_at=started_at, comm=comm, rng=rng)
     except BaseException:
         if created:  # a run that never started (a full disk, a failed build) leaves no directory behind
             shutil.rmtree(run_dir, ignore_errors=True)
@@ -135,22 +139,24 @@ def start_session(method: Method, config: Any, run_dir: Path, device: torch.devi
 
 
 def resume_session(run_dir: Path, device: torch.device | str = "cpu", overrides: dict | None = None,
-                   step_lock: threading.Lock | None = None) -> TrainSession:
+                   step_lock: threading.Lock | None = None, comm: Comm | None = None) -> TrainSession:
     """Reopen a run and restore its step, weights, optimizer and RNG from the checkpoint;
     `overrides` (dotted keys, e.g. {"loop.steps": 5000}) change its limits."""
     started_at = time.perf_counter()
+    comm = comm if comm is not None else Comm()
     device = torch.device(device)
     info = read_run(run_dir)
     if overrides:
         info.config = apply_overrides(info.config, overrides)
     data = load_method_data(info.method, info.config)
-    torch.manual_seed(info.config.loop.seed)
-    task = info.method.build(info.config, data, info.frame, device)
+    rng = RunRandom(info.config.loop.seed)  # the streams the checkpoint then restores
+    with rng.initial_weights():
+        task = info.method.build(info.config, data, info.frame, device, comm)
     trainer = Trainer(task, info.config.loop, info.config.optim, Path(run_dir), _validator(info.method, task, info.config),
-                      step_lock=step_lock, started_at=started_at)
+                      step_lock=step_lock, started_at=started_at, comm=comm, rng=rng)
     trainer.resume()
     started = read_environment(Path(run_dir)).get("started")
-    if distributed.current().is_main:
-        write_run(Path(run_dir), info, {**run_details(info.method, info.config, data, device), "started": started,
+    if comm.is_main:
+        write_run(Path(run_dir), info, {**run_details(info.method, info.config, data, device, comm), "started": started,
                                         "resumed": time.strftime("%Y-%m-%d %H:%M:%S")})
     return TrainSession(info, Path(run_dir), task, data, trainer)

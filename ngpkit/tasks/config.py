@@ -61,7 +61,8 @@ class Loop:
     steps: Annotated[int, alias("--steps")] = 20000
     """Stop after this many optimizer steps (lifted when only --max-minutes is given)."""
     max_minutes: Annotated[float | None, alias("--max-minutes")] = None
-    """Stop after this many minutes of training (validation excluded)."""
+    """Stop within this many minutes of wall clock for the whole run: loading, training, validation and
+    the final save, over every resumed session (the viewer's pause excluded)."""
     val_every: Annotated[int, alias("--val-every")] = 1000
     """Validate every this many steps (0: only at the end)."""
     val_minutes: Annotated[float | None, alias("--val-minutes")] = None

@@ -11,7 +11,7 @@ least the stated amount; what passes may still need somewhat more.
 `check_training_memory` is called by `ngpkit.runs.start_session` once the data is read (an NGP
 grid's finest resolution depends on the scene's extent). Every registered method has an
 estimator in `TRAINING` (a test checks it). Camera paths are checked in `ngpkit.cameras.paths`;
-the budget itself (available memory, the message) is `ngpkit.budget`.
+what is available and the refusal's message are `ngpkit.memory`.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from typing import Any
 
 import torch
 
-from ngpkit.budget import Need, check_needs
 from ngpkit.errors import NgpError
+from ngpkit.memory import Need, check_needs
 
 FLOAT = 4  # bytes of a float32
 TRAINED = 4  # a trained float32 parameter: the weight, its gradient and Adam's two moments

@@ -20,8 +20,7 @@ from ngpkit.cameras.rays import ndc_to_distance
 from ngpkit.data.background import render_color, training_colors, training_targets
 from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Scene
-from ngpkit.distributed import current as current_comm
-from ngpkit.distributed import shard_dataclass
+from ngpkit.distributed import Comm, shard_dataclass
 from ngpkit.errors import NgpError
 from ngpkit.fields.nerf import NeRFField
 from ngpkit.metrics import mse_to_psnr
@@ -115,9 +114,10 @@ ABLATIONS: dict[str, dict] = {  # Table 2 of the paper
 
 
 class NerfTask(RadianceTask):
-    def __init__(self, scene: Scene, config: NerfConfig, device: torch.device):
+    def __init__(self, scene: Scene, config: NerfConfig, device: torch.device, comm: Comm | None = None):
         super().__init__(scene, device, normalize_dirs=False)
         self.config = config
+        self.comm = comm if comm is not None else Comm()  # data-parallel workers: each takes its share of the batch
         model, sampler = config.model, config.sampler
         self.ndc = scene.forward_facing
         center = (scene.aabb[0] + scene.aabb[1]) / 2.0
@@ -254,7 +254,7 @@ class NerfTask(RadianceTask):
         rays = self.config.sampler.rays
         batch = self.require_sampler().sample(rays, generator).to(self.device)
         target, bg = self.targets(batch, generator)
-        comm = current_comm()
+        comm = self.comm
         if comm.distributed:  # every worker draws the global batch and keeps its share; its own stream for the rest
             part = comm.shard(rays)
             batch, target, bg = shard_dataclass(batch, part), target[part], bg[part]

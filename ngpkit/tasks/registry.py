@@ -28,7 +28,9 @@ class Method:
     ablations: dict[str, dict]
     load_data: Callable[[Any], Any]  # config -> the training data (Scene, image, mesh)
     frame: Callable[[Any, Any], dict]  # (config, data) -> JSON the run keeps to reopen without recomputing
-    build: Callable[[Any, Any, dict, torch.device], Any]  # (config, data or None, frame, device) -> task
+    # (config, data or None, frame, device, comm) -> task; comm: the data-parallel workers
+    # (ngpkit.distributed.Comm; None: one process), for the methods that train under --nproc
+    build: Callable[[Any, Any, dict, torch.device, Any], Any]
     # dotted config fields -> the value runs saved before that field existed were trained with
     saved_run_defaults: dict[str, Any] = field(default_factory=dict)
 
@@ -77,14 +79,14 @@ def _radiance(name: str, summary: str, module: str, config_cls: str, task_cls: s
         def frame(config, scene) -> dict:
             return {"normalization": normalization(scene, config).to_dict()}
 
-        def build(config, scene, frame_info: dict, device: torch.device):
+        def build(config, scene, frame_info: dict, device: torch.device, comm=None):
             from ngpkit.cameras import Normalization
             from ngpkit.data.normalize import apply_normalization
 
             if scene is None:
                 raise NgpError(f"method '{name}' needs its scene to build")
             scene = apply_normalization(scene, Normalization.from_dict(frame_info["normalization"]))
-            return getattr(mod, task_cls)(scene, config, device)
+            return getattr(mod, task_cls)(scene, config, device, comm)
 
         return Method(name, summary, "radiance", getattr(mod, config_cls), mod.PRESETS,
                       getattr(mod, "ABLATIONS", {}), load_radiance_scene, frame, build,
@@ -118,7 +120,7 @@ def _image() -> Method:
     def load(config):
         return load_image(config.data)  # in memory, or streamed from a tiled cache when large
 
-    def build(config, image, frame_info: dict, device: torch.device):
+    def build(config, image, frame_info: dict, device: torch.device, comm=None):  # one process
         return ImageTask(config, image, device, source=frame_info.get("source"))
 
     return Method("image", "fit an image with a 2D hash grid (Instant-NGP §5.1)", "image", ImageConfig, {}, {},
@@ -138,7 +140,7 @@ def _sdf() -> Method:
         gt, norm = data
         return {"normalization": dataclasses.asdict(norm), "mesh_closed": gt.closed}
 
-    def build(config, data, frame_info: dict, device: torch.device):
+    def build(config, data, frame_info: dict, device: torch.device, comm=None):  # one process
         n = frame_info["normalization"]
         norm = MeshNormalization(center=tuple(n["center"]), scale=float(n["scale"]))
         return SdfTask(config, None if data is None else data[0], norm, device)

@@ -156,7 +156,8 @@ class TrainingPanel:
     def text(self) -> str:
         t, cfg = self.trainer, self.trainer.config
         state = self.finished or ("paused" if self.pause.is_set() else "training")
-        budget = f" / {cfg.max_minutes:g} min" if cfg.max_minutes else ""
+        budget = f" · run clock {t.budget.elapsed() / 60.0:.1f} of {t.budget.max_minutes:g} min" \
+            if t.budget.max_minutes else ""
         lines = [f"**{state}** · step {t.step:,} / {cfg.steps:,}", f"training time {t.train_seconds:.1f} s{budget}"]
         record = last_train_record(self.run_dir)
         if "rays_per_s" in record:

@@ -1,4 +1,4 @@
-"""Memory budgets: how much memory a new allocation can get here, and the one-line refusal of a
+"""Memory needs: how much memory a new allocation can get here, and the one-line refusal of a
 list of needs that add up to more (with the estimate and its largest parts in the message).
 
 The estimates themselves are made where the sizes are known: `ngpkit.tasks.memory` for training
