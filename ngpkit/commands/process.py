@@ -40,7 +40,8 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _sfm_options(p: argparse.ArgumentParser, video: bool) -> None:
-    from ngpkit.process.sfm import CAMERA_MODELS, MATCHERS, SfmOptions
+    from ngpkit.process.mapping import MAPPERS
+    from ngpkit.process.sfm import CAMERA_MODELS, MATCHERS, STATIC_BACKGROUND, SfmOptions
 
     d = SfmOptions()
     g = p.add_argument_group("structure from motion")
@@ -64,6 +65,20 @@ def _sfm_options(p: argparse.ArgumentParser, video: bool) -> None:
     g.add_argument("--max-features", type=positive_int, default=d.max_features, help=f"SIFT features per image, largest scales first; matching time grows with its square (default {d.max_features})")
     g.add_argument("--overlap", type=positive_int, default=d.overlap, help=f"sequential matcher: neighbours each image is matched with, plus quadratic steps beyond (default {d.overlap})")
     g.add_argument("--ransac-trials", type=positive_int, default=d.ransac_trials, help=f"RANSAC iterations at most when verifying a pair (default {d.ransac_trials})")
+    g.add_argument(
+        "--static-background", choices=STATIC_BACKGROUND, default=d.static_background,
+        help="auto: when most images share a background that stays still while the subject turns (a turntable), "
+        "drop its matches before mapping; keep: map every match (default auto)",
+    )  # fmt: skip
+    g.add_argument(
+        "--mapper", choices=MAPPERS, default=d.mapper,
+        help="incremental (COLMAP's) or global (GLOMAP-style) mapping; auto: incremental, then global when the "
+        "model looks degenerate (images left out or placed against their matches), the better model kept (default auto)",
+    )  # fmt: skip
+    g.add_argument(
+        "--mapper-seconds", type=_positive_float, default=d.mapper_seconds,
+        help=f"the incremental mapper stops after this many seconds and keeps what it has (default {d.mapper_seconds:g})",
+    )  # fmt: skip
     g.add_argument("--min-registered", type=_fraction, default=0.5, help="fail when fewer than this fraction of the images register (default 0.5)")
     g.add_argument("--seed", type=int, default=d.seed, help=f"random seed (default {d.seed})")
     g.add_argument("--threads", type=int, default=d.threads, help=f"CPU threads, -1 for all cores (default {d.threads})")
@@ -109,6 +124,9 @@ def _options(args: argparse.Namespace):
         max_features=args.max_features,
         overlap=args.overlap,
         ransac_trials=args.ransac_trials,
+        static_background=args.static_background,
+        mapper=args.mapper,
+        mapper_seconds=args.mapper_seconds,
         seed=args.seed,
         threads=args.threads,
     )

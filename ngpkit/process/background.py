@@ -15,8 +15,10 @@ that fit it; a keypoint that fits it with at least `static_partners(n)` other im
 still background. `remove_static_matches` drops every match of those keypoints and verifies
 the pairs again, so the subject's own matches are all that is left to map. A capture where
 the moving camera sees a still scene has no such pairs beyond a few close views, and keeps
-its matches: the filter acts only when the still keypoints are in at least
-MIN_IMAGES_SHARE of the images.
+its matches: the filter acts only when the still keypoints are in at least MIN_IMAGES_SHARE of
+the images and the pairs explained by a 2D motion alone are at least MIN_PAIRS_SHARE of the
+verified pairs (a turntable: 83 % of ethiopian_head's pairs; a forward-facing capture, whose far
+background moves almost as a whole between close views: fern 13 %; the fox 1 %).
 """
 
 from __future__ import annotations
@@ -31,9 +33,10 @@ MIN_PAIR_INLIERS = 15  # fewer verified matches than this: a pair says nothing h
 NO_PARALLAX_SHARE = 0.7  # the 2D similarity explains this share of a pair's verified matches
 SCALE_TOLERANCE = 0.05  # its two singular values within this of 1 (no zoom, no perspective)
 MAX_ERROR_PX = 4.0  # a match fits the 2D motion within this many pixels (COLMAP's RANSAC default)
-PARTNER_SHARE = 0.25  # a still keypoint fits the 2D motion with this share of the other images
+PARTNER_SHARE = 0.1  # a still keypoint fits the 2D motion with this share of the other images
 MIN_PARTNERS = 3
-MIN_IMAGES_SHARE = 0.5  # act only when this share of the images holds still keypoints
+MIN_IMAGES_SHARE = 0.5  # act only when this share of the images holds still keypoints ...
+MIN_PAIRS_SHARE = 0.5  # ... and this share of the verified pairs is explained by a 2D motion alone
 FIT_SAMPLE = 400  # the 2D motion is fitted to at most this many of a pair's matches (then tested on all)
 
 
@@ -52,6 +55,15 @@ class StaticBackground:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def is_still_background(found: dict) -> bool:
+    """Whether the counts of `find_static_keypoints` (as a dict) show a still background."""
+    images, pairs = found.get("images", 0), found.get("verified_pairs", 0)
+    return (
+        images > 0 and pairs > 0 and found["images_with_static_keypoints"] >= MIN_IMAGES_SHARE * images
+        and found["no_parallax_pairs"] >= MIN_PAIRS_SHARE * pairs
+    )  # fmt: skip
 
 
 def static_partners(images: int) -> int:

@@ -10,7 +10,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-MAPPERS = ("auto", "global", "incremental")
+MAPPERS = ("auto", "incremental", "global")
 MIN_MODEL_SIZE = 3
 MAX_MODELS = 5  # incremental: models tried on the images left out of the first ones
 

@@ -105,6 +105,7 @@ def _messages(caught: list) -> list[str]:
 
 def _warn_quality(result) -> None:
     """The warnings of the model's quality section and of a still background, for process.json."""
+    from ngpkit.process.background import is_still_background
     from ngpkit.process.quality import warnings_of
 
     still = result.static_background
@@ -114,6 +115,14 @@ def _warn_quality(result) -> None:
             f"while the subject turns (a turntable, or crops of a fixed camera's frames): {still['no_parallax_pairs']} "
             f"of {still['verified_pairs']} image pairs matched only by it; its matches ({still['removed_matches']}) "
             "were dropped (--static-background keep keeps them)",
+            stacklevel=2,
+        )  # fmt: skip
+    elif still and is_still_background(still):
+        warnings.warn(
+            f"{still['images_with_static_keypoints']} of {still['images']} images share a background that stays still "
+            f"while the subject turns ({still['no_parallax_pairs']} of {still['verified_pairs']} image pairs matched "
+            "only by it) and its matches were kept (--static-background keep): the poses may mix the background's "
+            "motion with the subject's",
             stacklevel=2,
         )  # fmt: skip
     for text in warnings_of(result.quality):

@@ -39,8 +39,8 @@ class SfmOptions:
     overlap: int = 10  # sequential matcher: neighbours each frame is matched with
     ransac_trials: int = 2000  # geometric verification: RANSAC iterations at most per pair
     static_background: str = "auto"  # auto: drop the matches of a background that does not turn with the subject
-    mapper: str = "auto"  # auto: global, then incremental when the global model looks degenerate
-    mapper_seconds: float = 480.0  # the incremental mapper stops after this long
+    mapper: str = "auto"  # auto: incremental, then global when the incremental model looks degenerate
+    mapper_seconds: float = 300.0  # the incremental mapper stops after this long
     seed: int = 0
     threads: int = -1  # -1: all cores
 
@@ -150,11 +150,11 @@ def _match(pycolmap, db: Path, work: Path, pairs: list[tuple[str, str]], opt: Sf
 
 def _static_background(pycolmap, db: Path, work: Path, opt: SfmOptions, progress: bool) -> dict:
     """Find a still background; drop its matches unless opt.static_background is "keep"."""
-    from ngpkit.process.background import MIN_IMAGES_SHARE, find_static_keypoints, remove_static_matches
+    from ngpkit.process.background import find_static_keypoints, is_still_background, remove_static_matches
 
     with _bar(1, "still background", "step", progress) as bar:
         static, found = find_static_keypoints(pycolmap, db, int(opt.seed))
-        if found.images_with_static_keypoints >= MIN_IMAGES_SHARE * found.images and opt.static_background != "keep":
+        if is_still_background(found.to_dict()) and opt.static_background != "keep":
             found = remove_static_matches(pycolmap, db, work, static, _verification(pycolmap, opt), found)
         bar.update(1)
     return found.to_dict()
@@ -169,19 +169,22 @@ def _prior_focals(pycolmap, db: Path) -> dict[int, float]:
 def _mappers(opt: SfmOptions) -> list[str]:
     if opt.mapper not in MAPPERS:
         raise DatasetError(f"unknown mapper '{opt.mapper}' (have {', '.join(MAPPERS)})")
-    return ["global", "incremental"] if opt.mapper == "auto" else [opt.mapper]
+    return ["incremental", "global"] if opt.mapper == "auto" else [opt.mapper]
 
 
 def _map(pycolmap, db: Path, image_dir: Path, names: list[str], opt: SfmOptions, progress: bool):
     """Map with the first mapper; while the model kept looks degenerate, with the next one.
     Returns the best model's Mapped result, its quality and every attempt."""
-    from ngpkit.process.quality import assess, better
+    from ngpkit.process.quality import assess, better, match_agreement
 
     priors = _prior_focals(pycolmap, db)
     best, attempts = None, []
     for name in _mappers(opt):
         mapped = run_mapper(pycolmap, name, db, image_dir, len(names), opt, progress)
-        quality = assess(mapped.models[0], names, priors) if mapped.models else None
+        quality = None
+        if mapped.models:
+            model = mapped.models[0]
+            quality = assess(model, names, priors, match_agreement(pycolmap, model, db))
         attempts.append({
             "mapper": name, "images": len(quality["images"]) if quality else 0,
             "models": [int(m.num_reg_images()) for m in mapped.models],
