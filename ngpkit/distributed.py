@@ -81,6 +81,12 @@ class Comm:
         start = self.rank * base + min(self.rank, extra)
         return slice(start, start + base + (1 if self.rank < extra else 0))
 
+    def row_share(self, generator: torch.Generator, total: int) -> torch.Generator | RowShare:
+        """Where per-ray draws made after the batch split (a sampler's jitter) come from: `generator`
+        itself in one process; with several, this worker's rows of a global batch of `total` rays
+        (`RowShare`), so that every ray is drawn the numbers one process draws for it."""
+        return RowShare(generator, self.shard(total), total) if self.distributed else generator
+
     def rank_generator(self, generator: torch.Generator, step: int) -> torch.Generator:
         """The generator for this worker's own per-sample draws at `step`: `generator` itself in
         one process; with several, a fresh one seeded by (seed, step, rank), so the shared stream
@@ -225,6 +231,29 @@ def _leave(code: int) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
+
+
+@dataclasses.dataclass(frozen=True)
+class RowShare:
+    """A worker's rays `part` of a global batch of `total`, for the per-ray draws made after the
+    batch is split: each worker draws the whole batch's numbers from the shared stream `generator`
+    and keeps its rows (`rand_rows`), so the stream stays in step on every worker, whatever their
+    shares, and each ray gets the numbers one process gives it."""
+
+    generator: torch.Generator
+    part: slice
+    total: int
+
+
+def rand_rows(draws: torch.Generator | RowShare, rows: int, cols: int) -> torch.Tensor:
+    """(rows, cols) uniforms in [0, 1), one row per ray: `torch.rand` from a generator, or this
+    worker's rows of the global batch's draw (`RowShare`)."""
+    if isinstance(draws, RowShare):
+        start, stop, _ = draws.part.indices(draws.total)
+        if rows != stop - start:
+            raise ValueError(f"rand_rows: {rows} rows asked of a share of {stop - start}")
+        return torch.rand(draws.total, cols, generator=draws.generator)[draws.part]
+    return torch.rand(rows, cols, generator=draws)
 
 
 def shard_dataclass(obj: T, part: slice) -> T:

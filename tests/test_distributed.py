@@ -30,6 +30,10 @@ TINY_NGP = dict(n_levels=8, log2_T=14, n_max=256, target_samples=1 << 12, grid_r
 # the equivalence is checked with both off; an odd ray count gives the workers unequal shares.
 NERF_EXACT = {**TINY_NERF, "sampler.rays": 63, "sampler.perturb": False, "sampler.raw_noise_std": 0.0,
               "optim.lr": 5e-3}
+# Proposal sampling jitters every ray's partitions after the batch split; an odd ray count gives
+# the workers unequal shares.
+TINY_PROPOSAL = {**TINY_NGP, "proposal": True, "proposal_samples": (16, 8), "samples_per_ray": 8,
+                 "initial_rays": 63, "min_rays": 63, "max_rays": 63}
 STEPS = 12
 
 
@@ -120,6 +124,17 @@ def test_two_ngp_workers_with_half_the_batch_match_one_process(scene_dir, tmp_pa
     assert state["task"]["n_rays"] == reference["task"]["n_rays"]
     assert torch.equal(state["task"]["grid"]["occupancy"], reference["task"]["grid"]["occupancy"])
     assert not bool(reference["task"]["grid"]["occupancy"].all())  # the grid did change
+
+
+def test_two_ngp_workers_with_proposal_sampling_match_one_process(scene_dir, tmp_path):
+    """Each worker draws the jitter of the global batch's partitions from the shared stream and
+    keeps its rays': the stream stays in step on both, and every ray is sampled as in one process."""
+    one = _train("ngp", scene_dir, TINY_PROPOSAL, tmp_path / "one")
+    ranks = _two_workers(tmp_path, "ngp", scene_dir, TINY_PROPOSAL)
+    assert any(k.startswith("proposal.") for k in one)  # the proposal networks are compared too
+    _assert_same(one, ranks[0], _initial("ngp", scene_dir, TINY_PROPOSAL), atol=1e-4, stray=_ADAM_STRAYS)
+    for k in one:
+        assert torch.equal(ranks[0][k], ranks[1][k]), k
 
 
 def test_two_nerf_workers_with_unequal_shares_match_one_process(scene_dir, tmp_path):

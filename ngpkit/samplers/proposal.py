@@ -24,6 +24,7 @@ from typing import Literal
 import torch
 from torch import nn
 
+from ngpkit.distributed import RowShare, rand_rows
 from ngpkit.encodings.hashgrid import HashGridEncoding
 from ngpkit.fields.ngp import MLP, domain_resolution, to_domain, trunc_exp
 from ngpkit.ops.packed_samples import PackedSamples
@@ -92,18 +93,19 @@ def packed_from_edges(t_edges: torch.Tensor) -> PackedSamples:
                          packed_info, t_edges[:, -1].contiguous())
 
 
-def _uniform_edges(n_rays: int, n_bins: int, generator: torch.Generator | None, device: torch.device) -> torch.Tensor:
+def _uniform_edges(n_rays: int, n_bins: int, generator: torch.Generator | RowShare | None,
+                   device: torch.device) -> torch.Tensor:
     """(R, n_bins + 1) edges of s in [0, 1]: uniform, or with each inner edge jittered within half
     a bin (training: every part of the ray is sampled over the steps)."""
     edges = torch.linspace(0.0, 1.0, n_bins + 1).expand(n_rays, n_bins + 1).clone()
     if generator is not None:
-        noise = torch.rand(n_rays, n_bins - 1, generator=generator) - 0.5
+        noise = rand_rows(generator, n_rays, n_bins - 1) - 0.5
         edges[:, 1:-1] += noise / n_bins
     return edges.to(device)
 
 
 def _quantile_edges(s_edges: torch.Tensor, weights: torch.Tensor, n_bins: int, padding: float,
-                    generator: torch.Generator | None) -> torch.Tensor:
+                    generator: torch.Generator | RowShare | None) -> torch.Tensor:
     """(R, n_bins + 1) edges at the quantiles of the histogram `weights` over `s_edges`: exact
     quantiles including 0 and 1 at inference (`invert_cdf`, native where it runs), stratified ones
     in training (`sample_pdf`, the reference with training's numerics); the end edges are 0 and 1
@@ -112,7 +114,7 @@ def _quantile_edges(s_edges: torch.Tensor, weights: torch.Tensor, n_bins: int, p
     if generator is None:
         edges = invert_cdf(s_edges, weights, torch.linspace(0.0, 1.0, n_bins + 1, device=weights.device), padding)
     else:
-        u = (torch.arange(n_bins + 1) + torch.rand(n_rays, n_bins + 1, generator=generator)) / (n_bins + 1)
+        u = (torch.arange(n_bins + 1) + rand_rows(generator, n_rays, n_bins + 1)) / (n_bins + 1)
         edges = sample_pdf(s_edges, weights, n_bins + 1, deterministic=False, weight_eps=padding, u=u)
     edges[:, 0], edges[:, -1] = 0.0, 1.0
     return edges
@@ -170,7 +172,7 @@ class ProposalSampler(nn.Module):
                             hidden=hidden, domain_scale=domain_scale, contracted=contracted) for m in n_max)
 
     def forward(self, origins: torch.Tensor, dirs: torch.Tensor, spacing: Spacing, n_final: int,
-                generator: torch.Generator | None = None, first_weights: torch.Tensor | None = None,
+                generator: torch.Generator | RowShare | None = None, first_weights: torch.Tensor | None = None,
                 n_samples: tuple[int, ...] | None = None, anneal: float = 1.0) -> ProposalSamples:
         """`n_final` samples per ray of rays x = o + t d (t in `spacing`); with `generator` (training)
         the partitions are jittered and the proposal weights keep their gradients. `first_weights`

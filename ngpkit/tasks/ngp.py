@@ -268,7 +268,8 @@ class NgpTask(RadianceTask):
             render_o, render_d = self.pose_refinement(batch.view, batch.origins.to(self.device),
                                                       batch.directions.to(self.device))
             rays = self.rays.march(render_o.detach().cpu(), render_d.detach().cpu(), batch.near)
-        drawn = self.sampling.train_samples(rays, step, generator, jitter)
+        # per-ray draws after the split: each worker its rays' numbers of the global batch's draw
+        drawn = self.sampling.train_samples(rays, step, self.comm.row_share(generator, n_global), jitter)
         samples = drawn.samples
         with record_function("render"):
             packed = samples.to(self.device)

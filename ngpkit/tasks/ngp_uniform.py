@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 
+from ngpkit.distributed import RowShare, rand_rows
 from ngpkit.render.shading import render_intervals
 from ngpkit.samplers.proposal import packed_from_edges
 from ngpkit.tasks.ngp_rays import MarchedRays
@@ -22,13 +23,13 @@ class UniformSampling(Sampling):
     own_options = ("render_samples_per_ray",)
     chunk = 1 << 12
 
-    def edges(self, rays: MarchedRays, k: int, generator: torch.Generator | None) -> torch.Tensor:
+    def edges(self, rays: MarchedRays, k: int, generator: torch.Generator | RowShare | None) -> torch.Tensor:
         """(R, k + 1) interval edges: k equal strata of [t_near, t_far], shifted by one jitter per
         stratum in training (the strata stay contiguous: edge i moves by a fraction of its stratum)."""
         t_near, t_far = rays.t_near.float(), torch.maximum(rays.t_far, rays.t_near).float()
         u = torch.linspace(0.0, 1.0, k + 1).expand(len(rays), k + 1)
         if generator is not None:  # move the inner edges inside their strata
-            shift = (torch.rand(len(rays), k - 1, generator=generator) - 0.5) / k
+            shift = (rand_rows(generator, len(rays), k - 1) - 0.5) / k
             u = torch.cat([u[:, :1], u[:, 1:-1] + shift, u[:, -1:]], dim=1)
         return t_near[:, None] + (t_far - t_near)[:, None] * u
 
