@@ -24,12 +24,12 @@ from ngpkit.distributed import Comm, shard_dataclass
 from ngpkit.errors import NgpError
 from ngpkit.fields.nerf import NeRFField
 from ngpkit.metrics import mse_to_psnr
-from ngpkit.volume import composite_dense
 from ngpkit.samplers.pdf import hierarchical_samples
 from ngpkit.samplers.stratified import stratified_samples
 from ngpkit.tasks.config import Loop, Optim, SceneData
 from ngpkit.tasks.protocol import RenderOutput, StepOutput
 from ngpkit.tasks.radiance import RadianceTask
+from ngpkit.volume import composite_dense
 
 
 @dataclass
