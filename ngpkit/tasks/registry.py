@@ -150,7 +150,7 @@ def _sdf() -> Method:
 
 
 _FACTORIES: dict[str, Callable[[], Method]] = {
-    "ngp": _radiance("ngp", "Instant-NGP radiance field (hash grid, occupancy-grid marching)", "ngpkit.tasks.ngp",
+    "ngp": _radiance("ngp", "Instant-NGP radiance field (hash grid; occupancy grid for objects, proposal networks for real captures)", "ngpkit.tasks.ngp",
                      "NgpConfig", "NgpTask", _ngp_normalization),
     "nerf": _radiance("nerf", "NeRF as in Mildenhall et al. 2020 (frequency encoding, coarse + fine)",
                       "ngpkit.tasks.nerf", "NerfConfig", "NerfTask", _nerf_normalization),
