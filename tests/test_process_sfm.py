@@ -70,7 +70,11 @@ def test_scene_layout_and_report(processed) -> None:
     centres = np.array([f["transform_matrix"] for f in data["frames"]])[:, :3, 3]
     assert np.linalg.norm(centres, axis=-1).mean() == pytest.approx(4.0)  # colmap2nerf's scale
     assert json.loads((out / "process.json").read_text())["images_registered"] == VIEWS
-    assert set(report["seconds"]) >= {"images", "features", "matching", "mapping", "write", "total"}
+    assert set(report["seconds"]) >= {"images", "features", "matching", "background", "mapping", "write", "total"}
+    # a moving camera before a still scene: no still background to drop, one model that passes the checks
+    assert not report["static_background"]["removed"]
+    assert report["static_background"]["images_with_static_keypoints"] < VIEWS // 2
+    assert not report["quality"]["degenerate"] and len(report["quality"]["images"]) == VIEWS
     assert {f.name for f in (out / "sparse" / "0").iterdir()} >= {"cameras.bin", "images.bin", "points3D.bin"}
 
 
@@ -91,7 +95,9 @@ def test_processed_scene_loads_and_data_info_reads_it(processed, capsys) -> None
     scene = load_scene(out)
     assert len(scene) == VIEWS and scene.cameras.c2w.shape == (VIEWS, 4, 4)
     assert main(["data", "info", str(out)]) == 0
-    assert "instant-ngp" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "instant-ngp" in text
+    assert f"poses       {VIEWS} of {VIEWS} images registered" in text and str(out / "process.json") in text
 
 
 def test_colmap_action_rewrites_the_same_scene(processed, tmp_path, capsys) -> None:

@@ -112,19 +112,26 @@ def _warn_quality(result) -> None:
     if still.get("removed"):
         warnings.warn(
             f"{still['images_with_static_keypoints']} of {still['images']} images share a background that stays still "
-            f"while the subject turns (a turntable, or crops of a fixed camera's frames): {still['no_parallax_pairs']} "
-            f"of {still['verified_pairs']} image pairs matched only by it; its matches ({still['removed_matches']}) "
+            f"while the subject turns (a turntable, or crops of a fixed camera's frames): it carries most matches of "
+            f"{still['no_parallax_pairs']} of {still['verified_pairs']} image pairs; its matches ({still['removed_matches']}) "
             "were dropped (--static-background keep keeps them)",
             stacklevel=2,
         )  # fmt: skip
     elif still and is_still_background(still):
         warnings.warn(
             f"{still['images_with_static_keypoints']} of {still['images']} images share a background that stays still "
-            f"while the subject turns ({still['no_parallax_pairs']} of {still['verified_pairs']} image pairs matched "
-            "only by it) and its matches were kept (--static-background keep): the poses may mix the background's "
-            "motion with the subject's",
+            f"while the subject turns (it carries most matches of {still['no_parallax_pairs']} of "
+            f"{still['verified_pairs']} image pairs) and its matches were kept (--static-background keep): the poses "
+            "may mix the background's motion with the subject's",
             stacklevel=2,
         )  # fmt: skip
+    for attempt in result.attempts:
+        if attempt["stopped_at_time_limit"]:
+            warnings.warn(
+                f"the {attempt['mapper']} mapper stopped at its time limit (--mapper-seconds) with {attempt['images']} "
+                "images in its largest model",
+                stacklevel=2,
+            )  # fmt: skip
     for text in warnings_of(result.quality):
         warnings.warn(text, stacklevel=2)
 
