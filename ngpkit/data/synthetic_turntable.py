@@ -23,7 +23,7 @@ from ngpkit.data.synthetic_layouts import opengl_to_llff
 
 CAMERA_DISTANCE = 3.0  # the subject (within about 1.1 of its centre) fills most of the frame
 ELEVATION_DEGREES = 20.0
-BACKDROP_DEPTH = 8.0  # the backdrop: a plane this far in front of the camera (twice the subject's distance)
+BACKDROP_DEPTH = 8.0  # the backdrop: a plane this far in front of the camera, well behind the subject
 BACKDROP_CELL = 4.0  # its noise cell scale: coarser than the subject's, as a room behind a subject is
 SUBJECT_CELL = 0.4  # the subject's extra noise cell scale (finer than the albedo noise: more SIFT blobs)
 SKY = 40.0  # rays that miss the subject end on a sphere this far, then take the backdrop's colour
