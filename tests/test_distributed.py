@@ -11,13 +11,13 @@ import os
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
+from polling import until
 from tiny_run import TINY_NERF, build_task, make_tiny_run, trainer
 
 from ngpkit import distributed
@@ -242,11 +242,8 @@ def test_a_killed_worker_stops_the_other_with_one_clear_line(scene_dir, tmp_path
                               env={**os.environ, **_worker_env(r, 2, port)}) for r in range(2)]
     try:
         log = run / "metrics.jsonl"
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (log.is_file() and len(log.read_text().splitlines()) >= 3):
-            assert procs[0].poll() is None, procs[0].communicate()[1][-2000:]
-            time.sleep(0.2)
-        assert log.is_file(), "training did not start"
+        until(lambda: log.is_file() and len(log.read_text().splitlines()) >= 3, 60, "training to start",
+              process=procs[0])
         procs[1].kill()
         _, err = procs[0].communicate(timeout=60)
     finally:

@@ -9,11 +9,11 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
+from polling import until
 from tiny_run import TINY_NERF
 
 from ngpkit.data.synthetic import generate
@@ -52,11 +52,7 @@ def records(run: Path) -> list[dict]:
 
 
 def wait_until(condition, proc: subprocess.Popen, timeout: float = 240.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.05)
+    until(condition, timeout, "the training's records", process=proc)
 
 
 def checkpoint(run: Path) -> dict:

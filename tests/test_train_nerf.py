@@ -10,13 +10,13 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from PIL import Image
+from polling import until
 from tiny_run import build_task, trainer, validator
 
 from ngpkit.cameras import Normalization
@@ -401,11 +401,8 @@ def test_sigint_to_ngp_train_leaves_a_loadable_checkpoint(scene_dir, tmp_path):
            "--steps", "1000000", "--out", str(run), "--no-progress", "--val-every", "0"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        deadline = time.monotonic() + 120
-        while not (run / "metrics.jsonl").is_file() or len((run / "metrics.jsonl").read_text().splitlines()) < 2:
-            assert proc.poll() is None, proc.stdout.read()
-            assert time.monotonic() < deadline, "training did not start"
-            time.sleep(0.1)
+        until(lambda: (run / "metrics.jsonl").is_file() and len((run / "metrics.jsonl").read_text().splitlines()) >= 2,
+              120, "training to start", process=proc)
         proc.send_signal(signal.SIGINT)
         output, _ = proc.communicate(timeout=60)
     finally:

@@ -183,24 +183,23 @@ def test_train_with_live_viewer(run_dir, tmp_path):
 def test_fair_lock_serves_waiters_in_order():
     lock = FairLock()
     done = []
-    stop = threading.Event()
+    holding = threading.Event()
 
     def trainer():  # re-acquires as soon as it releases, like the training loop
-        while not stop.is_set() and len(done) < 300:
+        while len(done) < 300:
             with lock:
                 done.append(len(done))
-                time.sleep(0.01)
+                if len(done) == 5:  # the viewer asks for the lock during this hold
+                    holding.set()
+                    assert lock.wait_for_waiters(1, timeout=30)
 
     t = threading.Thread(target=trainer)
     t.start()
-    while len(done) < 5:
-        time.sleep(0.001)
-    start_at = len(done)
+    assert holding.wait(30)
     with lock:
         got_at = len(done)
-    stop.set()
     t.join()
-    assert got_at - start_at <= 2  # served at the trainer's next release, not when its loop ends (300)
+    assert got_at == 5  # served at the trainer's next release, not when its loop ends (300)
 
 
 def test_fair_lock_hands_over_in_arrival_order():
@@ -216,8 +215,7 @@ def test_fair_lock_hands_over_in_arrival_order():
     for k, name in enumerate("CAB"):
         threads.append(threading.Thread(target=worker, args=(name,)))
         threads[-1].start()
-        while lock.waiting < k + 1:  # queued before the next one starts
-            time.sleep(0.001)
+        assert lock.wait_for_waiters(k + 1, timeout=10)  # queued before the next one starts
     lock.release()
     for t in threads:
         t.join(timeout=10)
@@ -229,15 +227,20 @@ def test_fair_lock_survives_an_interrupted_waiter():
     leave its ticket behind: the next waiter still gets the lock."""
     lock = FairLock()
     lock.acquire()
-    timer = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
+
+    def interrupt_once_queued() -> None:
+        if lock.wait_for_waiters(1, timeout=30):
+            os.kill(os.getpid(), signal.SIGINT)
+
+    sender = threading.Thread(target=interrupt_once_queued)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    timer.start()
+    sender.start()
     try:
         with pytest.raises(KeyboardInterrupt):
             lock.acquire()  # queued behind the holder, interrupted
     finally:
         signal.signal(signal.SIGINT, previous)
-        timer.join()
+        sender.join()
     got = threading.Event()
 
     def waiter():

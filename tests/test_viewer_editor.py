@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 
 import numpy as np
 import pytest
@@ -89,14 +88,22 @@ def editor(tmp_path):
         server.stop()
 
 
+def _camera_arrived(server, position) -> bool:
+    """Whether the server holds `position` as its one client's camera (the message was handled)."""
+    clients = list(server.get_clients().values())
+    return len(clients) == 1 and np.allclose(clients[0].camera.position, position, atol=1e-6)
+
+
 def test_editor_buttons_over_the_websocket(editor):
+    """Each button press follows the message it depends on (a camera, a value) once the server
+    holds it: the test waits for that state, not for a time."""
     ed, rig, url = editor
     client = ViserClient(url)
     try:
         for k in (0, 3):
             wxyz, position = viser_pose(rig.c2w()[k])
             client.send_camera(wxyz, position, math.radians(45.0), 300, 200)
-            time.sleep(0.3)
+            wait(lambda p=position: _camera_arrived(ed.server, p), what=f"camera {k} at the server")
             client.click("Add keyframe")
             wait(lambda k=k: len(ed.path.keyframes) == k // 3 + 1, what=f"keyframe {k}")
         np.testing.assert_allclose(ed.path.keyframes[1].c2w, rig.c2w()[3], atol=1e-6)
@@ -111,7 +118,7 @@ def test_editor_buttons_over_the_websocket(editor):
         wait(lambda: any("ngp render" in n for n in client.notifications()), what="the saved message")
 
         client.set_value("File name", "../../outside")  # a crafted name: refused, nothing written outside
-        time.sleep(0.3)
+        wait(lambda: ed.name.value == "../../outside", what="the crafted name at the server")
         client.click("Save camera path")
         wait(lambda: any("file name may hold" in n for n in client.notifications()), what="the name error")
         assert not (ed.run_dir.parent / "outside.json").exists()
@@ -119,13 +126,13 @@ def test_editor_buttons_over_the_websocket(editor):
         wait(lambda: any("seconds per keyframe must lie" in n for n in client.notifications()), what="the range error")
         assert ed.path.seconds == 2.0
         client.set_value("Width", 100000)
-        time.sleep(0.3)
+        wait(lambda: ed.width.value == 100000, what="the width at the server")
         client.click("Save camera path")
         wait(lambda: any("width must lie" in n for n in client.notifications()), what="the width error")
         client.set_value("Width", 64)
         (saved.parent / "second.json").mkdir()  # the file cannot be written (even by root): a message
         client.set_value("File name", "second")
-        time.sleep(0.3)
+        wait(lambda: ed.width.value == 64 and ed.name.value == "second", what="the width and name at the server")
         client.click("Save camera path")
         wait(lambda: any("second.json: cannot write" in n for n in client.notifications()), what="the write error")
         client.click("Remove last keyframe")

@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import signal
 import socket
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -105,27 +105,40 @@ def test_foreign_hosts_and_origins_are_refused(viewer):
     assert viewer.guard.refused >= 5
 
 
-def test_connections_are_capped_and_half_open_ones_time_out(viewer):
+def _closed_by_server(s: socket.socket, wait_s: float) -> bool:
+    """Whether the server closes `s` within `wait_s` seconds (0: has it already)."""
+    s.settimeout(wait_s)
+    try:
+        return s.recv(1) == b""
+    except (TimeoutError, BlockingIOError):
+        return False
+    except ConnectionError:
+        return True
+
+
+def test_connections_beyond_the_cap_are_closed_while_those_within_it_stay(tmp_path):
+    """Ordered by the server's own rule, not by a time: with a handshake timeout far beyond the
+    test, the 32 sockets over the cap of 8 are closed, and the 8 are still open after that."""
+    viewer = Viewer(StandInTask(), StandInScene(make_rig()), tmp_path, "127.0.0.1", 0,
+                    limits=Limits(max_connections=8, open_timeout=600.0)).start()
     port = viewer.server.get_port()
     threads = threading.active_count()
     sockets = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(40)]  # never send a byte
     try:
         assert threading.active_count() <= threads + 1  # no thread per connection
+        assert all(_closed_by_server(s, 60.0) for s in sockets[8:])  # beyond the cap: closed
+        assert not any(_closed_by_server(s, 0.0) for s in sockets[:8])  # within it: still open
+    finally:
+        for s in sockets:
+            s.close()
+        viewer.stop()
 
-        def closed(s: socket.socket, wait_s: float) -> bool:
-            s.settimeout(wait_s)
-            try:
-                return s.recv(1) == b""
-            except TimeoutError:
-                return False
-            except ConnectionError:
-                return True
 
-        t0 = time.monotonic()
-        shut_at_once = sum(closed(s, 0.3) for s in sockets[8:])
-        assert shut_at_once == 32 and time.monotonic() - t0 < 0.3 * 32 + 2  # beyond the cap: closed at once
-        assert all(closed(s, 5.0) for s in sockets[:8])  # half-open: closed after open_timeout (1 s)
-        assert time.monotonic() - t0 < 10
+def test_half_open_connections_time_out(viewer):
+    port = viewer.server.get_port()
+    sockets = [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(8)]  # never send a byte
+    try:
+        assert all(_closed_by_server(s, 60.0) for s in sockets)  # closed by the handshake timeout (open_timeout)
     finally:
         for s in sockets:
             s.close()
@@ -162,41 +175,74 @@ def test_frame_size_is_bounded_whatever_the_client_asks(viewer):
 
 
 def test_a_render_the_client_abandoned_is_cancelled(viewer):
-    viewer.stand_in.delay = 0.05
-    viewer.worker.band_rays = 384 * 2  # 2 rows per band: a full frame is 192 render calls
+    viewer.worker.band_rays = 384 * 2  # 2 rows per band: a frame is many render calls
+    worker, removed = viewer.worker, threading.Event()
+    remove_client = worker.remove_client
+    worker.remove_client = lambda client_id: (remove_client(client_id), removed.set())
     client = ViserClient(viewer.url)
+
+    def close_the_page(calls: int) -> None:  # during the third band the page goes away mid-frame
+        if calls == 3:
+            client.close()
+            assert removed.wait(30)  # the server has dropped the client before the next band
+
+    viewer.stand_in.on_call = close_the_page
     client.send_camera(*camera(viewer.rig), 64, 64)
-    wait(lambda: len(viewer.stand_in.calls) >= 3, what="the render to start")
-    client.close()  # the page goes away mid-frame
-    wait(lambda: viewer.worker.frames_abandoned >= 1, what="the frame to be abandoned")
-    calls = len(viewer.stand_in.calls)
-    time.sleep(0.5)
-    assert len(viewer.stand_in.calls) == calls < 192
+    wait(lambda: worker.frames_abandoned >= 1, what="the frame to be abandoned")
+    worker.wait_idle()
+    assert len(viewer.stand_in.calls) == 3 and worker.frames_abandoned == 1  # not one band more
 
 
 SERVER = r"""
-import json, sys, time
+import json, signal, sys
 from pathlib import Path
 sys.path.insert(0, sys.argv[1])
 from viewer_support import StandInScene, StandInTask, make_rig
 from ngpkit.viewer.app import Viewer
 viewer = Viewer(StandInTask(), StandInScene(make_rig()), Path(sys.argv[2]), "127.0.0.1", 0).start()
 viewer.server.request_share_url = lambda *a, **k: print("SHARE URL REQUESTED", flush=True)
+viewer.server.on_client_disconnect(lambda client: print(f"client {client.client_id} gone", flush=True))
 print(json.dumps({"url": viewer.url}), flush=True)
 try:
-    while True:
-        time.sleep(0.1)
+    signal.pause()  # until Ctrl-C
 except KeyboardInterrupt:
     viewer.stop()
     print("stopped", flush=True)
 """
 
 
+class Lines:
+    """A process's output lines as they come (read by a thread)."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.lines: list[str] = []
+        self._cond = threading.Condition()
+        threading.Thread(target=self._read, args=(proc,), daemon=True).start()
+
+    def _read(self, proc: subprocess.Popen) -> None:
+        for line in proc.stdout:
+            with self._cond:
+                self.lines.append(line)
+                self._cond.notify_all()
+
+    def wait_for(self, matches, timeout: float = 60.0) -> str:
+        """The first line for which `matches(line)` is true, once it has come."""
+        with self._cond:
+            found = self._cond.wait_for(lambda: next((x for x in self.lines if matches(x)), None), timeout)
+        assert found, "no such line in:\n" + self.text()
+        return found
+
+    def text(self) -> str:
+        with self._cond:
+            return "".join(self.lines)
+
+
 def test_bad_requests_and_messages_log_one_line_each(tmp_path):
     proc = subprocess.Popen([sys.executable, "-c", SERVER, str(HERE), str(tmp_path)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    output = Lines(proc)
     try:
-        url = json.loads(proc.stdout.readline())["url"]
+        url = json.loads(output.wait_for(lambda line: line.startswith("{")))["url"]
         port = int(url.rsplit(":", 1)[1].strip("/"))
         with socket.create_connection(("127.0.0.1", port), timeout=10) as s:  # not HTTP at all
             s.sendall(b"\x16\x03\x01\x00\xa5\x01\x00 garbage\r\n\r\n")
@@ -229,9 +275,12 @@ def test_bad_requests_and_messages_log_one_line_each(tmp_path):
         client.send_camera(*camera(make_rig()), 64, 48)  # and then a good camera still renders
         client.wait_frames(1)
         client.close()
-        time.sleep(1.0)
+        final = output.wait_for(lambda line: "camera orientation must be 4 finite numbers" in line)
+        client_id = re.search(r"client (\d+):", final).group(1)  # the last client's first refusal names it
+        output.wait_for(lambda line: line.strip() == f"client {client_id} gone")  # its close handled, then stop
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=60)
+        proc.wait(timeout=60)
+        out = output.text()
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -7,7 +7,6 @@ from __future__ import annotations
 import logging
 import math
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -27,6 +26,16 @@ class FakeClient:
 
     def add_notification(self, title, body, **kwargs):
         self.notes.append(body)
+
+
+class FakeClock:
+    """The worker's clock: still unless a test moves it."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
 
 
 def camera_of(rig, k=0):
@@ -60,54 +69,61 @@ def setup():
 
 def test_preview_first_then_the_full_frame(setup):
     rig, build = setup
-    worker = build(StandInTask(), settle=0.2)
+    clock = FakeClock()
+    worker = build(StandInTask(), settle=0.2, clock=clock)
     worker.update_settings(max_side=64, preview_scale=0.25)
     client = FakeClient()
     worker.add_client(1, client)
     worker.camera_moved(1, *camera_of(rig), 200, 100)
-    wait(lambda: len(client.images) >= 2, what="two frames")
-    assert client.images[0].shape == (8, 16, 3)  # the preview, at once
-    assert client.images[1].shape == (32, 64, 3)  # the full frame once the camera is still
-    time.sleep(0.5)
+    worker.wait_idle()
+    assert [image.shape for image in client.images] == [(8, 16, 3)]  # the preview, at once; the camera not yet still
+    clock.now = 0.2  # still for `settle`
+    worker.wait_idle()
+    assert [image.shape for image in client.images] == [(8, 16, 3), (32, 64, 3)]  # then the full frame
+    clock.now = 60.0
+    worker.wait_idle()
     assert len(client.images) == 2  # the model does not change: nothing more to render
     assert [f.full for f in worker.frames_of(1)] == [False, True]
 
 
 def test_a_full_frame_gives_way_to_a_newer_camera(setup):
     rig, build = setup
-    task = StandInTask(delay=0.05)
-    worker, client = build(task, 256, 1, settle=0.0, band_rays=256 * 4)  # full frames: 64 bands of 4 rows
-    wait(lambda: len(task.calls) >= 3, what="the full frame to start")
-    worker.camera_moved(1, *camera_of(rig, 3), 100, 100)
-    wait(lambda: len(client.images) >= 1, what="the new camera's frame")
-    assert worker.frames_abandoned >= 1
-    assert len(task.calls) < 64 + 64  # the first full frame did not run to its end
+    task = StandInTask(on_call=lambda n: n == 3 and worker.camera_moved(1, *camera_of(rig, 3), 100, 100))
+    worker = build(task, 256, settle=0.0, band_rays=256 * 4, clock=FakeClock())  # full frames: 64 bands of 4 rows
+    client = FakeClient()
+    worker.add_client(1, client)
+    worker.camera_moved(1, *camera_of(rig, 0), 100, 100)
+    worker.wait_idle()
+    assert worker.frames_abandoned == 1  # the camera moved during the third band
+    assert len(task.calls) == 3 + 64  # the first full frame stopped after that band; the new one ran to its end
+    assert len(client.images) == 1
     shown = worker.frames_of(1)[-1]
     np.testing.assert_allclose(shown.view.c2w, rig.c2w()[3], atol=1e-6)
 
 
 def test_a_client_that_leaves_abandons_its_frame(setup):
     rig, build = setup
-    task = StandInTask(delay=0.05)
-    worker, client = build(task, 256, 7, settle=0.0, band_rays=256 * 4)
-    wait(lambda: len(task.calls) >= 2, what="the render to start")
-    worker.remove_client(7)
-    time.sleep(0.3)
-    calls = len(task.calls)
-    time.sleep(0.5)
-    assert len(task.calls) == calls < 64 and client.images == [] and worker.frames_abandoned == 1
+    task = StandInTask(on_call=lambda n: n == 2 and worker.remove_client(7))
+    worker = build(task, 256, settle=0.0, band_rays=256 * 4, clock=FakeClock())
+    client = FakeClient()
+    worker.add_client(7, client)
+    worker.camera_moved(7, *camera_of(rig, 0), 100, 100)
+    worker.wait_idle()
+    assert len(task.calls) == 2 and client.images == [] and worker.frames_abandoned == 1  # no band after it left
 
 
 def test_refresh_only_when_the_model_took_steps(setup):
     rig, build = setup
-    step = [0]
-    worker, client = build(StandInTask(), 32, 1, settle=0.0, refresh=0.2, model_step=lambda: step[0])
-    wait(lambda: len(client.images) >= 1, what="a frame")
-    time.sleep(0.6)
-    still = len(client.images)
+    step, clock = [0], FakeClock()
+    worker, client = build(StandInTask(), 32, 1, settle=0.0, refresh=0.2, model_step=lambda: step[0], clock=clock)
+    worker.wait_idle()
+    assert len(client.images) == 1
+    clock.now = 0.6  # past `refresh`, but the model took no step
+    worker.wait_idle()
+    assert len(client.images) == 1
     step[0] = 5  # training moved on
-    wait(lambda: len(client.images) > still, what="a refreshed frame")
-    assert still == 1
+    worker.wait_idle()
+    assert len(client.images) == 2
 
 
 def test_bad_cameras_and_failed_renders_are_told_once(setup, caplog):

@@ -9,7 +9,7 @@ from __future__ import annotations
 import io
 import math
 import threading
-import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,6 +18,7 @@ import numpy as np
 import viser
 import zstandard
 from PIL import Image
+from polling import until
 from websockets.sync.client import connect
 
 from ngpkit.cameras import CameraRig, Cameras, Normalization
@@ -35,18 +36,20 @@ def make_rig(n: int = 6, norm: Normalization | None = None, center=(0.0, 0.0, 0.
 
 
 class StandInTask:
-    """A radiance task stand-in: colour from the camera position, `delay` seconds per render call;
-    `fail` raises instead. `calls` lists the (width, height) of each call."""
+    """A radiance task stand-in: colour from the camera position; `fail` raises instead. `calls`
+    lists the (width, height) of each call; `on_call(n)`, when set, runs during the n-th call
+    (1-based): what happens while a frame is in flight, at a known band."""
 
-    def __init__(self, delay: float = 0.0, fail: bool = False):
-        self.delay, self.fail, self.calls = delay, fail, []
+    def __init__(self, fail: bool = False, on_call: Callable[[int], object] | None = None):
+        self.fail, self.on_call, self.calls = fail, on_call, []
 
     def render_camera(self, cameras, index, near, far):
         if self.fail:
             raise RuntimeError("the field is on fire")
-        time.sleep(self.delay)
         h, w = int(cameras.height[index]), int(cameras.width[index])
         self.calls.append((w, h))
+        if self.on_call is not None:
+            self.on_call(len(self.calls))
         shade = (np.tanh(cameras.c2w[index, :3, 3].numpy()) + 1.0) / 2.0
         return {"rgb": np.broadcast_to(shade, (h, w, 3)).astype(np.float32), "depth": np.ones((h, w), np.float32),
                 "opacity": np.ones((h, w), np.float32)}
@@ -74,13 +77,8 @@ class StandInScene:
 
 
 def wait(condition, timeout: float = 30.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = condition()
-        if value:
-            return value
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.02)
+    """`condition()` once it is true (state a server's threads change without telling the test)."""
+    return until(condition, timeout, what)
 
 
 def decode_window(raw: bytes) -> list[dict]:
@@ -151,11 +149,8 @@ class ViserClient:
 
     def wait_frames(self, count: int, timeout: float = 120.0) -> np.ndarray:
         """The newest frame once at least `count` have arrived."""
-        deadline = time.monotonic() + timeout
-        while len(self.frames) < count:
-            if time.monotonic() > deadline or self.closed.is_set():
-                raise AssertionError(f"{len(self.frames)} frames after {timeout:.0f} s (wanted {count})")
-            time.sleep(0.02)
+        until(lambda: len(self.frames) >= count or self.closed.is_set(), timeout, f"{count} frames")
+        assert len(self.frames) >= count, f"{len(self.frames)} frames when the connection closed (wanted {count})"
         return self.frames[-1]
 
     def notifications(self) -> list[str]:

@@ -24,6 +24,7 @@ class FairLock:
         with self._cond:
             ticket = self._next
             self._next += 1
+            self._cond.notify_all()  # for wait_for_waiters
             try:
                 while ticket != self._serving:
                     self._cond.wait()
@@ -49,7 +50,16 @@ class FairLock:
     def waiting(self) -> int:
         """Threads queued behind the holder."""
         with self._cond:
-            return max(self._next - self._serving - 1 - len(self._withdrawn), 0)
+            return self._queued()
+
+    def _queued(self) -> int:
+        return max(self._next - self._serving - 1 - len(self._withdrawn), 0)
+
+    def wait_for_waiters(self, count: int, timeout: float | None = None) -> bool:
+        """Block until at least `count` threads are queued behind the holder (or `timeout` seconds
+        pass: then False): whoever hands the lock on can know who is in line."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._queued() >= count, timeout)
 
     def __enter__(self) -> FairLock:
         self.acquire()

@@ -6,7 +6,9 @@ Per client it keeps the latest validated camera. A moved camera gets a preview f
 once the camera has been still for `settle` seconds it gets a full frame, which is abandoned
 between bands if the camera moves again or the client leaves. While training, a still camera is
 re-rendered every `refresh` seconds when the model has taken steps since its last frame. One
-thread renders, whatever the number of clients, so a render costs at most one core's share.
+thread renders, whatever the number of clients, so a render costs at most one core's share. Those
+seconds are read from an injectable clock (`time.monotonic` by default; tests move a fake one), and
+`wait_idle` returns once the thread has found nothing left to render.
 """
 
 from __future__ import annotations
@@ -56,14 +58,16 @@ class RenderWorker:
     """Renders for every registered client from a single daemon thread (`start`, `stop`)."""
 
     def __init__(self, task, rig: CameraRig, lock=None, model_step: Callable[[], int] = lambda: 0,
-                 settle: float = 0.25, refresh: float = 1.0, jpeg_quality: int = 85, band_rays: int = BAND_RAYS):
+                 settle: float = 0.25, refresh: float = 1.0, jpeg_quality: int = 85, band_rays: int = BAND_RAYS,
+                 clock: Callable[[], float] = time.monotonic):
         self.task, self.rig, self.lock, self.band_rays = task, rig, lock, band_rays
-        self.model_step = model_step
+        self.model_step, self.clock = model_step, clock
         self.settle, self.refresh, self.jpeg_quality = settle, refresh, jpeg_quality
         self.settings = Settings()
         self._clients: dict[int, _Client] = {}
         self._cond = threading.Condition()
         self._stopped = False
+        self._idle_looks = 0  # times the thread looked for a frame to render and found none
         self._thread: threading.Thread | None = None
         self.frames_sent = 0
         self.frames_abandoned = 0
@@ -95,7 +99,7 @@ class RenderWorker:
             client = self._clients.get(client_id)
             if client is None:
                 return
-            client.view, client.version, client.moved_at = view, client.version + 1, time.monotonic()
+            client.view, client.version, client.moved_at = view, client.version + 1, self.clock()
             client.error = None
             self._cond.notify_all()
 
@@ -109,6 +113,15 @@ class RenderWorker:
                 client.version += 1
                 client.moved_at = 0.0  # not a camera move: go straight to a full frame
             self._cond.notify_all()
+
+    def wait_idle(self, timeout: float = 60.0) -> None:
+        """Return once the render thread, looking again after this call, finds nothing to render:
+        every frame due by now (the clock's now) has been sent or abandoned."""
+        with self._cond:
+            looks = self._idle_looks
+            self._cond.notify_all()  # look again now
+            if not self._cond.wait_for(lambda: self._idle_looks > looks or self._stopped, timeout):
+                raise TimeoutError(f"the render thread was still busy after {timeout:g} s")
 
     def frames_of(self, client_id: int) -> list[Frame]:
         with self._cond:
@@ -132,6 +145,8 @@ class RenderWorker:
             with self._cond:
                 job = self._next_job()
                 while job is None and not self._stopped:
+                    self._idle_looks += 1
+                    self._cond.notify_all()  # for wait_idle
                     self._cond.wait(timeout=0.05)
                     job = self._next_job()
                 if self._stopped:
@@ -141,7 +156,7 @@ class RenderWorker:
     def _next_job(self) -> tuple | None:
         """(client id, client, version, view, settings, full) of the most overdue frame, or None.
         Called under the lock, so the view and settings are those of `version`."""
-        now = time.monotonic()
+        now = self.clock()
         step = self.model_step()
         for client_id, client in self._clients.items():
             if client.view is None or (client.error is not None and client.shown and client.shown[0] == client.version):
@@ -174,7 +189,7 @@ class RenderWorker:
                                 self.band_rays)
         except Exception as exc:  # a failed render is told, never raised into the thread
             with self._cond:
-                client.shown = (version, True, step, time.monotonic())
+                client.shown = (version, True, step, self.clock())
             self._tell(client_id, f"render failed: {exc}")
             return
         if frame is None:
@@ -187,7 +202,7 @@ class RenderWorker:
             log.warning("could not send a frame to client %s: %s", client_id, exc)
             return
         with self._cond:
-            client.shown = (version, full, step, time.monotonic())
+            client.shown = (version, full, step, self.clock())
             client.frames = (client.frames + [frame])[-4:]
             self.frames_sent += 1
             self.last_frame = frame
