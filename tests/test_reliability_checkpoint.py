@@ -21,7 +21,7 @@ from ngpkit.errors import RunError
 from ngpkit.runio import CHECKPOINT, check_plain, load_checkpoint, save_checkpoint
 from ngpkit.tasks.config import Loop, Optim
 from ngpkit.train import Trainer
-from ngpkit.train.random_state import rng_state, set_rng_state
+from ngpkit.train.random_state import RunRandom, rng_state, set_rng_state
 
 
 class Payload:
@@ -111,6 +111,27 @@ def test_rng_state_is_plain_and_restores_every_generator():
     again = (torch.rand(3), torch.rand(3, generator=generator), np.random.standard_normal(4), random.random())
     assert torch.equal(expected[0], again[0]) and torch.equal(expected[1], again[1])
     assert np.array_equal(expected[2], again[2]) and expected[3] == again[3]
+
+
+def test_the_run_is_seeded_once_and_the_initial_weights_leave_the_streams_as_seeded():
+    """Whatever the task's build draws (its initial weights), training draws the same numbers after
+    it: the streams are as seeded when `initial_weights()` ends."""
+    def after_a_build(draws: int) -> tuple:
+        rng = RunRandom(11)
+        with rng.initial_weights():
+            weights = torch.rand(draws)
+            np.random.standard_normal(draws)
+            random.random()
+        return weights, torch.rand(3), torch.rand(3, generator=rng.generator), np.random.standard_normal(2), \
+            random.random()
+
+    small, large = after_a_build(5), after_a_build(500)
+    torch.manual_seed(11)
+    assert torch.equal(small[0], torch.rand(5))  # the weights are drawn from the seed itself
+    assert torch.equal(small[1], large[1]) and torch.equal(small[2], large[2])
+    assert np.array_equal(small[3], large[3]) and small[4] == large[4]
+    torch.manual_seed(11)
+    assert torch.equal(small[1], torch.rand(3))  # training starts where the seed does
 
 
 def test_trainer_checkpoints_load_with_weights_only_and_resume_exactly(tmp_path):

@@ -25,27 +25,41 @@ TINY = textwrap.dedent("""
     PyMODINIT_FUNC PyInit_ngpkit_tiny(void) { return PyModule_Create(&module); }
 """)
 
-# A process that waits at a barrier with the others, then asks for the tiny extension; its
-# compile step is logged and slowed down so the others certainly find the lock held.
+# A process that waits at a barrier with the others, then asks for the tiny extension. One that
+# finds the build lock held says so (a file); the compile step is logged and starts only once every
+# other process has found the lock held, so the others certainly wait for it (whatever the timing).
 WORKER = textwrap.dedent("""
-    import json, sys, time
+    import fcntl, json, sys, time
     from pathlib import Path
     from ngpkit.ops import native
 
     root, me, checkout, others = Path(sys.argv[1]), sys.argv[2], Path(sys.argv[3]), sys.argv[4].split(",")
-    real = native._compile
+    real, real_flock = native._compile, fcntl.flock
+
+    def until(condition):  # another process's files: polled
+        deadline = time.monotonic() + 120
+        while not condition():
+            assert time.monotonic() < deadline, "the other workers did not come"
+            time.sleep(0.005)
+
+    def flock(fd, operation):
+        try:
+            return real_flock(fd, operation)
+        except BlockingIOError:
+            (root / f"held_for_{me}").touch()
+            raise
 
     def logged(spec, sources, directory, verbose):
         with open(root / "compiles.log", "a") as log:
             log.write(me + "\\n")
-        time.sleep(1.5)
+        until(lambda: all((root / f"held_for_{o}").exists() for o in others if o != me))
         return real(spec, sources, directory, verbose)
 
+    fcntl.flock = flock
     native._compile = logged
     spec = native.ExtensionSpec("ngpkit_tiny", (checkout / "tiny.cpp",), (checkout / "tiny.h",), ("-O1",), ())
     (root / f"ready_{me}").touch()
-    while not all((root / f"ready_{o}").exists() for o in others):
-        time.sleep(0.005)
+    until(lambda: all((root / f"ready_{o}").exists() for o in others))
     result = native.ensure_built(spec)
     print(json.dumps({"built": result.built, "waited": result.waited, "answer": result.module.answer(),
                       "dir": str(result.directory)}))

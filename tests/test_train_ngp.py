@@ -52,8 +52,9 @@ def test_training_beats_a_constant_colour_on_held_out_views(scene_dir, tmp_path)
 
 def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir, tmp_path):
     """With sampler.proposal the proposal networks place 8 samples per ray; training still beats
-    the untrained field by far, and rendering gives every ray exactly those samples."""
-    task = _task(scene_dir, proposal=True, proposal_samples=(16, 8), samples_per_ray=8)
+    the untrained field by far, and rendering gives every ray exactly those samples. fp32 on every
+    CPU: `precision auto` would train bf16 where AMX is and fp32 elsewhere, two other models."""
+    task = _task(scene_dir, proposal=True, proposal_samples=(16, 8), samples_per_ray=8, precision="fp32")
     check = validator(task)
     before = check(0, None)["psnr"]
     trainer(task, tmp_path / "run", 200, log_every=10).fit()
@@ -89,10 +90,11 @@ def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir
     torch.testing.assert_close(torch.as_tensor(images[1][7, 5]), per_pixel[1][0], rtol=1e-4, atol=1e-5)
     lattice = images[3][::3, ::3]
     np.testing.assert_allclose(lattice, images[1][::3, ::3], rtol=1e-4, atol=1e-5)
-    # close: 29.9 dB after fp32 training (above 30 after bf16), where sharing only the image's corners
-    # (stride 64) scores 21.8
-    assert psnr(images[3], images[1]) > 27.0 and not np.allclose(images[3], images[1], atol=1e-5)
-    assert psnr(images[3], images[1]) > psnr(images[64], images[1]) + 4.0
+    # close: 29.86 dB after this fp32 training on the AVX2 CPU (the 30 dB seen on the AMX machine
+    # came from bf16 training, no longer used here), where sharing only the image's corners (stride
+    # 64) scores 21.83
+    assert psnr(images[3], images[1]) > 29.5 and not np.allclose(images[3], images[1], atol=1e-5)
+    assert psnr(images[3], images[1]) > psnr(images[64], images[1]) + 7.0
     # a stride beyond the image: the lattice is the last row and column too, so the four corners are their own
     corners = (slice(None, None, 31), slice(None, None, 31))
     np.testing.assert_allclose(images[64][corners], images[1][corners], rtol=1e-4, atol=1e-5)
