@@ -8,6 +8,7 @@ import torch
 from torch.profiler import record_function
 
 from ngpkit.cameras import ray_aabb
+from ngpkit.distributed import RowShare
 from ngpkit.ops.packed_samples import PackedSamples
 from ngpkit.render.packed import SplitField, render_rounds, visible_samples_in_rounds
 from ngpkit.samplers.occupancy import OccupancyGrid
@@ -40,7 +41,7 @@ class GridSampling(Sampling):
         self.occupied = [1.0] * context.n_cascades  # occupied fraction per cascade, as of the last grid update
 
     # --- training -------------------------------------------------------------------------
-    def train_samples(self, rays: MarchedRays, step: int, generator: torch.Generator,
+    def train_samples(self, rays: MarchedRays, step: int, generator: torch.Generator | RowShare,
                       jitter: torch.Tensor) -> Drawn:
         if self.compact:
             samples, marched = self._march_visible(step, rays, jitter)

@@ -11,6 +11,7 @@ import torch
 from torch.profiler import record_function
 
 from ngpkit.cameras import generate_rays
+from ngpkit.distributed import RowShare
 from ngpkit.render.shading import render_intervals
 from ngpkit.samplers.proposal import ProposalSampler, ProposalSamples, Spacing, anneal_factor, interlevel_loss
 from ngpkit.tasks.ngp_rays import MarchedRays
@@ -39,7 +40,7 @@ class ProposalSampling(Sampling):
             "disparity" if scene.kind == "forward-facing" else "piecewise"
 
     # --- training -------------------------------------------------------------------------
-    def train_samples(self, rays: MarchedRays, step: int, generator: torch.Generator,
+    def train_samples(self, rays: MarchedRays, step: int, generator: torch.Generator | RowShare,
                       jitter: torch.Tensor) -> Drawn:
         with record_function("proposal"):
             proposed = self.proposed(rays, generator, step=step)

@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from ngpkit.data.scene import Scene
-from ngpkit.distributed import Comm
+from ngpkit.distributed import Comm, RowShare
 from ngpkit.fields.ngp import NgpField
 from ngpkit.ops.packed_samples import PackedSamples
 from ngpkit.tasks.ngp_config import NgpSampler
@@ -85,9 +85,10 @@ class Sampling(nn.Module):
         self.context = context
 
     # --- training -------------------------------------------------------------------------
-    def train_samples(self, rays: MarchedRays, step: int, generator: torch.Generator,
+    def train_samples(self, rays: MarchedRays, step: int, generator: torch.Generator | RowShare,
                       jitter: torch.Tensor) -> Drawn:
-        """The samples of a training batch (`jitter` (R,) in [0, 1): a start offset per ray)."""
+        """The samples of a training batch (`jitter` (R,) in [0, 1): a start offset per ray; `generator`
+        under --nproc a RowShare: draw per-ray numbers with `distributed.rand_rows`)."""
         raise NotImplementedError
 
     def loss(self, drawn: Drawn, weights: torch.Tensor) -> torch.Tensor | None:

@@ -33,7 +33,7 @@ class UniformSampling(Sampling):
             u = torch.cat([u[:, :1], u[:, 1:-1] + shift, u[:, -1:]], dim=1)
         return t_near[:, None] + (t_far - t_near)[:, None] * u
 
-    def train_samples(self, rays: MarchedRays, step: int, generator: torch.Generator,
+    def train_samples(self, rays: MarchedRays, step: int, generator: torch.Generator | RowShare,
                       jitter: torch.Tensor) -> Drawn:
         k = self.context.config.samples_per_ray
         return Drawn(packed_from_edges(self.edges(rays, k, generator)), k * len(rays))
