@@ -40,7 +40,7 @@ class AnalyticField:
     exact up to curvature); renders return the ray tracer's exact distances (dataset units)."""
 
     def __init__(self, frame: Normalization, voxel: float):
-        self.frame = frame
+        self.normalization = frame
         self.voxel = voxel
         m = frame.matrix().numpy()
         corners = np.array(np.meshgrid(*[AABB[:, k] for k in range(3)], indexing="ij")).reshape(3, -1).T
@@ -51,7 +51,7 @@ class AnalyticField:
         return self.lo, self.hi
 
     def query(self, points, dirs):
-        world = self.frame.points_to_world(points.double().numpy())
+        world = self.normalization.points_to_world(points.double().numpy())
         sdf = scene_sdf(world)
         density = 100.0 * np.clip(0.5 - sdf / self.voxel, 0.0, 1.0)
         return torch.as_tensor(density, dtype=torch.float32), torch.full((len(world), 3), 0.5)
@@ -60,8 +60,8 @@ class AnalyticField:
         w, h = int(cameras.width[index]), int(cameras.height[index])
         px, py = image_pixels(w, h)
         o, d = generate_rays(cameras, index, px, py, normalize=True)
-        rot = np.asarray(self.frame.rotation)
-        t, _, rgb, alpha = trace(self.frame.points_to_world(o.double().numpy()), d.double().numpy() @ rot)
+        rot = np.asarray(self.normalization.rotation)
+        t, _, rgb, alpha = trace(self.normalization.points_to_world(o.double().numpy()), d.double().numpy() @ rot)
         depth = np.where(alpha > 0, t, 0.0)
         return {"rgb": rgb.reshape(h, w, 3), "depth": depth.reshape(h, w), "opacity": alpha.reshape(h, w)}
 
@@ -69,7 +69,7 @@ class AnalyticField:
 def grid_spacing(field: AnalyticField, resolution: int) -> float:
     """The export grid's largest cell side, in dataset units."""
     lo, hi = field.bounds()
-    return float(np.max(hi - lo)) / field.frame.scale / (resolution - 1)
+    return float(np.max(hi - lo)) / field.normalization.scale / (resolution - 1)
 
 
 @pytest.fixture(scope="module")
@@ -107,11 +107,11 @@ def test_mesh_piece_filter_drops_floaters(analytic, tmp_path):
     class WithFloater(AnalyticField):
         def query(self, points, dirs):
             density, rgb = super().query(points, dirs)
-            world = torch.as_tensor(self.frame.points_to_world(points.double().numpy()))
+            world = torch.as_tensor(self.normalization.points_to_world(points.double().numpy()))
             speck = (world - torch.tensor([0.8, 0.8, -0.8])).norm(dim=1) < 0.1  # inside the box, clear of the objects
             return torch.where(speck, torch.full_like(density, 100.0), density), rgb
 
-    field = WithFloater(analytic.frame, analytic.voxel)
+    field = WithFloater(analytic.normalization, analytic.voxel)
     kept, none_dropped = export_mesh(field, tmp_path / "all.ply", RESOLUTION // 2, 50.0, min_piece=0.0)
     clean, dropped = export_mesh(field, tmp_path / "clean.ply", RESOLUTION // 2, 50.0, min_piece=0.05)  # ~2% speck
     assert none_dropped == 0 and dropped >= 1
@@ -124,8 +124,8 @@ def test_pointcloud_lies_on_the_analytic_surface(analytic, tmp_path):
     # cameras in the dataset frame looking at the objects, moved into the method frame
     poses = [look_at([4 * math.cos(a), 4 * math.sin(a), 1.5], [0, 0, 0], [0, 0, 1]) for a in (0.3, 2.0, 4.1)]
     world = Cameras.create(np.stack(poses), 80.0, 80.0, 24.0, 24.0, 48, 48)
-    method = Cameras(**{**world.__dict__, "c2w": analytic.frame.apply_to_c2w(world.c2w.double()).float()})
-    rig = CameraRig(method, np.full(3, 2.0 * 0.3), np.full(3, 6.0 * 0.3), np.full(3, 0.5), False, analytic.frame)
+    method = Cameras(**{**world.__dict__, "c2w": analytic.normalization.apply_to_c2w(world.c2w.double()).float()})
+    rig = CameraRig(method, np.full(3, 2.0 * 0.3), np.full(3, 6.0 * 0.3), np.full(3, 0.5), False, analytic.normalization)
     points, _ = view_points(analytic, rig, 1)
     assert len(points) > 300
     assert np.abs(scene_sdf(points)).max() < 1e-4  # depths are exact, so are the points
@@ -157,7 +157,7 @@ def test_trained_mesh_has_vertex_colours_and_lies_in_the_scene_box(trained, tmp_
     assert len(mesh.faces) > 0
     colors = np.asarray(mesh.visual.vertex_colors)
     assert colors.shape == (len(mesh.vertices), 4)
-    box_lo, box_hi = task.frame.points_to_world(np.stack(task.bounds()))  # NeRF: identity frame for Blender data
+    box_lo, box_hi = task.normalization.points_to_world(np.stack(task.bounds()))  # NeRF: identity frame for Blender data
     assert np.all(mesh.vertices >= box_lo - 1e-4) and np.all(mesh.vertices <= box_hi + 1e-4)
 
 

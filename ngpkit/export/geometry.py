@@ -41,6 +41,16 @@ def extract_radiance_mesh(field: RadianceQuery, resolution: int = 256, threshold
     of the largest piece's faces."""
     import trimesh
 
+    mesh, dropped = radiance_surface(field, resolution, threshold, min_piece)
+    colors = _vertex_colors(field, np.asarray(mesh.vertices, np.float32), np.asarray(mesh.vertex_normals, np.float32))
+    world = field.normalization.points_to_world(np.asarray(mesh.vertices, np.float64))
+    return trimesh.Trimesh(world, np.asarray(mesh.faces), vertex_colors=colors, process=False), dropped
+
+
+def radiance_surface(field: RadianceQuery, resolution: int = 256, threshold: float = 10.0, min_piece: float = 0.0):
+    """(the trimesh.Trimesh of {density > threshold} in the method's frame, the pieces dropped)."""
+    import trimesh
+
     lo, hi = field.bounds()
     dirs = torch.tensor([[0.0, 0.0, -1.0]])
 
@@ -61,9 +71,7 @@ def extract_radiance_mesh(field: RadianceQuery, resolution: int = 256, threshold
         kept = [p for p in pieces if len(p.faces) >= min_piece * largest]
         dropped = len(pieces) - len(kept)
         mesh = trimesh.util.concatenate(kept)
-    colors = _vertex_colors(field, np.asarray(mesh.vertices, np.float32), np.asarray(mesh.vertex_normals, np.float32))
-    world = field.frame.points_to_world(np.asarray(mesh.vertices, np.float64))
-    return trimesh.Trimesh(world, np.asarray(mesh.faces), vertex_colors=colors, process=False), dropped
+    return mesh, dropped
 
 
 def export_mesh(field: RadianceQuery, out: Path, resolution: int = 256, threshold: float = 10.0,
@@ -71,6 +79,21 @@ def export_mesh(field: RadianceQuery, out: Path, resolution: int = 256, threshol
     """Write the mesh (PLY / OBJ by suffix, atomically); returns the path and the pieces dropped."""
     mesh, dropped = extract_radiance_mesh(field, resolution, threshold, min_piece)
     return write_mesh(out, mesh), dropped
+
+
+def export_textured_mesh(field: RadianceQuery, out: Path, resolution: int = 256, threshold: float = 10.0,
+                         min_piece: float = 0.0, faces: int | None = None,
+                         texture_size: int = 2048) -> tuple[list[Path], int, int]:
+    """The surface decimated to about `faces` faces, unwrapped, and its texture baked from the
+    field (`ngpkit.export.texture`), written as GLB or OBJ + MTL + PNG by `out`'s suffix; returns
+    (the files written, the pieces dropped, the faces kept)."""
+    from ngpkit.export.texture import check_output, field_colors, texture_mesh, write_textured
+
+    check_output(out, texture_size)
+    surface, dropped = radiance_surface(field, resolution, threshold, min_piece)
+    mesh = texture_mesh(field_colors(field), np.asarray(surface.vertices, np.float64),
+                        np.asarray(surface.faces, np.int64), faces, texture_size)
+    return write_textured(mesh, out, field.normalization.points_to_world), dropped, len(mesh.faces)
 
 
 @torch.no_grad()
@@ -81,8 +104,8 @@ def view_points(field: RadianceQuery, rig: CameraRig, index: int, min_opacity: f
     out = field.render_camera(cams, index, float(rig.near[index]), float(rig.far[index]))
     px, py = image_pixels(int(cams.width[index]), int(cams.height[index]))
     origins, dirs = generate_rays(cams, index, px, py, normalize=True)
-    rot = np.asarray(field.frame.rotation, dtype=np.float64)
-    world_o = field.frame.points_to_world(origins.double().numpy())
+    rot = np.asarray(field.normalization.rotation, dtype=np.float64)
+    world_o = field.normalization.points_to_world(origins.double().numpy())
     world_d = dirs.double().numpy() @ rot  # R^T d per row: unit directions in the dataset's frame
     opacity = out["opacity"].reshape(-1)
     # depth is the weight-summed distance; divide by opacity for the expected surface distance

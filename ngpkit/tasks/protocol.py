@@ -64,7 +64,7 @@ class RenderOutput:
 class RadianceQuery(Protocol):
     """A trained radiance field as export and the viewer see it."""
 
-    frame: Normalization  # dataset frame -> the method's frame (undo it to export in the dataset's)
+    normalization: Normalization  # dataset frame -> the method's frame (undo it to export in the dataset's)
 
     def query(self, points: torch.Tensor, dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Density (N,) and colour (N, 3) at method-frame points seen along unit dirs."""

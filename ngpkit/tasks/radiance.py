@@ -29,7 +29,7 @@ class RadianceTask:
         self.scene = scene  # in the method's frame
         self.device = device
         self.normalize_dirs = normalize_dirs
-        self.frame = scene.normalization  # dataset frame -> method frame
+        self.normalization = scene.normalization  # dataset frame -> method frame
 
     def require_sampler(self) -> PixelSampler:
         if self.sampler is None:
@@ -73,7 +73,7 @@ class RadianceTask:
             opacity.append(out.opacity.float().cpu())
         return {
             "rgb": torch.cat(rgb).clamp(0, 1).reshape(height, width, 3).numpy(),
-            "depth": (torch.cat(depth) / self.frame.scale).reshape(height, width).numpy(),
+            "depth": (torch.cat(depth) / self.normalization.scale).reshape(height, width).numpy(),
             "opacity": torch.cat(opacity).reshape(height, width).numpy(),
         }
 
