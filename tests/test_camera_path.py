@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -259,3 +260,51 @@ def test_output_size_and_bounds(object_scene, rig):
     near2, far2 = path_bounds(rig, closer)
     shift = 0.5 * np.linalg.norm(cams_np(cams)[0, :3, 3] - rig.center)
     np.testing.assert_allclose(far - far2, shift, rtol=1e-4)
+
+
+def nerfstudio_frames(c2w: np.ndarray, fov: float = 40.0) -> list[dict]:
+    return [{"camera_to_world": m.reshape(-1).tolist(), "fov": fov, "aspect": 4 / 3} for m in c2w]
+
+
+def test_a_nerfstudio_camera_path_renders_its_frames_in_the_dataset_frame(object_scene, tmp_path):
+    """nerfstudio's camera_path.json: every listed frame, its size, fps and vertical fov; with its
+    dataparser_transforms.json beside it, the poses are mapped from nerfstudio's scene frame back
+    to the dataset's."""
+    scene = apply_normalization(object_scene, rotated_norm())
+    world = np.stack([look_at(e, [0.0, 0.0, 0.0], [0.0, 0.0, 1.0])
+                      for e in ([3.0, 1.0, 1.0], [1.0, 3.0, 1.0], [-2.0, 2.0, 2.0])])
+    plain = {"camera_type": "perspective", "render_width": 40, "render_height": 30, "fps": 24, "seconds": 2,
+             "keyframes": [], "smoothness_value": 0.5, "is_cycle": False, "crop": None,
+             "camera_path": nerfstudio_frames(world)}
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "camera_path.json").write_text(json.dumps(plain))
+    cams, fps = load_camera_path(tmp_path / "a" / "camera_path.json", scene.rig())
+    assert fps == 24 and len(cams) == 3 and (int(cams.width[0]), int(cams.height[0])) == (40, 30)
+    expected = scene.normalization.apply_to_c2w(torch.as_tensor(world)).numpy()
+    np.testing.assert_allclose(cams_np(cams), expected, atol=1e-5)
+    np.testing.assert_allclose(2 * np.degrees(np.arctan(15 / cams.fy.double().numpy())), 40.0, atol=1e-4)
+    # the same path in nerfstudio's scene frame (its data parser rotated, shifted and scaled the poses)
+    c, s = math.cos(0.7), math.sin(0.7)
+    transform = np.array([[c, -s, 0.0, 0.2], [s, c, 0.0, -0.1], [0.0, 0.0, 1.0, 0.3]])
+    moved = np.einsum("ij,njk->nik", np.vstack([transform, [0, 0, 0, 1]]), world)
+    moved[:, :3, 3] *= 0.25
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "camera_path.json").write_text(json.dumps({**plain, "camera_path": nerfstudio_frames(moved)}))
+    (tmp_path / "b" / "dataparser_transforms.json").write_text(json.dumps({"transform": transform.tolist(),
+                                                                           "scale": 0.25}))
+    back, _ = load_camera_path(tmp_path / "b" / "camera_path.json", scene.rig())
+    np.testing.assert_allclose(cams_np(back), cams_np(cams), atol=1e-5)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"camera_type": "fisheye"}, "camera_type 'fisheye': only perspective nerfstudio paths are rendered"),
+    ({"camera_path": []}, "'camera_path' must be a non-empty list"),
+    ({"camera_path": [{"fov": 40}]}, "camera_path[0]: missing 'camera_to_world'"),
+    ({"camera_path": [{"camera_to_world": [1, 2, 3]}]}, "camera_path[0].camera_to_world: expected 16 numbers"),
+    ({"look": 1}, "unknown key 'look' for a nerfstudio camera path"),
+])
+def test_a_malformed_nerfstudio_path_names_the_field(rig, tmp_path, change, message):
+    path = tmp_path / "camera_path.json"
+    path.write_text(json.dumps({"camera_path": nerfstudio_frames(np.eye(4)[None]), **change}))
+    with pytest.raises(NgpError, match=re.escape(message)):
+        load_camera_path(path, rig)

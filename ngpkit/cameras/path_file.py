@@ -20,6 +20,9 @@ rig's Normalization):
       ]
     }
 
+nerfstudio's `camera_path.json` (its viewer's render panel) is read too, as the same path
+(`ngpkit.cameras.nerfstudio_path`).
+
 "time" is given on every frame or on none. Without times the frames are rendered as listed
 (or, when a frame count is requested, resampled along a spline through them). With times they
 are keyframes: the video samples them every 1 / fps seconds from the first to the last time
@@ -35,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ngpkit.cameras.nerfstudio_path import from_nerfstudio, is_nerfstudio_path
 from ngpkit.cameras.paths import (
     DEFAULT_FPS,
     catmull_rom,
@@ -123,6 +127,8 @@ def load_camera_path(path: Path, rig: CameraRig, frames: int | None = None, widt
         raise NgpError(f"{path}: camera path file not found") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise NgpError(f"{path}: malformed JSON ({exc})") from exc
+    if is_nerfstudio_path(data):  # nerfstudio's camera_path.json: every frame listed
+        data = from_nerfstudio(data, path)
     if not isinstance(data, dict):
         raise NgpError(f"{path}: expected a JSON object with 'frames'")
     unknown = sorted(set(data) - _TOP_KEYS)
