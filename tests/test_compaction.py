@@ -9,7 +9,9 @@ import torch
 
 from ngpkit.ops.composite import composite_torch, packed_info_from_indices, transmittance
 from ngpkit.ops.packed_samples import PackedSamples
-from ngpkit.render.packed import SplitField, render_packed, render_rounds, visible_samples, visible_samples_in_rounds
+from ngpkit.ops.raymarch import Marched
+from ngpkit.render.packed import SplitField, render_packed, visible_samples
+from ngpkit.render.rounds import RoundMarch, render_rounds, visible_samples_in_rounds
 from ngpkit.samplers import OccupancyGrid
 
 
@@ -17,7 +19,7 @@ def packed(counts: list[int], generator: torch.Generator, step: float = 0.05) ->
     ray_indices = torch.repeat_interleave(torch.arange(len(counts)), torch.tensor(counts))
     t0 = torch.cat([torch.arange(c, dtype=torch.float32) * step for c in counts])
     info = packed_info_from_indices(ray_indices, len(counts))
-    return PackedSamples(ray_indices, t0, t0 + step, info, torch.zeros(len(counts)))
+    return PackedSamples(ray_indices, t0, t0 + step, info)
 
 
 def test_transmittance_is_the_exclusive_product_per_ray():
@@ -44,7 +46,6 @@ def test_select_keeps_rays_and_repacks():
     assert picked.n_rays == 3 and picked.n_samples == 6
     assert picked.packed_info.tolist() == [[0, 3], [3, 0], [3, 3]]
     torch.testing.assert_close(picked.t0, samples.t0[keep])
-    assert torch.equal(picked.t_resume, samples.t_resume)
 
 
 def test_visible_samples_drop_low_alpha_and_occluded_ones():
@@ -65,6 +66,44 @@ def test_visible_samples_drop_low_alpha_and_occluded_ones():
     assert half_opaque.n_samples == 0  # the ray was already opaque before this round
 
 
+def lattice_march(step: float = 0.1):
+    """A march_fn over free space: k samples of `step` from each ray's start, up to its far end."""
+    def march(origins, dirs, t_near, t_far, k, jitter):
+        starts = t_near + (0.0 if jitter is None else jitter * step)
+        t0 = starts[:, None] + torch.arange(k, dtype=torch.float32) * step
+        inside = t0 < t_far[:, None]
+        counts = inside.sum(dim=1)
+        ray_indices = torch.arange(len(t0)).repeat_interleave(counts)
+        t0 = t0[inside]
+        t1 = torch.minimum(t0 + step, t_far[ray_indices])
+        resume = starts + counts.to(torch.float32) * step
+        return Marched(PackedSamples(ray_indices, t0, t1, packed_info_from_indices(ray_indices, len(counts))), resume)
+
+    return march
+
+
+def test_the_round_march_retires_rays_that_end_are_opaque_or_full():
+    """Rounds of k samples from where each ray stopped: a ray leaves once its march ends (fewer
+    than k), once a round leaves it opaque, or at max_samples_per_ray; one with nothing to march
+    never comes; an unattenuated round keeps the transmittance; only the first round is jittered."""
+    t_near = torch.tensor([0.0, 0.0, 0.0, 2.0])
+    t_far = torch.tensor([10.0, 0.55, 10.0, 1.0])  # ray 1 ends in round 2, ray 3 has nothing to march
+    jitter = torch.full((4,), 0.5)
+    march = RoundMarch(lattice_march(), torch.zeros(4, 3), torch.ones(4, 3), t_near, t_far, round_samples=4,
+                       max_samples_per_ray=10, jitter=jitter)
+    seen = []
+    for step in march:
+        seen.append((step.rays.tolist(), step.samples.packed_info[:, 1].tolist()))
+        if len(seen) == 1:
+            step.attenuate(torch.tensor([1.0, 1.0, 1e-5]))  # ray 2 turns opaque
+    assert seen == [([0, 1, 2], [4, 4, 4]), ([0, 1], [4, 1]), ([0], [2])]  # 4 + 4 + 2 = max_samples_per_ray
+    torch.testing.assert_close(march.transmittance, torch.tensor([1.0, 1.0, 1e-5, 1.0]))
+    torch.testing.assert_close(march.t_resume, torch.tensor([1.05, 0.55, 0.45, 2.0]))  # the first start jittered
+    shared = RoundMarch(lattice_march(), torch.zeros(4, 3), torch.ones(4, 3), 0.0, 10.0, round_samples=16,
+                        max_samples_per_ray=64, samples_per_round=8)
+    assert [step.samples.packed_info[0, 1].item() for step in shared][:2] == [2, 2]  # 8 samples over 4 live rays
+
+
 def ball(radius: float = 0.3, value: float = 400.0):
     def field(points, dirs):
         inside = (points - 0.5).norm(dim=1) < radius
@@ -75,21 +114,17 @@ def ball(radius: float = 0.3, value: float = 400.0):
 
 
 def test_rounds_with_compaction_match_the_full_render():
+    """Rounds that shade only the visible samples (the geometry once per sample, the colour on
+    the visible ones) give the render of every sample, and so does one differentiable pass over
+    the visible samples of one march."""
     grid = OccupancyGrid(torch.tensor([[0.0] * 3, [1.0] * 3]), resolution=32, warmup_steps=0)
     field = ball()
     grid.update(0, lambda p: field(p, p)[0], force=True)
     g = torch.Generator().manual_seed(2)
     origins = torch.tensor([0.5, 0.5, -1.0]) + (torch.rand(300, 3, generator=g) - 0.5) * torch.tensor([0.8, 0.8, 0.0])
     dirs = torch.nn.functional.normalize(torch.tensor([0.0, 0.0, 1.0]) + 0.1 * torch.randn(300, 3, generator=g), dim=1)
-    march = lambda o, d, tn, tf, k: grid.march(o, d, tn, tf, max_samples_per_ray=k)  # noqa: E731
+    march = lambda o, d, tn, tf, k, j: grid.march(o, d, tn, tf, max_samples_per_ray=k)  # noqa: E731
     white = torch.ones(3)
-    full = render_rounds(field, march, origins, dirs, 0.0, 3.0, background=white, transmittance_threshold=0.0)
-    compacted = render_rounds(field, march, origins, dirs, 0.0, 3.0, background=white,
-                              density_fn=lambda p: field(p, p)[0])
-    torch.testing.assert_close(compacted.rgb, full.rgb, atol=2e-4, rtol=0)
-    torch.testing.assert_close(compacted.opacity, full.opacity, atol=2e-4, rtol=0)
-    assert compacted.n_samples < 0.5 * full.n_samples  # the samples behind the ball's front are not shaded
-    # a field in two halves (geometry once per sample, colour on the visible ones) gives the same render
     colored = []
 
     def color(features, dirs):
@@ -97,12 +132,17 @@ def test_rounds_with_compaction_match_the_full_render():
         return torch.sigmoid(features * 3.0)
 
     split = SplitField(geometry=lambda p: (field(p, p)[0], p), color=color)
-    halves = render_rounds(field, march, origins, dirs, 0.0, 3.0, background=white, split_field=split)
-    torch.testing.assert_close(halves.rgb, compacted.rgb, atol=1e-6, rtol=0)
-    torch.testing.assert_close(halves.depth, compacted.depth, atol=1e-6, rtol=0)
-    assert halves.n_samples == compacted.n_samples == sum(colored)
+    full = render_rounds(split, march, origins, dirs, 0.0, 3.0, background=white, transmittance_threshold=0.0)
+    colored.clear()
+    compacted = render_rounds(split, march, origins, dirs, 0.0, 3.0, background=white)
+    torch.testing.assert_close(compacted.rgb, full.rgb, atol=2e-4, rtol=0)
+    torch.testing.assert_close(compacted.opacity, full.opacity, atol=2e-4, rtol=0)
+    assert compacted.n_samples < 0.5 * full.n_samples  # the samples behind the ball's front are not shaded
+    assert compacted.n_samples == sum(colored)  # the colour half sees the visible samples only
+    whole = render_rounds(SplitField.of(field), march, origins, dirs, 0.0, 3.0, background=white)
+    torch.testing.assert_close(whole.rgb, compacted.rgb, atol=1e-6, rtol=0)
     # a differentiable render of only the visible samples of one pass gives the same colours too
-    samples = grid.march(origins, dirs, torch.zeros(300), torch.full((300,), 3.0), max_samples_per_ray=1024)
+    samples = grid.march(origins, dirs, torch.zeros(300), torch.full((300,), 3.0), max_samples_per_ray=1024).samples
     visible = visible_samples(lambda p: field(p, p)[0], origins, dirs, samples, alpha_threshold=0.0)
     torch.testing.assert_close(render_packed(field, origins, dirs, visible, background=white).rgb, full.rgb,
                                atol=2e-4, rtol=0)
@@ -121,7 +161,7 @@ def test_visible_samples_in_rounds_are_those_of_one_pass_without_marching_behind
     origins = torch.tensor([0.5, 0.5, -1.0]) + (torch.rand(n, 3, generator=g) - 0.5) * torch.tensor([0.8, 0.8, 0.0])
     dirs = torch.nn.functional.normalize(torch.tensor([0.0, 0.0, 1.0]) + 0.1 * torch.randn(n, 3, generator=g), dim=1)
     t_near, t_far, jitter = torch.zeros(n), torch.full((n,), 3.0), torch.rand(n, generator=g)
-    one = grid.march(origins, dirs, t_near, t_far, jitter=jitter, max_samples_per_ray=1024)
+    one = grid.march(origins, dirs, t_near, t_far, jitter=jitter, max_samples_per_ray=1024).samples
     expected = visible_samples(density, origins, dirs, one, alpha_threshold=1e-2)
     seen, jitters = [], []
 
@@ -135,7 +175,7 @@ def test_visible_samples_in_rounds_are_those_of_one_pass_without_marching_behind
 
     rounds, marched = visible_samples_in_rounds(march, density, origins, dirs, t_near, t_far, jitter=jitter,
                                                 round_samples=8, max_samples_per_ray=1024, alpha_threshold=threshold)
-    assert len(jitters) > 2 and jitters[0] is jitter and all(j is None for j in jitters[1:])
+    assert len(jitters) > 2 and torch.equal(jitters[0], jitter) and all(j is None for j in jitters[1:])
     assert len(seen) == 1 and seen[0].numel() == marched
     assert marched < 0.5 * one.n_samples  # the samples behind the ball's front are not marched
     assert expected.n_samples > 500 and abs(rounds.n_samples - expected.n_samples) <= expected.n_samples // 200

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from ngpkit.errors import NgpError
-from ngpkit.render.packed import render_packed, render_rounds, sample_points
+from ngpkit.render.packed import SplitField, render_packed, sample_points
+from ngpkit.render.rounds import render_rounds
 from ngpkit.samplers import OccupancyGrid, pack_bits
 
 CUBE = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
@@ -201,10 +202,11 @@ def test_marching_at_a_stricter_threshold_is_marching_a_grid_with_that_threshold
     near, far = torch.zeros(200), torch.full((200,), 6.0)
     for a, b in [(lenient.march(origins, dirs, near, far, threshold=0.1), strict.march(origins, dirs, near, far)),
                  (lenient.march(origins, dirs, near, far, threshold=0.01), lenient.march(origins, dirs, near, far))]:
+        a, b = a.samples, b.samples
         assert a.n_samples > 100 and torch.equal(a.ray_indices, b.ray_indices) and torch.equal(a.t0, b.t0)
-    before = lenient.march(origins, dirs, near, far, threshold=0.1).n_samples
+    before = lenient.march(origins, dirs, near, far, threshold=0.1).samples.n_samples
     lenient.update(1, lambda x: torch.where(density(x) > 0, 500.0, 0.0), force=True)  # the shell turns dense
-    assert lenient.march(origins, dirs, near, far, threshold=0.1).n_samples > before
+    assert lenient.march(origins, dirs, near, far, threshold=0.1).samples.n_samples > before
 
 
 def test_bad_arguments():
@@ -244,7 +246,7 @@ def test_render_packed_ball_closed_form():
     cell_diagonal = math.sqrt(3) * 2 / 64  # inflate, so that every cell touching the ball is occupied
     grid.update(0, lambda x: torch.where(x.norm(dim=1) < radius + cell_diagonal, 1e3, 0.0), force=True)
     origins, dirs = _front_rays(300)
-    samples = grid.march(origins, dirs, 0.0, 10.0)
+    samples = grid.march(origins, dirs, 0.0, 10.0).samples
     field = _ball_field(radius, sigma)
     out = render_packed(field, origins, dirs, samples, background=torch.ones(3), transmittance_threshold=0.0)
     r2 = (origins[:, :2] ** 2).sum(1)
@@ -262,7 +264,7 @@ def test_render_packed_ball_closed_form():
 def test_render_packed_gradients_reach_the_field():
     grid = OccupancyGrid(CUBE, resolution=32)
     origins, dirs = _front_rays(64, seed=1)
-    samples = grid.march(origins, dirs, 0.0, 10.0)
+    samples = grid.march(origins, dirs, 0.0, 10.0).samples
     log_sigma = torch.zeros(1, requires_grad=True)
     color = torch.full((3,), 0.5, requires_grad=True)
     out = render_packed(lambda p, d: (log_sigma.exp().expand(len(p)), color.expand(len(p), 3)), origins, dirs, samples)
@@ -278,12 +280,11 @@ def test_render_rounds_matches_full_render(threshold):
     origins, dirs = _front_rays(400, seed=2)
     field = _ball_field(radius, sigma)
     black = torch.zeros(3)
-    samples = grid.march(origins, dirs, 0.0, 10.0)
+    samples = grid.march(origins, dirs, 0.0, 10.0).samples
     full = render_packed(field, origins, dirs, samples, background=black, transmittance_threshold=threshold)
-    march = lambda o, d, tn, tf, n: grid.march(o, d, tn, tf, max_samples_per_ray=n)  # noqa: E731
-    rounds = render_rounds(
-        field, march, origins, dirs, 0.0, 10.0, background=black, samples_per_round=800, transmittance_threshold=threshold
-    )
+    march = lambda o, d, tn, tf, n, j: grid.march(o, d, tn, tf, max_samples_per_ray=n)  # noqa: E731
+    rounds = render_rounds(SplitField.of(field), march, origins, dirs, 0.0, 10.0, background=black,
+                           samples_per_round=800, transmittance_threshold=threshold)
     assert torch.allclose(rounds.rgb, full.rgb, atol=2e-4)
     assert torch.allclose(rounds.opacity, full.opacity, atol=2e-4)
     assert torch.allclose(rounds.depth, full.depth, atol=2e-3)

@@ -45,7 +45,7 @@ def test_packed_from_edges_keeps_every_interval_in_ray_order():
     packed = packed_from_edges(edges)
     assert packed.ray_indices.tolist() == [0, 0, 1, 1]
     assert packed.t0.tolist() == [0.0, 0.5, 2.0, 3.0] and packed.t1.tolist() == [0.5, 1.0, 3.0, 5.0]
-    assert packed.packed_info.tolist() == [[0, 2], [2, 2]] and packed.t_resume.tolist() == [1.0, 5.0]
+    assert packed.packed_info.tolist() == [[0, 2], [2, 2]]
 
 
 def test_piecewise_spacing_is_linear_up_to_one_and_in_disparity_beyond():

@@ -10,7 +10,7 @@ import torch
 from ngpkit.errors import NgpError
 from ngpkit.ops import set_backend
 from ngpkit.ops.packed_samples import PackedSamples
-from ngpkit.ops.raymarch import BLOCK_SIDES, GridMeta, block_radius, march_rays
+from ngpkit.ops.raymarch import BLOCK_SIDES, GridMeta, Marched, block_radius, march_rays
 from ngpkit.samplers.occupancy import pack_bits
 
 AABB = torch.tensor([[-1.5, -1.0, -1.5], [1.5, 1.0, 1.5]])
@@ -23,7 +23,7 @@ def backend(request):
     set_backend("auto")
 
 
-def _both(**kwargs) -> tuple[PackedSamples, PackedSamples]:
+def _both(**kwargs) -> tuple[Marched, Marched]:
     out = []
     for name in ("torch", "native"):
         set_backend(name)
@@ -72,11 +72,12 @@ def test_native_matches_reference(n_cascades, res, cone, fraction, max_n, jitter
     jit = torch.rand(200, generator=g) if jitter else None
     a, b = _both(origins=origins, dirs=dirs, t_near=t_near, t_far=t_far, bitfield=bits, meta=meta,
                  cone_angle=cone, max_samples_per_ray=max_n, jitter=jit)  # fmt: skip
+    assert torch.equal(a.t_resume, b.t_resume)
+    a, b = a.samples, b.samples
     assert a.n_samples > 100
     assert torch.equal(a.packed_info, b.packed_info)
     assert torch.equal(a.ray_indices, b.ray_indices)
     assert torch.equal(a.t0, b.t0) and torch.equal(a.t1, b.t1)  # identical math, not merely close
-    assert torch.equal(a.t_resume, b.t_resume)
     counts = b.packed_info[:, 1]
     assert int(counts.max()) <= max_n
     assert bool((counts[-8:-4] == 0).all())  # the rays that miss
@@ -91,7 +92,7 @@ def _box_interval(origins, dirs, lo, hi):
 def test_empty_grid_gives_no_samples(backend):
     meta = GridMeta.from_aabb(AABB, 2, 16)
     origins, dirs, t_near, t_far, _ = _rays(64, seed=1)
-    out = march_rays(origins, dirs, t_near, t_far, torch.zeros(meta.n_cells // 8, dtype=torch.uint8), meta)
+    out = march_rays(origins, dirs, t_near, t_far, torch.zeros(meta.n_cells // 8, dtype=torch.uint8), meta).samples
     assert out.n_samples == 0 and out.packed_info.shape == (64, 2) and int(out.packed_info.abs().sum()) == 0
 
 
@@ -101,7 +102,7 @@ def test_full_grid_covers_interval_evenly(backend):
     origins = torch.rand(50, 3, generator=g) * 1.6 - 0.8  # inside the box
     dirs = torch.nn.functional.normalize(torch.randn(50, 3, generator=g), dim=1)
     t_near, t_far = torch.full((50,), 0.05), torch.full((50,), 20.0)
-    out = march_rays(origins, dirs, t_near, t_far, torch.full((meta.n_cells // 8,), 255, dtype=torch.uint8), meta)
+    out = march_rays(origins, dirs, t_near, t_far, torch.full((meta.n_cells // 8,), 255, dtype=torch.uint8), meta).samples
     min_step = meta.default_steps()[0]
     _, t_exit = _box_interval(origins.double(), dirs.double(), AABB[0].double(), AABB[1].double())
     for r in range(50):
@@ -122,7 +123,7 @@ def test_cone_angle_steps_grow_with_t(backend):
     origins = torch.tensor([[-15.9, 0.01, 0.02], [0.0, 0.0, 0.0]])
     dirs = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.6, 0.8]])
     out = march_rays(origins, dirs, 0.0, 40.0, torch.full((meta.n_cells // 8,), 255, dtype=torch.uint8), meta,
-                     cone_angle=cone, max_step=max_step)  # fmt: skip
+                     cone_angle=cone, max_step=max_step).samples  # fmt: skip
     for r in range(2):
         s, c = out.packed_info[r].tolist()
         t0, t1 = out.t0[s : s + c].double(), out.t1[s : s + c].double()
@@ -169,7 +170,7 @@ def test_skipping_matches_brute_force(backend):
     meta = GridMeta.from_aabb(AABB, 1, 32)
     origins, dirs, t_near, t_far, g = _rays(150, seed=5)
     occ = torch.rand(meta.n_cells, generator=g) < 0.15
-    out = march_rays(origins, dirs, t_near, t_far, pack_bits(occ), meta)
+    out = march_rays(origins, dirs, t_near, t_far, pack_bits(occ), meta).samples
     emitted, expected, _ = _compare_with_brute_force(out, origins, dirs, t_near, t_far, occ, meta)
     assert expected > 1000 and abs(emitted - expected) <= expected // 100
 
@@ -178,9 +179,10 @@ def test_resume_continues_the_march(backend):
     meta = GridMeta.from_aabb(AABB, 2, 16)
     origins, dirs, t_near, t_far, g = _rays(80, seed=9)
     bits = _random_bits(meta, 0.4, g)
-    whole = march_rays(origins, dirs, t_near, t_far, bits, meta)
-    first = march_rays(origins, dirs, t_near, t_far, bits, meta, max_samples_per_ray=7)
-    rest = march_rays(origins, dirs, first.t_resume, t_far, bits, meta)
+    whole = march_rays(origins, dirs, t_near, t_far, bits, meta).samples
+    stopped = march_rays(origins, dirs, t_near, t_far, bits, meta, max_samples_per_ray=7)
+    first = stopped.samples
+    rest = march_rays(origins, dirs, stopped.t_resume, t_far, bits, meta).samples
     assert bool((first.packed_info[:, 1] <= 7).all())
     assert torch.equal(first.packed_info[:, 1] + rest.packed_info[:, 1], whole.packed_info[:, 1])
     for r in range(80):
@@ -273,9 +275,9 @@ def test_native_matches_reference_on_sparse_grids(n_cascades, cone, side):
     dirs = _aim_at_occupied(origins, dirs, occ, meta, g)
     a, b = _both(origins=origins, dirs=dirs, t_near=t_near, t_far=t_far, bitfield=bits, meta=meta, cone_angle=cone,
                  blocks=blocks)
-    assert a.n_samples > 50
-    for x, y in zip((a.packed_info, a.ray_indices, a.t0, a.t1, a.t_resume),
-                    (b.packed_info, b.ray_indices, b.t0, b.t1, b.t_resume)):
+    assert a.samples.n_samples > 50
+    for x, y in zip((a.samples.packed_info, a.samples.ray_indices, a.samples.t0, a.samples.t1, a.t_resume),
+                    (b.samples.packed_info, b.samples.ray_indices, b.samples.t0, b.samples.t1, b.t_resume)):
         assert torch.equal(x, y)
 
 
@@ -289,6 +291,6 @@ def test_skipping_empty_cubes_matches_brute_force(backend, side):
     blocks = block_radius(bits, meta, side)
     assert int(blocks.max()) > 2
     dirs = _aim_at_occupied(origins, dirs, occ, meta, g)
-    out = march_rays(origins, dirs, t_near, t_far, bits, meta, blocks=blocks)
+    out = march_rays(origins, dirs, t_near, t_far, bits, meta, blocks=blocks).samples
     _, expected, differ = _compare_with_brute_force(out, origins, dirs, t_near, t_far, occ, meta)
     assert expected > 200 and differ <= expected // 100

@@ -92,7 +92,7 @@ def bench(
     try:
         for name in (("torch", "native") if reference else ("native",)):
             set_backend(name)
-            result["march_samples"] = float(march().n_samples)
+            result["march_samples"] = float(march().samples.n_samples)
             result[f"march_ms_{name}"] = _median_ms(march, repeats if name == "native" else max(1, repeats // 2))
             result[f"composite_ms_{name}"] = _median_ms(comp, repeats)
     finally:

@@ -16,7 +16,6 @@ class PackedSamples:
     t0: torch.Tensor  # (S,)
     t1: torch.Tensor  # (S,)
     packed_info: torch.Tensor  # (R, 2) int64: (start, count)
-    t_resume: torch.Tensor  # (R,): where a marcher stopped each ray (it continues from there); t_far otherwise
 
     @property
     def n_rays(self) -> int:
@@ -36,11 +35,11 @@ class PackedSamples:
 
     def select(self, keep: torch.Tensor) -> PackedSamples:
         """The samples where `keep` (bool [S]) is set, still packed and ordered; every ray stays (with
-        fewer or no samples) and keeps its t_resume."""
+        fewer or no samples)."""
         ray_indices = self.ray_indices[keep]
         counts = torch.bincount(ray_indices, minlength=self.n_rays)
         packed_info = torch.stack([torch.cumsum(counts, 0) - counts, counts], dim=1)
-        return PackedSamples(ray_indices, self.t0[keep], self.t1[keep], packed_info, self.t_resume)
+        return PackedSamples(ray_indices, self.t0[keep], self.t1[keep], packed_info)
 
     def to(self, device: torch.device | str) -> PackedSamples:
-        return PackedSamples(*(t.to(device) for t in (self.ray_indices, self.t0, self.t1, self.packed_info, self.t_resume)))
+        return PackedSamples(*(t.to(device) for t in (self.ray_indices, self.t0, self.t1, self.packed_info)))

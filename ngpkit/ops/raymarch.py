@@ -19,8 +19,8 @@ emit bit-identical samples):
   B^3 cells around it is empty, the largest empty cube of blocks around that block (a two-level
   lookup, `block_radius`: fewer steps through empty space, same samples up to rounding at cell
   faces; B = 2 by default, which on a trained lego grid marches in 0.6 of the time of B = 8);
-- at most `max_samples_per_ray` samples are emitted; `t_resume` tells where each ray stopped, so that
-  marching can continue from there (used by round-based inference rendering).
+- at most `max_samples_per_ray` samples are emitted; `Marched.t_resume` tells where each ray stopped,
+  so that marching can continue from there (the march in rounds, `ngpkit.render.rounds`).
 
 Directions should be unit length: then dt is a world distance. Components below 1e-9 in magnitude are
 replaced by ±1e-9 so that the cell-exit distances stay finite.
@@ -39,6 +39,15 @@ from ngpkit.ops.packed_samples import PackedSamples
 
 _TINY_DIR = 1e-9
 _MAX_CASCADES = 24
+
+
+@dataclass(frozen=True)
+class Marched:
+    """What a march returns: the samples, and where it stopped each ray (a march continued from
+    there emits the samples this one would have emitted next)."""
+
+    samples: PackedSamples
+    t_resume: torch.Tensor  # (R,) float32
 
 
 @dataclass(frozen=True)
@@ -280,7 +289,7 @@ def march_rays(
     cone_angle: float = 0.0,
     max_samples_per_ray: int = 1024,
     jitter: torch.Tensor | None = None,
-) -> PackedSamples:
+) -> Marched:
     """March rays through the occupancy grid; see the module docstring for the exact rule.
 
     origins, dirs: (R, 3); t_near, t_far: (R,) or scalars; bitfield: uint8 [K res^3 / 8];
@@ -331,4 +340,5 @@ def march_rays(
         )  # fmt: skip
     else:
         out = _march_torch(qo, qd, igd, ts, te, bits, blocks, meta, min_step, max_step, cone_angle, max_samples_per_ray)
-    return PackedSamples(*(x.to(device) for x in out))
+    ray_indices, t0, t1, packed_info, t_resume = (x.to(device) for x in out)
+    return Marched(PackedSamples(ray_indices, t0, t1, packed_info), t_resume)

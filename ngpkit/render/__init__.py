@@ -1,11 +1,13 @@
 """Rendering: pure functions from samples (densities, colours, depths) to pixels.
 
 packed: the one renderer of marching samplers (nerfacc's shape: samples with ray indices, the
-field as a callback), differentiable over given samples (`render_packed`) or driving a marcher
-in rounds for inference (`render_rounds`). The quadrature itself (weights, transmittance,
-compositing of dense and packed samples) is `ngpkit.volume`, which samplers share.
+field as a callback), differentiable over given samples (`render_packed`); rounds: the march in
+rounds (`RoundMarch`) that drives a marcher for training's visible samples and for inference
+(`render_rounds`). The quadrature itself (weights, transmittance, compositing of dense and
+packed samples) is `ngpkit.volume`, which samplers share.
 """
 
-from ngpkit.render.packed import Rendered, render_packed, render_rounds, sample_points
+from ngpkit.render.packed import Rendered, render_packed, sample_points
+from ngpkit.render.rounds import RoundMarch, render_rounds
 
-__all__ = ["Rendered", "render_packed", "render_rounds", "sample_points"]
+__all__ = ["Rendered", "RoundMarch", "render_packed", "render_rounds", "sample_points"]

@@ -28,8 +28,7 @@ import torch
 from torch import nn
 
 from ngpkit.errors import NgpError
-from ngpkit.ops.packed_samples import PackedSamples
-from ngpkit.ops.raymarch import GridMeta, block_radius, march_rays
+from ngpkit.ops.raymarch import GridMeta, Marched, block_radius, march_rays
 
 DensityFn = Callable[[torch.Tensor], torch.Tensor]
 
@@ -269,7 +268,7 @@ class OccupancyGrid(nn.Module):
         max_samples_per_ray: int = 1024,
         jitter: torch.Tensor | None = None,
         threshold: float | None = None,
-    ) -> PackedSamples:
+    ) -> Marched:
         """March rays through this grid with its step sizes (ngpkit.ops.raymarch.march_rays); with
         `threshold`, through the cells that the occupancy rule keeps at that threshold instead (a
         stricter one skips cells of faint density: rendering)."""

@@ -90,7 +90,7 @@ def packed_from_edges(t_edges: torch.Tensor) -> PackedSamples:
     starts = torch.arange(n_rays, device=t_edges.device) * k
     packed_info = torch.stack([starts, torch.full_like(starts, k)], dim=1)
     return PackedSamples(ray_indices, t_edges[:, :-1].reshape(-1).contiguous(), t_edges[:, 1:].reshape(-1).contiguous(),
-                         packed_info, t_edges[:, -1].contiguous())
+                         packed_info)
 
 
 def _uniform_edges(n_rays: int, n_bins: int, generator: torch.Generator | RowShare | None,
