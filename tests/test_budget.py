@@ -175,7 +175,7 @@ def _scene(width: int, height: int, views: int = 3) -> Scene:
 def test_validation_downscale_is_chosen_from_the_budget_and_logged(capsys):
     clock = FakeClock()
     task = SlowRenderer(clock, per_pixel=1e-5)  # a full round: 3 x 1920x1080 px = 62 s
-    check = ViewValidator(task, _scene(1920, 1080), 3, announce=False, budget_minutes=5.0, clock=clock)
+    check = ViewValidator(task, _scene(1920, 1080), 3, announce=False, budget=TimeBudget(5.0, RunClock(source=clock)))
     before = clock.now
     result = check(100, None)
     # 5 % of 5 minutes is 15 s: 62 s / 4^2 = 3.9 s... 1/2 would be 15.6 s, so 1/4
@@ -188,7 +188,7 @@ def test_validation_downscale_is_chosen_from_the_budget_and_logged(capsys):
 def test_validation_without_a_budget_is_at_full_resolution(capsys):
     clock = FakeClock()
     task = SlowRenderer(clock, per_pixel=1e-5)
-    result = ViewValidator(task, _scene(64, 48), 2, announce=False, clock=clock)(1, None)
+    result = ViewValidator(task, _scene(64, 48), 2, announce=False, budget=TimeBudget(None, RunClock(source=clock)))(1, None)
     assert result["downscale"] == 1 and task.sizes == [(64, 48), (64, 48)]
     assert "resolution" not in capsys.readouterr().out
 
@@ -196,7 +196,7 @@ def test_validation_without_a_budget_is_at_full_resolution(capsys):
 def test_a_round_over_its_share_halves_the_next_ones_resolution(capsys):
     clock = FakeClock()
     task = SlowRenderer(clock, per_pixel=1e-5)
-    check = ViewValidator(task, _scene(256, 256), 1, announce=False, budget_minutes=0.5 / 60, clock=clock)
+    check = ViewValidator(task, _scene(256, 256), 1, announce=False, budget=TimeBudget(0.5 / 60, RunClock(source=clock)))
     check.factor = 1  # as if the probe had said full resolution fits
     check(1, None)  # 0.66 s > 5 % of 0.5 s
     assert check.factor == 2 and "validating at 1/2 resolution" in capsys.readouterr().out
@@ -215,7 +215,7 @@ def test_area_downscale_is_the_box_mean():
 def test_a_downscaled_render_matches_the_downscaled_ground_truth(factor, size):
     clock = FakeClock()
     task = SlowRenderer(clock, per_pixel=0.0)
-    check = ViewValidator(task, _scene(*size), 1, announce=False, clock=clock)
+    check = ViewValidator(task, _scene(*size), 1, announce=False)
     check.factor = factor
     assert check(1, None)["downscale"] == factor  # scored without a shape mismatch
     assert task.sizes[-1] == area_downscale(check.scene.image_float(0), factor).shape[1::-1]

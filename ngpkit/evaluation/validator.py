@@ -1,23 +1,23 @@
 """Validation during training: PSNR on a few held-out views, the first one saved beside its
 ground truth.
 
-Under a time budget (`budget_minutes`) validation renders a downscaled copy of large views so
-that one round costs at most VAL_BUDGET_FRACTION of the budget: before the first round one view
+Under a time budget (the run's `ngpkit.clock.TimeBudget`, `--max-minutes`) validation renders a
+downscaled copy of large views so that one round costs at most VAL_BUDGET_FRACTION of the budget: before the first round one view
 is rendered at a coarse probe resolution and timed, the factor (a power of two) is chosen from
 that cost per pixel, and it doubles whenever a measured round still exceeds its share. The
 ground truth is area-averaged by the same factor; the factor is logged ("validating at 1/4
-resolution") and recorded with each round. `ngp eval` always scores at full resolution.
+resolution") and recorded with each round. Every duration is read from the budget's run clock
+(`RunClock.now`), the run's one clock. `ngp eval` always scores at full resolution.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from ngpkit.clock import TimeBudget
 from ngpkit.data.scene import Scene
 from ngpkit.evaluation.masks import masked_psnr, view_mask
 from ngpkit.evaluation.views import held_out, pick_views
@@ -39,14 +39,14 @@ def area_downscale(image: np.ndarray, factor: int) -> np.ndarray:
 
 
 class ViewValidator:
-    """Scores `count` views of the scene's held-out split (announced once when there is none)."""
+    """Scores `count` views of the scene's held-out split (announced once when there is none);
+    under the run's time `budget` (one with a limit), at the resolution that fits its share."""
 
-    def __init__(self, task, scene: Scene, count: int = 3, announce: bool = True,
-                 budget_minutes: float | None = None, clock: Callable[[], float] = time.perf_counter):
+    def __init__(self, task, scene: Scene, count: int = 3, announce: bool = True, budget: TimeBudget | None = None):
         self.task, self.scene = task, scene
         self.views = pick_views(held_out(scene), count)
-        self.budget_seconds = None if not budget_minutes else budget_minutes * 60.0
-        self.clock = clock
+        self.budget = budget if budget is not None and budget.limit else None
+        self.budget_seconds = None if self.budget is None else self.budget.limit
         self.factor: int | None = 1 if self.budget_seconds is None else None  # None: not chosen yet
         if announce and not self.views.honest:
             print(f"note: {scene.root} has no val or test split; validation scores {len(self.views.indices)} "
@@ -75,9 +75,10 @@ class ViewValidator:
         probe = 1
         while self._pixels(first) // (probe * probe) > PROBE_PIXELS and probe < MAX_FACTOR:
             probe *= 2
-        start = self.clock()
+        clock = self.budget.clock
+        start = clock.now()
         self._render(first, probe)
-        per_pixel = (self.clock() - start) / max(self._pixels(first) // (probe * probe), 1)
+        per_pixel = (clock.now() - start) / max(self._pixels(first) // (probe * probe), 1)
         full = per_pixel * sum(self._pixels(i) for i in self.views.indices)
         factor = 1
         while full / (factor * factor) > self.allowed_seconds and factor < MAX_FACTOR:
@@ -94,7 +95,7 @@ class ViewValidator:
             self.factor = self.choose_factor()
             self._announce()
         factor = self.factor
-        start = self.clock()
+        start = None if self.budget is None else self.budget.clock.now()
         values = []
         for k, index in enumerate(self.views.indices):
             out = self._render(index, factor)
@@ -104,7 +105,7 @@ class ViewValidator:
             values.append(masked_psnr(out["rgb"], gt, keep))
             if out_dir is not None and k == 0:
                 save_png(Path(out_dir) / f"{Path(self.scene.names[index]).name}.png", np.concatenate([out["rgb"], gt], 1))
-        if self.allowed_seconds is not None and self.clock() - start > self.allowed_seconds and factor < MAX_FACTOR:
+        if start is not None and self.budget.clock.now() - start > self.allowed_seconds and factor < MAX_FACTOR:
             self.factor = factor * 2  # the next round renders a quarter of the pixels
             self._announce()
         return {"psnr": float(np.mean(values)), "split": self.views.label, "views": len(values),
