@@ -5,6 +5,7 @@ bad request or message answered with one log line (no traceback) while the serve
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import re
@@ -18,7 +19,7 @@ from pathlib import Path
 import pytest
 from viewer_support import StandInScene, StandInTask, ViserClient, make_rig, wait
 from websockets.datastructures import Headers
-from websockets.exceptions import InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from ngpkit.viewer.app import Viewer
 from ngpkit.viewer.camera import MAX_SIDE, viser_pose
@@ -261,7 +262,11 @@ def test_bad_requests_and_messages_log_one_line_each(tmp_path):
                 client.send(message)
             else:
                 client.ws.send(message)
-            client.closed.wait(2)
+            # the server reads a connection's messages in order: a frame for a camera sent after the
+            # bad message, or its close (logged first) for the bad message, says it has handled it
+            with contextlib.suppress(ConnectionClosed):  # closed already: the answer has come
+                client.send_camera(*camera(make_rig()), 64, 48)
+            wait(lambda c=client: c.frames or c.closed.is_set(), 60, "a frame or the server's close")
             client.close()
         client = ViserClient(url)  # values a page would never send, on a connection that stays open
         client.send_camera([float("nan"), 0, 0, 1], [0, 0, 4])
