@@ -9,6 +9,7 @@ with the trained model instead of reusing the images the Trainer wrote.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -16,9 +17,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ngpkit import runlock
 from ngpkit.errors import NgpError, RunError
 from ngpkit.evaluation import PROTOCOL
-from ngpkit.runio import atomic_write_text, read_json, write_json
+from ngpkit.runio import CHECKPOINT, atomic_write_text, read_json, write_json
 
 if TYPE_CHECKING:
     from ngpkit.distributed import Comm
@@ -44,12 +46,14 @@ EVALUATIONS = "evaluations.json"  # what `ngp eval` measured, one entry per spli
 
 def record_evaluation(run_dir: Path, result: dict, out_dir: Path, data: str | None, every: int) -> dict:
     """Add an `ngp eval` result to RUN/evaluations.json (replacing an earlier one of that split);
-    returns the entry: split, label, views, every, mean, the data and folder, the date."""
+    returns the entry: split, label, the checkpoint's step, views, every, mean, the data and folder,
+    the date."""
     import time
 
     settings = result.get("render_settings") or {}
     shown = ", ".join(f"{key}={value}" for key, value in settings.items())
     entry = {"split": result["split"], "label": result["label"] + (f" ({shown})" if shown else ""),
+             "step": result.get("step"),
              "held_out": result["held_out"], "views": len(result["views"]), "every": every, "mean": result["mean"],
              "data": data, "out": str(out_dir), "date": time.strftime("%Y-%m-%d %H:%M:%S")}
     if settings:
@@ -74,6 +78,29 @@ def eval_dir(run_dir: Path, split: str, render_settings: dict | None = None) -> 
     return Path(run_dir) / f"eval_{split}{tag}"
 
 
+def checkpoint_step(run_dir: Path) -> int | None:
+    """The step of RUN's checkpoint, read without loading its tensors (memory-mapped)."""
+    import torch
+
+    try:
+        step = torch.load(Path(run_dir) / CHECKPOINT, map_location="cpu", weights_only=True, mmap=True).get("step")
+    except Exception:  # the checkpoint was read whole a moment ago (open_run); a figure for the record only
+        return None
+    return int(step) if isinstance(step, (int, float)) else None
+
+
+def check_eval_out(run_dir: Path, out_dir: Path) -> None:
+    """`ngp eval --out` must not be a run directory: its metrics.json would replace the run's
+    training summary (RUN/metrics.json)."""
+    from ngpkit.runs import is_run
+
+    itself = Path(out_dir).resolve() == Path(run_dir).resolve()
+    if itself or is_run(out_dir):
+        what = "the run directory itself" if itself else "another run's directory"
+        raise NgpError(f"--out {out_dir}: {what}; eval's metrics.json would replace the run's training summary "
+                       f"there; give a folder of its own (default {eval_dir(run_dir, 'SPLIT')})")
+
+
 def evaluate_run(run_dir: Path, split: str = "auto", every: int = 1, data: Path | None = None,
                  out_dir: Path | None = None, with_lpips: bool = True, strict: bool = False,
                  device: str = "cpu", render_settings: dict | None = None, comm: Comm | None = None) -> dict:
@@ -82,16 +109,28 @@ def evaluate_run(run_dir: Path, split: str = "auto", every: int = 1, data: Path 
     comparisons and metrics.json to `out_dir` (default `eval_dir`), record the result in
     RUN/evaluations.json and refresh the report. Returns the result (`ngpkit.evaluation`), with the
     `render_settings` it was rendered with (`ngpkit.runs.open_run`) under "render_settings".
-    `comm`: data-parallel workers share the views (`ngpkit.distributed`; default one process)."""
+    `comm`: data-parallel workers share the views (`ngpkit.distributed`; default one process).
+    The run's lock is held throughout (`ngpkit.runlock`), so the step recorded with the result is
+    the one of the checkpoint scored."""
+    if every < 1:
+        raise NgpError(f"--every must be at least 1, got {every}")
+    run_dir = Path(run_dir)
+    if out_dir is not None:
+        check_eval_out(run_dir, Path(out_dir))
+    main = comm is None or comm.is_main  # rank 0 alone writes
+    with runlock.acquire(run_dir, "ngp eval") if main and run_dir.is_dir() else contextlib.nullcontext():
+        return _evaluated(run_dir, split, every, data, out_dir, with_lpips, strict, device, render_settings, comm)
+
+
+def _evaluated(run_dir: Path, split: str, every: int, data: Path | None, out_dir: Path | None, with_lpips: bool,
+               strict: bool, device: str, render_settings: dict | None, comm: Comm | None) -> dict:
     from ngpkit.evaluation import HeldOut, evaluate_views, held_out
     from ngpkit.lpips import lpips_available
     from ngpkit.progress import phase
     from ngpkit.runs import open_run
 
-    if every < 1:
-        raise NgpError(f"--every must be at least 1, got {every}")
-    run_dir = Path(run_dir)
     opened = open_run(run_dir, data, device, render_settings=render_settings)
+    step = checkpoint_step(run_dir)  # the weights just loaded: no trainer writes a new one while the lock is held
     if opened.info.method.family != "radiance":
         raise NgpError(f"{run_dir}: `ngp eval` scores radiance fields; this is a {opened.info.method.name} run "
                        f"(see `ngp {opened.info.method.name} --help`)")
@@ -108,6 +147,7 @@ def evaluate_run(run_dir: Path, split: str = "auto", every: int = 1, data: Path 
                                 comm=comm)
     if result is None:  # a data-parallel worker other than rank 0: its views went to rank 0
         return {}
+    result["step"] = step
     if render_settings:
         result["render_settings"] = render_settings
     write_json(out_dir / "metrics.json", result)
@@ -124,7 +164,8 @@ def read_evaluations(run_dir: Path) -> dict[str, dict]:
         try:
             data = json.loads(path.read_text())
             split = data.get("split", path.parent.name[5:])
-            out[split] = {"mean": data["mean"], "views": len(data.get("views", [])), "label": data.get("label", split)}
+            out[split] = {"mean": data["mean"], "views": len(data.get("views", [])), "label": data.get("label", split),
+                          "step": data.get("step")}
         except (json.JSONDecodeError, KeyError, TypeError):
             continue
     try:
@@ -308,8 +349,14 @@ def write_report(run_dir: Path, render_views: int = 0, device: str = "cpu", fres
 
     Validation renders: `render_views` > 0 renders that many val views with the trained model;
     otherwise the Trainer's RUN/val/ images are reused (rendering 3 views if there are none,
-    unless not `fresh`: `ngp eval` refreshes the report without rendering again)."""
+    unless not `fresh`: `ngp eval` refreshes the report without rendering again). The run's lock
+    is held while it writes (`ngpkit.runlock`: refused while another process trains the run)."""
     run_dir = Path(run_dir)
+    with runlock.acquire(run_dir, "ngp report") if run_dir.is_dir() else contextlib.nullcontext():
+        return _write_report(run_dir, render_views, device, fresh)
+
+
+def _write_report(run_dir: Path, render_views: int, device: str, fresh: bool) -> Path:
     summary = run_summary(run_dir)
     config = read_json(run_dir / "config.json")
     records = read_metrics_lines(run_dir)
@@ -374,6 +421,15 @@ _STATUS = {"finished": "finished", "stopped": "not finished (interrupted or stil
            "failed start": "no step recorded (the start failed, or it is still loading)"}
 
 
+def _eval_step(step, run_steps) -> str:
+    """An evaluation's checkpoint step, marked when the run has trained on since it was taken."""
+    if step is None:
+        return "not recorded"
+    if isinstance(run_steps, int) and run_steps > step:
+        return f"{step} (the run is now at {run_steps})"
+    return str(step)
+
+
 def _markdown(r: dict) -> str:
     final = r["final"]
     seconds = r["train_seconds"]
@@ -398,13 +454,15 @@ def _markdown(r: dict) -> str:
             lines.append(f"| final validation {key} | {_fmt(value)} |")
     lines.append("")
     if r["evaluations"]:
-        lines += ["## Evaluation (`ngp eval`)", "", "| split | views | PSNR | SSIM | LPIPS | near weight | date |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += ["## Evaluation (`ngp eval`)", "",
+                  "| split | views | PSNR | SSIM | LPIPS | near weight | date | checkpoint step |",
+                  "|---|---|---|---|---|---|---|---|"]
         for split, ev in r["evaluations"].items():
             m = ev["mean"]
             views = f"{ev['views']}" + (f" (every {ev['every']})" if ev.get("every", 1) > 1 else "")
             lines.append(f"| {ev.get('label', split)} | {views} | {_fmt(m.get('psnr'))} | {_fmt(m.get('ssim'))} | "
-                         f"{_fmt(m.get('lpips'))} | {_fmt(m.get('near_weight'))} | {ev.get('date', 'n/a')} |")
+                         f"{_fmt(m.get('lpips'))} | {_fmt(m.get('near_weight'))} | {ev.get('date', 'n/a')} | "
+                         f"{_eval_step(ev.get('step'), r['steps'])} |")
         lines.append("")
     lines += ["## Evaluation protocol", "", r["protocol"], ""]
     plots = r["plots"]

@@ -15,6 +15,7 @@ import json
 import os
 import pickle
 import re
+import sys
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -23,6 +24,7 @@ from typing import Any
 
 import torch
 
+from ngpkit import temporaries
 from ngpkit.errors import NgpError, RunError
 
 CHECKPOINT = "checkpoint.pt"
@@ -41,19 +43,34 @@ _UMASK = _current_umask()
 def temp_sibling(path: Path, suffix: str = ".tmp", directory: bool = False) -> Path:
     """A new, empty temporary file (or folder) beside `path`, on the same filesystem so that
     os.replace onto `path` is atomic, with the permissions a plain open() / mkdir() would give
-    (mkstemp and mkdtemp create them private)."""
+    (mkstemp and mkdtemp create them private). A suffix starting with ".tmp" makes a temporary
+    (`ngpkit.temporaries`): held by this process until released, and stale ones left in the folder
+    by dead processes are removed first; any other suffix (".old") is a set-aside, never removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = suffix.startswith(TEMP_SUFFIX)
+    if temporary:
+        _note_removed(temporaries.remove_stale(path.parent))
     if directory:
         tmp = tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
         os.chmod(tmp, 0o777 & ~_UMASK)
-        return Path(tmp)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
-    try:
-        os.fchmod(fd, 0o666 & ~_UMASK)
-    finally:
-        os.close(fd)
+    else:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+        try:
+            os.fchmod(fd, 0o666 & ~_UMASK)
+        finally:
+            os.close(fd)
+    if temporary:
+        temporaries.hold(Path(tmp))
     return Path(tmp)
+
+
+def _note_removed(removed: list[Path]) -> None:
+    if removed:
+        names = ", ".join(p.name for p in removed[:3]) + (", ..." if len(removed) > 3 else "")
+        what = "temporary" if len(removed) == 1 else "temporaries"
+        print(f"removed {len(removed)} stale {what} of an interrupted command from {removed[0].parent}: "
+              f"{names}", file=sys.stderr, flush=True)
 
 
 def write_error(path: Path, exc: OSError) -> NgpError:
@@ -69,7 +86,7 @@ def atomic_output(path: Path, suffix: str = TEMP_SUFFIX) -> Iterator[Path]:
     disk) becomes `write_error`."""
     path = Path(path)
     try:
-        tmp = temp_sibling(path, suffix)
+        tmp = temp_sibling(path, temporaries.temporary_suffix(suffix))
     except OSError as exc:
         raise write_error(path, exc) from exc
     try:
@@ -80,6 +97,8 @@ def atomic_output(path: Path, suffix: str = TEMP_SUFFIX) -> Iterator[Path]:
         if isinstance(exc, OSError):
             raise write_error(path, exc) from exc
         raise
+    finally:
+        temporaries.release(tmp)
 
 
 def remove_stale_temporaries(directory: Path) -> list[Path]:

@@ -49,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
         "data.path": str(data_dir.resolve()), "model.log2_T": 17, "model.n_max": 512,
         "sampler.target_samples": 2**15, "loop.steps": 100000, "loop.val_every": 0, "loop.max_minutes": minutes,
         "loop.progress": not args.no_progress, "loop.tensorboard": False})
-    session = start_session(method, config, args.out / "run", torch.device("cpu"), preset="cpu")
+    session = start_session(method, config, args.out / "run", torch.device("cpu"), preset="cpu",
+                            force=True)  # a demo again moves the last one aside (RUN.replaced-<time>)
     print(f"training Instant-NGP for {minutes * 60:.0f} s ...")
     summary = session.fit()
     scene, task, run_dir = session.scene, session.task, session.run_dir

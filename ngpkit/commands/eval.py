@@ -35,8 +35,9 @@ def register(subparsers) -> None:
     p.add_argument("--strict", action="store_true", help="with --split auto: fail instead of scoring training "
                                                          "views when the scene has no held-out split")
     p.add_argument("--every", type=int, default=1, help="evaluate every K-th view of the split (default 1)")
-    p.add_argument("--out", type=Path, help="folder for the renders, comparisons and metrics.json "
-                                            "(default RUN/eval_<split>, with --set: RUN/eval_<split>_<the settings' values>)")
+    p.add_argument("--out", type=Path, help="folder for the renders, comparisons and metrics.json, not a run "
+                                            "directory (default RUN/eval_<split>, with --set: "
+                                            "RUN/eval_<split>_<the settings' values>)")
     p.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
     add_render_settings(p)
     add_json(p)
@@ -83,6 +84,8 @@ def show(result: dict, with_lpips: bool, asked_lpips: bool) -> None:
     m = result["mean"]
     print(f"mean over {len(result['views'])} views ({result['label']}): PSNR {m['psnr']:.2f}  SSIM {shown(m['ssim'])}  "
           f"LPIPS {shown(m['lpips'], 'unavailable')}{near(m.get('near_weight'))}")
+    if result.get("step") is not None:
+        print(f"scored the checkpoint of step {result['step']:,}")
     if m.get("near_weight") is not None:
         print("near weight: the share of the rendered weight closer than a tenth of each view's depth range "
               "(fog or floaters in front of the camera when it is large)")

@@ -68,6 +68,9 @@ def _command_type(config_cls: type, default: Any, fixed_method: str | None) -> t
                                       "--set model.log2_T=17; repeatable")], ()),
         ("out", Annotated[str | None, tyro.conf.arg(
             help="run directory (default runs/<data>-<method>-<time>)")], None),
+        ("force", Annotated[bool, tyro.conf.arg(
+            help="--out holds a run (or anything): move it aside to OUT.replaced-<time> (nothing is deleted) "
+                 "and start a new run there; without it such an --out is refused")], False),
         ("resume", Annotated[str | None, tyro.conf.arg(
             metavar="RUN", help="continue RUN exactly where it stopped (only loop limits may change)")], None),
         ("backend", Annotated[Literal["auto", "torch", "native"], tyro.conf.arg(
@@ -165,8 +168,8 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
 
         lock = FairLock()  # the viewer renders between steps
     if request.resume is not None:
-        if args.out is not None:
-            raise NgpError("--resume writes into RUN itself; --out does not apply")
+        if args.out is not None or args.force:
+            raise NgpError("--resume writes into RUN itself; --out and --force do not apply")
         overrides = {p: v for p, v in _leaf_values(request.config).items() if p in RESUMABLE}
         check_resume_limits(request.resume, request.config.loop)  # before the data is loaded
         session = resume_session(request.resume, args.device, overrides, step_lock=lock, comm=comm)
@@ -174,7 +177,7 @@ def main(argv: list[str], prog: str = "ngp train", fixed_method: str | None = No
         run_dir = Path(args.out) if args.out else comm.broadcast_object(new_run_dir(request.config.data.path,
                                                                                    method.name))
         session = start_session(method, request.config, run_dir, args.device, request.preset, request.ablations,
-                                step_lock=lock, comm=comm)
+                                step_lock=lock, comm=comm, force=args.force)
     server = None
     if args.view:
         from ngpkit.commands.view import start_viewer

@@ -34,12 +34,18 @@ def register(subparsers) -> None:
 def start_viewer(task, scene, host: str, port: int, run_dir: Path, lock=None, trainer=None, title: str = "",
                  method: str = "", thumbnails=None):
     """Start the viewer of `task` (with `trainer`'s stats and pause button while training) and
-    print its address; returns the Viewer."""
-    from ngpkit.viewer.app import Viewer
+    print its address (with a warning when it is served beyond this machine); returns the Viewer."""
+    import sys
+
+    from ngpkit.viewer.app import Viewer, exposure
 
     viewer = Viewer(task, scene, run_dir, host, port, lock=lock, trainer=trainer, title=title, method=method,
                     thumbnails=thumbnails).start()
-    print(f"viewer: {viewer.url}", flush=True)
+    warning = exposure(host)
+    if warning is not None:
+        print(f"warning: {warning}", file=sys.stderr, flush=True)
+    urls = viewer.urls
+    print(f"viewer: {urls[0]}" + (f" (also {', '.join(urls[1:])})" if len(urls) > 1 else ""), flush=True)
     return viewer
 
 

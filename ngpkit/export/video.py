@@ -4,7 +4,9 @@ Outputs are RGB, depth (colour-mapped with the same map and transparency rule as
 `imsave.colorize_depth`, but with ONE depth range for the whole path, taken from the first
 frame, so colours do not flicker from frame to frame) and opacity (grey). MP4s are written by
 imageio-ffmpeg (libx264, yuv420p, even frame sizes: an odd size is padded by one replicated
-row/column) into a temporary file that is renamed into place when the last frame is in.
+row/column) into a temporary file (`.NAME.RANDOM.tmp.mp4`, an `ngpkit.temporaries` name: an
+interrupted render removes it, and a killed one's is removed by the next) that is renamed into
+place when the last frame is in.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Protocol
 
 import numpy as np
 
+from ngpkit import temporaries
 from ngpkit.cameras import Cameras
 from ngpkit.errors import NgpError
 from ngpkit.imsave import DepthColors, frame_images, save_png, to_uint8
@@ -76,11 +79,12 @@ class Mp4Writer:
     def close(self) -> Path:
         """Finish the file and move it into place."""
         if self._gen is None:
-            self._tmp.unlink(missing_ok=True)
+            self.abort()
             raise NgpError(f"{self.path}: no frames to write")
         self._gen.close()
         self._gen = None
         os.replace(self._tmp, self.path)
+        temporaries.release(self._tmp)
         return self.path
 
     def abort(self) -> None:
@@ -91,6 +95,7 @@ class Mp4Writer:
                 pass
             self._gen = None
         self._tmp.unlink(missing_ok=True)
+        temporaries.release(self._tmp)
 
 
 def output_paths(out: Path, outputs: list[str]) -> dict[str, Path]:

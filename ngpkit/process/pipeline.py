@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from ngpkit import temporaries
 from ngpkit.errors import DatasetError, NgpError
 from ngpkit.process.images import MIN_IMAGES, camera_groups, list_images, prepare_images
 from ngpkit.process.report import STAGES, build_report
@@ -43,7 +44,9 @@ def check_out(out: Path, force: bool, inputs: list[Path]) -> None:
 
 @contextmanager
 def staged_scene(out: Path) -> Iterator[Path]:
-    """Yield a temporary folder beside `out`; on success it replaces `out`, on error it is removed."""
+    """Yield a temporary folder beside `out` (`.SCENE.RANDOM.tmp`, an `ngpkit.temporaries` name: an
+    interrupted run removes it, and a killed run's is removed by the next); on success it replaces
+    `out`, on error it is removed."""
     out = Path(out)
     tmp = temp_sibling(out, suffix=".tmp", directory=True)
     try:
@@ -58,6 +61,22 @@ def staged_scene(out: Path) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        temporaries.release(tmp)
+
+
+def keep_signal_handlers() -> None:
+    """Put back Python's SIGINT / SIGTERM handlers (`ngp`'s: stop, remove the temporaries, exit
+    130) over the failure handler pycolmap's logging library installs when it is loaded, which
+    turns SIGTERM into a stack dump."""
+    import signal
+
+    import pycolmap  # noqa: F401  (loading it installs that handler)
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        handler = signal.getsignal(signum)
+        if handler is not None:
+            signal.signal(signum, handler)
 
 
 def check_registered(source: Path, names: list[str], rec, min_registered: float) -> None:
@@ -161,6 +180,7 @@ def process_images(
     min_registered: float = 0.5, progress: bool = True,
 ) -> dict:  # fmt: skip
     """Photos in the folder `source` -> an instant-ngp scene in `out`; returns the report."""
+    keep_signal_handlers()
     options = options or SfmOptions()
     source, out = Path(source), Path(out)
     paths = list_images(source)
@@ -186,6 +206,7 @@ def process_video(
     sequential matching unless options say otherwise); returns the report."""
     from ngpkit.process.frames import extract_frames
 
+    keep_signal_handlers()
     options = dataclasses.replace(options or SfmOptions(), single_camera=True, max_side=max_side)
     video, out = Path(video), Path(out)
     if not video.is_file():
@@ -246,6 +267,7 @@ def _copy_model_images(rec, images_dir: Path, dest: Path) -> list[str]:
 
 def process_colmap(model_dir: Path, images_dir: Path, out: Path, force: bool = False) -> dict:
     """An existing COLMAP model and its images -> the same scene `process images` writes."""
+    keep_signal_handlers()
     folder, rec = read_model(model_dir)
     if not Path(images_dir).is_dir():
         raise DatasetError(f"{images_dir}: no such images folder")

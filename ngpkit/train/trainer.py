@@ -60,7 +60,9 @@ class Trainer:
         self.task = task
         self.config = loop
         self.optim_config = optim
-        self.validator = validator if validator is not None else task.validate
+        # default: the task's own (image, SDF); radiance tasks have none: their session sets the held-out
+        # views' validator once the run's clock exists (`ngpkit.runs.pipeline`)
+        self.validator = validator if validator is not None else getattr(task, "validate", None)
         self.run_dir = Path(run_dir)
         self.comm = comm if comm is not None else Comm()
         self.step_lock = step_lock

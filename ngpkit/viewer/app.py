@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import ipaddress
 import logging
 import math
 import socket
@@ -58,6 +59,53 @@ def check_listen(host: str, port: int) -> None:
         raise NgpError(f"viewer: cannot listen on {host}:{port} ({exc.strerror or exc})") from exc
 
 
+WILDCARDS = ("", "0.0.0.0", "::")
+
+
+def _is_loopback(host: str) -> bool:
+    """Whether `host` (a name or an address) is this machine's loopback only."""
+    name = host.strip("[]").lower()
+    if name == "localhost" or name.endswith(".localhost"):
+        return True
+    try:
+        infos = socket.getaddrinfo(name, None, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError):
+        return False
+    return bool(infos) and all(ipaddress.ip_address(info[4][0].split("%")[0]).is_loopback for info in infos)
+
+
+def machine_addresses() -> list[str]:
+    """This machine's addresses other machines may reach it at (not loopback): the one its default
+    route leaves from first (found without sending anything), then those its host name resolves
+    to; its host name when it has none of either."""
+    found: list[str] = []
+    for family, target in ((socket.AF_INET, "192.0.2.1"), (socket.AF_INET6, "2001:db8::1")):  # documentation-only addresses
+        try:
+            with socket.socket(family, socket.SOCK_DGRAM) as probe:
+                probe.connect((target, 9))  # a UDP "connect" only picks the route and the source address
+                found.append(probe.getsockname()[0])
+        except OSError:
+            continue
+    try:
+        found += [info[4][0] for info in socket.getaddrinfo(socket.gethostname(), None, type=socket.SOCK_STREAM)]
+    except (socket.gaierror, UnicodeError):
+        pass
+    addresses = [a for a in dict.fromkeys(a.split("%")[0] for a in found) if not ipaddress.ip_address(a).is_loopback]
+    return addresses or [socket.gethostname()]
+
+
+def exposure(host: str) -> str | None:
+    """The warning for a viewer bound beyond this machine's loopback (None when it is not)."""
+    if host.strip("[]") in WILDCARDS:
+        return (f"the viewer listens on every network interface (--host {host or '0.0.0.0'}): anyone who can reach "
+                "this machine can see and steer the model and save camera paths into the run; --host 127.0.0.1 "
+                "keeps it on this machine")
+    if not _is_loopback(host):
+        return (f"the viewer listens on {host}, beyond this machine: anyone who can reach that address can see and "
+                "steer the model and save camera paths into the run; --host 127.0.0.1 keeps it on this machine")
+    return None
+
+
 def _log_to_stderr() -> None:
     """Viewer messages as 'viewer: ...' lines on stderr (once per process), rate limited."""
     if any(getattr(h, "_ngp_viewer", False) for h in log.handlers):
@@ -94,11 +142,16 @@ class Viewer:
         self.thumbnails_done = threading.Event()
 
     @property
+    def urls(self) -> list[str]:
+        """The addresses to open: the bound one, or bound to every interface, this machine's
+        network addresses (`machine_addresses`: where other machines reach it), never localhost."""
+        hosts = machine_addresses() if self.host.strip("[]") in WILDCARDS else [self.host.strip("[]")]
+        port = self.server.get_port()
+        return [f"http://{h if ':' not in h else f'[{h}]'}:{port}/" for h in hosts]
+
+    @property
     def url(self) -> str:
-        """The address to open (this machine's loopback name when bound to every address)."""
-        host = "localhost" if self.host in ("", "0.0.0.0", "::") else self.host
-        host = host if ":" not in host else f"[{host}]"
-        return f"http://{host}:{self.server.get_port()}/"
+        return self.urls[0]
 
     def start(self) -> Viewer:
         import viser
