@@ -196,12 +196,47 @@ def write_exr(path: str | Path, rgb: np.ndarray, half: bool = True) -> Path:
     return path
 
 
+TIFF_MAX_SIDE = (1 << 32) - 1  # TIFF stores the image size as 32-bit numbers
+TIFF_TILE_INDEX_BYTES = 48  # per tile, held until the file is closed: its offset and byte count, as
+# tifffile's Python lists and as the packed tag values
+DEFLATE_MAX_RATIO = 1032  # zlib never compresses better than this: the least a tiled TIFF takes on disk
+
+
+def check_tiled_tiff(path: Path, width: int, height: int, dtype, tile: int = 256,
+                     available: int | None = None, free_disk: int | None = None) -> None:
+    """Refuse, before any tile is rendered, a tiled TIFF that cannot be written: a side beyond
+    TIFF's 32-bit sizes, a tile index beyond the memory available, or more disk than is free
+    even at deflate's best compression (`available`, `free_disk`: default what there is now)."""
+    import shutil
+
+    from ngpkit.memory import Need, check_needs, format_bytes
+
+    if width > TIFF_MAX_SIDE or height > TIFF_MAX_SIDE:
+        raise DatasetError(f"{path}: {width}x{height} exceeds TIFF's largest image ({TIFF_MAX_SIDE} pixels a side)")
+    tiles = -(-width // tile) * -(-height // tile)
+    check_needs([Need("TIFF tile index", float(tiles) * TIFF_TILE_INDEX_BYTES,
+                      f"{width}x{height} in {tiles:,} tiles of {tile}x{tile}")], f"{path}", "cpu", available,
+                "lower --scale, or render a --crop")
+    least = float(width) * height * 3 * np.dtype(dtype).itemsize / DEFLATE_MAX_RATIO
+    if free_disk is None:
+        folder = Path(path).absolute().parent
+        while not folder.exists():  # the folders that the write will create
+            folder = folder.parent
+        free_disk = shutil.disk_usage(folder).free
+    if least > free_disk:
+        raise DatasetError(f"{path}: a {width}x{height} TIFF takes at least {format_bytes(least)} on disk even at "
+                           f"deflate's best compression, and {format_bytes(free_disk)} is free; lower --scale, "
+                           "or render a --crop")
+
+
 def write_tiled_tiff(path: str | Path, width: int, height: int, dtype, tile_fn, tile: int = 256) -> Path:
     """Write a width × height RGB TIFF tile by tile (tiled, deflate-compressed), atomically:
-    `tile_fn(left, top, w, h)` gives each (h, w, 3) tile, so the image is never whole in memory."""
+    `tile_fn(left, top, w, h)` gives each (h, w, 3) tile, so the image is never whole in memory.
+    Sizes that cannot be written are refused first (`check_tiled_tiff`)."""
     import tifffile
 
     path = Path(path)
+    check_tiled_tiff(path, width, height, dtype, tile)
 
     def tiles():
         for top in range(0, height, tile):

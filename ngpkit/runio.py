@@ -4,7 +4,9 @@ Every output is written to a temporary file beside it and renamed into place, so
 or a full disk never leaves a half-written file and never damages the previous one; a failed
 write (ENOSPC, EDQUOT, EIO, ...) is one NgpError naming the file. Checkpoints hold only tensors,
 numbers, strings, lists, tuples and dicts (`check_plain`) and are read with
-torch.load(weights_only=True), so opening a checkpoint can never run code from it.
+torch.load(weights_only=True), so opening a checkpoint can never run code from it; before that,
+the zip CRC32 of every record torch.save wrote is checked (`check_checkpoint_file`), so a damaged,
+truncated or empty file is one RunError saying which, never a silently wrong model.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import pickle
 import re
 import sys
 import tempfile
+import zipfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -240,6 +243,7 @@ def load_checkpoint(run_dir: Path) -> dict:
         raise RunError(f"{run_dir}: not a run directory")
     if not path.is_file():
         raise RunError(f"{run_dir}: no {CHECKPOINT} (the run has not saved a checkpoint yet)")
+    check_checkpoint_file(path)
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:  # torch's weights-only unpickler refused something
@@ -253,6 +257,38 @@ def load_checkpoint(run_dir: Path) -> dict:
     if not isinstance(state, dict):
         raise RunError(f"{path}: not an ngpkit checkpoint (expected a dict, got a {type(state).__name__})")
     return state
+
+
+ZIP_MAGIC = b"PK\x03\x04"  # how a zip archive (torch.save's format) begins
+ZIP_END = b"PK\x05\x06"  # its end-of-central-directory record, in the last 64 kB + 22 bytes
+
+
+def check_checkpoint_file(path: Path) -> None:
+    """RunError when the checkpoint at `path` is empty, truncated (its zip directory, written
+    last, is missing) or damaged (a record fails the CRC32 that torch.save stored for it, checked
+    with zipfile); a file that is not a zip at all is left to torch.load's own refusal."""
+    path = Path(path)
+    size = path.stat().st_size
+    if size == 0:
+        raise RunError(f"{path}: empty checkpoint (0 bytes): its save never wrote it; resume from a copy, or "
+                       "train again")
+    with open(path, "rb") as f:
+        head = f.read(len(ZIP_MAGIC))
+        f.seek(max(0, size - (1 << 16) - 22))
+        tail = f.read()
+    if head != ZIP_MAGIC:
+        return
+    if ZIP_END not in tail:
+        raise RunError(f"{path}: truncated checkpoint ({size:,} bytes, its end is missing: a copy or download cut "
+                       "short); copy it again, or resume from another copy")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()  # reads every record and compares its CRC32
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+        raise RunError(f"{path}: damaged checkpoint: unreadable zip structure ({exc})") from None
+    if bad is not None:
+        raise RunError(f"{path}: damaged checkpoint: record {bad} fails its CRC32 check (the file changed after it "
+                       "was saved: a disk or copy error); resume from another copy, or train again")
 
 
 def read_json(path: Path) -> Any:

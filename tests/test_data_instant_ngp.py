@@ -11,6 +11,7 @@ from data_helpers import orbit_poses, pattern, write_png
 
 from ngpkit.cameras import OPENCV, OPENCV_FISHEYE, PINHOLE
 from ngpkit.data import detect_format, load_scene
+from ngpkit.errors import DatasetError
 
 
 def write_ngp(root, frames_meta, size=(10, 8), channels=3, **globals_):
@@ -88,7 +89,9 @@ def test_holdout_split_by_file_path_in_any_layout(tmp_path):
     rng = np.random.default_rng(0)
     shuffled = [names[i] for i in rng.permutation(17)]
     write_ngp(tmp_path / "scene", [(n, {}) for n in shuffled], fl_x=10.0)
-    scene = load_scene(tmp_path / "scene")
+    with pytest.raises(DatasetError, match="outside the dataset folder"):  # ../shots is beside the scene
+        load_scene(tmp_path / "scene")
+    scene = load_scene(tmp_path / "scene", allow_outside_paths=True)
     assert scene.root == tmp_path / "scene"
     ordered = sorted(names)
     assert scene.names == [n[len("../") : -len(".png")] for n in ordered]

@@ -79,7 +79,7 @@ def test_garbage_and_non_dict_checkpoints_are_run_errors(tmp_path):
         load_checkpoint(tmp_path)
     assert str(tmp_path / CHECKPOINT) in str(err.value) and "\n" not in str(err.value)
     (tmp_path / CHECKPOINT).write_bytes(b"PK\x03\x04 a truncated zip")
-    with pytest.raises(RunError, match="unreadable checkpoint|refusing to load"):
+    with pytest.raises(RunError, match=r"truncated checkpoint \(20 bytes"):
         load_checkpoint(tmp_path)
     torch.save([1, 2, 3], tmp_path / CHECKPOINT)
     with pytest.raises(RunError, match="not an ngpkit checkpoint"):

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from ngpkit.commands.common import add_device, open_radiance_run
+from ngpkit.memory import Need
 
 
 def register(subparsers) -> None:
@@ -32,9 +33,26 @@ def register(subparsers) -> None:
     c.set_defaults(func=run_pointcloud)
 
 
+GRID_VALUE_BYTES = 4  # a float32 density per grid point
+GRID_COPIES = 2  # the sampled grid and its negation, which marching cubes reads (inside = below the level)
+SURFACE_VERTEX_BYTES = 1000  # a vertex with its faces, normals, colours, trimesh's copies and pieces
+SURFACE_VERTICES_PER_SLICE = 4  # vertices per R^2 grid points: a surface crossing the grid a few times
+
+
+def mesh_needs(res: int) -> list[Need]:
+    """The memory of a --res marching-cubes export: the grid (all of it at once, on the CPU,
+    whatever the device) and an estimate of the surface's buffers."""
+    points = float(res) ** 3
+    return [Need("density grid", points * GRID_VALUE_BYTES, f"--res {res}: {points:,.0f} float32 points"),
+            Need("its negated copy for marching cubes", points * GRID_VALUE_BYTES * (GRID_COPIES - 1)),
+            Need("surface vertices and faces (estimate)",
+                 float(res) ** 2 * SURFACE_VERTICES_PER_SLICE * SURFACE_VERTEX_BYTES)]
+
+
 def run_mesh(args: argparse.Namespace) -> int:
     from ngpkit.errors import NgpError
     from ngpkit.export.geometry import export_mesh
+    from ngpkit.memory import available_bytes, check_needs, format_bytes
     from ngpkit.progress import phase
 
     if args.out.suffix.lower() not in (".ply", ".obj"):
@@ -43,7 +61,11 @@ def run_mesh(args: argparse.Namespace) -> int:
         raise NgpError(f"--res must be at least 2, got {args.res}")
     if not 0.0 <= args.min_piece <= 1.0:
         raise NgpError(f"--min-piece is a fraction of the largest piece, in [0, 1]; got {args.min_piece}")
+    needs, available = mesh_needs(args.res), available_bytes("cpu")
+    check_needs(needs, f"--res {args.res}", "cpu", available, "lower --res (each halving needs 1/8 of the memory)")
     task, _ = open_radiance_run(args.run, args.data, args.device, "export")
+    free = "" if available is None else f", {format_bytes(available)} available"
+    print(f"--res {args.res}: about {format_bytes(sum(n.bytes for n in needs))} of memory{free}")
     with phase(f"extracting a {args.res}^3 marching-cubes mesh"):
         path, dropped = export_mesh(task, args.out, args.res, args.threshold, args.min_piece)
     import trimesh

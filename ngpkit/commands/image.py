@@ -14,6 +14,7 @@ MAX_IN_MEMORY_PIXELS.
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 import torch
@@ -70,11 +71,12 @@ def parse_crop(text: str, width: int, height: int) -> tuple[int, int, int, int]:
 def run_render(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from ngpkit.imageio_utils import write_exr, write_image, write_tiled_tiff
+    from ngpkit.imageio_utils import check_tiled_tiff, write_exr, write_image, write_tiled_tiff
+    from ngpkit.memory import format_bytes
     from ngpkit.tasks.image import render_region
 
-    if args.scale <= 0:
-        raise NgpError(f"--scale must be positive, got {args.scale}")
+    if not (math.isfinite(args.scale) and args.scale > 0):
+        raise NgpError(f"--scale must be a positive number, got {args.scale}")
     suffix = args.out.suffix.lower()
     if suffix not in (".exr", ".png", ".jpg", ".jpeg", ".tif", ".tiff"):
         raise NgpError(f"{args.out}: unsupported output format '{args.out.suffix}' (use .tif, .png, .jpg or .exr)")
@@ -89,6 +91,8 @@ def run_render(args: argparse.Namespace) -> int:
         return render_region(task.field, width, height, left + x, top + y, rw, rh, task.linear, chunk, dtype)
 
     if suffix in (".tif", ".tiff"):
+        check_tiled_tiff(args.out, w, h, np.uint8)
+        print(f"rendering {w}x{h} ({w * h / 1e6:,.1f} Mpx, {format_bytes(w * h * 3)} uncompressed) to {args.out}")
         write_tiled_tiff(args.out, w, h, np.uint8, region)
     elif w * h > MAX_IN_MEMORY_PIXELS:
         raise NgpError(f"{args.out}: a {w}x{h} {suffix[1:].upper()} would be built whole in memory "

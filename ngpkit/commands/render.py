@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ngpkit.commands.common import add_device, add_render_settings, open_radiance_run, reject, render_settings
 from ngpkit.commands.parallel import add_nproc, start
+from ngpkit.errors import NgpError
 
 if TYPE_CHECKING:
     from ngpkit.distributed import Comm
@@ -47,10 +49,15 @@ def register(subparsers) -> None:
     g.add_argument("--res", type=int, help="longer side of the frame, keeping the training aspect (default: the "
                                            "training resolution)")
     g.add_argument("--fps", type=float, help="frames per second (default 30 or the file's)")
+    g.add_argument("--allow-many-frames", action="store_true",
+                   help=f"render a path of more than {MAX_PATH_FRAMES:,} frames (refused without it)")
     p.set_defaults(func=run)
 
 
-PATH_ONLY = ["camera_path", "frames", "width", "height", "res", "fps"]
+PATH_ONLY = ["camera_path", "frames", "width", "height", "res", "fps", "allow_many_frames"]
+MAX_PATH_FRAMES = 100_000  # 55 minutes of video at 30 fps; more needs --allow-many-frames
+# bytes a frame takes on disk, per pixel and output: H.264 at the writer's quality, or a PNG frame
+FRAME_BYTES_PER_PIXEL = {"mp4": 0.2, "png": 2.0}
 
 
 def check_options(args: argparse.Namespace) -> None:
@@ -75,7 +82,6 @@ def run(args: argparse.Namespace) -> int:
     if args.path is not None:
         args.outputs = args.outputs or "rgb"
         return run_path(args, comm)
-    from ngpkit.errors import NgpError
     from ngpkit.export.video import parse_outputs
     from ngpkit.imsave import save_depth_png, save_png
     from ngpkit.progress import bar
@@ -104,7 +110,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def parse_views(text: str | None) -> list[int] | None:
-    from ngpkit.errors import NgpError
 
     if text is None:
         return None
@@ -116,7 +121,6 @@ def parse_views(text: str | None) -> list[int] | None:
 
 def select_views(split: Sequence[int], split_name: str, views: list[int] | None, every: int) -> list[int]:
     """Scene indices to render: the split's views at the given positions, else every `every`-th."""
-    from ngpkit.errors import NgpError
 
     if views is None:
         return [int(i) for i in split[:: max(every, 1)]]
@@ -130,8 +134,7 @@ def run_path(args: argparse.Namespace, comm: Comm) -> int:
     import time
 
     from ngpkit.cameras.path_file import save_camera_path
-    from ngpkit.cameras.paths import PATH_KINDS, make_path, path_bounds
-    from ngpkit.errors import NgpError
+    from ngpkit.cameras.paths import DEFAULT_FPS, DEFAULT_FRAMES, PATH_KINDS, make_path, output_size, path_bounds
     from ngpkit.export.video import parse_outputs, render_path
 
     if args.path not in PATH_KINDS:  # before loading anything
@@ -140,19 +143,25 @@ def run_path(args: argparse.Namespace, comm: Comm) -> int:
     views = parse_views(args.views)
     out = args.out or args.run / f"render_{args.path}.mp4"
     video = Path(out).suffix.lower() == ".mp4"
+    if args.frames is not None:
+        check_frame_count(args.frames, args.allow_many_frames)
     task, scene = open_radiance_run(args.run, args.data, args.device, "render", render_settings(args))
     rig = scene.rig()
+    if args.path != "file":  # the frames and their size are known before any pose is sampled
+        w, h = output_size(rig, args.width, args.height, args.res, even=video)
+        check_path_disk(Path(out), video, args.frames or DEFAULT_FRAMES, w, h, len(outputs), args.fps or DEFAULT_FPS)
     cameras, fps = make_path(args.path, rig, args.frames, args.width, args.height, args.res, views,
                              args.camera_path, args.fps, even=video)
+    check_frame_count(len(cameras), args.allow_many_frames)
+    print(check_path_disk(Path(out), video, len(cameras), int(cameras.width[0]), int(cameras.height[0]),
+                          len(outputs), fps))
     near, far = path_bounds(rig, cameras)
     if comm.distributed:  # each worker renders its share of the frames; rank 0 writes them in order
         task = ShardedFrames(task, cameras, near, far, comm)
         if not comm.is_main:
             task.serve()
             return 0
-    w, h = int(cameras.width[0]), int(cameras.height[0])
     cams_file = saved_path_file(Path(out), video, args.camera_path if args.path == "file" else None)
-    print(f"rendering {len(cameras)} frames of {w}x{h} ({args.path}) to {out}")
     start = time.perf_counter()
     written = render_path(task, cameras, near, far, Path(out), outputs, fps, progress=not args.no_progress)
     seconds = time.perf_counter() - start
@@ -162,6 +171,36 @@ def run_path(args: argparse.Namespace, comm: Comm) -> int:
     print(f"camera path: {cams_file} (re-render with --path file --camera-path {cams_file})")
     print(f"{len(cameras)} frames in {seconds:.1f} s ({seconds / len(cameras):.2f} s/frame)")
     return 0
+
+
+def check_frame_count(frames: int, allowed: bool) -> None:
+    """Refuse a path of more than MAX_PATH_FRAMES frames unless --allow-many-frames says it is meant."""
+    from ngpkit.cameras.paths import DEFAULT_FPS
+
+    if frames > MAX_PATH_FRAMES and not allowed:
+        raise NgpError(f"a camera path of {frames:,} frames ({frames / DEFAULT_FPS / 3600:,.1f} hours of video at "
+                       f"{DEFAULT_FPS:g} fps) is more than {MAX_PATH_FRAMES:,}; lower --frames, or pass "
+                       "--allow-many-frames if that is meant")
+
+
+def check_path_disk(out: Path, video: bool, frames: int, width: int, height: int, outputs: int, fps: float,
+                    free: int | None = None) -> str:
+    """The line announcing a path render with its disk estimate; NgpError when the estimate
+    exceeds the disk free where it is written (`free`: default what is free now)."""
+    from ngpkit.memory import format_bytes
+
+    estimate = frames * width * height * outputs * FRAME_BYTES_PER_PIXEL["mp4" if video else "png"]
+    if free is None:
+        folder = out.absolute().parent
+        while not folder.exists():
+            folder = folder.parent
+        free = shutil.disk_usage(folder).free
+    seconds = frames / fps
+    what = f"{frames:,} frames of {width}x{height} ({seconds / 60:,.1f} min at {fps:g} fps)"
+    if estimate > free:
+        raise NgpError(f"{out}: {what} would take about {format_bytes(estimate)} on disk, {format_bytes(free)} is "
+                       "free; lower --frames or the frame size, or write elsewhere (--out)")
+    return f"rendering {what} to {out}: about {format_bytes(estimate)} on disk"
 
 
 class ShardedFrames:

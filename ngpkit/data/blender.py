@@ -89,9 +89,10 @@ def _depth_path(frame: dict, source: Path, index: int) -> Path | None:
     return path
 
 
-def load_blender(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
+def load_blender(root: Path, downscale: int = 1, strict: bool = False, allow_outside_paths: bool = False) -> Scene:
     """Read every transforms_{split}.json in `root` (a folder, or one of those files) into one
-    Scene (see the module docstring)."""
+    Scene (see the module docstring); every file a frame names must lie inside that folder unless
+    `allow_outside_paths`."""
     root = root.parent if root.is_file() else root
     files = split_files(root)
     if not files:
@@ -122,7 +123,7 @@ def load_blender(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
                     mask_path=frame_mask(frame, source, f"frame {i}"),
                 )
             )
-    views, images, cameras = load_views(views, downscale, strict, str(root))
+    views, images, cameras = load_views(views, downscale, strict, str(root), root, allow_outside_paths)
     depths = load_depths(views, images, downscale)
     masks = load_masks(views, images)
     n = len(views)

@@ -18,6 +18,7 @@ images/ (or images_F/ for a downscale that F divides, as in the mip-NeRF 360 lay
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,7 @@ from ngpkit.cameras import OPENCV, OPENCV_FISHEYE, PINHOLE, Normalization
 from ngpkit.data.background import default_background
 from ngpkit.data.colmap_io import ColmapCamera, ColmapImage, model_file, read_cameras, read_images, read_points3d
 from ngpkit.data.formats import DatasetFormat
-from ngpkit.data.images import choose_image_folder, image_size, resolve_image
+from ngpkit.data.images import choose_image_folder, image_size, inside_dataset, resolve_image
 from ngpkit.data.kinds import detect_kind
 from ngpkit.data.masks import folder_mask, load_masks, mask_folder
 from ngpkit.data.scene import Scene
@@ -123,8 +124,9 @@ def robust_box(points: np.ndarray) -> np.ndarray:
     return np.stack([np.percentile(points, 0.5, axis=0), np.percentile(points, 99.5, axis=0)])
 
 
-def load_colmap(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
-    """Read a COLMAP sparse model and its images (see the module docstring)."""
+def load_colmap(root: Path, downscale: int = 1, strict: bool = False, allow_outside_paths: bool = False) -> Scene:
+    """Read a COLMAP sparse model and its images (see the module docstring); the images the
+    model names must lie inside `root` unless `allow_outside_paths`."""
     sparse = find_sparse(root)
     if sparse is None:
         raise _missing_model_error(root)
@@ -147,7 +149,8 @@ def load_colmap(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
             raise DatasetError(f"{img_file}: image '{im.name}': camera {im.camera_id} is not in {cam_file.name}")
         cam = cameras[im.camera_id]
         fx, fy, cx, cy, model, dist = intrinsics[im.camera_id]
-        path = resolve_image(folder, im.name)
+        path = inside_dataset(resolve_image(folder, im.name), root, f"{img_file}: image '{im.name}'",
+                              allow_outside_paths)
         width, height = cam.width, cam.height
         if folder_factor > 1 and path is not None:
             # A pre-downscaled folder: scale the intrinsics by the actual size ratio.
@@ -164,7 +167,7 @@ def load_colmap(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
                 name=str(Path(im.name).with_suffix("")),
                 source=img_file,
                 where=f"image '{im.name}'",
-                rel=str((folder / im.name).relative_to(root)),
+                rel=os.path.relpath(folder / im.name, root),
                 path=path,
                 c2w=image_c2w(im, img_file),
                 fx=float(fx),
@@ -193,7 +196,7 @@ def load_colmap(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
     else:
         aabb = np.array([[-1.0] * 3, [1.0] * 3], dtype=np.float32)
 
-    views, images, cams = load_views(views, rest, strict, str(root))
+    views, images, cams = load_views(views, rest, strict, str(root), root, allow_outside_paths)
     near, far = near_far_from_aabb(np.stack([v.c2w for v in views]), aabb)
     if points is not None:
         xyz = points.xyz * scale + np.array(norm.offset)
@@ -242,6 +245,7 @@ FORMAT = DatasetFormat(
     name="colmap",
     # a partial model is detected too, so that loading it names the missing file
     detect=lambda path: path.is_dir() and (find_sparse(path) is not None or find_partial_model(path) is not None),
-    load=lambda path, downscale, strict: load_colmap(path.parent if path.is_file() else path, downscale, strict),
+    load=lambda path, downscale, strict, allow_outside_paths=False: load_colmap(
+        path.parent if path.is_file() else path, downscale, strict, allow_outside_paths),
     expects="a COLMAP model (cameras and images .bin/.txt) in sparse/0, sparse or the folder",
 )

@@ -1,7 +1,8 @@
 """The registry of dataset formats and the one entry point, `load_scene`.
 
 Each reader module defines `FORMAT = DatasetFormat(...)`: a name, a `detect(path)` predicate, a
-`load(path, downscale, strict)` function and a line saying what files it expects. `READERS`
+`load(path, downscale, strict, allow_outside_paths)` function and a line saying what files it
+expects. `READERS`
 lists the modules in detection order; adding a format is one new reader file plus one line here
 (docs/design.md, "Adding a dataset format").
 """
@@ -32,7 +33,9 @@ ALIASES = {"nerf_synthetic": "blender", "instant_ngp": "instant-ngp", "ngp": "in
 class DatasetFormat:
     name: str
     detect: Callable[[Path], bool]  # True when `path` (a folder or file) holds this format
-    load: Callable[[Path, int, bool], Scene]  # (path, downscale, strict) -> Scene
+    # (path, downscale, strict, allow_outside_paths) -> Scene; files the dataset names must lie
+    # inside its folder unless allow_outside_paths (ngpkit.data.images.inside_dataset)
+    load: Callable[[Path, int, bool, bool], Scene]
     expects: str  # what the format's files are, for the "cannot detect" message
 
 
@@ -64,13 +67,15 @@ def detect_format(path: str | Path) -> str:
 
 
 def load_scene(path: str | Path, downscale: int = 1, strict: bool = False, format: str | None = None,
-               kind: str | None = None, background: str | None = None) -> Scene:
+               kind: str | None = None, background: str | None = None, allow_outside_paths: bool = False) -> Scene:
     """Load every view of every split of the dataset at `path`.
 
     downscale: integer factor; images are area-averaged and intrinsics scaled by 1/downscale.
     strict: a missing image file is an error (by default such frames are skipped with one warning).
     format: a registered format name (or alias) to skip detection.
     kind, background: override what the reader found (`Scene.kind`, `Scene.background`).
+    allow_outside_paths: read images, masks and depth maps that the dataset's files name outside
+    its folder (by default such a path is an error naming the frame and the path).
     """
     path = Path(path)
     registry = formats()
@@ -85,6 +90,6 @@ def load_scene(path: str | Path, downscale: int = 1, strict: bool = False, forma
         raise DatasetError(f"background '{background}' is not one of {', '.join(BACKGROUNDS)}")
     if not path.exists():
         raise DatasetError(f"{path}: no such file or folder")
-    scene = registry[name].load(path, downscale, strict)
+    scene = registry[name].load(path, downscale, strict, allow_outside_paths)
     overrides = {k: v for k, v in (("kind", kind), ("background", background)) if v is not None}
     return dataclasses.replace(scene, **overrides) if overrides else scene

@@ -39,6 +39,21 @@ def resolve_image(base: Path, rel: str) -> Path | None:
     return None
 
 
+def inside_dataset(path: Path | None, root: Path, where: str, allow_outside: bool = False) -> Path | None:
+    """`path`, a file that a dataset names (image, mask, depth map), when it resolves inside the
+    dataset folder `root` (links followed) or `allow_outside` says any place will do; else a
+    DatasetError naming `where` (the file and frame that name it) and the path. A dataset can
+    then never make ngpkit read files elsewhere on the machine (`../../x`, `/etc/passwd`, a
+    link out of the folder) unless its user says so. None (a missing file) passes."""
+    if path is None or allow_outside:
+        return path
+    resolved, base = Path(path).resolve(), Path(root).resolve()
+    if not resolved.is_relative_to(base):
+        raise DatasetError(f"{where}: {resolved} is outside the dataset folder {base}; pass --allow-outside-paths "
+                           "to read files outside it")
+    return path
+
+
 def list_images(folder: Path) -> list[Path]:
     """Image files directly in `folder`, sorted by name (the LLFF/COLMAP convention)."""
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
@@ -49,7 +64,7 @@ def image_size(path: Path) -> tuple[int, int]:
     try:
         with Image.open(path) as img:
             return int(img.width), int(img.height)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, Image.DecompressionBombError) as exc:
         raise DatasetError(f"{path}: cannot read image: {exc}") from None
 
 
@@ -81,7 +96,7 @@ def read_image(path: Path) -> np.ndarray:
                 elif img.mode == "LA" or img.mode == "PA":
                     img = img.convert("RGBA")
                 arr = np.array(img)  # a writable copy (np.asarray of a PIL image is read-only)
-    except (OSError, ValueError, SyntaxError) as exc:
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
         raise DatasetError(f"{path}: cannot read image: {exc}") from None
     arr = _to_uint8(arr)
     if arr.ndim == 2:

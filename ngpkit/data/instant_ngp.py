@@ -147,9 +147,10 @@ def _views_of(data: dict, source: Path, split: str | None, name_prefix: str) -> 
     return views
 
 
-def load_instant_ngp(path: Path, downscale: int = 1, strict: bool = False) -> Scene:
+def load_instant_ngp(path: Path, downscale: int = 1, strict: bool = False, allow_outside_paths: bool = False) -> Scene:
     """Read an instant-ngp scene: `path` is transforms.json, a folder holding it, or a folder of
-    transforms_{split}.json files (see the module docstring for the conventions)."""
+    transforms_{split}.json files (see the module docstring for the conventions); every file a
+    frame names must lie inside that folder unless `allow_outside_paths`."""
     if path.is_file():
         files = {None: path}
         root = path.parent
@@ -180,7 +181,7 @@ def load_instant_ngp(path: Path, downscale: int = 1, strict: bool = False) -> Sc
     scale, offset, aabb_scale = scene_keys
     norm = Normalization(scale=scale, offset=offset)
     normalize_views(views, norm)
-    views, images, cameras = load_views(views, downscale, strict, str(root))
+    views, images, cameras = load_views(views, downscale, strict, str(root), root, allow_outside_paths)
     aabb = np.array([[0.0] * 3, [1.0] * 3], dtype=np.float32)
     extent = np.array([[0.5 - 0.5 * aabb_scale] * 3, [0.5 + 0.5 * aabb_scale] * 3], dtype=np.float32)
     near, far = near_far_from_aabb(cameras.c2w.double().numpy(), extent)

@@ -79,8 +79,9 @@ def read_poses_bounds(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return c2w, hwf, bounds
 
 
-def load_llff(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
-    """Read an LLFF capture (see the module docstring)."""
+def load_llff(root: Path, downscale: int = 1, strict: bool = False, allow_outside_paths: bool = False) -> Scene:
+    """Read an LLFF capture (see the module docstring); its images and masks must lie inside
+    `root` (not links out of it) unless `allow_outside_paths`."""
     source = root / "poses_bounds.npy"
     c2w, hwf, bounds = read_poses_bounds(source)
     n = len(c2w)
@@ -106,7 +107,7 @@ def load_llff(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
         )
         for i in range(n)
     ]
-    views, images, cameras = load_views(views, rest, strict, str(root))
+    views, images, cameras = load_views(views, rest, strict, str(root), root, allow_outside_paths)
     near = bounds[:, 0].astype(np.float32)
     far = bounds[:, 1].astype(np.float32)
     aabb = frustum_box(cameras, near, far).astype(np.float32)
@@ -135,6 +136,7 @@ def load_llff(root: Path, downscale: int = 1, strict: bool = False) -> Scene:
 FORMAT = DatasetFormat(
     name="llff",
     detect=lambda path: path.name == "poses_bounds.npy" if path.is_file() else (path / "poses_bounds.npy").is_file(),
-    load=lambda path, downscale, strict: load_llff(path.parent if path.is_file() else path, downscale, strict),
+    load=lambda path, downscale, strict, allow_outside_paths=False: load_llff(
+        path.parent if path.is_file() else path, downscale, strict, allow_outside_paths),
     expects="poses_bounds.npy with images/ or images_N/",
 )

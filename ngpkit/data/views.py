@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from ngpkit.cameras import PINHOLE, Cameras, Normalization
-from ngpkit.data.images import load_images
+from ngpkit.data.images import inside_dataset, load_images
 from ngpkit.errors import DatasetError
 
 SPLIT_ORDER = ("train", "val", "test")
@@ -216,15 +216,20 @@ def _focal(v: ViewSpec, w: int, h: int) -> tuple[float, float]:
 
 
 def load_views(
-    views: list[ViewSpec], downscale: int, strict: bool, what: str
+    views: list[ViewSpec], downscale: int, strict: bool, what: str, root: Path | None = None,
+    allow_outside_paths: bool = False,
 ) -> tuple[list[ViewSpec], list[np.ndarray], Cameras]:
     """Apply the missing-image policy, load and downscale images, check sizes, build Cameras.
 
     Returns the views kept, their uint8 images and their cameras (intrinsics for the downscaled
-    images: focal lengths and principal point divided by `downscale`).
+    images: focal lengths and principal point divided by `downscale`). With `root`, the dataset
+    folder, every image, mask and depth map must lie inside it (`check_inside`) unless
+    `allow_outside_paths`; nothing is read before that is checked.
     """
     if not isinstance(downscale, int) or downscale < 1:
         raise DatasetError(f"{what}: downscale must be a positive integer, got {downscale!r}")
+    if root is not None:
+        check_inside(views, root, allow_outside_paths)
     views = _missing_policy(views, strict, what)
     orthonormalize_views(views)
     images, sizes = load_images([v.path for v in views], downscale)
@@ -248,6 +253,15 @@ def load_views(
         dist=np.stack([np.asarray(v.dist, dtype=np.float64) for v in views]),
     )
     return views, images, cameras
+
+
+def check_inside(views: list[ViewSpec], root: Path, allow_outside_paths: bool = False) -> None:
+    """DatasetError naming the frame and the path when a view's image, mask or depth map resolves
+    outside the dataset folder `root` (`ngpkit.data.images.inside_dataset`)."""
+    for v in views:
+        for what, path in (("image", v.path), ("mask", v.mask_path), ("depth map", v.depth_path)):
+            label = f"{what} {v.rel!r}" if what == "image" else what
+            inside_dataset(path, root, f"{v.source}: {v.where}: {label}", allow_outside_paths)
 
 
 def load_depths(views: list[ViewSpec], images: list[np.ndarray], downscale: int) -> list[np.ndarray] | None:

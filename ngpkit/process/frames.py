@@ -43,6 +43,27 @@ def _scale_filter(max_side: int | None) -> list[str]:
     return ["-vf", f"scale='min({s},iw)':'min({s},ih)':force_original_aspect_ratio=decrease"]
 
 
+MP4_BOXES = (b"ftyp", b"moov", b"mdat", b"free", b"skip", b"wide")  # what an MP4 / MOV file begins with
+
+
+def _not_a_video(path: Path) -> str | None:
+    """Why ffmpeg found no video in `path`, when its first bytes say: an empty file, or text (a
+    file of words named like a video); None for anything that looks like a video container."""
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    if not head:
+        return "an empty file (0 bytes), not a video"
+    if head[4:8] in MP4_BOXES:
+        return None
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    if all(c.isprintable() or c in "\n\r\t" for c in text):
+        return "a text file, not a video"
+    return None
+
+
 def _open(path: Path, max_side: int | None):
     import imageio_ffmpeg
 
@@ -51,6 +72,9 @@ def _open(path: Path, max_side: int | None):
         meta = next(gen)
     except (OSError, RuntimeError, StopIteration, IndexError, ValueError) as exc:
         gen.close()
+        what = _not_a_video(path)
+        if what is not None:
+            raise DatasetError(f"{path}: {what}") from None
         raise DatasetError(f"{path}: cannot decode the video ({str(exc).strip().splitlines()[0] if str(exc) else type(exc).__name__})") from None
     return gen, meta
 

@@ -95,6 +95,9 @@ def _write_one(path: Path, dest: Path) -> InputImage:
             camera = _exif_camera(img)
     except UnidentifiedImageError:
         raise DatasetError(f"{path}: unreadable image (not a format PIL decodes); fix or remove it") from None
+    except Image.DecompressionBombError as exc:  # a header promising far more pixels than any photo
+        raise DatasetError(f"{path}: refusing to decode: {str(exc).rstrip('.')}; a decompression bomb, or a photo far larger than "
+                           "structure from motion needs (downscale it)") from None
     except (OSError, ValueError, SyntaxError) as exc:
         raise DatasetError(f"{path}: unreadable image ({exc}); fix or remove it") from None
     return InputImage(name=name, source=path, width=int(size[0]), height=int(size[1]), exif_camera=camera)
@@ -132,7 +135,8 @@ def prepare_images(paths: list[Path], dest: Path, single_camera: bool = False, p
     from tqdm import tqdm
 
     dest.mkdir(parents=True, exist_ok=True)
-    images = [_write_one(p, dest) for p in tqdm(paths, desc="images", unit="img", disable=not progress)]
+    with tqdm(paths, desc="images", unit="img", disable=not progress) as bar:  # closed (its line ended) on errors too
+        images = [_write_one(p, dest) for p in bar]
     seen: dict[str, Path] = {}
     for im in images:
         if im.name in seen:

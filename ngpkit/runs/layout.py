@@ -67,10 +67,22 @@ def read_run(run_dir: Path) -> RunInfo:
         raise RunError(f"{run_dir / CONFIG}: not a run of this ngpkit version (config format "
                        f"{cfg.get('format') if isinstance(cfg, dict) else '?'}, expected {FORMAT_VERSION})")
     try:
-        method = get_method(cfg["method"])
+        try:
+            method = get_method(cfg["method"])
+        except NgpError as exc:
+            raise RunError(f"{run_dir / CONFIG}: method: {exc}") from None
         config = from_dict(method.config_cls, method.upgrade_saved_config(cfg["config"]), f"{run_dir / CONFIG}: config")
+        preset, ablations = cfg.get("preset"), cfg.get("ablations") or []
+        if not (preset is None or isinstance(preset, str)):
+            raise RunError(f"{run_dir / CONFIG}: preset: expected a name or null, got {preset!r}")
+        if not isinstance(ablations, list) or not all(isinstance(a, str) for a in ablations):
+            raise RunError(f"{run_dir / CONFIG}: ablations: expected a list of names, got {ablations!r}")
         frame = read_json(run_dir / FRAME)
-        return RunInfo(method, config, frame, cfg.get("preset"), list(cfg.get("ablations") or []))
+        try:
+            method.check_frame(frame)
+        except NgpError as exc:
+            raise RunError(f"{run_dir / FRAME}: {exc}") from None
+        return RunInfo(method, config, frame, preset, list(ablations))
     except KeyError as exc:
         raise RunError(f"{run_dir / CONFIG}: missing key {exc}") from exc
     except NgpError as exc:

@@ -11,8 +11,8 @@ import torch
 
 from ngpkit.errors import RunError
 from ngpkit.progress import phase
-from ngpkit.runio import load_checkpoint
-from ngpkit.runs.layout import RunInfo, read_run
+from ngpkit.runio import CHECKPOINT, load_checkpoint
+from ngpkit.runs.layout import CONFIG, RunInfo, read_run
 from ngpkit.runs.scene_file import read_scene
 from ngpkit.tasks import Method
 from ngpkit.tasks.config import apply_overrides, field_paths, resolve_key
@@ -62,7 +62,9 @@ def open_run(run_dir: Path, data: Path | None = None, device: str = "cpu", with_
         loaded = read_scene(run_dir)
     if loaded is None and (radiance if with_data is None else with_data):
         loaded = _load_data(info, config, Path(run_dir), data is None)
-    return _built(info, config, loaded, torch.device(device), state["task"], resolved)
+    if not isinstance(state.get("task"), dict):
+        raise checkpoint_mismatch(run_dir, info.method.name, KeyError("task"))
+    return _built(info, config, loaded, torch.device(device), state["task"], resolved, Path(run_dir))
 
 
 def reopen_with_render_settings(opened: OpenRun, render_settings: dict[str, Any]) -> OpenRun:
@@ -74,11 +76,25 @@ def reopen_with_render_settings(opened: OpenRun, render_settings: dict[str, Any]
 
 
 def _built(info: RunInfo, config: Any, loaded: Any, device: torch.device, task_state: dict,
-           resolved: dict[str, Any]) -> OpenRun:
-    """The run's task built from `config` on `loaded` with the weights `task_state`."""
+           resolved: dict[str, Any], run_dir: Path | None = None) -> OpenRun:
+    """The run's task built from `config` on `loaded` with the weights `task_state` (read from
+    `run_dir`'s checkpoint, named when they do not fit)."""
     task = info.method.build(config, loaded, info.frame, device)
-    task.load_state_dict(task_state)
+    try:
+        task.load_state_dict(task_state)
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:  # another method's or size's weights
+        raise checkpoint_mismatch(run_dir, info.method.name, exc) from None
     return OpenRun(info, task, task.scene if info.method.family == "radiance" else loaded, resolved, config, loaded)
+
+
+def checkpoint_mismatch(run_dir: Path | None, method: str, exc: Exception) -> RunError:
+    """The one-line error for weights that do not fit the task the run's config.json builds (a
+    checkpoint copied from a run of another method or model size): the first difference torch
+    names (its message lists them one a line under a heading)."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()] or [repr(exc)]
+    where = f"{Path(run_dir) / CHECKPOINT}: " if run_dir is not None else ""
+    return RunError(f"{where}does not match the {method} model its {CONFIG} describes (a checkpoint of another "
+                    f"run, method or model size?): {type(exc).__name__}: {lines[min(1, len(lines) - 1)][:200]}")
 
 
 def apply_render_settings(config: Any, settings: dict[str, Any]) -> tuple[Any, dict[str, Any]]:

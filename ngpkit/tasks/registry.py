@@ -14,6 +14,7 @@ from typing import Any, Literal
 import torch
 
 from ngpkit.errors import NgpError
+from ngpkit.tasks.frames import check_image_frame, check_radiance_frame, check_sdf_frame
 
 Family = Literal["radiance", "image", "sdf"]
 
@@ -33,6 +34,8 @@ class Method:
     build: Callable[[Any, Any, dict, torch.device, Any], Any]
     # dotted config fields -> the value runs saved before that field existed were trained with
     saved_run_defaults: dict[str, Any] = field(default_factory=dict)
+    # frame.json as read back -> NgpError naming a missing or malformed field (ngpkit.tasks.frames)
+    check_frame: Callable[[dict], None] = lambda frame: None
 
     def default_config(self) -> Any:
         return self.config_cls()
@@ -44,8 +47,9 @@ class Method:
             *sections, name = dotted.split(".")
             node = values
             for section in sections:
-                node = node.setdefault(section, {})
-            node.setdefault(name, value)
+                node = node.setdefault(section, {}) if isinstance(node, dict) else None
+            if isinstance(node, dict):  # anything else is left as it is, for from_dict to name
+                node.setdefault(name, value)
         return values
 
 
@@ -90,7 +94,7 @@ def _radiance(name: str, summary: str, module: str, config_cls: str, task_cls: s
 
         return Method(name, summary, "radiance", getattr(mod, config_cls), mod.PRESETS,
                       getattr(mod, "ABLATIONS", {}), load_radiance_scene, frame, build,
-                      getattr(mod, "SAVED_RUN_DEFAULTS", {}))
+                      getattr(mod, "SAVED_RUN_DEFAULTS", {}), check_radiance_frame)
 
     return factory
 
@@ -124,7 +128,7 @@ def _image() -> Method:
         return ImageTask(config, image, device, source=frame_info.get("source"))
 
     return Method("image", "fit an image with a 2D hash grid (Instant-NGP §5.1)", "image", ImageConfig, {}, {},
-                  load, lambda config, image: {"source": source_info(image)}, build)
+                  load, lambda config, image: {"source": source_info(image)}, build, check_frame=check_image_frame)
 
 
 def _sdf() -> Method:
@@ -146,7 +150,7 @@ def _sdf() -> Method:
         return SdfTask(config, None if data is None else data[0], norm, device)
 
     return Method("sdf", "fit a mesh's signed distance with a 3D hash grid (Instant-NGP §5.2)", "sdf", SdfConfig,
-                  {}, {}, load, frame, build)
+                  {}, {}, load, frame, build, check_frame=check_sdf_frame)
 
 
 _FACTORIES: dict[str, Callable[[], Method]] = {
@@ -161,7 +165,7 @@ METHOD_NAMES = tuple(_FACTORIES)
 
 
 def get_method(name: str) -> Method:
-    if name not in _FACTORIES:
+    if not isinstance(name, str) or name not in _FACTORIES:
         raise NgpError(f"unknown method '{name}' (choose from {', '.join(METHOD_NAMES)})")
     return _FACTORIES[name]()
 
