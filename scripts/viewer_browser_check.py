@@ -55,7 +55,7 @@ def tiny_run(root: Path) -> Path:
     data = generate(root / "scene", res=32, views=8)
     method = get_method("nerf")
     config = build_config(method, overrides={
-        "model.depth": 2, "model.width": 32, "model.skip_layer": 0, "sampler.n_coarse": 8, "sampler.n_fine": 8,
+        "model.layers": 2, "model.width": 32, "model.skip_layer": 0, "sampler.n_coarse": 8, "sampler.n_fine": 8,
         "sampler.rays": 64, "loop.val_views": 1, "data.path": str(data.resolve()), "optim.lr": 5e-3,
         "loop.steps": 30, "loop.val_every": 0, "loop.progress": False, "loop.tensorboard": False,
         "loop.checkpoint_every": 0})

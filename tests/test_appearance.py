@@ -17,8 +17,7 @@ from ngpkit.data.synthetic import generate
 from ngpkit.fields.appearance import HELD_OUT, REAL_CAPTURE_DIM
 from ngpkit.runio import load_checkpoint
 
-TINY = dict(n_levels=4, log2_T=12, n_max=64, target_samples=1 << 11, grid_resolution=16, grid_warmup=8,
-            grid_every=4, val_views=1)
+TINY = {"n_levels": 4, "log2_T": 12, "model.n_max": 64, "target_samples": 1 << 11, "val_views": 1}
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +49,7 @@ def test_each_image_has_its_own_colour_in_training(real):
     assert (rgb_a - rgb_b).abs().max() > 1e-3
     # a training step's loss reaches the vectors of exactly the images in its batch
     generator = torch.Generator().manual_seed(2)
-    drawn = task.sampler.sample(task.n_rays, torch.Generator().manual_seed(2)).view  # what the step draws first
+    drawn = task.pixel_sampler.sample(task.n_rays, torch.Generator().manual_seed(2)).view  # what the step draws first
     task.train_step(0, generator).loss.backward()
     grad = task.appearance.codes.grad.abs().sum(dim=1)
     used = torch.zeros(len(grad), dtype=torch.bool)

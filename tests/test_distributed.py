@@ -24,15 +24,16 @@ from ngpkit import distributed
 from ngpkit.data.synthetic import generate
 from ngpkit.runio import load_checkpoint
 
-TINY_NGP = dict(n_levels=8, log2_T=14, n_max=256, target_samples=1 << 12, grid_resolution=32, grid_warmup=8,
-                grid_every=4, val_views=2, precision="fp32")
+TINY_FIELD = {"n_levels": 8, "log2_T": 14, "model.n_max": 256, "target_samples": 1 << 12, "val_views": 2,
+              "precision": "fp32"}
+TINY_NGP = {**TINY_FIELD, "sampler": "grid", "sampler.resolution": 32, "sampler.warmup": 8, "sampler.update_every": 4}
 # NeRF draws its stratified offsets and density noise per worker (each from its own stream), so
 # the equivalence is checked with both off; an odd ray count gives the workers unequal shares.
 NERF_EXACT = {**TINY_NERF, "sampler.rays": 63, "sampler.perturb": False, "sampler.raw_noise_std": 0.0,
               "optim.lr": 5e-3}
 # Proposal sampling jitters every ray's partitions after the batch split; an odd ray count gives
 # the workers unequal shares.
-TINY_PROPOSAL = {**TINY_NGP, "proposal": True, "proposal_samples": (16, 8), "samples_per_ray": 8,
+TINY_PROPOSAL = {**TINY_FIELD, "sampler": "proposal", "sampler.samples": (16, 8), "sampler.field_samples": 8,
                  "initial_rays": 63, "min_rays": 63, "max_rays": 63}
 STEPS = 12
 

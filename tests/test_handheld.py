@@ -22,7 +22,7 @@ from ngpkit.tasks.ngp_rays import MarchedRays
 from ngpkit.tasks.protocol import RenderOutput
 from ngpkit.tasks.radiance import RadianceTask
 
-TINY = dict(n_levels=4, log2_T=12, n_max=64, target_samples=1 << 11, val_views=1)
+TINY = {"n_levels": 4, "log2_T": 12, "model.n_max": 64, "target_samples": 1 << 11, "val_views": 1}
 
 
 @pytest.fixture(scope="module")
@@ -146,11 +146,12 @@ def test_eval_reports_the_near_weight_per_view(handheld, tmp_path, capsys):
 
 
 def test_rays_start_part_of_the_way_to_the_subject_cube(handheld):
-    task = build_task("ngp", handheld, proposal_near_fraction=0.5, proposal_min_near=0.2, **TINY)[0]
+    task = build_task("ngp", handheld, sampler="proposal", **{"sampler.near_fraction": 0.5, "sampler.min_near": 0.2},
+                      **TINY)[0]
     origins = torch.tensor([[0.5, -1.5, 0.5], [0.5, 0.4, 0.5], [2.5, -1.5, 0.5]])  # 1.5 before, inside, 2.5 away
     t_near, t_far = torch.zeros(3), torch.full((3,), 4.0)
     spacing = task.sampling.spacing_of(MarchedRays(origins, origins, t_near, t_far))
     expected = torch.tensor([0.75, 0.2, 0.5 * math.hypot(1.5, 1.5)])
     torch.testing.assert_close(spacing.t_near, expected)
-    task.config.sampler.proposal_near_fraction = 0.0
+    task.config.sampler.near_fraction = 0.0
     torch.testing.assert_close(task.sampling.spacing_of(MarchedRays(origins, origins, t_near, t_far)).t_near, torch.full((3,), 0.2))

@@ -12,6 +12,7 @@ import torch
 from ngpkit.cameras.paths import pinhole_cameras
 from ngpkit.data.scene import Scene
 from ngpkit.tasks.ngp import NgpConfig, NgpTask
+from ngpkit.tasks.ngp_grid import GridSamplerConfig
 
 
 def forward_scene(n: int = 3, size: int = 16) -> Scene:
@@ -26,9 +27,8 @@ def forward_scene(n: int = 3, size: int = 16) -> Scene:
 
 
 def ndc_config() -> NgpConfig:
-    config = NgpConfig()
-    config.sampler.ndc = True
-    config.sampler.proposal = False  # the grid's march in NDC (proposals share the depth conversion)
+    config = NgpConfig(sampler=GridSamplerConfig())  # the grid's march in NDC (proposals share the depth conversion)
+    config.rays.ndc = True
     return config
 
 

@@ -15,8 +15,8 @@ from ngpkit.data.synthetic import generate
 from ngpkit.nonfinite import NonFiniteGuard, TrainingDiverged
 from ngpkit.runio import load_checkpoint
 
-TINY = dict(n_levels=4, log2_T=12, n_max=64, target_samples=1 << 11, grid_resolution=16, grid_warmup=8,
-            grid_every=4, val_views=1)
+TINY = {"n_levels": 4, "log2_T": 12, "n_max": 64, "target_samples": 1 << 11, "sampler": "grid",
+        "sampler.resolution": 16, "sampler.warmup": 8, "sampler.update_every": 4, "val_views": 1}
 
 
 def test_trunc_exp_is_capped_and_its_gradient_clamped():

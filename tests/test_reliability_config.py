@@ -15,19 +15,35 @@ from ngpkit.data.synthetic import generate
 from ngpkit.errors import NgpError, RunError
 from ngpkit.runs import read_run
 from ngpkit.tasks import METHOD_NAMES, build_config, get_method
-from ngpkit.tasks.config import apply_overrides, field_paths, from_dict, to_dict
-from ngpkit.tasks.validation import RULES, rule_for, validate_config
+from ngpkit.tasks.config import apply_overrides, field_paths, from_dict, to_dict, union_sections
+from ngpkit.tasks.validation import rule_for, validate_config
+
+
+def variants(method: str) -> list:
+    """The method's default config and, for each tagged-union section (Instant-NGP's sampler),
+    one config per other variant of it."""
+    config = get_method(method).default_config()
+    out = [config]
+    for path, (_, _, options) in union_sections(config).items():
+        out += [apply_overrides(config, {path: tag}) for tag in options if tag != getattr(
+            union_sections(config)[path][0], union_sections(config)[path][1]).strategy]
+    return out
 
 
 def leaves(method: str):
-    config = get_method(method).default_config()
-    return [(path, section, f.name) for path, (section, f) in field_paths(config).items()]
+    """(config, dotted path, section, field name) of every field of every variant of the method."""
+    return [(config, path, section, f.name) for config in variants(method)
+            for path, (section, f) in field_paths(config).items()]
 
 
 @pytest.mark.parametrize("method", METHOD_NAMES)
 def test_every_field_of_every_method_has_a_rule(method):
-    missing = [path for path, section, name in leaves(method) if rule_for(section, name) is None]
-    assert not missing, f"add rules to ngpkit.tasks.validation.RULES for {method}: {missing}"
+    missing = [path for _, path, section, name in leaves(method) if rule_for(section, name) is None]
+    assert not missing, f"state a range on the type of these fields of {method}: {missing}"
+
+
+def test_every_sampler_of_instant_ngp_is_checked():
+    assert {type(config.sampler).strategy for config in variants("ngp")} == {"auto", "grid", "proposal", "uniform"}
 
 
 @pytest.mark.parametrize("method", METHOD_NAMES)
@@ -46,9 +62,8 @@ def _replace_element(default, value):
 
 @pytest.mark.parametrize("method", METHOD_NAMES)
 def test_every_rule_refuses_values_just_outside_it(method):
-    config = get_method(method).default_config()
     checked = 0
-    for path, section, name in leaves(method):
+    for config, path, section, name in leaves(method):
         rule = rule_for(section, name)
         default = getattr(section, name)
         for bad in rule.violations():
@@ -72,7 +87,7 @@ def test_every_rule_refuses_values_just_outside_it(method):
     ("seed", 2**40, "loop.seed: must be in"),
     ("betas", [0.9, 1.5], "optim.betas: element 1 must be in [0, 1), got 1.5"),
     ("n_min", 4096, "model.n_min: n_min (4096) must not exceed n_max (2048)"),
-    ("max_rays", 8, "sampler.min_rays: min_rays (64) must not exceed max_rays (8)"),
+    ("max_rays", 8, "rays.min_rays: min_rays (64) must not exceed max_rays (8)"),
     ("log2_T", 31, "model.log2_T: must be in [1, 30], got 31"),
 ])
 def test_bad_values_name_the_field(key, value, message):
@@ -81,7 +96,7 @@ def test_bad_values_name_the_field(key, value, message):
 
 
 def test_relations_of_other_methods():
-    with pytest.raises(NgpError, match="skip_layer [(]8[)] must be below depth [(]8[)]"):
+    with pytest.raises(NgpError, match="skip_layer [(]8[)] must be below layers [(]8[)]"):
         build_config(get_method("nerf"), overrides={"skip_layer": 8})
     with pytest.raises(NgpError, match="crop .*inside the image"):
         build_config(get_method("image"), overrides={"crop": [0.9, 0.1, 0.2]})
@@ -103,11 +118,6 @@ def test_from_dict_validates_an_edited_config(tmp_path):
     (run / "frame.json").write_text("{}")
     with pytest.raises(RunError, match=r"config\.json: config\.loop\.steps: must be at least 1"):
         read_run(run)
-
-
-def test_rules_table_names_only_known_forms():
-    for key in RULES:
-        assert key.count(".") <= 1 and key.split(".")[-1].isidentifier(), key
 
 
 @pytest.fixture(scope="module")

@@ -53,7 +53,7 @@ def test_log2_T_30_is_refused_with_the_estimate():
 
 
 @pytest.mark.parametrize("method, overrides, named", [
-    ("ngp", {"grid_resolution": 8192}, "occupancy grid"),
+    ("ngp", {"sampler": "grid", "sampler.resolution": 8192}, "sampler.resolution=8192"),
     ("nerf", {"width": 200_000}, "MLP weights"),
     ("image", {"batch": 2**36}, "sampler.batch=68719476736"),
     ("sdf", {"mesh_resolution": 20_000}, "eval.mesh_resolution=20000"),

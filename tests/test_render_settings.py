@@ -1,4 +1,4 @@
-"""Render-time settings of a trained run (`--set sampler.render_*` on ngp render / eval / view):
+"""Render-time settings of a trained run (`--set sampler.render.*` on ngp render / eval / view):
 they change what inference samples, nothing else of the run, are recorded with the evaluation,
 and any other key, or one the scene's sampler would ignore, is a clear error."""
 
@@ -9,15 +9,17 @@ from pathlib import Path
 
 import pytest
 import torch
+from tiny_run import count_geometry
 
 from ngpkit.cli import main as ngp
 from ngpkit.data.synthetic import generate
 from ngpkit.runs import open_run
 
-TINY = dict(n_levels=4, log2_T=12, n_max=64, target_samples=1 << 11, grid_resolution=16, grid_warmup=8,
-            grid_every=4, val_views=1)
+TINY = {"n_levels": 4, "log2_T": 12, "model.n_max": 64, "target_samples": 1 << 11, "val_views": 1}
 COMMON = [*(f"--set={k}={json.dumps(v)}" for k, v in TINY.items()), "--method", "ngp", "--no-progress",
           "--val-every", "0", "--steps", "12"]
+# the object run's sampler, chosen by its kind (`sampler:auto`), at a tiny size
+GRID = ["sampler:grid", "--sampler.resolution", "16", "--sampler.warmup", "8", "--sampler.update-every", "4"]
 
 
 @pytest.fixture(scope="module")
@@ -28,24 +30,18 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     out = {}
     for layout in ("forward-facing", "object"):
         scene = generate(root / f"{layout}_scene", res=16, views=8, layout=layout)
-        assert ngp(["train", str(scene), *COMMON, "--out", str(root / layout)]) == 0
+        sampler = GRID if layout == "object" else []
+        assert ngp(["train", str(scene), *COMMON, "--out", str(root / layout), *sampler]) == 0
         out[layout] = root / layout
     return out
 
 
 def test_fewer_samples_reach_the_field_and_the_trained_counts_stay(runs):
-    settings = {"render_proposal_samples": [8, 4], "sampler.render_samples_per_ray": 4}
+    settings = {"sampler.render.samples": [8, 4], "sampler.render.field_samples": 4}
     task = open_run(runs["forward-facing"], render_settings=settings).task
     assert task.sampling.render_samples == ((8, 4), 4)
-    assert tuple(task.config.sampler.proposal_samples) == (64, 32) and task.config.sampler.samples_per_ray == 32
-    seen = []
-    geometry = task.field.geometry
-
-    def counting(points):
-        seen.append(points.shape[0])
-        return geometry(points)
-
-    task.field.geometry = counting
+    assert tuple(task.config.sampler.samples) == (64, 32) and task.config.sampler.field_samples == 32
+    seen = count_geometry(task.field)
     o, d = torch.zeros(10, 3), torch.nn.functional.normalize(torch.randn(10, 3) * 0.1 + torch.tensor([0.0, 0.0, -1.0]),
                                                             dim=-1)
     task.render_rays(o, d, torch.full((10,), 0.5), None)
@@ -58,31 +54,31 @@ def test_fewer_samples_reach_the_field_and_the_trained_counts_stay(runs):
 def test_eval_records_its_render_settings_beside_the_full_evaluation(runs):
     run = runs["forward-facing"]
     assert ngp(["eval", str(run), "--no-lpips"]) == 0
-    assert ngp(["eval", str(run), "--no-lpips", "--set", "render_samples_per_ray=4",
-                "--set", "sampler.render_proposal_samples=[8, 4]"]) == 0
+    assert ngp(["eval", str(run), "--no-lpips", "--set", "sampler.render.field_samples=4",
+                "--set", "sampler.render.samples=[8, 4]"]) == 0
     recorded = json.loads((run / "evaluations.json").read_text())
     split = next(key for key in recorded if " " not in key)
     full = json.loads((run / f"eval_{split}" / "metrics.json").read_text())
-    fast = json.loads((run / f"eval_{split}_proposal_samples8-4_samples_per_ray4" / "metrics.json").read_text())
-    settings = {"sampler.render_samples_per_ray": 4, "sampler.render_proposal_samples": [8, 4]}
+    fast = json.loads((run / f"eval_{split}_field_samples4_samples8-4" / "metrics.json").read_text())
+    settings = {"sampler.render.field_samples": 4, "sampler.render.samples": [8, 4]}
     assert "render_settings" not in full and fast["render_settings"] == settings
     assert fast["mean"]["psnr"] != full["mean"]["psnr"]  # another image: the setting took effect
     # the preview is recorded under its own name, labelled with its settings; the full figure stays
-    shown = f"{split} (sampler.render_samples_per_ray=4, sampler.render_proposal_samples=[8, 4])"
+    shown = f"{split} (sampler.render.field_samples=4, sampler.render.samples=[8, 4])"
     assert set(recorded) == {split, shown}
     assert recorded[split]["mean"] == full["mean"] and recorded[shown]["render_settings"] == settings
-    assert "sampler.render_samples_per_ray=4" in recorded[shown]["label"]
-    assert "sampler.render_samples_per_ray=4" in (run / "report.md").read_text()
+    assert "sampler.render.field_samples=4" in recorded[shown]["label"]
+    assert "sampler.render.field_samples=4" in (run / "report.md").read_text()
 
 
 @pytest.mark.parametrize("layout, key, message", [
     ("forward-facing", "model.n_levels=3", "--set model.n_levels: not a render-time setting; a trained run takes "
-                                           "sampler.render_alpha_threshold"),
-    ("forward-facing", "sampler.render_samples_per_ray=0", "--set sampler.render_samples_per_ray: must be at least 1"),
-    ("forward-facing", "render_proposal_samples=[8]", "render_proposal_samples (8,) and proposal_n_max (128, 256) "
-                                                      "need one entry per proposal network"),
-    ("object", "render_samples_per_ray=8", "sampler.render_samples_per_ray apply to proposal sampling, but this "
-                                           "object scene marches the occupancy grid"),
+                                           "sampler.render.field_samples, sampler.render.samples, sampler.render.stride"),
+    ("forward-facing", "sampler.render.field_samples=0", "--set sampler.render.field_samples: must be at least 1"),
+    ("forward-facing", "sampler.render.samples=[8]", "render.samples (8,) and n_max (128, 256) "
+                                                     "need one entry per proposal network"),
+    ("object", "sampler.render.field_samples=8", "sampler.render.field_samples is a setting of sampler:proposal, "
+                                                 "and this config's sampler is sampler:grid"),
 ])
 def test_other_keys_and_ignored_settings_are_errors(runs, tmp_path, capsys, layout, key, message):
     out = tmp_path / "renders"
@@ -98,10 +94,10 @@ def test_workers_get_every_render_setting(command):
     from ngpkit.cli import build_parser
     from ngpkit.commands.parallel import worker_argv
 
-    sets = ["--set", "render_samples_per_ray=4", "--set", "sampler.render_proposal_samples=[8, 4]"]
+    sets = ["--set", "sampler.render.field_samples=4", "--set", "sampler.render.samples=[8, 4]"]
     args = build_parser().parse_args([command, "RUN", *sets, "--nproc", "2"])
     again = build_parser().parse_args([command, *worker_argv(args)])
-    assert again.set == ["render_samples_per_ray=4", "sampler.render_proposal_samples=[8, 4]"]
+    assert again.set == ["sampler.render.field_samples=4", "sampler.render.samples=[8, 4]"]
     assert again.nproc == 1 and str(again.run) == "RUN"
 
 
@@ -119,7 +115,7 @@ def test_bench_frames_times_and_scores_each_variant(runs, capsys):
     trained, fast = result["variants"]
     assert [trained["label"], fast["label"]] == ["trained", "8,4/4"] and result["repeats"] == 2
     assert len(trained["seconds"]) == len(fast["seconds"]) == 4 and trained["ratio"] == 1.0
-    assert fast["settings"] == {"sampler.render_proposal_samples": [8, 4], "sampler.render_samples_per_ray": 4}
+    assert fast["settings"] == {"sampler.render.samples": [8, 4], "sampler.render.field_samples": 4}
     for row, settings in ((trained, None), (fast, fast["settings"])):
         opened = open_run(run, render_settings=settings)
         scene = opened.scene
@@ -136,7 +132,8 @@ def test_bench_frames_times_and_scores_each_variant(runs, capsys):
     ("forward-facing", ["--samples", "8,x/4"], "--samples expects 'trained'"),
     ("forward-facing", ["--repeats", "0"], "--repeats must be at least 1, got 0"),
     ("forward-facing", ["--views", "99"], "--views [99] outside the test split"),
-    ("object", ["--samples", "8,4/4"], "apply to proposal sampling, but this object scene marches the occupancy grid"),
+    ("object", ["--samples", "8,4/4"], "sampler.render.samples is a setting of sampler:proposal, and this config's "
+                                       "sampler is sampler:grid"),
     ("object", ["--samples", "8,4/4"], "ngp: error: --samples 8,4/4: "),
 ])
 def test_bench_frames_bad_input_is_one_line(runs, capsys, layout, argv, message):

@@ -67,7 +67,8 @@ def test_forward_facing_scenes_have_one_cascade():
 
 def test_ndc_and_compaction_follow_the_kind_unless_set():
     from ngpkit.errors import NgpError
-    from ngpkit.tasks.ngp import NgpConfig, NgpSampler, NgpTask, uses_ndc
+    from ngpkit.tasks.ngp import NgpConfig, NgpTask, uses_ndc
+    from ngpkit.tasks.ngp_grid import GridSamplerConfig
 
     forward = surround_scene(kind="forward-facing")
     assert uses_ndc(forward, True) and not uses_ndc(forward)
@@ -81,30 +82,27 @@ def test_ndc_and_compaction_follow_the_kind_unless_set():
     assert not task.ndc and task.distortion > 0
     assert task.sampling.name == "proposal" and task.sampling.spacing == "piecewise"  # real captures: proposals
     assert task.field.domain_scale == 2 ** (task.n_cascades - 1) > 1
-    grid = NgpTask(normalized(surround_scene()), NgpConfig(sampler=NgpSampler(proposal=False)), torch.device("cpu"))
+    grid = NgpTask(normalized(surround_scene()), NgpConfig(sampler=GridSamplerConfig()), torch.device("cpu"))
     assert not grid.sampling.compact and grid.sampling.cone_angle > 0  # the grid in real surroundings: growing steps
     task = NgpTask(normalized(forward), config, torch.device("cpu"))  # bounded by the training frusta
     assert not task.ndc and task.n_cascades == 1 and task.sampling.name == "proposal"
     assert task.field.domain_scale == 1 and task.sampling.spacing == "disparity"
-    config.sampler.ndc, config.sampler.compact = True, True
-    with pytest.raises(NgpError, match="sampler.compact apply to occupancy-grid marching"):
-        NgpTask(normalized(forward), config, torch.device("cpu"))
-    config.sampler.proposal = False
-    task = NgpTask(normalized(forward), config, torch.device("cpu"))
-    assert task.ndc and task.sampling.compact and task.n_cascades == 1 and task.sampling.cone_angle == 0.0
-    config.sampler.compact = None
-    task = NgpTask(normalized(forward), NgpConfig(sampler=dataclasses.replace(config.sampler, proposal=None)),
+    config.rays.ndc = True
+    task = NgpTask(normalized(forward), dataclasses.replace(config, sampler=GridSamplerConfig(compact=True)),
                    torch.device("cpu"))
+    assert task.ndc and task.sampling.compact and task.n_cascades == 1 and task.sampling.cone_angle == 0.0
+    task = NgpTask(normalized(forward), config, torch.device("cpu"))
     assert task.ndc and task.sampling.name == "proposal" and task.sampling.spacing == "linear"  # NDC: linear in disparity
 
 
 def test_rays_of_cameras_inside_the_grid_start_at_their_near_bound():
     """In a capture around a subject the cameras lie inside the outer cascades: marching starts at
     each view's near bound, not at the camera (where floaters would grow), and never before the box."""
-    from ngpkit.tasks.ngp import NgpConfig, NgpSampler, NgpTask
+    from ngpkit.tasks.ngp import NgpConfig, NgpTask
+    from ngpkit.tasks.ngp_grid import GridSamplerConfig
 
     scene = normalized(surround_scene(far=40.0))
-    task = NgpTask(scene, NgpConfig(sampler=NgpSampler(proposal=False)), torch.device("cpu"))  # the grid marches
+    task = NgpTask(scene, NgpConfig(sampler=GridSamplerConfig()), torch.device("cpu"))  # the grid marches
     eyes = scene.cameras.c2w[:, :3, 3].float()
     dirs = torch.nn.functional.normalize(-scene.cameras.c2w[:, :3, 2].float(), dim=1)
     near = torch.as_tensor(scene.near, dtype=torch.float32) * 3.0
@@ -113,7 +111,7 @@ def test_rays_of_cameras_inside_the_grid_start_at_their_near_bound():
     _, _, t_near, t_far, _ = task.rays.march(eyes, dirs, near)
     torch.testing.assert_close(t_near, near)
     assert bool((t_far > t_near).all())
-    samples = task.sampling.march(eyes, dirs, None, t_near=t_near, t_far=t_far)
+    samples = task.sampling.march(eyes, dirs, None, t_near=t_near, t_far=t_far).samples
     assert samples.n_samples > 0 and bool((samples.t0 >= near[samples.ray_indices]).all())
 
 
@@ -186,7 +184,8 @@ def test_contraction_is_for_unbounded_scenes_and_reaches_the_field_and_the_propo
     task = NgpTask(normalized(surround_scene()), config, torch.device("cpu"))
     assert task.field.contracted and all(network.contracted for network in task.sampling.proposal.networks)
     assert task.field.encoding.n_max == 2 * config.model.n_max  # the subject's cube keeps n_max cells
-    assert [network.encoding.n_max for network in task.sampling.proposal.networks] == [2 * m for m in config.sampler.proposal_n_max]
+    assert [network.encoding.n_max for network in task.sampling.proposal.networks] == \
+        [2 * m for m in task.config.sampler.n_max]
     far_point = torch.tensor([[40.0, 0.5, 0.5]])  # beyond the cascaded box: still its own features
     with torch.no_grad():
         task.field.encoding.table.uniform_(-1, 1)

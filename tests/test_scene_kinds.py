@@ -20,11 +20,11 @@ from ngpkit.cli import main as ngp
 from ngpkit.data.synthetic import generate
 
 STEPS = 600
-SMALL = {"model.n_levels": 8, "model.log2_T": 14, "model.n_max": 256, "sampler.target_samples": 1 << 13,
-         "sampler.grid_resolution": 64, "loop.val_views": 1, "loop.tensorboard": False}
+SMALL = {"model.n_levels": 8, "model.log2_T": 14, "model.n_max": 256, "rays.target_samples": 1 << 13,
+         "loop.val_views": 1, "loop.tensorboard": False}
 
-# test views; measured 29.33 dB; forced object 19.69; occupancy marching (sampler.proposal=false) 23.21;
-# sampler.ndc (with proposals, another valid bounding of the kind) 28.29
+# test views; measured 29.33 dB; forced object 19.69; occupancy marching (sampler:grid) 23.21;
+# rays.ndc (with proposals, another valid bounding of the kind) 28.29
 PSNR_FLOOR = 27.0
 MOST_SAMPLES = 40  # the radiance field's samples per ray (the target for real captures; measured 32)
 

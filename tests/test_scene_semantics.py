@@ -116,7 +116,7 @@ def test_methods_train_against_the_scored_pixels(tmp_path, method, background):
     if method == "ngp":
         overrides["random_background"] = False
     task, _ = build_task(method, tmp_path, **overrides)
-    batch = task.sampler.sample(500, torch.Generator().manual_seed(0))
+    batch = task.pixel_sampler.sample(500, torch.Generator().manual_seed(0))
     target, _ = task.targets(batch, torch.Generator().manual_seed(1))
     scene = task.scene
     rows, cols = (batch.py - 0.5).long(), (batch.px - 0.5).long()
@@ -128,7 +128,7 @@ def test_methods_train_against_the_scored_pixels(tmp_path, method, background):
 def test_random_background_trains_over_fresh_colours(tmp_path):
     make_blender(tmp_path, {"train": 4, "val": 1}, size=(12, 10))
     task, _ = build_task("ngp", tmp_path, random_background=True)
-    batch = task.sampler.sample(400, torch.Generator().manual_seed(0))
+    batch = task.pixel_sampler.sample(400, torch.Generator().manual_seed(0))
     target, bg = task.targets(batch, torch.Generator().manual_seed(1))
     clear = batch.rgba[:, 3] == 0
     torch.testing.assert_close(target[clear], bg[clear])  # transparent pixels take the random colour
@@ -171,7 +171,7 @@ def test_held_out_prefers_val_then_test_and_labels_training_views(tmp_path):
 def test_a_scene_without_held_out_views_is_labelled_everywhere(tmp_path, capsys):
     make_blender(tmp_path / "scene", {"train": 5}, size=(8, 8))
     run = tmp_path / "run"
-    tiny = ["--set=depth=2", "--set=width=16", "--set=skip_layer=0", "--set=n_coarse=4", "--set=n_fine=4",
+    tiny = ["--set=layers=2", "--set=width=16", "--set=skip_layer=0", "--set=n_coarse=4", "--set=n_fine=4",
             "--set=rays=32"]
     assert ngp(["train", str(tmp_path / "scene"), "--method", "nerf", *tiny, "--steps", "3", "--out", str(run),
                 "--no-progress"]) == 0

@@ -3,6 +3,7 @@ that stay true (environment, `ngp eval` in the report, `ngp runs` for every meth
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -157,20 +158,48 @@ def test_ngp_runs_lists_every_method_with_what_each_figure_means(trained, tmp_pa
     assert not any(line.startswith("crashed") for line in capsys.readouterr().out.splitlines())
 
 
-def test_runs_saved_before_a_field_existed_reopen_as_they_were_trained():
-    """An Instant-NGP run saved before proposal sampling existed marched the occupancy grid: its
-    config, without `sampler.proposal`, reopens with the grid (the new default would build
-    untrained proposal networks, and refuse the grid options such runs saved); a saved value wins."""
+# the flat sampler section Instant-NGP runs saved before it was split (ngpkit.tasks.ngp_saved)
+FLAT_SAMPLER = {
+    "target_samples": 65536, "compact": None, "compact_round": 16, "alpha_threshold": 0.01,
+    "render_alpha_threshold": None, "render_grid_threshold": 0.1, "initial_rays": None, "min_rays": 64,
+    "max_rays": 65536, "random_background": True, "pixel_jitter": False, "grid_resolution": 64, "grid_every": 16,
+    "grid_warmup": 256, "grid_decay": 0.95, "grid_threshold": 0.01, "cone_angle": None, "max_samples_per_ray": 1024,
+    "ndc": False, "strategy": None, "proposal": None, "proposal_samples": [48, 24], "proposal_n_max": [128, 256],
+    "samples_per_ray": 24, "proposal_min_near": 0.2, "proposal_anneal_steps": 0, "proposal_near_fraction": 0.5,
+    "proposal_loss": 1.0, "render_proposal_stride": 4, "render_proposal_samples": None,
+    "render_samples_per_ray": 16, "near_gradient_distance": None, "distortion": 1e-3}
+
+
+def test_runs_saved_with_the_flat_sampler_section_reopen_as_they_were_trained():
+    """Runs saved before the sampler section was split keep what they trained with: the strategy
+    the config named, or the scene's kind chose (scene.json), with its values moved to their new
+    places; runs older still, without `sampler.proposal`, marched the occupancy grid."""
     from ngpkit.tasks import get_method
     from ngpkit.tasks.config import from_dict, to_dict
     from ngpkit.tasks.ngp import NgpConfig
+    from ngpkit.tasks.ngp_grid import GridSamplerConfig
+    from ngpkit.tasks.ngp_proposal import ProposalSamplerConfig
+    from ngpkit.tasks.ngp_samplings import AutoSamplerConfig
 
     method = get_method("ngp")
-    saved = to_dict(NgpConfig())
-    del saved["sampler"]["proposal"]
-    upgraded = method.upgrade_saved_config(saved)
-    assert "proposal" not in saved["sampler"]  # the saved dict itself is left alone
-    assert from_dict(NgpConfig, upgraded).sampler.proposal is False
-    saved["sampler"]["proposal"] = True
-    assert from_dict(NgpConfig, method.upgrade_saved_config(saved)).sampler.proposal is True
-    assert from_dict(NgpConfig, to_dict(NgpConfig())).sampler.proposal is None  # new configs keep the default
+    saved = {**to_dict(NgpConfig()), "sampler": dict(FLAT_SAMPLER)}
+    del saved["rays"], saved["regularize"]
+
+    def upgraded(values: dict, kind: str | None) -> NgpConfig:
+        return from_dict(NgpConfig, method.upgrade_saved_config(values, kind))
+
+    real = upgraded(saved, "forward-facing")  # the scene chose the proposal networks
+    assert real.sampler == ProposalSamplerConfig(samples=(48, 24), field_samples=24,
+                                                 render=dataclasses.replace(real.sampler.render, field_samples=16))
+    assert real.rays.max_rays == 65536 and real.regularize.distortion == 1e-3
+    assert upgraded(saved, "object").sampler == GridSamplerConfig(resolution=64, render=dataclasses.replace(
+        GridSamplerConfig().render, grid_threshold=0.1))
+    assert isinstance(upgraded(saved, None).sampler, AutoSamplerConfig)  # no scene.json: the scene decides again
+    assert saved["sampler"] == FLAT_SAMPLER  # the saved dict itself is left alone
+    older = {**saved, "sampler": {k: v for k, v in FLAT_SAMPLER.items() if k not in (
+        "proposal", "strategy", "proposal_near_fraction", "near_gradient_distance")}}
+    assert isinstance(upgraded(older, "unbounded").sampler, GridSamplerConfig)  # before proposals: the grid
+    assert upgraded(older, "unbounded").regularize.near_gradient_distance == 0.0
+    named = {**saved, "sampler": {**FLAT_SAMPLER, "strategy": "uniform"}}
+    assert upgraded(named, "object").sampler.samples == 24 and upgraded(named, "object").sampler.render.samples == 16
+    assert from_dict(NgpConfig, method.upgrade_saved_config(to_dict(NgpConfig()))) == NgpConfig()  # today's: as is

@@ -35,7 +35,7 @@ from ngpkit.tasks.nerf import ABLATIONS, PRESETS, NerfConfig
 from ngpkit.train import Trainer
 
 # A tiny network and sampling budget: a step takes milliseconds on a CPU.
-TINY = dict(depth=3, width=48, skip_layer=0, n_coarse=12, n_fine=12, rays=192, val_views=2, pos_freqs=6)
+TINY = dict(layers=3, width=48, skip_layer=0, n_coarse=12, n_fine=12, rays=192, val_views=2, pos_freqs=6)
 TINY_SET = [f"--set={k}={json.dumps(v)}" for k, v in TINY.items()]
 FAST_LR = dict(lr=5e-3, lr_final=5e-4)
 
@@ -224,7 +224,7 @@ def test_every_ablation_builds_and_runs(ablations, scene_dir, tmp_path):
     assert (task.fine is None) == (config.sampler.n_fine == 0)
     if config.data.train_views:
         full = load_scene(scene_dir)
-        assert len(task.sampler) == min(config.data.train_views, len(full.splits["train"]))
+        assert len(task.pixel_sampler) == min(config.data.train_views, len(full.splits["train"]))
     _trainer(task, tmp_path / "run", 2).fit()
     assert load_checkpoint(tmp_path / "run")["step"] == 2
 
@@ -233,7 +233,7 @@ def test_presets_and_fewer_images(scene_dir):
     assert build_config(get_method("nerf"), "paper") == NerfConfig()
     paper = NerfConfig()
     assert (paper.sampler.rays, paper.sampler.n_coarse, paper.sampler.n_fine) == (4096, 64, 128)
-    assert (paper.model.depth, paper.model.width, paper.model.skip_layer) == (8, 256, 4)
+    assert (paper.model.layers, paper.model.width, paper.model.skip_layer) == (8, 256, 4)
     assert (paper.model.pos_freqs, paper.model.dir_freqs, paper.optim.lr, paper.optim.lr_final) == (10, 4, 5e-4, 5e-5)
     assert (paper.optim.betas, paper.optim.eps) == ((0.9, 0.999), 1e-7)
     scene = load_scene(scene_dir)

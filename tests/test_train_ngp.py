@@ -22,8 +22,8 @@ from ngpkit.ops.mlp import bf16_uses_amx
 from ngpkit.render.packed import render_packed, sample_points
 from ngpkit.runio import load_checkpoint
 
-TINY = dict(n_levels=8, log2_T=14, n_max=256, target_samples=1 << 13, grid_resolution=32, grid_warmup=32,
-            grid_every=8, val_views=2)
+TINY_FIELD = {"n_levels": 8, "log2_T": 14, "model.n_max": 256, "target_samples": 1 << 13, "val_views": 2}
+TINY = {**TINY_FIELD, "sampler": "grid", "sampler.resolution": 32, "sampler.warmup": 32, "sampler.update_every": 8}
 TINY_SET = [f"--set={k}={json.dumps(v)}" for k, v in TINY.items()]
 
 
@@ -33,7 +33,9 @@ def scene_dir(tmp_path_factory) -> Path:
 
 
 def _task(scene_dir: Path, **overrides):
-    return build_task("ngp", scene_dir, **{**TINY, **overrides})[0]
+    """A tiny task on the object scene: the occupancy grid's small settings, or with `sampler`
+    given, that strategy's own."""
+    return build_task("ngp", scene_dir, **{**(TINY_FIELD if "sampler" in overrides else TINY), **overrides})[0]
 
 
 def test_training_beats_a_constant_colour_on_held_out_views(scene_dir, tmp_path):
@@ -51,10 +53,11 @@ def test_training_beats_a_constant_colour_on_held_out_views(scene_dir, tmp_path)
 
 
 def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir, tmp_path):
-    """With sampler.proposal the proposal networks place 8 samples per ray; training still beats
+    """With sampler:proposal the proposal networks place 8 samples per ray; training still beats
     the untrained field by far, and rendering gives every ray exactly those samples. fp32 on every
     CPU: `precision auto` would train bf16 where AMX is and fp32 elsewhere, two other models."""
-    task = _task(scene_dir, proposal=True, proposal_samples=(16, 8), samples_per_ray=8, precision="fp32")
+    task = _task(scene_dir, sampler="proposal", precision="fp32",
+                 **{"sampler.samples": (16, 8), "sampler.field_samples": 8})
     check = validator(task)
     before = check(0, None)["psnr"]
     trainer(task, tmp_path / "run", 200, log_every=10).fit()
@@ -63,7 +66,7 @@ def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir
     records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     last = [r for r in records if "samples_per_ray" in r][-1]
     assert last["samples_per_ray"] == 8 and last["marched_per_ray"] == 24 and "occupied" not in last
-    batch = task.sampler.sample(64, torch.Generator().manual_seed(3))
+    batch = task.pixel_sampler.sample(64, torch.Generator().manual_seed(3))
     with torch.no_grad():
         rays = task.rays.march(batch.origins, batch.directions, batch.near)
         o, d = rays.origins, rays.dirs
@@ -77,13 +80,13 @@ def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir
     torch.testing.assert_close(out.rgb, ref.rgb, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(out.opacity, ref.opacity, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(out.depth, ref.depth, rtol=1e-4, atol=1e-5)
-    # whole images share the first network's histograms over cells of render_proposal_stride pixels:
+    # whole images share the first network's histograms over cells of sampler.render.stride pixels:
     # a pixel on the cell lattice keeps its own (the same pixel exactly), the others the maximum of their
     # cell's corners (close, not equal); stride 1 is the per-pixel render
     view = int(task.scene.train_indices()[0])
     images = {}
     for stride in (1, 3, 64):
-        task.config.sampler.render_proposal_stride = stride
+        task.config.sampler.render.stride = stride
         images[stride] = task.render_view(task.scene, view)["rgb"]
     per_pixel = [task.render_rays(*_pixel_ray(task, view, x, y), None).rgb for x, y in ((0, 0), (5, 7))]
     torch.testing.assert_close(torch.as_tensor(images[1][0, 0]), per_pixel[0][0], rtol=1e-4, atol=1e-5)
@@ -100,7 +103,7 @@ def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir
     np.testing.assert_allclose(images[64][corners], images[1][corners], rtol=1e-4, atol=1e-5)
     # nothing of one image's sharing is kept on the task: two threads rendering two views at once
     # (the viewer and validation do) get the pixels of one after the other
-    task.config.sampler.render_proposal_stride, task.chunk = 3, 64  # 16 chunks an image: room to interleave
+    task.config.sampler.render.stride, task.chunk = 3, 64  # 16 chunks an image: room to interleave
     views = [int(v) for v in task.scene.train_indices()[:2]]
     alone = [task.render_view(task.scene, v)["rgb"] for v in views]
     together: dict[int, list] = {v: [] for v in views}
@@ -128,13 +131,13 @@ def _pixel_ray(task, view: int, x: int, y: int):
 
 def test_inference_rendering_matches_the_training_render(scene_dir, tmp_path):
     """render_rounds (rounds, early termination) gives the colours of one full differentiable pass."""
-    task = _task(scene_dir, random_background=False, render_alpha_threshold=0.0)
+    task = _task(scene_dir, random_background=False, **{"sampler.render.alpha_threshold": 0.0})
     trainer(task, tmp_path / "run", 60).fit()
-    batch = task.sampler.sample(256, torch.Generator().manual_seed(3))
+    batch = task.pixel_sampler.sample(256, torch.Generator().manual_seed(3))
     bg = torch.ones(3)  # the synthetic scene's white background
     with torch.no_grad():
         o, d, t_near, t_far, _ = task.rays.march(batch.origins, batch.directions, batch.near)
-        samples = task.sampling.march(o, d, None, t_near=t_near, t_far=t_far)
+        samples = task.sampling.march(o, d, None, t_near=t_near, t_far=t_far).samples
         full = render_packed(task._field_fn, o, d, samples, background=bg)
         rounds = task.render_rays(batch.origins, batch.directions, batch.near, batch.far)
     full_rgb = full.rgb
@@ -148,11 +151,11 @@ def test_compaction_clamps_its_alpha_threshold_to_the_mean_alpha(scene_dir, tmp_
     above the mean alpha instead of dropping all of them; inference then uses the threshold the
     last step used, and a checkpoint keeps it."""
     task = _task(scene_dir)
-    warmup = task.config.sampler.grid_warmup
-    batch = task.sampler.sample(256, torch.Generator().manual_seed(5))
+    warmup = task.config.sampler.warmup
+    batch = task.pixel_sampler.sample(256, torch.Generator().manual_seed(5))
     rays = task.rays.march(batch.origins, batch.directions)
     o, d, t_near, t_far, _ = rays
-    samples = task.sampling.march(o, d, None, t_near=t_near, t_far=t_far)
+    samples = task.sampling.march(o, d, None, t_near=t_near, t_far=t_far).samples
     with torch.no_grad():
         sigma = task.field.density(sample_points(o, d, samples)[0]).float().reshape(-1)
     alpha = -torch.expm1(-sigma * samples.deltas)
@@ -171,13 +174,14 @@ def test_compaction_clamps_its_alpha_threshold_to_the_mean_alpha(scene_dir, tmp_
     other = _task(scene_dir)
     other.load_state_dict(task.state_dict())
     assert other.sampling.render_alpha_threshold == task.sampling.trained_alpha_threshold
-    assert _task(scene_dir, render_alpha_threshold=0.0).sampling.render_alpha_threshold == 0.0
+    assert _task(scene_dir, **{"sampler.render.alpha_threshold": 0.0}).sampling.render_alpha_threshold == 0.0
 
 
 @pytest.mark.parametrize("sampler", ["occupancy", "proposal"])
 def test_resume_is_exact(scene_dir, tmp_path, sampler):
-    common = ["--method", "ngp", *TINY_SET, "--no-progress", "--val-every", "0",
-              f"--set=sampler.proposal={json.dumps(sampler == 'proposal')}"]
+    sets = TINY_SET if sampler == "occupancy" else [f"--set={k}={json.dumps(v)}" for k, v in
+                                                    {**TINY_FIELD, "sampler": "proposal"}.items()]
+    common = ["--method", "ngp", *sets, "--no-progress", "--val-every", "0"]
     assert ngp(["train", str(scene_dir), *common, "--steps", "40", "--out", str(tmp_path / "a")]) == 0
     assert ngp(["train", str(scene_dir), *common, "--steps", "20", "--out", str(tmp_path / "b")]) == 0
     assert ngp(["train", "--resume", str(tmp_path / "b"), "--steps", "40", "--no-progress"]) == 0

@@ -8,7 +8,7 @@ from ngpkit.data.synthetic import generate
 from ngpkit.runs import start_session
 from ngpkit.tasks import build_config, get_method
 
-TINY_NERF = {"model.depth": 2, "model.width": 32, "model.skip_layer": 0, "sampler.n_coarse": 8, "sampler.n_fine": 8,
+TINY_NERF = {"model.layers": 2, "model.width": 32, "model.skip_layer": 0, "sampler.n_coarse": 8, "sampler.n_fine": 8,
              "sampler.rays": 64, "loop.val_views": 2}
 
 
@@ -56,3 +56,17 @@ def trainer(task, run_dir: Path, steps: int, comm=None, **loop):
     config = task.config
     check = validator(task) if hasattr(task, "scene") else None
     return Trainer(task, dataclasses.replace(config.loop, **settings), config.optim, Path(run_dir), check, comm=comm)
+
+
+def count_geometry(field) -> list[int]:
+    """Wrap `field.geometry` so that each call records how many points it evaluates; returns the
+    list the counts go to, call after call."""
+    seen: list[int] = []
+    geometry = field.geometry
+
+    def counting(points):
+        seen.append(points.shape[0])
+        return geometry(points)
+
+    field.geometry = counting
+    return seen

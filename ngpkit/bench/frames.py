@@ -1,6 +1,6 @@
 """Frame times of a trained radiance run by render-time setting (`ngp bench frames`).
 
-Every variant (a set of `sampler.render_*` values) is opened once; then the chosen views are
+Every variant (a set of `sampler.render.*` values) is opened once; then the chosen views are
 rendered in rounds, each round rendering every variant in turn (in reversed order every other
 round), all in one process, so that the variants' ratios hold on a machine whose speed drifts.
 Each variant's PSNR against the views' images comes from its first round.
@@ -26,7 +26,7 @@ TRAINED = "trained"
 
 @dataclass(frozen=True)
 class FrameVariant:
-    """One render-time setting to time: a label and the `sampler.render_*` values it sets."""
+    """One render-time setting to time: a label and the `sampler.render.*` values it sets."""
 
     label: str
     settings: dict[str, Any] = field(default_factory=dict)
@@ -34,7 +34,7 @@ class FrameVariant:
 
 def parse_samples(text: str) -> FrameVariant:
     """'trained' (the trained counts) or 'P1,...,Pn/K': each proposal network's samples per ray and
-    the field's, as `sampler.render_proposal_samples` and `sampler.render_samples_per_ray`."""
+    the field's, as `sampler.render.samples` and `sampler.render.field_samples` (a proposal run's)."""
     text = text.strip()
     if text == TRAINED:
         return FrameVariant(TRAINED)
@@ -46,7 +46,7 @@ def parse_samples(text: str) -> FrameVariant:
         counts, k = [], 0
     if not slash or not counts or min(counts + [k]) < 1:
         raise NgpError(f"--samples expects '{TRAINED}' or proposal counts and the field's, e.g. 32,16/16; got '{text}'")
-    return FrameVariant(text, {"sampler.render_proposal_samples": counts, "sampler.render_samples_per_ray": k})
+    return FrameVariant(text, {"sampler.render.samples": counts, "sampler.render.field_samples": k})
 
 
 def bench_frames(run_dir: Path, data: Path | None, variants: Sequence[FrameVariant], split: str,

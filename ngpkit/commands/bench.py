@@ -27,7 +27,7 @@ def register(subparsers) -> None:
                    help="comma-separated training budgets in minutes for the PSNR curve (default 1,2,5,10)")
     p.add_argument("--steps", default=None, metavar="N,N,...",
                    help="comma-separated step counts for the curve instead, e.g. 500,2000 (compare with the paper "
-                        "per step: use --set sampler.target_samples=262144 for its batch)")
+                        "per step: use --set rays.target_samples=262144 for its batch)")
     p.add_argument("--profile", action="store_true", help="also print where the time of a training step goes")
     p.add_argument("--sweep", help="a config field to sweep, e.g. model.log2_T or model.encoding")
     p.add_argument("--values", help="sweep values, e.g. 14,16,19 or hash,dense,frequency")

@@ -103,8 +103,9 @@ def reject(args: argparse.Namespace, names: list[str], why: str) -> None:
 def add_render_settings(p: argparse.ArgumentParser) -> None:
     """--set for the config fields that only rendering reads (`ngpkit.runs.open.RENDER_SETTINGS`)."""
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="a render-time setting of the run's config (sampler.render_*), e.g. --set "
-                        "sampler.render_samples_per_ray=16 for a faster, coarser render; repeatable")
+                   help="a render-time setting of the run's config (sampler.render.*), e.g. --set "
+                        "sampler.render.field_samples=16 for a faster, coarser render of a proposal run; "
+                        "repeatable")
 
 
 def render_settings(args: argparse.Namespace) -> dict[str, Any]:

@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     minutes = max((args.max_minutes * 60.0 - (time.perf_counter() - start) - render_budget) / 60.0, 0.25)
     config = build_config(method, "cpu", overrides={
         "data.path": str(data_dir.resolve()), "model.log2_T": 17, "model.n_max": 512,
-        "sampler.target_samples": 2**15, "loop.steps": 100000, "loop.val_every": 0, "loop.max_minutes": minutes,
+        "rays.target_samples": 2**15, "loop.steps": 100000, "loop.val_every": 0, "loop.max_minutes": minutes,
         "loop.progress": not args.no_progress, "loop.tensorboard": False})
     session = start_session(method, config, args.out / "run", torch.device("cpu"), preset="cpu",
                             force=True)  # a demo again moves the last one aside (RUN.replaced-<time>)

@@ -21,7 +21,7 @@ import tyro
 from ngpkit.commands.common import DEVICE_HELP, check_device, default_device
 from ngpkit.errors import NgpError
 from ngpkit.tasks import METHOD_NAMES, Method, build_config, get_method
-from ngpkit.tasks.config import apply_overrides, copy_config, field_paths, parse_set
+from ngpkit.tasks.config import apply_overrides, copy_config, field_paths, parse_set, to_dict
 
 # Fields a resumed run may change: its limits and how it reports.
 RESUMABLE = ("loop.steps", "loop.max_minutes", "loop.val_every", "loop.val_minutes", "loop.checkpoint_every",
@@ -93,9 +93,15 @@ def _explicit(argv: list[str], *names: str) -> bool:
 
 
 def _changed(before: Any, after: Any) -> list[str]:
-    """Dotted paths whose values differ between two config trees of one type."""
-    a, b = field_paths(before), field_paths(after)
-    return [p for p in a if getattr(a[p][0], a[p][1].name) != getattr(b[p][0], b[p][1].name)]
+    """Dotted paths whose values differ between two config trees of one method (a tagged-union
+    section of another variant differs at its `strategy`)."""
+    def leaves(node: Any, prefix: str = "") -> dict[str, Any]:
+        if not isinstance(node, dict):
+            return {prefix[:-1]: node}
+        return {path: value for key, child in node.items() for path, value in leaves(child, f"{prefix}{key}.").items()}
+
+    a, b = leaves(to_dict(before)), leaves(to_dict(after))
+    return [p for p in dict.fromkeys([*a, *b]) if a.get(p) != b.get(p)]
 
 
 @dataclasses.dataclass
@@ -125,7 +131,9 @@ def parse(argv: list[str], prog: str = "ngp train", fixed_method: str | None = N
         default = build_config(method, pre.preset, ablations, parse_set(pre.set))
     command = _command_type(method.config_cls, copy_config(default), fixed_method)
     description = f"{method.summary}. " + (__doc__ or "").split("\n\n")[1].replace("\n", " ")
-    args = tyro.cli(command, args=argv, prog=prog, description=description)
+    # CascadeSubcommandArgs: options may follow a subcommand (`sampler:grid --sampler.compact --steps 500`)
+    args = tyro.cli(command, args=argv, prog=prog, description=description,
+                    config=(tyro.conf.CascadeSubcommandArgs,))
     config = args.config
     if args.data is not None:
         config = apply_overrides(config, {"data.path": str(Path(args.data).resolve())})

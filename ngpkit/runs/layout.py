@@ -58,6 +58,16 @@ def is_run(path: Path) -> bool:
     return (Path(path) / CONFIG).is_file() and (Path(path) / FRAME).is_file()
 
 
+def _saved_scene_kind(run_dir: Path) -> str | None:
+    """The kind of the scene a radiance run trained on, from its scene.json (None: no such file,
+    or not readable: the layout upgrade then does without it)."""
+    try:
+        kind = read_json(run_dir / "scene.json").get("kind") if (run_dir / "scene.json").is_file() else None
+    except (NgpError, AttributeError):
+        return None
+    return kind if isinstance(kind, str) else None
+
+
 def read_run(run_dir: Path) -> RunInfo:
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -71,7 +81,8 @@ def read_run(run_dir: Path) -> RunInfo:
             method = get_method(cfg["method"])
         except NgpError as exc:
             raise RunError(f"{run_dir / CONFIG}: method: {exc}") from None
-        config = from_dict(method.config_cls, method.upgrade_saved_config(cfg["config"]), f"{run_dir / CONFIG}: config")
+        config = from_dict(method.config_cls, method.upgrade_saved_config(cfg["config"], _saved_scene_kind(run_dir)),
+                           f"{run_dir / CONFIG}: config")
         preset, ablations = cfg.get("preset"), cfg.get("ablations") or []
         if not (preset is None or isinstance(preset, str)):
             raise RunError(f"{run_dir / CONFIG}: preset: expected a name or null, got {preset!r}")

@@ -32,7 +32,7 @@ class OpenRun:
         return self.data
 
 
-RENDER_SETTINGS = "sampler.render_"  # the config fields that only rendering reads
+RENDER_SETTINGS = "sampler.render."  # the section of the config fields that only rendering reads
 
 
 def open_run(run_dir: Path, data: Path | None = None, device: str = "cpu", with_data: bool | None = None,
@@ -43,7 +43,7 @@ def open_run(run_dir: Path, data: Path | None = None, device: str = "cpu", with_
     `images=False` and no `data`, from RUN/scene.json instead (cameras, splits and semantics, no
     pixels: enough to render, export and view, even after the dataset moved). Image and SDF runs
     load their data only when `with_data` (e.g. to score against the mesh). `render_settings`:
-    {key: value} of the config fields that only rendering reads (`sampler.render_*`, e.g. fewer
+    {key: value} of the config fields that only rendering reads (`sampler.render.*`, e.g. fewer
     samples per ray for a fast preview), set on the reopened run; any other key is an error."""
     info = read_run(run_dir)
     state = load_checkpoint(run_dir)
@@ -98,7 +98,7 @@ def checkpoint_mismatch(run_dir: Path | None, method: str, exc: Exception) -> Ru
 
 
 def apply_render_settings(config: Any, settings: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
-    """(`config` with render-time fields (`sampler.render_*`) set, type-checked; the settings by their
+    """(`config` with render-time fields (`sampler.render.*`) set, type-checked; the settings by their
     dotted paths); other keys are errors (they shaped the trained model, so changing them would not
     be what was trained)."""
     allowed = sorted(p for p in field_paths(config) if p.startswith(RENDER_SETTINGS))

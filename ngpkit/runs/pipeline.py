@@ -138,6 +138,7 @@ def _started(method: Method, config: Any, run_dir: Path, device: torch.device, p
              ablations: list[str] | None, step_lock: threading.Lock | None, comm: Comm, started_at: float,
              claim: Claim | None) -> TrainSession:
     data = load_method_data(method, config)
+    config = method.settle(config, data)  # what the data decides (Instant-NGP's `sampler:auto`), saved as such
     check_training_memory(method.name, config, data, device)  # before anything is allocated or written
     info = RunInfo(method, config, method.frame(config, data), preset, list(ablations or []))
     main = comm.is_main

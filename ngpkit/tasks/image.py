@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
 import torch
@@ -35,6 +35,7 @@ from ngpkit.metrics import mse_to_psnr
 from ngpkit.ops.mlp import resolve_precision
 from ngpkit.tasks.config import FitOptim, Loop, alias, budget_decay
 from ngpkit.tasks.protocol import StepOutput
+from ngpkit.tasks.validation import N_MIN_AT_MOST_N_MAX, Relation, at_least, between, fraction
 
 
 @dataclass
@@ -46,9 +47,9 @@ class ImageData:
     stream: Literal["auto", "always", "never"] = "auto"
     """Decode the image once into a tiled on-disk cache and train tile by tile (memory does not grow
     with the image); auto: images above stream_pixels."""
-    stream_pixels: int = 1 << 27
+    stream_pixels: Annotated[int, at_least(1)] = 1 << 27
     """Images with more pixels than this are streamed (stream auto)."""
-    tile: int = 256
+    tile: Annotated[int, between(8, 4096)] = 256
     """Side of the cache's tiles in pixels (streamed images)."""
     cache_dir: Annotated[str, alias("--cache-dir")] = ""
     """Folder of the tile cache; empty: $NGP_CACHE_DIR or ~/.cache/ngpkit/images."""
@@ -58,31 +59,32 @@ class ImageData:
 class ImageModel:
     """A 2D hash grid and a bias-free ReLU MLP with a linear output."""
 
-    n_levels: int = 16
+    n_levels: Annotated[int, between(1, 64)] = 16
     """Hash-grid levels L."""
-    n_features: int = 2
+    n_features: Annotated[int, between(1, 64)] = 2
     """Features per level F."""
-    log2_T: Annotated[int, alias("--log2-T")] = 22
+    log2_T: Annotated[int, alias("--log2-T"), between(1, 30)] = 22
     """Hash-table size per level, 2^T entries (14..24)."""
-    n_min: int = 16
+    n_min: Annotated[int, at_least(1)] = 16
     """Coarsest grid resolution."""
-    n_max: int = 0
+    n_max: Annotated[int, at_least(1, also=(0,), meaning="the image's larger side")] = 0
     """Finest grid resolution; 0: the image's larger side (one finest cell per pixel)."""
-    hidden: int = 64
+    hidden: Annotated[int, at_least(1)] = 64
     """Width of the hidden layers."""
-    n_hidden: int = 2
+    n_hidden: Annotated[int, at_least(0)] = 2
     """Hidden layers."""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """MLP matrix products; auto: bf16 where the CPU has AMX, else fp32."""
+    relations: ClassVar[tuple[Relation, ...]] = (N_MIN_AT_MOST_N_MAX,)
 
 
 @dataclass
-class ImageSampler:
+class ImageSamplerConfig:
     """Training coordinates per step."""
 
-    batch: int = 1 << 16
+    batch: Annotated[int, at_least(1)] = 1 << 16
     """Coordinates per step, uniform in the image."""
-    tiles_per_step: int = 16
+    tiles_per_step: Annotated[int, at_least(1)] = 16
     """Streamed images: tiles each step draws its coordinates from."""
 
 
@@ -90,20 +92,24 @@ class ImageSampler:
 class ImageEval:
     """Validation and the zoomed comparison crop."""
 
-    crop: tuple[float, float, float] = (0.4375, 0.4375, 0.125)
+    crop: Annotated[tuple[float, float, float], fraction(each=True, min_len=3)] = (0.4375, 0.4375, 0.125)
     """Zoom crop: left, top, size as fractions of the image."""
-    crop_zoom: int = 4
+    crop_zoom: Annotated[int, at_least(1)] = 4
     """Magnification of the crop comparison."""
-    crop_max: int = 512
+    crop_max: Annotated[int, at_least(1)] = 512
     """Largest side of the zoom crop in source pixels (a fraction of a gigapixel image is huge)."""
-    val_crops: int = 16
+    val_crops: Annotated[int, at_least(1)] = 16
     """Streamed images: fixed random crops scored at each validation."""
-    val_crop_size: int = 256
+    val_crop_size: Annotated[int, at_least(1)] = 256
     """Side of those crops in pixels."""
-    val_max_pixels: int = 1 << 22
+    val_max_pixels: Annotated[int, at_least(1)] = 1 << 22
     """Images above this are scored on a fixed random subset of pixel centres."""
-    render_chunk: int = 1 << 18
+    render_chunk: Annotated[int, at_least(1)] = 1 << 18
     """Pixels per field evaluation when rendering."""
+    relations: ClassVar[tuple[Relation, ...]] = (
+        (("crop",), lambda s: s.crop[2] > 0 and s.crop[0] + s.crop[2] <= 1 and s.crop[1] + s.crop[2] <= 1,
+         "crop {crop}: the square (left, top, size) must have a size above 0 and lie inside the image"),
+    )
 
 
 @dataclass
@@ -112,7 +118,7 @@ class ImageConfig:
 
     data: ImageData = field(default_factory=ImageData)
     model: ImageModel = field(default_factory=ImageModel)
-    sampler: ImageSampler = field(default_factory=ImageSampler)
+    sampler: ImageSamplerConfig = field(default_factory=ImageSamplerConfig)
     optim: FitOptim = field(default_factory=FitOptim)
     eval: ImageEval = field(default_factory=ImageEval)
     loop: Loop = field(default_factory=lambda: Loop(steps=20000, val_every=0, val_minutes=0.25, checkpoint_every=0))

@@ -62,9 +62,14 @@ def activations_need(samples: int, width: int, because: str) -> Need:
 
 def _ngp(config: Any, data: Any, device: torch.device) -> list[Need]:
     from ngpkit.tasks.ngp import n_cascades_for
+    from ngpkit.tasks.ngp_grid import GridSamplerConfig
+    from ngpkit.tasks.ngp_samplings import settled
 
-    m, s = config.model, config.sampler
+    m = config.model
     cascades = n_cascades_for(data) if data is not None else 1
+    # the occupancy grid's cells where the grid samples (`sampler:auto` on an object, or no scene yet)
+    sampler = settled(config.sampler, data) if data is not None else config.sampler
+    grid = sampler if isinstance(sampler, GridSamplerConfig) else GridSamplerConfig() if data is None else None
     needs = []
     if m.encoding == "frequency":
         enc_dim = 3 + 6 * m.freq_bands
@@ -74,25 +79,26 @@ def _ngp(config: Any, data: Any, device: torch.device) -> list[Need]:
     layers = [(enc_dim, m.hidden)] + [(m.hidden, m.hidden)] * max(m.density_layers - 1, 0) + [(m.hidden, 16)]
     layers += [(32, m.hidden)] + [(m.hidden, m.hidden)] * max(m.color_layers - 1, 0) + [(m.hidden, 3)]
     needs.append(mlp_need(layers, f"model.hidden={m.hidden}"))
-    cells = cascades * s.grid_resolution**3
-    needs.append(Need("occupancy grid", cells * (FLOAT + 1), f"sampler.grid_resolution={s.grid_resolution}, "
-                                                           f"{cascades} cascade(s)"))
-    samples = s.target_samples or (2**18 if device.type == "cuda" else 2**16)
+    if grid is not None:
+        cells = cascades * grid.resolution**3
+        needs.append(Need("occupancy grid", cells * (FLOAT + 1), f"sampler.resolution={grid.resolution}, "
+                                                               f"{cascades} cascade(s)"))
+    samples = config.rays.target_samples or (2**18 if device.type == "cuda" else 2**16)
     width = enc_dim + m.hidden * (m.density_layers + m.color_layers) + 48
-    needs.append(activations_need(samples, width, f"sampler.target_samples={samples}"))
+    needs.append(activations_need(samples, width, f"rays.target_samples={samples}"))
     return needs
 
 
 def _nerf(config: Any, data: Any, device: torch.device) -> list[Need]:
     m, s = config.model, config.sampler
     pos, dirs = 3 + 6 * m.pos_freqs, 3 + 6 * m.dir_freqs
-    layers = [(pos, m.width)] + [(m.width + (pos if k == m.skip_layer + 1 else 0), m.width) for k in range(1, m.depth)]
+    layers = [(pos, m.width)] + [(m.width + (pos if k == m.skip_layer + 1 else 0), m.width) for k in range(1, m.layers)]
     layers += [(m.width, m.width + 1), (m.width + dirs, m.width // 2 or 1), (m.width // 2 or 1, 3)]
     nets = 2 if s.n_fine > 0 else 1
-    needs = [mlp_need(layers * nets, f"model.depth={m.depth}, model.width={m.width}")]
+    needs = [mlp_need(layers * nets, f"model.layers={m.layers}, model.width={m.width}")]
     per_pass = s.pass_samples or (2**21 if device.type == "cuda" else 2**18)
     samples = min(s.rays * (s.n_coarse + s.n_fine), per_pass)
-    needs.append(activations_need(samples, m.width * (m.depth + 2) + pos + dirs,
+    needs.append(activations_need(samples, m.width * (m.layers + 2) + pos + dirs,
                                   f"sampler.rays={s.rays} x {s.n_coarse + s.n_fine} samples, at most "
                                   f"sampler.pass_samples={per_pass} per pass"))
     return needs

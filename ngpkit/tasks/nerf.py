@@ -10,7 +10,7 @@ divided by the aabb's half-extent (so the region of interest lies in [-1, 1]^3, 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
 import torch
@@ -29,6 +29,7 @@ from ngpkit.samplers.stratified import stratified_samples
 from ngpkit.tasks.config import Loop, Optim, SceneData
 from ngpkit.tasks.protocol import RenderOutput, StepOutput
 from ngpkit.tasks.radiance import RadianceTask
+from ngpkit.tasks.validation import Relation, at_least, between, positive
 from ngpkit.volume import composite_dense
 
 
@@ -36,37 +37,41 @@ from ngpkit.volume import composite_dense
 class NerfModel:
     """The MLP and its encodings (the paper's Fig. 7)."""
 
-    pos_freqs: int = 10
+    pos_freqs: Annotated[int, between(0, 32)] = 10
     """Frequency bands L for positions (0: no positional encoding)."""
-    dir_freqs: int = 4
+    dir_freqs: Annotated[int, between(0, 32)] = 4
     """Frequency bands L for view directions."""
-    depth: int = 8
-    """Layers of the trunk."""
-    width: int = 256
+    layers: Annotated[int, at_least(1)] = 8
+    """Layers of the trunk (saved runs' `model.depth`)."""
+    width: Annotated[int, at_least(1)] = 256
     """Width of the trunk."""
-    skip_layer: int = 4
+    skip_layer: Annotated[int, at_least(-1)] = 4
     """The encoded input joins the activation after this layer (0-based; the paper's 5th); -1: none."""
     use_viewdirs: bool = True
     """Colour depends on the view direction."""
     precision: Literal["fp32", "bf16"] = "fp32"
     """Matrix products in bfloat16 (fp32 master weights; fast on CPUs with AMX) or fp32."""
+    relations: ClassVar[tuple[Relation, ...]] = (
+        (("skip_layer", "layers"), lambda s: s.skip_layer < s.layers,
+         "skip_layer ({skip_layer}) must be below layers ({layers}), or -1 for none"),
+    )
 
 
 @dataclass
-class NerfSampler:
+class NerfSamplerConfig:
     """Rays per step and samples per ray."""
 
-    rays: int = 4096
+    rays: Annotated[int, at_least(1)] = 4096
     """Rays per step."""
-    n_coarse: int = 64
+    n_coarse: Annotated[int, at_least(1)] = 64
     """Stratified samples per ray (the coarse network)."""
-    n_fine: int = 128
+    n_fine: Annotated[int, at_least(0)] = 128
     """Extra samples from the coarse weights (0: no hierarchical sampling)."""
     perturb: bool = True
     """Jitter the stratified samples in training."""
-    raw_noise_std: float | None = None
+    raw_noise_std: Annotated[float | None, at_least(0)] = None
     """N(0, std^2) on raw density in training; None: 1 in NDC (the original code's forward-facing setting), else 0."""
-    pass_samples: int | None = None
+    pass_samples: Annotated[int | None, at_least(1)] = None
     """Samples per forward/backward pass (a larger batch is split, gradients summed); None: 2^18 CPU, 2^21 CUDA."""
 
 
@@ -74,9 +79,9 @@ class NerfSampler:
 class NerfOptim(Optim):
     """Adam with an exponential learning-rate decay over the run."""
 
-    lr_final: float = 5e-5
+    lr_final: Annotated[float, positive()] = 5e-5
     """Learning rate at the end of the run."""
-    decay_steps: int | None = None
+    decay_steps: Annotated[int | None, at_least(1)] = None
     """Steps of the decay; None: over the run's budget (steps or minutes)."""
 
 
@@ -86,7 +91,7 @@ class NerfConfig:
 
     data: SceneData = field(default_factory=SceneData)
     model: NerfModel = field(default_factory=NerfModel)
-    sampler: NerfSampler = field(default_factory=NerfSampler)
+    sampler: NerfSamplerConfig = field(default_factory=NerfSamplerConfig)
     optim: NerfOptim = field(default_factory=lambda: NerfOptim(lr=5e-4, betas=(0.9, 0.999), eps=1e-7))
     loop: Loop = field(default_factory=lambda: Loop(steps=200000, val_every=2500))
 
@@ -97,7 +102,7 @@ PRESETS: dict[str, dict] = {
     # A laptop-sized network and sampling budget, chosen on lego at 100x100 from side-by-side
     # 6-minute runs: at this resolution more, cheaper optimizer steps beat bigger batches and
     # more samples (see README "NeRF presets").
-    "cpu-small": {"model.depth": 4, "model.width": 128, "model.skip_layer": 2, "model.pos_freqs": 8,
+    "cpu-small": {"model.layers": 4, "model.width": 128, "model.skip_layer": 2, "model.pos_freqs": 8,
                   "model.precision": "bf16", "sampler.n_coarse": 16, "sampler.n_fine": 32, "sampler.rays": 512,
                   "optim.lr": 5e-3, "optim.lr_final": 2e-4},
 }
@@ -113,6 +118,14 @@ ABLATIONS: dict[str, dict] = {  # Table 2 of the paper
 }
 
 
+def upgrade_saved_layout(values: dict, scene_kind: str | None = None) -> dict:
+    """A saved NeRF config in today's layout: the trunk's layers were `model.depth`."""
+    model = values.get("model")
+    if isinstance(model, dict) and "depth" in model and "layers" not in model:
+        values = {**values, "model": {("layers" if k == "depth" else k): v for k, v in model.items()}}
+    return values
+
+
 class NerfTask(RadianceTask):
     def __init__(self, scene: Scene, config: NerfConfig, device: torch.device, comm: Comm | None = None):
         super().__init__(scene, device, normalize_dirs=False)
@@ -124,7 +137,7 @@ class NerfTask(RadianceTask):
         half = float(np.max(scene.aabb[1] - scene.aabb[0]) / 2.0)
         self.center = torch.tensor(center, dtype=torch.float32, device=device)
         self.inv_half = 1.0 / half
-        kwargs = dict(pos_freqs=model.pos_freqs, dir_freqs=model.dir_freqs, depth=model.depth, width=model.width,
+        kwargs = dict(pos_freqs=model.pos_freqs, dir_freqs=model.dir_freqs, depth=model.layers, width=model.width,
                       skip=() if model.skip_layer < 0 else (model.skip_layer,), use_viewdirs=model.use_viewdirs,
                       compute_dtype=torch.bfloat16 if model.precision == "bf16" else torch.float32)
         # the original code's regulariser for real forward-facing scenes
@@ -134,7 +147,7 @@ class NerfTask(RadianceTask):
         self.chunk = max(256, (1 << 18) // (sampler.n_coarse + sampler.n_fine))
         self.coarse = NeRFField(**kwargs).to(device)
         self.fine = NeRFField(**kwargs).to(device) if sampler.n_fine > 0 else None
-        self.sampler = PixelSampler(scene, "train", device="cpu", normalize=False) if scene.images else None
+        self.pixel_sampler = PixelSampler(scene, "train", device="cpu", normalize=False) if scene.images else None
         if self.ndc:
             first = int(scene.train_indices()[0])
             self.ndc_hw = (int(scene.cameras.height[first]), int(scene.cameras.width[first]))
@@ -230,8 +243,8 @@ class NerfTask(RadianceTask):
         return sampler.n_coarse + (sampler.n_coarse + sampler.n_fine if self.fine is not None else 0)
 
     def rays_per_pass(self) -> int:
-        budget = self.config.sampler.pass_samples or ((1 << 21) if self.device.type == "cuda" else (1 << 18))
-        return max(1, budget // self.samples_per_ray())
+        pass_samples = self.config.sampler.pass_samples or ((1 << 21) if self.device.type == "cuda" else (1 << 18))
+        return max(1, pass_samples // self.samples_per_ray())
 
     def targets(self, batch, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """(target colours, background colour per ray) of a training batch, by the scene's
@@ -252,7 +265,7 @@ class NerfTask(RadianceTask):
         passes; each pass's loss, weighted by its share of the rays, is backpropagated at once, so
         the summed gradient is the whole batch's while only one pass's activations are held."""
         rays = self.config.sampler.rays
-        batch = self.require_sampler().sample(rays, generator).to(self.device)
+        batch = self.require_pixel_sampler().sample(rays, generator).to(self.device)
         target, bg = self.targets(batch, generator)
         comm = self.comm
         if comm.distributed:  # every worker draws the global batch and keeps its share; its own stream for the rest

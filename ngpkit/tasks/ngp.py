@@ -2,7 +2,7 @@
 
 The scene is normalised into the unit cube (`ngpkit.data.normalize.unit_cube_normalization`:
 an object in [-1.5, 1.5]^3 becomes x / 3 + 0.5; scenes that state a larger extent get one occupancy cascade
-per power of two of it). Forward-facing scenes are bounded by the box of the training frusta, or with `sampler.ndc`
+per power of two of it). Forward-facing scenes are bounded by the box of the training frusta, or with `rays.ndc`
 marched in NeRF's NDC (`ngpkit.tasks.ngp_rays`; docs/design.md, "Scene kinds in Instant-NGP").
 Each step draws a batch of rays, lets the sampling strategy place their samples (the occupancy
 grid for objects, proposal networks for real captures: `ngpkit.tasks.ngp_sampling`), renders
@@ -13,6 +13,7 @@ loss. The ray count adapts each step toward a target number of samples.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -34,27 +35,35 @@ from ngpkit.render.gradient_scaling import near_camera_scale, scale_gradient
 from ngpkit.render.losses import distortion_loss
 from ngpkit.render.packed import render_packed
 from ngpkit.tasks.config import budget_decay
-from ngpkit.tasks.ngp_config import PRESETS, SAVED_RUN_DEFAULTS, NgpConfig, NgpModel, NgpOptim, NgpSampler
+from ngpkit.tasks.ngp_config import PRESETS, SAVED_RUN_DEFAULTS, NgpConfig, NgpModel, NgpOptim, NgpRays
 from ngpkit.tasks.ngp_rays import NdcRays, SceneFrameRays
 from ngpkit.tasks.ngp_sampling import SamplingContext, Shading
-from ngpkit.tasks.ngp_samplings import strategy_for
+from ngpkit.tasks.ngp_samplings import settled, strategy_for
+from ngpkit.tasks.ngp_saved import upgrade_saved_config as upgrade_saved_layout
 from ngpkit.tasks.protocol import RenderOutput, StepOutput
 from ngpkit.tasks.radiance import RadianceTask
 from ngpkit.volume import packed_weights
 
 # the method's module (ngpkit.tasks.registry) offers its configuration beside the task
-__all__ = ["PRESETS", "SAVED_RUN_DEFAULTS", "NgpConfig", "NgpModel", "NgpOptim", "NgpSampler", "NgpTask",
-           "n_cascades_for", "uses_ndc"]
+__all__ = ["PRESETS", "SAVED_RUN_DEFAULTS", "NgpConfig", "NgpModel", "NgpOptim", "NgpRays", "NgpTask",
+           "n_cascades_for", "settle_config", "upgrade_saved_layout", "uses_ndc"]
 
 
-NEAR_GRADIENT_DISTANCE = 1.0  # unbounded scenes' default sampler.near_gradient_distance (the subject cube's side)
+NEAR_GRADIENT_DISTANCE = 1.0  # unbounded scenes' default regularize.near_gradient_distance (the subject cube's side)
 
 
 def uses_ndc(scene: Scene, ndc: bool = False) -> bool:
-    """Whether Instant-NGP marches `scene` in NDC (`NgpSampler.ndc`, forward-facing scenes only)."""
+    """Whether Instant-NGP marches `scene` in NDC (`NgpRays.ndc`, forward-facing scenes only)."""
     if ndc and not scene.forward_facing:
-        raise NgpError(f"{scene.root}: sampler.ndc applies to forward-facing scenes only (this one is {scene.kind})")
+        raise NgpError(f"{scene.root}: rays.ndc applies to forward-facing scenes only (this one is {scene.kind})")
     return bool(ndc)
+
+
+def settle_config(config: NgpConfig, scene: Scene) -> NgpConfig:
+    """`config` with `sampler:auto` replaced by the strategy `scene`'s kind calls for (its
+    defaults), so that the run's config.json says how it was sampled and takes that strategy's
+    render-time settings."""
+    return dataclasses.replace(config, sampler=settled(config.sampler, scene))
 
 
 def n_cascades_for(scene: Scene, ndc: bool = False) -> int:
@@ -77,22 +86,23 @@ class NgpTask(RadianceTask):
 
     def __init__(self, scene: Scene, config: NgpConfig, device: torch.device, comm: Comm | None = None):
         super().__init__(scene, device, normalize_dirs=True)
-        self.config = config
+        self.config = config = settle_config(config, scene)  # `sampler:auto`: the strategy the scene's kind calls for
         self.comm = comm if comm is not None else Comm()  # data-parallel workers: each takes its share of the batch
-        model, sampler = config.model, config.sampler
-        self.target_samples = sampler.target_samples or (2**18 if device.type == "cuda" else 2**16)
+        model, rays, regularize = config.model, config.rays, config.regularize
+        self.target_samples = rays.target_samples or (2**18 if device.type == "cuda" else 2**16)
         # constant steps inside an object's box; steps growing with distance in real surroundings
-        self.distortion = sampler.distortion if sampler.distortion is not None else (
+        self.distortion = regularize.distortion if regularize.distortion is not None else (
             0.0 if scene.kind == "object" else 1e-3)
-        self.ndc = uses_ndc(scene, sampler.ndc)
-        self.near_gradient_distance = sampler.near_gradient_distance if sampler.near_gradient_distance is not None \
+        self.ndc = uses_ndc(scene, rays.ndc)
+        self.near_gradient_distance = regularize.near_gradient_distance \
+            if regularize.near_gradient_distance is not None \
             else (NEAR_GRADIENT_DISTANCE if scene.kind == "unbounded" else 0.0)
-        if self.near_gradient_distance < 0 or (self.ndc and sampler.near_gradient_distance):
-            raise NgpError(f"{scene.root}: sampler.near_gradient_distance must be >= 0 and applies to rays "
-                           "marched in the scene frame (not NDC)")
+        if self.ndc and regularize.near_gradient_distance:
+            raise NgpError(f"{scene.root}: regularize.near_gradient_distance applies to rays marched in the scene "
+                           "frame (not NDC)")
         if self.ndc:
             self.near_gradient_distance = 0.0  # NDC's t is not a distance from the camera
-        self.n_cascades = n_cascades = n_cascades_for(scene, sampler.ndc)
+        self.n_cascades = n_cascades = n_cascades_for(scene, rays.ndc)
         if model.contraction and scene.kind != "unbounded":
             raise NgpError(f"{scene.root}: model.contraction applies to unbounded scenes (this one is {scene.kind})")
         domain_scale, contracted = 2 ** (n_cascades - 1), model.contraction
@@ -108,18 +118,18 @@ class NgpTask(RadianceTask):
         refine = model.pose_refine if model.pose_refine is not None else False
         if refine and self.ndc:
             raise NgpError(f"{scene.root}: model.pose_refine corrects rays in the scene frame, not in NDC "
-                           "(set sampler.ndc=false)")
+                           "(set rays.ndc=false)")
         self.pose_refinement = PoseRefinement(scene.train_indices()).to(device) if refine else None
         self.field.set_precision(resolve_precision(model.precision, device))
         center, half = torch.tensor([0.5] * 3), torch.tensor([0.5] * 3) * 2 ** (n_cascades - 1)
         self.box = ((center - half).float(), (center + half).float())  # the outermost cascade
         self.rays = NdcRays(scene, self.box) if self.ndc else SceneFrameRays(self.box)
-        strategy = strategy_for(sampler, scene)
-        self.sampling = strategy(SamplingContext(scene, sampler, self.field, device, self.comm, n_cascades,
-                                                 contracted, self.ndc, self.box))
+        self.sampling = strategy_for(config.sampler)(SamplingContext(scene, config.sampler, self.field, device,
+                                                                     self.comm, n_cascades, contracted, self.ndc,
+                                                                     self.box))
         self.chunk = self.sampling.chunk
-        self.sampler = PixelSampler(scene, "train", device="cpu") if scene.images else None
-        self.n_rays = sampler.initial_rays or max(self.target_samples // 512, sampler.min_rays)
+        self.pixel_sampler = PixelSampler(scene, "train", device="cpu") if scene.images else None
+        self.n_rays = rays.initial_rays or max(self.target_samples // 512, rays.min_rays)
 
     # --- protocol -------------------------------------------------------------------------
     def param_groups(self) -> list[dict]:
@@ -246,15 +256,15 @@ class NgpTask(RadianceTask):
         """(target colours, background colour per ray) of a training batch: RGBA pixels over a
         random colour per ray when `random_background` (so the model learns alpha), else by the
         scene's background rule (ngpkit.data.background)."""
-        bg = training_colors(self.scene.background, len(batch), generator, self.config.sampler.random_background,
+        bg = training_colors(self.scene.background, len(batch), generator, self.config.rays.random_background,
                              self.device)
         return training_targets(batch.rgba.to(self.device), self.scene.background, bg), bg
 
     def train_step(self, step: int, generator: torch.Generator) -> StepOutput:
         # The named ranges mark the stages for `ngp bench ngp DATA --profile` (free without a profiler).
-        sampler = self.config.sampler
+        limits = self.config.rays
         with record_function("sample rays"):
-            batch = self.require_sampler().sample(self.n_rays, generator, jitter=self.config.sampler.pixel_jitter)
+            batch = self.require_pixel_sampler().sample(self.n_rays, generator, jitter=limits.pixel_jitter)
             jitter = torch.rand(len(batch), generator=generator)
             target, bg = self.targets(batch, generator)  # the same draws, in the same order, as at their use
         n_global = len(batch)
@@ -294,7 +304,7 @@ class NgpTask(RadianceTask):
         # Adapt the ray count toward the target sample count (the paper's batch-size rule), over all workers.
         total = self.comm.sum([n_samples], "summing sample counts")[0] if self.comm.distributed else n_samples
         per_ray = max(total / max(n_global, 1), 1.0)
-        self.n_rays = int(min(max(self.target_samples / per_ray, sampler.min_rays), sampler.max_rays))
+        self.n_rays = int(min(max(self.target_samples / per_ray, limits.min_rays), limits.max_rays))
         mse = float(mse_loss.detach())
         return StepOutput(loss=loss, log={"psnr": mse_to_psnr(max(mse, 1e-10)), "rays": n_global,
                                           "samples_per_ray": per_ray, "marched_per_ray": drawn.marched / max(len(rays), 1),

@@ -1,8 +1,12 @@
 """Instant-NGP's own sampling: march the cascaded occupancy grid (`ngpkit.samplers.occupancy`),
-updated from the field's densities every `sampler.grid_every` steps; optionally compacted to the
-samples that matter (`sampler.compact`), and rendered in rounds that retire opaque rays."""
+updated from the field's densities every `sampler.update_every` steps; optionally compacted to
+the samples that matter (`sampler.compact`), and rendered in rounds that retire opaque rays.
+Its settings: `GridSamplerConfig` (`sampler:grid` on the command line)."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Annotated, ClassVar
 
 import torch
 from torch.profiler import record_function
@@ -10,18 +14,70 @@ from torch.profiler import record_function
 from ngpkit.cameras import ray_aabb
 from ngpkit.distributed import RowShare
 from ngpkit.ops.packed_samples import PackedSamples
-from ngpkit.render.packed import SplitField, render_rounds, visible_samples_in_rounds
+from ngpkit.ops.raymarch import Marched
+from ngpkit.render.packed import SplitField
+from ngpkit.render.rounds import render_rounds, visible_samples_in_rounds
 from ngpkit.samplers.occupancy import OccupancyGrid
 from ngpkit.tasks.ngp_rays import MarchedRays
 from ngpkit.tasks.ngp_sampling import Drawn, Sampling, SamplingContext, Shading
 from ngpkit.tasks.protocol import RenderOutput
+from ngpkit.tasks.validation import at_least, between, fraction
+
+
+@dataclass
+class GridRenderConfig:
+    """Render-time settings of the occupancy grid (a trained run takes them: `ngp render RUN --set
+    sampler.render.alpha_threshold=...`)."""
+
+    alpha_threshold: Annotated[float | None, between(0, 1, open_high=True)] = None
+    """Drop samples whose alpha is below this before shading (0: only those behind an opaque
+    point, which changes no pixel by more than 1e-4). None: the threshold training compacted with
+    at its last step (the samples it was trained on; lego: +0.04 dB and 0.8x the frame time of
+    0), 0 without compaction (fern's surfaces are many faint samples: 1e-2 costs 7.5 dB there)."""
+    grid_threshold: Annotated[float | None, at_least(0)] = None
+    """March only the cells whose density x step exceeds this (the occupancy rule at another
+    threshold than `sampler.threshold`). None: 0.05 where training compacts (lego: -0.013 dB on 5
+    val views for 0.8x the frame time; 0.1: -0.028 dB, 0.75x), else `sampler.threshold`."""
+
+
+@dataclass
+class GridSamplerConfig:
+    """March the cascaded occupancy grid (Instant-NGP's own sampling)."""
+
+    strategy: ClassVar[str] = "grid"
+    compact: bool | None = None
+    """Two-pass training march: densities of every marched sample without gradients, then the
+    differentiable pass on the samples that matter only (alpha and transmittance thresholds).
+    None: on for object scenes (lego 3 min: +1 dB), off for real captures (fern 3 min: 21.0 dB
+    off, 19.5 on)."""
+    compact_round: Annotated[int, at_least(1)] = 16
+    """Training with compact marches in rounds of this many samples per ray and stops a ray once
+    it is opaque (on a trained lego grid 71 % of the one-pass march lies behind opaque points)."""
+    alpha_threshold: Annotated[float, between(0, 1, open_high=True)] = 1e-2
+    """Training: drop samples whose alpha is below this or below the mean alpha of the marched
+    samples, whichever is smaller (with compact), from the end of the grid's warm-up on (at
+    initialisation every alpha is about 2e-3: a fixed 1e-2 could drop every sample for good)."""
+    resolution: Annotated[int, at_least(1)] = 128
+    """Occupancy-grid cells per axis and cascade."""
+    update_every: Annotated[int, at_least(1)] = 16
+    """Update the occupancy grid every this many steps."""
+    warmup: Annotated[int, at_least(0)] = 256
+    """Steps during which every cell is updated."""
+    decay: Annotated[float, fraction()] = 0.95
+    """EMA decay of the cells' densities."""
+    threshold: Annotated[float, at_least(0)] = 0.01
+    """A cell is occupied if density x step > this."""
+    cone_angle: Annotated[float | None, at_least(0)] = None
+    """Step growth with distance; None: 0 for object scenes, 1/256 otherwise."""
+    max_samples_per_ray: Annotated[int, at_least(1)] = 1024
+    """Cap on samples per ray."""
+    render: GridRenderConfig = field(default_factory=GridRenderConfig)
 
 
 class GridSampling(Sampling):
     name = "grid"
+    config_cls = GridSamplerConfig
     description = "occupancy-grid marching"
-    verb = "marches the occupancy grid"
-    own_options = ("render_alpha_threshold", "render_grid_threshold", "compact")
     # Rays per rendering chunk: with render_rounds' 2^18 samples a round, each ray first marches
     # 4 samples (most rays of an object end within a few), not 32 of which most lie behind the
     # surface; memory stays bounded by the round.
@@ -35,9 +91,9 @@ class GridSampling(Sampling):
         self.cone_angle = config.cone_angle if config.cone_angle is not None else (
             0.0 if scene.kind == "object" or context.ndc else 1 / 256)
         self.grid = OccupancyGrid(torch.tensor([[0.0] * 3, [1.0] * 3]), n_cascades=context.n_cascades,
-                                  resolution=config.grid_resolution, decay=config.grid_decay,
-                                  threshold=config.grid_threshold, warmup_steps=config.grid_warmup,
-                                  update_interval=config.grid_every)
+                                  resolution=config.resolution, decay=config.decay,
+                                  threshold=config.threshold, warmup_steps=config.warmup,
+                                  update_interval=config.update_every)
         self.occupied = [1.0] * context.n_cascades  # occupied fraction per cascade, as of the last grid update
 
     # --- training -------------------------------------------------------------------------
@@ -47,7 +103,7 @@ class GridSampling(Sampling):
             samples, marched = self._march_visible(step, rays, jitter)
         else:
             with record_function("march"):
-                samples = self.march(rays.origins, rays.dirs, jitter, t_near=rays.t_near, t_far=rays.t_far)
+                samples = self.march(rays.origins, rays.dirs, jitter, t_near=rays.t_near, t_far=rays.t_far).samples
             marched = samples.n_samples
         return Drawn(samples, marched)
 
@@ -73,8 +129,8 @@ class GridSampling(Sampling):
         self.trained_alpha_threshold = float(state.get("alpha_threshold", self.context.config.alpha_threshold))
 
     def march(self, origins, dirs, jitter=None, max_samples_per_ray=None, t_near=None, t_far=None,
-              threshold=None) -> PackedSamples:
-        """The grid's samples of rays (`OccupancyGrid.march`), by default over the grid's box."""
+              threshold=None) -> Marched:
+        """The grid's march of rays (`OccupancyGrid.march`), by default over the grid's box."""
         if t_near is None:
             t_near, t_far, _ = ray_aabb(origins, dirs, *self.context.box)
         return self.grid.march(origins, dirs, t_near, t_far, cone_angle=self.cone_angle, jitter=jitter,
@@ -100,7 +156,7 @@ class GridSampling(Sampling):
                 return field.density(points.to(device)).float().cpu()
 
         def threshold(alpha: torch.Tensor) -> float:
-            if step < config.grid_warmup:
+            if step < config.warmup:
                 value = 0.0
             else:  # every worker gets here once per step (with no samples too): the sum is collective
                 total, count = float(alpha.double().sum()), float(alpha.numel())
@@ -119,19 +175,19 @@ class GridSampling(Sampling):
     # --- rendering ------------------------------------------------------------------------
     @property
     def render_alpha_threshold(self) -> float:
-        """The alpha below which inference drops samples (see NgpSampler.render_alpha_threshold)."""
-        chosen = self.context.config.render_alpha_threshold
+        """The alpha below which inference drops samples (`GridRenderConfig.alpha_threshold`)."""
+        chosen = self.context.config.render.alpha_threshold
         if chosen is not None:
             return chosen
         return self.trained_alpha_threshold if self.compact else 0.0
 
     @property
     def render_grid_threshold(self) -> float:
-        """The occupancy threshold inference marches with (see NgpSampler.render_grid_threshold)."""
+        """The occupancy threshold inference marches with (`GridRenderConfig.grid_threshold`)."""
         config = self.context.config
-        if config.render_grid_threshold is not None:
-            return config.render_grid_threshold
-        return 0.05 if self.compact else config.grid_threshold
+        if config.render.grid_threshold is not None:
+            return config.render.grid_threshold
+        return 0.05 if self.compact else config.threshold
 
     @torch.no_grad()
     def render(self, rays: MarchedRays, background: torch.Tensor, shading: Shading, **options) -> RenderOutput:
@@ -139,13 +195,12 @@ class GridSampling(Sampling):
         t_near, t_far = self._clip_to_occupied(rays)
         grid_threshold = self.render_grid_threshold
 
-        def march_fn(o, d, tn, tf, k):
-            return self.march(o, d, max_samples_per_ray=k, t_near=tn, t_far=tf, threshold=grid_threshold)
+        def march_fn(o, d, tn, tf, k, j):
+            return self.march(o, d, j, max_samples_per_ray=k, t_near=tn, t_far=tf, threshold=grid_threshold)
 
-        out = render_rounds(shading.field, march_fn, rays.origins, rays.dirs, t_near, t_far, background=background,
-                            max_samples_per_ray=self.context.config.max_samples_per_ray,
-                            alpha_threshold=self.render_alpha_threshold, view_dirs=rays.view_dirs,
-                            split_field=SplitField(shading.geometry, shading.color))
+        out = render_rounds(SplitField(shading.geometry, shading.color), march_fn, rays.origins, rays.dirs, t_near,
+                            t_far, background=background, max_samples_per_ray=self.context.config.max_samples_per_ray,
+                            alpha_threshold=self.render_alpha_threshold, view_dirs=rays.view_dirs)
         return RenderOutput(rgb=out.rgb, depth=out.depth, opacity=out.opacity)
 
     def _clip_to_occupied(self, rays: MarchedRays) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,5 +1,5 @@
 """Where Instant-NGP marches its rays (docs/design.md, "Scene kinds in Instant-NGP"): in the
-scene's own frame, or for forward-facing scenes with `sampler.ndc` in NeRF's NDC mapped onto the
+scene's own frame, or for forward-facing scenes with `rays.ndc` in NeRF's NDC mapped onto the
 unit cube. A ray frame maps method-frame rays to the rays the samplers march (`MarchedRays`) and
 back (points for `query`, depths for the renders), so that no sampler and no step of the task
 branches on NDC.

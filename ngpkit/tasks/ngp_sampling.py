@@ -3,15 +3,17 @@
 grid, proposal networks), its update rule, its losses and its render-time settings; `NgpTask`
 composes field + ray frame + strategy + renderer and never asks which strategy it holds.
 
-Adding one: a file with a `Sampling` subclass and a line in `ngpkit.tasks.ngp_samplings.SAMPLINGS`
-(`ngpkit.tasks.ngp_uniform` is the worked example); `sampler.strategy` then names it.
+Adding one: a file with the strategy's settings (a dataclass: the `sampler` config section when
+it is chosen) and its `Sampling` subclass, and a line in `ngpkit.tasks.ngp_samplings.SAMPLINGS`
+(`ngpkit.tasks.ngp_uniform` is the worked example); `sampler:NAME` on the command line (or
+`--set sampler=NAME`) then chooses it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import torch
 from torch import nn
@@ -20,18 +22,18 @@ from ngpkit.data.scene import Scene
 from ngpkit.distributed import Comm, RowShare
 from ngpkit.fields.ngp import NgpField
 from ngpkit.ops.packed_samples import PackedSamples
-from ngpkit.tasks.ngp_config import NgpSampler
 from ngpkit.tasks.ngp_rays import MarchedRays
 from ngpkit.tasks.protocol import RenderOutput
 
 
 @dataclass
 class SamplingContext:
-    """What a strategy is built from: the scene, its config section, the field whose samples it
-    places (densities for grid updates and compaction), and the workers it agrees with."""
+    """What a strategy is built from: the scene, its settings (its `config_cls`: the `sampler`
+    section), the field whose samples it places (densities for grid updates and compaction), and
+    the workers it agrees with."""
 
     scene: Scene
-    config: NgpSampler
+    config: Any
     field: NgpField
     device: torch.device
     comm: Comm
@@ -70,14 +72,12 @@ class Shading:
 
 
 class Sampling(nn.Module):
-    """The interface. `name`: the `sampler.strategy` value; `description` and `verb`: what it is and
-    does, for messages; `own_options`: `sampler.*` fields only this strategy reads (set on another,
-    they are an error); `chunk`: rays per rendering chunk."""
+    """The interface. `name`: how the config names it (`sampler:NAME`); `config_cls`: its settings;
+    `description`: what it is, for messages; `chunk`: rays per rendering chunk."""
 
     name: ClassVar[str]
+    config_cls: ClassVar[type]
     description: ClassVar[str]
-    verb: ClassVar[str]
-    own_options: ClassVar[tuple[str, ...]] = ()
     chunk: int = 1 << 16
 
     def __init__(self, context: SamplingContext):

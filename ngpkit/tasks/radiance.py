@@ -23,7 +23,7 @@ class RadianceTask:
     """Base for radiance-field tasks: subclasses implement `render_rays` and `query`."""
 
     chunk: int = 8192  # rays per rendering chunk: bounds memory for any image size
-    sampler: PixelSampler | None
+    pixel_sampler: PixelSampler | None  # draws the training pixels and their rays
 
     def __init__(self, scene: Scene, device: torch.device, normalize_dirs: bool = True):
         self.scene = scene  # in the method's frame
@@ -31,10 +31,10 @@ class RadianceTask:
         self.normalize_dirs = normalize_dirs
         self.normalization = scene.normalization  # dataset frame -> method frame
 
-    def require_sampler(self) -> PixelSampler:
-        if self.sampler is None:
+    def require_pixel_sampler(self) -> PixelSampler:
+        if self.pixel_sampler is None:
             raise NgpError(f"{self.scene.root}: this scene was opened without its images; training needs them")
-        return self.sampler
+        return self.pixel_sampler
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """The scene's region of interest in the method's frame."""

@@ -36,13 +36,21 @@ class Method:
     saved_run_defaults: dict[str, Any] = field(default_factory=dict)
     # frame.json as read back -> NgpError naming a missing or malformed field (ngpkit.tasks.frames)
     check_frame: Callable[[dict], None] = lambda frame: None
+    # (saved config tree, the kind of its scene or None) -> the tree in today's layout, for
+    # methods whose sections were reorganised (the module's `upgrade_saved_layout`)
+    upgrade_layout: Callable[[dict, str | None], dict] | None = None
+    # (config, data) -> the config with what the data decides settled, before the run saves it
+    settle: Callable[[Any, Any], Any] = lambda config, data: config
 
     def default_config(self) -> Any:
         return self.config_cls()
 
-    def upgrade_saved_config(self, values: dict) -> dict:
-        """A run's saved config with the fields it predates set as it was trained (`saved_run_defaults`)."""
+    def upgrade_saved_config(self, values: dict, scene_kind: str | None = None) -> dict:
+        """A run's saved config in today's layout (`upgrade_layout`) with the fields it predates
+        set as it was trained (`saved_run_defaults`); `scene_kind`: its scene's, where known."""
         values = copy.deepcopy(values)
+        if self.upgrade_layout is not None and isinstance(values, dict):
+            values = self.upgrade_layout(values, scene_kind)
         for dotted, value in self.saved_run_defaults.items():
             *sections, name = dotted.split(".")
             node = values
@@ -94,7 +102,8 @@ def _radiance(name: str, summary: str, module: str, config_cls: str, task_cls: s
 
         return Method(name, summary, "radiance", getattr(mod, config_cls), mod.PRESETS,
                       getattr(mod, "ABLATIONS", {}), load_radiance_scene, frame, build,
-                      getattr(mod, "SAVED_RUN_DEFAULTS", {}), check_radiance_frame)
+                      getattr(mod, "SAVED_RUN_DEFAULTS", {}), check_radiance_frame,
+                      getattr(mod, "upgrade_saved_layout", None), getattr(mod, "settle_config", lambda c, d: c))
 
     return factory
 
@@ -111,7 +120,7 @@ def _ngp_normalization(scene, config=None):
     from ngpkit.data.normalize import forward_facing_normalization, unit_cube_normalization
     from ngpkit.tasks.ngp import uses_ndc
 
-    ndc = uses_ndc(scene, False if config is None else config.sampler.ndc)
+    ndc = uses_ndc(scene, False if config is None else config.rays.ndc)
     return forward_facing_normalization(scene) if ndc else unit_cube_normalization(scene)
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
 import torch
@@ -34,6 +34,7 @@ from ngpkit.ops.mlp import resolve_precision
 from ngpkit.render.sphere_trace import sphere_trace
 from ngpkit.tasks.config import FitOptim, Loop, alias, budget_decay
 from ngpkit.tasks.protocol import StepOutput
+from ngpkit.tasks.validation import N_MIN_AT_MOST_N_MAX, SEED_LIMIT, Relation, at_least, between, fraction, positive
 
 
 @dataclass
@@ -42,7 +43,7 @@ class MeshData:
 
     path: str = ""
     """Triangle mesh file (OBJ, PLY, STL, OFF, GLB)."""
-    margin: float = 0.05
+    margin: Annotated[float, between(0, 0.5, open_high=True)] = 0.05
     """Space left on each side of the normalised cube."""
     sign: Literal["auto", "pseudonormal", "winding"] = "auto"
     """Ground-truth sign: pseudonormal, winding number, or auto (winding number near open edges)."""
@@ -52,35 +53,36 @@ class MeshData:
 class GridModel:
     """A hash grid and a bias-free ReLU MLP."""
 
-    n_levels: int = 16
+    n_levels: Annotated[int, between(1, 64)] = 16
     """Hash-grid levels L."""
-    n_features: int = 2
+    n_features: Annotated[int, between(1, 64)] = 2
     """Features per level F."""
-    log2_T: Annotated[int, alias("--log2-T")] = 19
+    log2_T: Annotated[int, alias("--log2-T"), between(1, 30)] = 19
     """Hash-table size per level, 2^T entries (14..24)."""
-    n_min: int = 16
+    n_min: Annotated[int, at_least(1)] = 16
     """Coarsest grid resolution."""
-    n_max: int = 2048
+    n_max: Annotated[int, at_least(1)] = 2048
     """Finest grid resolution."""
-    hidden: int = 64
+    hidden: Annotated[int, at_least(1)] = 64
     """Width of the hidden layers."""
-    n_hidden: int = 2
+    n_hidden: Annotated[int, at_least(0)] = 2
     """Hidden layers."""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """MLP matrix products; auto: bf16 where the CPU has AMX, else fp32."""
+    relations: ClassVar[tuple[Relation, ...]] = (N_MIN_AT_MOST_N_MAX,)
 
 
 @dataclass
-class SdfSampler:
+class SdfSamplerConfig:
     """Training points per step."""
 
-    batch: int = 1 << 16
+    batch: Annotated[int, at_least(1)] = 1 << 16
     """Points per step."""
-    uniform_fraction: float = 0.125
+    uniform_fraction: Annotated[float, fraction()] = 0.125
     """Share of points uniform in the cube; the rest lie near the surface."""
-    near_sigmas: tuple[float, ...] = (0.01, 0.001)
+    near_sigmas: Annotated[tuple[float, ...], positive(each=True, min_len=1)] = (0.01, 0.001)
     """Standard deviations of the near-surface perturbations (equal shares)."""
-    mape_eps: float = 0.01
+    mape_eps: Annotated[float, positive()] = 0.01
     """MAPE loss |pred - gt| / (|gt| + eps)."""
 
 
@@ -88,15 +90,15 @@ class SdfSampler:
 class SdfEval:
     """Validation points and the mesh written after the fit."""
 
-    points: int = 1 << 18
+    points: Annotated[int, at_least(1)] = 1 << 18
     """Points per validation set (uniform, near surface)."""
-    sigma: float = 0.01
+    sigma: Annotated[float, positive()] = 0.01
     """Spread of the near-surface validation points."""
-    seed: int = 12345
+    seed: Annotated[int, between(0, SEED_LIMIT - 1)] = 12345
     """Seed of the validation points."""
-    chunk: int = 1 << 18
+    chunk: Annotated[int, at_least(1)] = 1 << 18
     """Points per field evaluation."""
-    mesh_resolution: int = 256
+    mesh_resolution: Annotated[int, at_least(2, also=(0,), meaning="no mesh")] = 256
     """Marching-cubes grid of RUN/mesh.ply after the fit (0: none)."""
 
 
@@ -106,7 +108,7 @@ class SdfConfig:
 
     data: MeshData = field(default_factory=MeshData)
     model: GridModel = field(default_factory=GridModel)
-    sampler: SdfSampler = field(default_factory=SdfSampler)
+    sampler: SdfSamplerConfig = field(default_factory=SdfSamplerConfig)
     optim: FitOptim = field(default_factory=FitOptim)
     eval: SdfEval = field(default_factory=SdfEval)
     loop: Loop = field(default_factory=lambda: Loop(steps=10000, val_every=0, val_minutes=0.5, checkpoint_every=0))

@@ -1,4 +1,4 @@
-"""The values every config field accepts: one rule per field of every method's config tree.
+"""The values every config field accepts: the rules that config fields carry on their types.
 
 `coerce` (ngpkit.tasks.config) checks a value's type (an integer, a finite number, one of a
 Literal's choices); the rules here add what the type cannot say: ranges (`lr` > 0, `steps` >= 1,
@@ -6,9 +6,10 @@ Literal's choices); the rules here add what the type cannot say: ranges (`lr` > 
 whenever a config is built (`build_config`, `apply_overrides`, `from_dict`), so `--set lr=-1`,
 `--steps 0` or an edited config.json is a one-line error before any data is read.
 
-`RULES` is keyed by "Section.field" (the section's class name, for a field whose range differs
-between methods) or by the bare field name; every field of every registered method must have
-one (a test checks it, so a new field cannot be forgotten). Sizes that are valid but too large
+Each rule sits on its field's type, `Annotated[int, at_least(1)]` (a switch, a choice or a path
+needs none: its type decides), and a section's relations between its fields in its ClassVar
+`relations`. Every numeric field of every registered method must have one (a test checks it,
+so a new field cannot be forgotten). Sizes that are valid but too large
 for this machine (a 2^30-entry hash table) are `ngpkit.tasks.memory`'s business.
 """
 
@@ -16,9 +17,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any, Literal
 
 from ngpkit.errors import NgpError
 
@@ -113,138 +116,21 @@ def fraction(**kw) -> Rule:
     return Rule(low=0, high=1, **kw)
 
 
-RULES: dict[str, Rule] = {
-    # data
-    "path": ANY,  # existence is the reader's check, with the file named
-    "downscale": at_least(1),
-    "strict": ANY,
-    "scene_kind": ANY,
-    "background": ANY,
-    "train_views": at_least(1),
-    "cache_dir": ANY,
-    "in_memory": ANY,
-    "margin": between(0, 0.5, open_high=True),
-    "sign": ANY,
-    # loop
-    "steps": at_least(1),
-    "max_minutes": positive(),
-    "val_every": at_least(0),
-    "val_minutes": at_least(0),
-    "val_views": at_least(1),
-    "checkpoint_every": at_least(0),
-    "checkpoint_minutes": at_least(0),
-    "log_every": at_least(1),
-    "log_seconds": at_least(0),
-    "seed": between(0, SEED_LIMIT - 1),
-    "progress": ANY,
-    "tensorboard": ANY,
-    # optimizer and schedules
-    "lr": positive(),
-    "betas": between(0, 1, open_high=True, each=True, min_len=2),
-    "eps": positive(),
-    "weight_decay": at_least(0),
-    "NgpOptim.decay_start": at_least(0),
-    "FitOptim.decay_start": fraction(),
-    "decay_every": at_least(1),
-    "decay_factor": between(0, 1, open_low=True),
-    "decay_final": between(0, 1, open_low=True),
-    "budget_decay_start": fraction(),
-    "budget_decay_final": between(0, 1, open_low=True),
-    "lr_final": positive(),
-    "decay_steps": at_least(1),
-    # grids and MLPs
-    "encoding": ANY,
-    "n_levels": between(1, 64),
-    "n_features": between(1, 64),
-    "log2_T": between(1, 30),
-    "n_min": at_least(1),
-    "n_max": at_least(1),
-    "ImageModel.n_max": at_least(1, also=(0,), meaning="the image's larger side"),
-    "hidden": at_least(1),
-    "n_hidden": at_least(0),
-    "density_layers": at_least(0),
-    "color_layers": at_least(0),
-    "appearance_dim": between(0, 256),
-    "freq_bands": between(0, 32),
-    "precision": ANY,
-    "contraction": ANY,
-    "pose_refine": ANY,
-    "pose_lr": positive(),
-    "pose_rotation_l2": at_least(0),
-    "pose_translation_l2": at_least(0),
-    "pos_freqs": between(0, 32),
-    "dir_freqs": between(0, 32),
-    "depth": at_least(1),
-    "width": at_least(1),
-    "skip_layer": at_least(-1),
-    "use_viewdirs": ANY,
-    # samplers
-    "target_samples": at_least(1),
-    "initial_rays": at_least(1),
-    "min_rays": at_least(1),
-    "max_rays": at_least(1),
-    "random_background": ANY,
-    "pixel_jitter": ANY,
-    "compact": ANY,
-    "compact_round": at_least(1),
-    "ndc": ANY,
-    "strategy": ANY,  # one of ngpkit.tasks.ngp_samplings.SAMPLINGS, checked when the task is built
-    "proposal": ANY,
-    "proposal_samples": at_least(2, each=True, min_len=1),
-    "proposal_n_max": at_least(1, each=True, min_len=1),
-    "samples_per_ray": at_least(1),
-    "proposal_loss": at_least(0),
-    "proposal_anneal_steps": at_least(0),
-    "proposal_min_near": at_least(0),
-    "proposal_near_fraction": between(0, 1, open_high=True),
-    "render_proposal_stride": at_least(1),
-    "render_proposal_samples": at_least(2, each=True, min_len=1),
-    "render_samples_per_ray": at_least(1),
-    "alpha_threshold": between(0, 1, open_high=True),
-    "render_alpha_threshold": between(0, 1, open_high=True),
-    "distortion": at_least(0),
-    "near_gradient_distance": at_least(0),
-    "grid_resolution": at_least(1),
-    "grid_every": at_least(1),
-    "grid_warmup": at_least(0),
-    "grid_decay": fraction(),
-    "grid_threshold": at_least(0),
-    "render_grid_threshold": at_least(0),
-    "cone_angle": at_least(0),
-    "max_samples_per_ray": at_least(1),
-    "rays": at_least(1),
-    "n_coarse": at_least(1),
-    "n_fine": at_least(0),
-    "perturb": ANY,
-    "raw_noise_std": at_least(0),
-    "pass_samples": at_least(1),
-    "batch": at_least(1),
-    "uniform_fraction": fraction(),
-    "near_sigmas": positive(each=True, min_len=1),
-    "mape_eps": positive(),
-    # evaluation
-    "crop": fraction(each=True, min_len=3),
-    "crop_zoom": at_least(1),
-    "val_max_pixels": at_least(1),
-    "render_chunk": at_least(1),
-    # streamed (gigapixel) image fits
-    "stream": ANY,
-    "stream_pixels": at_least(1),
-    "tile": between(8, 4096),
-    "tiles_per_step": at_least(1),
-    "crop_max": at_least(1),
-    "val_crops": at_least(1),
-    "val_crop_size": at_least(1),
-    "points": at_least(1),
-    "sigma": positive(),
-    "chunk": at_least(1),
-    "mesh_resolution": at_least(2, also=(0,), meaning="no mesh"),
-}
-
-
 def rule_for(section: Any, name: str) -> Rule | None:
-    """The rule of field `name` of a config section: "Section.name", else "name"."""
-    return RULES.get(f"{type(section).__name__}.{name}", RULES.get(name))
+    """The rule of field `name` of a config section: the one on its annotated type; for a field
+    whose type alone decides (a switch, a choice, a path: bool, Literal, str, optionally None),
+    `ANY`; None for a number or list without one (a programming error: every range is stated)."""
+    hint = typing.get_type_hints(type(section), include_extras=True).get(name)
+    if typing.get_origin(hint) is Annotated:
+        on_type = [m for m in hint.__metadata__ if isinstance(m, Rule)]
+        if on_type:
+            return on_type[0]
+        hint = typing.get_args(hint)[0]
+    options = [a for a in typing.get_args(hint) if a is not type(None)] \
+        if typing.get_origin(hint) in (typing.Union, types.UnionType) else [hint]
+    if all(o in (bool, str) or typing.get_origin(o) is Literal for o in options):
+        return ANY
+    return None
 
 
 def check_field(section: Any, name: str, value: Any, where: str) -> None:
@@ -253,7 +139,7 @@ def check_field(section: Any, name: str, value: Any, where: str) -> None:
     rule = rule_for(section, name)
     if rule is None:
         raise NgpError(f"{where}: no validation rule for {type(section).__name__}.{name} "
-                       "(add one to ngpkit.tasks.validation.RULES)")
+                       "(state its range on its type: Annotated[int, at_least(1)])")
     if isinstance(value, float) and not math.isfinite(value):
         raise NgpError(f"{where}: expected a finite number, got {value!r}")
     rule.check(value, where)
@@ -261,21 +147,9 @@ def check_field(section: Any, name: str, value: Any, where: str) -> None:
 
 # Relations between the fields of one section: (fields it needs, holds(section), message).
 Relation = tuple[tuple[str, ...], Callable[[Any], bool], str]
-RELATIONS: tuple[Relation, ...] = (
-    (("n_min", "n_max"), lambda s: s.n_max == 0 or s.n_min <= s.n_max, "n_min ({n_min}) must not exceed n_max ({n_max})"),
-    (("min_rays", "max_rays"), lambda s: s.min_rays <= s.max_rays,
-     "min_rays ({min_rays}) must not exceed max_rays ({max_rays})"),
-    (("skip_layer", "depth"), lambda s: s.skip_layer < s.depth,
-     "skip_layer ({skip_layer}) must be below depth ({depth}), or -1 for none"),
-    (("proposal_samples", "proposal_n_max"), lambda s: len(s.proposal_samples) == len(s.proposal_n_max),
-     "proposal_samples {proposal_samples} and proposal_n_max {proposal_n_max} need one entry per proposal network"),
-    (("render_proposal_samples", "proposal_n_max"),
-     lambda s: s.render_proposal_samples is None or len(s.render_proposal_samples) == len(s.proposal_n_max),
-     "render_proposal_samples {render_proposal_samples} and proposal_n_max {proposal_n_max} need one entry per "
-     "proposal network"),
-    (("crop",), lambda s: s.crop[2] > 0 and s.crop[0] + s.crop[2] <= 1 and s.crop[1] + s.crop[2] <= 1,
-     "crop {crop}: the square (left, top, size) must have a size above 0 and lie inside the image"),
-)
+# the coarsest grid resolution at most the finest (0: a default chosen later), for the grid models
+N_MIN_AT_MOST_N_MAX: Relation = (("n_min", "n_max"), lambda s: s.n_max == 0 or s.n_min <= s.n_max,
+                                 "n_min ({n_min}) must not exceed n_max ({n_max})")
 
 
 def _join(where: str, path: str) -> str:
@@ -298,7 +172,7 @@ def _validate(section: Any, prefix: str, where: str) -> None:
         else:
             check_field(section, f.name, value, _join(where, path))
     names = {f.name for f in dataclasses.fields(section)}
-    for needs, holds, message in RELATIONS:
+    for needs, holds, message in getattr(section, "relations", ()):
         if set(needs) <= names and not holds(section):
             values = {n: getattr(section, n) for n in needs}
             raise NgpError(f"{_join(where, prefix + needs[0])}: {message.format(**values)}")

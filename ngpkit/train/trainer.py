@@ -1,13 +1,13 @@
 """The training loop (`Trainer`): steps until the step limit or the time budget, with validation,
 checkpoints, the viewer's pause and interruptions between steps.
 
-`max_minutes` is the wall clock of the whole run (README, "Time budgets"; `ngpkit.clock`):
+`max_minutes` is the wall clock of the whole run (docs/training.md; `ngpkit.clock`):
 training stops early enough for the final validation and save to fit (the last round's measured
 cost is reserved). Training time (`train_seconds`, the steps alone) and the run clock
 (`wall_seconds`) are both logged. Validation is the task's own `validate` unless a validator is
 given (radiance fields are scored by `ngpkit.evaluation`).
 
-What an interruption costs (README, "Reliability"): checkpoints are written every
+What an interruption costs (docs/reliability.md): checkpoints are written every
 `checkpoint_every` steps and every `checkpoint_minutes` of training, atomically, so a crash or
 `kill -9` loses at most that much training; signals are `ngpkit.train.signals`. On start and
 resume, temporaries of a killed save are removed and metrics.jsonl is cut back to the
