@@ -3,7 +3,7 @@
 Each module in `ngpkit.commands` adds its subcommands through `register(subparsers)` and sets
 `func` on its parser; user-facing errors (NgpError) print as one line and exit with status 2.
 
-What every command shares (README, "Reliability"): Ctrl-C and SIGTERM stop it where it is (its
+What every command shares (docs/reliability.md): Ctrl-C and SIGTERM stop it where it is (its
 outputs are written whole or not at all), remove its temporaries, print one line and exit 130
 (training stops at a step boundary and saves first: `ngpkit.train.signals`); a command that
 writes into a run directory holds the run's lock (`ngpkit.runlock`) from its start to its end.

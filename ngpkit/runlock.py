@@ -1,4 +1,4 @@
-"""One writer per run directory (README, "Reliability"): an exclusive lock on RUN/.lock.
+"""One writer per run directory (docs/reliability.md): an exclusive lock on RUN/.lock.
 
 The lock is an flock on RUN/.lock, which holds the owner's pid, host, command and start time
 while it is held. The kernel drops an flock when its process ends, however it ends, so a lock can

@@ -1,5 +1,5 @@
 """Temporaries: the hidden files and folders an output is written into before it is renamed into
-place (README, "Reliability").
+place (docs/reliability.md).
 
 Every temporary is named `.NAME.RANDOM.tmp` or `.NAME.RANDOM.tmp.EXT` beside its output NAME (EXT
 when a writer picks the format from the extension: `.tmp.mp4`, `.tmp.exr`), the one pattern

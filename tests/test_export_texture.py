@@ -10,12 +10,15 @@ import pytest
 import torch
 import trimesh
 from PIL import Image
-from test_export_radiance import RESOLUTION, AnalyticField, grid_spacing, rotated_frame
+from test_export_radiance import RESOLUTION, AnalyticField, _density_range, grid_spacing, rotated_frame
+from tiny_run import make_tiny_run
 
+from ngpkit.cli import main as ngp
 from ngpkit.data.synthetic import scene_sdf, texture
 from ngpkit.errors import NgpError
 from ngpkit.export.geometry import export_textured_mesh
 from ngpkit.export.texture import Z_UP_TO_Y_UP, dilate, rasterize_uv
+from ngpkit.runs import open_run
 
 FACES = 20_000
 SIZE = 1024
@@ -116,4 +119,39 @@ def test_bad_options_are_one_line_errors(field, tmp_path):
         export_textured_mesh(field, tmp_path / "mesh.ply", resolution=32, threshold=50.0, texture_size=64)
     with pytest.raises(NgpError, match="--texture-size must be in"):
         export_textured_mesh(field, tmp_path / "mesh.glb", resolution=32, threshold=50.0, texture_size=8)
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    return make_tiny_run(tmp_path_factory.mktemp("textured"), steps=40)
+
+
+def test_the_command_writes_a_decimated_textured_mesh(run_dir, tmp_path, capsys):
+    lo, hi = _density_range(open_run(run_dir).task)
+    level = str(lo + 0.3 * (hi - lo))
+    common = ["export", "mesh", str(run_dir), "--res", "24", "--threshold", level, "--min-piece", "0"]
+    assert ngp([*common, "--out", str(tmp_path / "m"), "--texture", "--format", "glb", "--texture-size", "64",
+                "--faces", "300"]) == 0
+    assert "a 64x64 texture" in capsys.readouterr().out
+    mesh = trimesh.load(tmp_path / "m.glb", force="mesh", process=False)
+    assert 0 < len(mesh.faces) <= 330 and mesh.visual.material.baseColorTexture.size == (64, 64)
+    assert ngp([*common, "--out", str(tmp_path / "plain.ply"), "--faces", "300"]) == 0
+    assert 0 < len(trimesh.load(tmp_path / "plain.ply", process=False).faces) <= 330
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--out", "m.glb"], "mesh output must be .ply or .obj (.glb with --texture)"),
+    (["--out", "m.ply", "--texture-size", "64"], "--texture-size sets the size of a baked texture: add --texture"),
+    (["--out", "m.ply", "--texture"], "a textured mesh is written as .glb or .obj"),
+    (["--out", "m.glb", "--texture", "--texture-size", "8"], "--texture-size must be in [16, 16384], got 8"),
+    (["--out", "m.ply", "--faces", "2"], "--faces must be at least 4, got 2"),
+    (["--out", "m.ply", "--format", "glb"], "--format names a textured mesh's file kind: add --texture"),
+    (["--out", "m.obj", "--texture", "--format", "glb"], "--format glb but --out"),
+])
+def test_bad_export_options_are_one_line_errors(run_dir, tmp_path, capsys, argv, message):
+    argv = [a if not a.startswith("m.") else str(tmp_path / a) for a in argv]
+    assert ngp(["export", "mesh", str(run_dir), *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ngp: error: ") and message in err and "Traceback" not in err, err
     assert not list(tmp_path.iterdir())

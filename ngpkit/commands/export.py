@@ -12,15 +12,25 @@ from ngpkit.memory import Need
 def register(subparsers) -> None:
     p = subparsers.add_parser("export", help="export a mesh or point cloud from a trained run")
     sub = p.add_subparsers(dest="export_kind", metavar="KIND", required=True)
-    m = sub.add_parser("mesh", help="marching-cubes mesh with vertex colours (PLY or OBJ)")
+    m = sub.add_parser("mesh", help="marching-cubes mesh with vertex colours (PLY or OBJ), or textured (GLB or OBJ)")
     m.add_argument("run", type=Path, help="run directory of a NeRF or Instant-NGP run")
     m.add_argument("--data", type=Path, help="another copy of the scene (default: the cameras kept in the run)")
-    m.add_argument("--out", type=Path, required=True, help="FILE.ply or FILE.obj (required), in the dataset's frame")
+    m.add_argument("--out", type=Path, required=True,
+                   help="FILE.ply or FILE.obj (required), in the dataset's frame; with --texture FILE.glb (+Y up) "
+                        "or FILE.obj (with FILE.mtl and FILE.png beside it)")
     m.add_argument("--res", type=int, default=256, help="marching-cubes grid points per axis (default 256)")
     m.add_argument("--threshold", type=float, default=10.0, help="density iso-level (default 10)")
     m.add_argument("--min-piece", type=float, default=0.01,
                    help="drop floaters: pieces with fewer faces than this fraction of the largest (default 0.01; "
                         "0 keeps all)")
+    m.add_argument("--faces", type=int, help="decimate the mesh to about this many faces (quadric error)")
+    m.add_argument("--texture", action="store_true",
+                   help="unwrap the mesh into a UV atlas and bake a texture from the field (the colour seen along "
+                        "each surface point's normal) instead of vertex colours")
+    m.add_argument("--texture-size", type=int, help="texture side in pixels with --texture (default 2048)")
+    m.add_argument("--format", choices=("glb", "obj"),
+                   help="with --texture: the file kind, given or implied by --out's suffix (an --out without "
+                        "one gets it)")
     add_device(m)
     m.set_defaults(func=run_mesh)
     c = sub.add_parser("pointcloud", help="coloured points from rendered depth of training views (PLY)")
@@ -33,6 +43,7 @@ def register(subparsers) -> None:
     c.set_defaults(func=run_pointcloud)
 
 
+DEFAULT_TEXTURE_SIZE = 2048
 GRID_VALUE_BYTES = 4  # a float32 density per grid point
 GRID_COPIES = 2  # the sampled grid and its negation, which marching cubes reads (inside = below the level)
 SURFACE_VERTEX_BYTES = 1000  # a vertex with its faces, normals, colours, trimesh's copies and pieces
@@ -55,8 +66,22 @@ def run_mesh(args: argparse.Namespace) -> int:
     from ngpkit.memory import available_bytes, check_needs, format_bytes
     from ngpkit.progress import phase
 
-    if args.out.suffix.lower() not in (".ply", ".obj"):
-        raise NgpError(f"{args.out}: mesh output must be .ply or .obj")
+    if args.format is not None and not args.texture:
+        raise NgpError("--format names a textured mesh's file kind: add --texture (a plain mesh's is --out's suffix)")
+    if args.texture:
+        from ngpkit.export.texture import check_output
+
+        if args.format is not None and not args.out.suffix:
+            args.out = args.out.with_suffix(f".{args.format}")
+        elif args.format is not None and args.out.suffix.lower() != f".{args.format}":
+            raise NgpError(f"--format {args.format} but --out {args.out} is a {args.out.suffix} file: give one of them")
+        check_output(args.out, args.texture_size or DEFAULT_TEXTURE_SIZE)
+    elif args.texture_size is not None:
+        raise NgpError("--texture-size sets the size of a baked texture: add --texture")
+    elif args.out.suffix.lower() not in (".ply", ".obj"):
+        raise NgpError(f"{args.out}: mesh output must be .ply or .obj (.glb with --texture)")
+    if args.faces is not None and args.faces < 4:
+        raise NgpError(f"--faces must be at least 4, got {args.faces}")
     if args.res < 2:
         raise NgpError(f"--res must be at least 2, got {args.res}")
     if not 0.0 <= args.min_piece <= 1.0:
@@ -66,8 +91,19 @@ def run_mesh(args: argparse.Namespace) -> int:
     task, _ = open_radiance_run(args.run, args.data, args.device, "export")
     free = "" if available is None else f", {format_bytes(available)} available"
     print(f"--res {args.res}: about {format_bytes(sum(n.bytes for n in needs))} of memory{free}")
-    with phase(f"extracting a {args.res}^3 marching-cubes mesh"):
-        path, dropped = export_mesh(task, args.out, args.res, args.threshold, args.min_piece)
+    extracting = f"extracting a {args.res}^3 marching-cubes mesh"
+    if args.texture:
+        from ngpkit.export.geometry import export_textured_mesh
+
+        size = args.texture_size or DEFAULT_TEXTURE_SIZE
+        with phase(f"{extracting}, unwrapping it and baking a {size}x{size} texture"):
+            files, dropped, faces = export_textured_mesh(task, args.out, args.res, args.threshold, args.min_piece,
+                                                         args.faces, size)
+        print(f"wrote {', '.join(map(str, files))}: {faces:,} faces, a {size}x{size} texture; {dropped} piece(s) "
+              f"smaller than {args.min_piece:g} of the largest dropped (--min-piece)")
+        return 0
+    with phase(extracting):
+        path, dropped = export_mesh(task, args.out, args.res, args.threshold, args.min_piece, args.faces)
     import trimesh
 
     from ngpkit.meshes.compare import mesh_report

@@ -1,6 +1,6 @@
 """Per-image masks: pixels to leave out of training and scoring (people, moving things).
 
-Where masks come from (README, "What a scene is"):
+Where masks come from (docs/scenes.md, "What a scene is"):
 - transforms.json (instant-ngp, Blender): a `mask_path` per frame, relative to the json; a frame
   without one keeps every pixel;
 - LLFF and COLMAP: a `masks/` folder beside `images/` holding a mask per image under the same

@@ -35,13 +35,17 @@ def _vertex_colors(field: RadianceQuery, vertices: np.ndarray, normals: np.ndarr
 
 
 def extract_radiance_mesh(field: RadianceQuery, resolution: int = 256, threshold: float = 10.0,
-                          min_piece: float = 0.0):
+                          min_piece: float = 0.0, faces: int | None = None):
     """A trimesh.Trimesh of {density > threshold} with vertex colours, in the dataset's frame, and
     the number of pieces dropped. min_piece: drop connected pieces with fewer than this fraction
-    of the largest piece's faces."""
+    of the largest piece's faces; faces: decimate to about this many faces (None: keep all)."""
     import trimesh
 
+    from ngpkit.export.texture import decimate
+
     mesh, dropped = radiance_surface(field, resolution, threshold, min_piece)
+    if faces is not None:
+        mesh = trimesh.Trimesh(*decimate(np.asarray(mesh.vertices), np.asarray(mesh.faces), faces), process=False)
     colors = _vertex_colors(field, np.asarray(mesh.vertices, np.float32), np.asarray(mesh.vertex_normals, np.float32))
     world = field.normalization.points_to_world(np.asarray(mesh.vertices, np.float64))
     return trimesh.Trimesh(world, np.asarray(mesh.faces), vertex_colors=colors, process=False), dropped
@@ -75,9 +79,9 @@ def radiance_surface(field: RadianceQuery, resolution: int = 256, threshold: flo
 
 
 def export_mesh(field: RadianceQuery, out: Path, resolution: int = 256, threshold: float = 10.0,
-                min_piece: float = 0.0) -> tuple[Path, int]:
+                min_piece: float = 0.0, faces: int | None = None) -> tuple[Path, int]:
     """Write the mesh (PLY / OBJ by suffix, atomically); returns the path and the pieces dropped."""
-    mesh, dropped = extract_radiance_mesh(field, resolution, threshold, min_piece)
+    mesh, dropped = extract_radiance_mesh(field, resolution, threshold, min_piece, faces)
     return write_mesh(out, mesh), dropped
 
 

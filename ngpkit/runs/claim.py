@@ -1,4 +1,4 @@
-"""Claiming a run directory for writing (README, "Reliability"): its lock first, so that a second
+"""Claiming a run directory for writing (docs/reliability.md): its lock first, so that a second
 writer stops before any work; a new run never lands on an existing one, unless asked to, and then
 the existing one is moved aside under a new name, never deleted."""
 

@@ -1,4 +1,4 @@
-"""Ctrl-C and SIGTERM during training (README, "Reliability"): they stop the loop at the next step
+"""Ctrl-C and SIGTERM during training (docs/reliability.md): they stop the loop at the next step
 boundary and it saves; a save is never interrupted (signals during it wait until it is written); a
 second signal does not abort, the third abandons the step in progress without saving; a
 validation, which changes no training state, is abandoned at once."""
