@@ -99,6 +99,20 @@ def test_the_cli_says_it_in_one_line(blender: Path, capsys) -> None:
     assert ngp(["data", "info", str(blender)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "frame 1: image '../outside/secret'" in err and OUTSIDE in err
+    assert ngp(["data", "info", str(blender), "--allow-outside-paths", "--json"]) == 0  # the option reads it
+    capsys.readouterr()
+
+
+def test_training_takes_the_option_as_a_data_field(blender: Path) -> None:
+    """`ngp train DATA --allow-outside-paths` (`data.allow_outside_paths`) reaches the reader."""
+    from ngpkit.tasks import build_config, get_method
+
+    edit_frame(blender / "transforms_train.json", 1, file_path="../outside/secret")
+    method = get_method("ngp")
+    with pytest.raises(DatasetError, match=OUTSIDE):
+        method.load_data(build_config(method, overrides={"data.path": str(blender)}))
+    config = build_config(method, overrides={"data.path": str(blender), "data.allow_outside_paths": True})
+    np.testing.assert_array_equal(method.load_data(config).images[1], pattern(6, 8, 4, 99))
 
 
 def test_inside_dataset_resolves_before_comparing(tmp_path: Path) -> None:

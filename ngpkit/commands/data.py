@@ -40,6 +40,8 @@ def register(subparsers) -> None:
     add_json(info)
     info.add_argument("--downscale", type=positive_int, default=1, help="integer image downscale factor (default 1)")
     info.add_argument("--strict", action="store_true", help="a missing image is an error instead of a skipped frame")
+    info.add_argument("--allow-outside-paths", action="store_true",
+                      help="read images, masks and depth maps the dataset's files name outside its folder")
     info.add_argument("--format", help="skip format detection: one of the registered formats "
                                        "(blender, instant-ngp, llff, colmap)")
     info.add_argument("--scene-kind", choices=SCENE_KINDS, help="override the detected scene kind")
@@ -170,7 +172,7 @@ def info_handler(args: argparse.Namespace) -> int:
 
     start = time.perf_counter()
     scene = load_scene(args.path, downscale=args.downscale, strict=args.strict, format=args.format,
-                       kind=args.scene_kind, background=args.background)
+                       kind=args.scene_kind, background=args.background, allow_outside_paths=args.allow_outside_paths)
     seconds = time.perf_counter() - start
     summary = describe(scene)
     summary["poses_report"] = pose_summary(scene.root)

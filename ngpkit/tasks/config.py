@@ -57,6 +57,9 @@ class SceneData:
     decoded are cached, in $NGP_CACHE_DIR or ~/.cache/ngpkit/images."""
     in_memory: Annotated[bool, alias("--in-memory")] = False
     """Decode every image into RAM whatever its size (no cache)."""
+    allow_outside_paths: Annotated[bool, alias("--allow-outside-paths")] = False
+    """Read images, masks and depth maps that the dataset's files name outside its folder (`..`,
+    absolute paths, links out); by default such a path is an error naming the frame and the path."""
 
 
 @dataclass

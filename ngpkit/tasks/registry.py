@@ -77,7 +77,8 @@ def load_radiance_scene(config) -> Any:
     with image_storage(d.cache_dir, d.in_memory):  # where the decoded images go (RAM or the cache)
         scene = load_scene(d.path, downscale=d.downscale, strict=d.strict,
                            kind=None if d.scene_kind == "auto" else d.scene_kind,
-                           background=None if d.background == "auto" else d.background)
+                           background=None if d.background == "auto" else d.background,
+                           allow_outside_paths=d.allow_outside_paths)
     return limit_train_views(scene, d.train_views)
 
 
