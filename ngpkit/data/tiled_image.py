@@ -172,13 +172,16 @@ def pil_decoded_bytes(path: Path) -> tuple[int, int, int]:
     """(width, height, bytes PIL and the copy to numpy need at the peak) from the header."""
     from PIL import Image
 
-    Image.MAX_IMAGE_PIXELS = None
+    limit = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None  # a gigapixel image is the point here; restored after, for every other reader
     try:
         with Image.open(path) as im:
             w, h = im.width, im.height
             per_px = {"1": 1, "L": 1, "P": 1, "LA": 2, "RGB": 3, "RGBA": 4, "I;16": 2, "I": 4, "F": 4}.get(im.mode, 4)
     except (OSError, ValueError, SyntaxError) as exc:
         raise DatasetError(f"{path}: unreadable image ({type(exc).__name__}: {exc})") from None
+    finally:
+        Image.MAX_IMAGE_PIXELS = limit
     return w, h, 2 * w * h * per_px
 
 

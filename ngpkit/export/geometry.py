@@ -29,6 +29,9 @@ def _vertex_colors(field: RadianceQuery, vertices: np.ndarray, normals: np.ndarr
         p = torch.as_tensor(vertices[i : i + chunk], dtype=torch.float32)
         d = -torch.as_tensor(normals[i : i + chunk], dtype=torch.float32)
         d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        # a vertex left without faces by decimation has no normal: look along -z there
+        d = torch.where(torch.isfinite(d).all(dim=-1, keepdim=True) & (d.norm(dim=-1, keepdim=True) > 0.5), d,
+                        torch.tensor([0.0, 0.0, -1.0]))
         colors.append(field.query(p, d)[1].clamp(0, 1).numpy())
     rgb = np.concatenate(colors) if colors else np.zeros((0, 3), np.float32)
     return np.concatenate([(rgb * 255 + 0.5).astype(np.uint8), np.full((len(rgb), 1), 255, np.uint8)], 1)
