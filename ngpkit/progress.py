@@ -132,24 +132,37 @@ def phase(what: str, total: int | None = None, count: Callable[[], int] | None =
 
 
 class _LineBar:
-    """bar()'s log-file form: "desc: i/n unit, M:SS" at most every `every` seconds, and at the end."""
+    """bar()'s log-file form: "desc: i/n unit, M:SS" at most every `every` seconds, and at the end.
+    Like a tqdm bar, its count `n` may also be set directly and then `refresh()`ed, with a postfix
+    (`set_postfix_str`) shown after the count."""
 
     def __init__(self, iterable: Iterable | None, total: int | None, desc: str, unit: str, every: float,
                  stream: TextIO):
         self.iterable, self.total, self.desc, self.unit = iterable, total, desc, unit
         self.every, self.stream = every, stream
         self.n, self.start, self.last = 0, time.perf_counter(), time.perf_counter()
+        self.postfix = ""
 
     def _line(self) -> None:
         of = f"/{self.total}" if self.total is not None else ""
-        write_line(f"{self.desc}: {self.n}{of} {self.unit}, {format_duration(time.perf_counter() - self.start)}",
-                   self.stream)
+        postfix = f" ({self.postfix})" if self.postfix else ""
+        write_line(f"{self.desc}: {self.n}{of} {self.unit}{postfix}, "
+                   f"{format_duration(time.perf_counter() - self.start)}", self.stream)
         self.last = time.perf_counter()
 
     def update(self, n: int = 1) -> None:
         self.n += n
+        self.refresh()
+
+    def refresh(self) -> None:
+        """A line when `every` seconds have passed since the last one."""
         if time.perf_counter() - self.last >= self.every:
             self._line()
+
+    def set_postfix_str(self, text: str, refresh: bool = True) -> None:
+        self.postfix = text
+        if refresh:
+            self.refresh()
 
     def __iter__(self):
         for item in self.iterable or ():

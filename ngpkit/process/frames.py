@@ -93,7 +93,7 @@ def extract_frames(
     fps: windows of 1/fps seconds; exactly one of them. max_side: the longest side of the frames
     written (smaller videos keep their size).
     """
-    from tqdm import tqdm
+    from ngpkit.progress import bar
 
     video = Path(video)
     if not video.is_file():
@@ -131,7 +131,7 @@ def extract_frames(
 
     index = -1
     try:
-        for index, raw in enumerate(tqdm(gen, desc="frames", unit="frame", total=total, disable=not progress)):
+        for index, raw in enumerate(bar(gen, desc="frames", unit="frame", total=total, enabled=progress)):
             rgb = np.frombuffer(raw, dtype=np.uint8)
             if rgb.size != w * h * 3:
                 raise DatasetError(f"{video}: frame {index} has {rgb.size} bytes, expected {w}x{h}x3")

@@ -132,11 +132,11 @@ def check_sizes(images: list[InputImage], single_camera: bool) -> None:
 
 def prepare_images(paths: list[Path], dest: Path, single_camera: bool = False, progress: bool = True) -> list[InputImage]:
     """Write every photo of `paths` upright into the folder `dest`; check names and sizes."""
-    from tqdm import tqdm
+    from ngpkit.progress import bar
 
     dest.mkdir(parents=True, exist_ok=True)
-    with tqdm(paths, desc="images", unit="img", disable=not progress) as bar:  # closed (its line ended) on errors too
-        images = [_write_one(p, dest) for p in bar]
+    with bar(paths, desc="images", unit="img", enabled=progress) as shown:  # closed (its line ended) on errors too
+        images = [_write_one(p, dest) for p in shown]
     seen: dict[str, Path] = {}
     for im in images:
         if im.name in seen:

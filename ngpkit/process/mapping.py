@@ -26,9 +26,10 @@ class Mapped:
 
 
 def _bar(total: int, desc: str, progress: bool):
-    from tqdm import tqdm
+    """A bar in a terminal, plain lines in a log (`ngpkit.progress.bar`)."""
+    from ngpkit.progress import bar
 
-    return tqdm(total=total, desc=desc, unit="img", disable=not progress, dynamic_ncols=True)
+    return bar(total=total, desc=desc, unit="img", enabled=progress)
 
 
 def _largest_first(manager) -> list:

@@ -73,9 +73,10 @@ def resolve_matcher(matcher: str, count: int, ordered: bool) -> str:
 
 
 def _bar(total: int, desc: str, unit: str, progress: bool):
-    from tqdm import tqdm
+    """A bar in a terminal, plain lines in a log (`ngpkit.progress.bar`)."""
+    from ngpkit.progress import bar
 
-    return tqdm(total=total, desc=desc, unit=unit, disable=not progress, dynamic_ncols=True)
+    return bar(total=total, desc=desc, unit=unit, enabled=progress)
 
 
 def _extract(
