@@ -21,12 +21,13 @@ from ngpkit.errors import DatasetError
 
 # Detection order: the first format whose detect() accepts the path reads it.
 READERS = (
+    "ngpkit.data.nerfstudio",  # before instant-ngp: both read transforms.json (nerfstudio's has camera_model)
     "ngpkit.data.instant_ngp",
     "ngpkit.data.blender",
     "ngpkit.data.llff",
     "ngpkit.data.colmap",
 )
-ALIASES = {"nerf_synthetic": "blender", "instant_ngp": "instant-ngp", "ngp": "instant-ngp", "nerf": "instant-ngp"}
+ALIASES = {"nerf_synthetic": "blender", "instant_ngp": "instant-ngp", "ngp": "instant-ngp", "nerf": "instant-ngp", "ns": "nerfstudio"}
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ held out as "test", the rest are "train". RGBA images composite over white when 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path, PurePosixPath
 
 import numpy as np
@@ -65,7 +66,7 @@ def has_ngp_keys(data: dict) -> bool:
     return isinstance(frames, list) and any(isinstance(f, dict) and any(k in f for k in NGP_MARKERS) for f in frames)
 
 
-def _camera(values: dict, source: Path, where: str) -> dict:
+def frame_camera(values: dict, source: Path, where: str) -> dict:
     """Intrinsics and distortion of one frame from its merged (global + frame) values."""
     num = {k: get_number(values, k, source, where, default=None) for k in NUMERIC_KEYS}
     fisheye = bool(values.get("is_fisheye", False))
@@ -124,7 +125,10 @@ def _view_name(rel: str) -> str:
     return "/".join(part for part in p.parts if part not in (".", "..", "/")) or rel
 
 
-def _views_of(data: dict, source: Path, split: str | None, name_prefix: str) -> list[ViewSpec]:
+def frame_views(data: dict, source: Path, split: str | None, name_prefix: str,
+                camera: Callable[[dict, Path, str], dict] = frame_camera) -> list[ViewSpec]:
+    """One ViewSpec per frame of a transforms json: its image, pose, mask and the intrinsics that
+    `camera` makes of its merged (global + frame) intrinsic keys."""
     base = {k: data[k] for k in INTRINSIC_KEYS if k in data}
     views = []
     for i, frame in enumerate(frames_of(data, source)):
@@ -141,7 +145,7 @@ def _views_of(data: dict, source: Path, split: str | None, name_prefix: str) -> 
                 c2w=frame_pose(frame, source, i),
                 split=split,
                 mask_path=frame_mask(frame, source, where),
-                **_camera(merged, source, where),
+                **camera(merged, source, where),
             )
         )
     return views
@@ -174,7 +178,7 @@ def load_instant_ngp(path: Path, downscale: int = 1, strict: bool = False, allow
         elif keys != scene_keys:
             raise DatasetError(f"{source}: scale/offset/aabb_scale {keys} differ from those of {first.name} {scene_keys}")
         white = white or bool(data.get("white_transparent", False))
-        views += _views_of(data, source, split, "" if split is None else f"{split}/")
+        views += frame_views(data, source, split, "" if split is None else f"{split}/")
     single = None in files
     if single:
         views.sort(key=lambda v: v.rel)
