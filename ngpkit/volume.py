@@ -21,9 +21,10 @@ from __future__ import annotations
 
 import torch
 
-from ngpkit.ops.composite import TRANSMITTANCE_CUTOFF, Composited, composite, exclusive_optical_depth, transmittance
+from ngpkit.ops.composite import TRANSMITTANCE_CUTOFF, composite, exclusive_optical_depth, transmittance
+from ngpkit.ops.render_output import RenderOutput
 
-__all__ = ["TRANSMITTANCE_CUTOFF", "TRANSMITTANCE_EPS", "Composited", "composite", "composite_dense",
+__all__ = ["TRANSMITTANCE_CUTOFF", "TRANSMITTANCE_EPS", "RenderOutput", "composite", "composite_dense",
            "composite_intervals", "dense_weights", "packed_weights", "render_weights", "sample_deltas",
            "transmittance"]
 
@@ -59,9 +60,9 @@ def composite_dense(
     dirs_norm: torch.Tensor | None = None,
     far_delta: float = 1e10,
     background: torch.Tensor | None = None,
-) -> dict[str, torch.Tensor]:
-    """Composite dense samples along each ray -> dict(rgb (R, 3), depth (R,), opacity (R,),
-    weights (R, S)).
+) -> RenderOutput:
+    """Composite dense samples along each ray -> rgb (R, 3), depth (R,), opacity (R,), weights
+    (R, S).
 
     ``dirs_norm`` (R,) is |d| when ray directions are not unit length (t, and so depth, is then
     in units of d). ``background`` ((3,) or (R, 3)) fills the remaining transmittance; None adds
@@ -75,12 +76,12 @@ def composite_dense(
     depth = torch.sum(weights * t, dim=-1)
     if background is not None:
         color = color + (1.0 - opacity)[:, None] * background.to(color)
-    return {"rgb": color, "depth": depth, "opacity": opacity, "weights": weights}
+    return RenderOutput(rgb=color, depth=depth, opacity=opacity, weights=weights)
 
 
 def composite_intervals(sigma: torch.Tensor, rgb: torch.Tensor, t_mids: torch.Tensor, deltas: torch.Tensor, *,
                         background: torch.Tensor | None = None,
-                        transmittance_threshold: float = TRANSMITTANCE_CUTOFF) -> dict[str, torch.Tensor]:
+                        transmittance_threshold: float = TRANSMITTANCE_CUTOFF) -> RenderOutput:
     """The quadrature of `ngpkit.render.packed` (T_i = exp(-sum_{j<i} sigma_j delta_j), alpha_i =
     1 - exp(-sigma_i delta_i), samples at T_i < `transmittance_threshold` dropped) over intervals
     that come a fixed K per ray, as (R, K) tensors: a proposal sampler's, with no packing to walk.
@@ -93,7 +94,7 @@ def composite_intervals(sigma: torch.Tensor, rgb: torch.Tensor, t_mids: torch.Te
     opacity = weights.sum(dim=-1)
     if background is not None:
         color = color + (1.0 - opacity)[:, None] * background.to(color)
-    return {"rgb": color, "depth": (weights * t_mids).sum(dim=-1), "opacity": opacity}
+    return RenderOutput(rgb=color, depth=(weights * t_mids).sum(dim=-1), opacity=opacity)
 
 
 def dense_weights(sigma: torch.Tensor, deltas: torch.Tensor, transmittance_threshold: float = 0.0) -> torch.Tensor:

@@ -92,9 +92,9 @@ def test_native_matches_reference(dtype, tol, threshold):
             sig = sigmas.clone().requires_grad_()
             col = rgbs.clone().requires_grad_()
             out = composite(sig, col, deltas, t_mids, ray_indices, n_rays, transmittance_threshold=threshold)
-            loss = sum((o * u.to(dtype)).sum() for o, u in zip(out, up))
+            loss = sum((o * u.to(dtype)).sum() for o, u in zip(_fields(out), up))
             loss.backward()
-            results[name] = [o.detach() for o in out] + [sig.grad, col.grad]
+            results[name] = [o.detach() for o in _fields(out)] + [sig.grad, col.grad]
         finally:
             set_backend("auto")
     names = ["rgb", "opacity", "depth", "weights", "d_sigma", "d_rgb"]
@@ -132,7 +132,7 @@ def test_gradcheck(backend, threshold):
     t_mids = torch.rand(s, generator=g, dtype=torch.float64) * 4
 
     def fn(sig, col):
-        return tuple(composite(sig, col, deltas, t_mids, ray_indices, 4, transmittance_threshold=threshold))
+        return _fields(composite(sig, col, deltas, t_mids, ray_indices, 4, transmittance_threshold=threshold))
 
     assert torch.autograd.gradcheck(fn, (sigmas, rgbs), eps=1e-6, atol=1e-8)
 
@@ -146,7 +146,7 @@ def test_reference_gradcheck_float64_direct():
     deltas = torch.rand(5, generator=g, dtype=torch.float64)
     t_mids = torch.rand(5, generator=g, dtype=torch.float64)
     assert torch.autograd.gradcheck(
-        lambda a, b: tuple(composite_torch(a, b, deltas, t_mids, ray_indices, 3, 0.0)), (sigmas, rgbs)
+        lambda a, b: _fields(composite_torch(a, b, deltas, t_mids, ray_indices, 3, 0.0)), (sigmas, rgbs)
     )
 
 
@@ -161,3 +161,8 @@ def test_packed_info_and_validation():
         composite(x, torch.ones(6, 3), x, x, ray_indices, 3)
     with pytest.raises(NgpError, match="rgbs"):
         composite(x, torch.ones(6, 4), x, x, ray_indices, 6)
+
+
+def _fields(out):
+    """The four tensors of a composite, for gradcheck."""
+    return out.rgb, out.opacity, out.depth, out.weights

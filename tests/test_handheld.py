@@ -19,8 +19,8 @@ from ngpkit.data.synthetic import generate
 from ngpkit.errors import NgpError
 from ngpkit.runio import load_checkpoint
 from ngpkit.tasks.ngp_rays import MarchedRays
-from ngpkit.tasks.protocol import RenderOutput
 from ngpkit.tasks.radiance import RadianceTask
+from ngpkit.volume import RenderOutput
 
 TINY = {"n_levels": 4, "log2_T": 12, "model.n_max": 64, "target_samples": 1 << 11, "val_views": 1}
 

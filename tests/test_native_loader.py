@@ -67,8 +67,8 @@ def test_failed_build_warns_once_and_falls_back(broken_sources):
         auto = composite(*inputs, n_rays=2)
     backend.set_backend("torch")
     reference = composite(*inputs, n_rays=2)
-    for a, b in zip(auto, reference):
-        torch.testing.assert_close(a, b)
+    for name in ("rgb", "opacity", "depth", "weights"):
+        torch.testing.assert_close(getattr(auto, name), getattr(reference, name))
     backend.set_backend("native")
     with pytest.raises(NgpError, match="'composite' extension failed to build"):
         backend.use_native("composite", inputs[0])

@@ -113,7 +113,7 @@ def test_a_checkpoint_of_another_size_or_method_is_one_line(run: Path, capsys) -
     narrower = build_config(get_method("nerf"), overrides={**TINY_NERF, "model.width": 16, "data.path": config["data"]["path"]})
     method = get_method("nerf")
     scene = method.load_data(narrower)
-    narrow = method.build(narrower, scene, method.frame(narrower, scene), torch.device("cpu"))
+    narrow = method.build(narrower, scene, method.data_record(narrower, scene), torch.device("cpu"))
     save_checkpoint(run / CHECKPOINT, {**state, "task": narrow.state_dict()})
     for argv in (["render", str(run), "--views", "0"], ["eval", str(run), "--no-lpips"]):
         line = one_line_error(argv, capsys)

@@ -18,8 +18,8 @@ def test_constant_density_opacity():
     rgb = torch.full((1, n, 3), 0.25, dtype=f64)
     out = composite_dense(sigma, rgb, t, far_delta=dt)
     length = n * dt
-    torch.testing.assert_close(out["opacity"], torch.tensor([1 - math.exp(-sigma0 * length)], dtype=f64), rtol=1e-8, atol=0)
-    torch.testing.assert_close(out["rgb"], 0.25 * out["opacity"][:, None].expand(1, 3))
+    torch.testing.assert_close(out.opacity, torch.tensor([1 - math.exp(-sigma0 * length)], dtype=f64), rtol=1e-8, atol=0)
+    torch.testing.assert_close(out.rgb, 0.25 * out.opacity[:, None].expand(1, 3))
     # T_i = exp(-sum_{j<i} sigma_j delta_j) (docs/design.md, "NeRF")
     _, trans, _ = render_weights(sigma, t, far_delta=dt)
     torch.testing.assert_close(trans[0], torch.exp(-sigma0 * dt * torch.arange(n, dtype=f64)), rtol=1e-8, atol=0)
@@ -32,10 +32,10 @@ def test_single_opaque_sample_gives_its_colour():
     rgb = torch.rand(1, 8, 3, dtype=f64, generator=torch.Generator().manual_seed(0))
     for white in (False, True):
         out = composite_dense(sigma, rgb, t, background=torch.ones(3) if white else None)
-        torch.testing.assert_close(out["rgb"], rgb[:, 3], rtol=0, atol=1e-8)
-        torch.testing.assert_close(out["depth"], t[:, 3], rtol=0, atol=1e-8)
-        torch.testing.assert_close(out["opacity"], torch.ones(1, dtype=f64), rtol=0, atol=1e-8)
-        assert float(out["weights"][0, 4:].abs().max()) < 1e-8
+        torch.testing.assert_close(out.rgb, rgb[:, 3], rtol=0, atol=1e-8)
+        torch.testing.assert_close(out.depth, t[:, 3], rtol=0, atol=1e-8)
+        torch.testing.assert_close(out.opacity, torch.ones(1, dtype=f64), rtol=0, atol=1e-8)
+        assert float(out.weights[0, 4:].abs().max()) < 1e-8
 
 
 def test_background():
@@ -45,11 +45,11 @@ def test_background():
     rgb = torch.zeros(2, 5, 3, dtype=f64)
     rgb[1, 2] = torch.tensor([1.0, 0.0, 0.0])
     out = composite_dense(sigma, rgb, t, background=torch.ones(3))
-    torch.testing.assert_close(out["rgb"], torch.tensor([[1.0, 1.0, 1.0], [1.0, 0.5, 0.5]], dtype=f64))
+    torch.testing.assert_close(out.rgb, torch.tensor([[1.0, 1.0, 1.0], [1.0, 0.5, 0.5]], dtype=f64))
     black = composite_dense(sigma, rgb, t)
-    torch.testing.assert_close(black["rgb"], torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]], dtype=f64))
+    torch.testing.assert_close(black.rgb, torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]], dtype=f64))
     green = composite_dense(sigma, rgb, t, background=torch.tensor([0.0, 1.0, 0.0]))
-    torch.testing.assert_close(green["rgb"], torch.tensor([[0.0, 1.0, 0.0], [0.5, 0.5, 0.0]], dtype=f64))
+    torch.testing.assert_close(green.rgb, torch.tensor([[0.0, 1.0, 0.0], [0.5, 0.5, 0.0]], dtype=f64))
 
 
 def test_weights_are_a_sub_probability():
@@ -57,9 +57,9 @@ def test_weights_are_a_sub_probability():
     t = torch.sort(torch.rand(100, 32, generator=g, dtype=f64) * 4 + 2, dim=-1).values
     sigma = torch.rand(100, 32, generator=g, dtype=f64) * 5
     out = composite_dense(sigma, torch.rand(100, 32, 3, generator=g, dtype=f64), t, far_delta=0.01)
-    w = out["weights"]
+    w = out.weights
     assert (w >= 0).all() and (w.sum(-1) <= 1 + 1e-9).all()
-    torch.testing.assert_close(out["opacity"], w.sum(-1))
+    torch.testing.assert_close(out.opacity, w.sum(-1))
 
 
 def test_depth_of_a_step_density():
@@ -72,7 +72,7 @@ def test_depth_of_a_step_density():
     expected = t0 + dt * (1 - a) / a  # ~ t0 + 1/sigma0 - dt/2
     # the far-delta sample absorbs the tail (1-a)^1700 ~ e^-34 at t = 19.99; the 1e-10 added to
     # each (1 - alpha) shifts T_i by a relative i * 1e-10, i.e. the depth by ~1e-7
-    torch.testing.assert_close(out["depth"], torch.tensor([expected], dtype=f64), rtol=0, atol=1e-6)
+    torch.testing.assert_close(out.depth, torch.tensor([expected], dtype=f64), rtol=0, atol=1e-6)
     assert abs(expected - (t0 + 1 / sigma0 - dt / 2)) < 1e-4
 
 
@@ -85,7 +85,7 @@ def test_direction_norm_scales_the_intervals():
     a = composite_dense(sigma, rgb, t, dirs_norm=k, far_delta=0.1)
     b = composite_dense(sigma * k[:, None], rgb, t, far_delta=0.1)
     for key in ("rgb", "opacity", "weights", "depth"):
-        torch.testing.assert_close(a[key], b[key])
+        torch.testing.assert_close(getattr(a, key), getattr(b, key))
 
 
 def test_gradients():
@@ -96,7 +96,7 @@ def test_gradients():
 
     def f(s, c):
         out = composite_dense(s, c, t, far_delta=0.2, background=torch.ones(3))
-        return out["rgb"], out["depth"]
+        return out.rgb, out.depth
 
     assert torch.autograd.gradcheck(f, (sigma, rgb))
 
@@ -122,9 +122,9 @@ def test_composite_intervals_matches_the_packed_compositor():
     dense = composite_intervals(sigma, rgb, t_mids, deltas, background=background)
     rays = torch.arange(n_rays).repeat_interleave(k)
     packed = composite(sigma.reshape(-1), rgb.reshape(-1, 3), deltas.reshape(-1), t_mids.reshape(-1), rays, n_rays)
-    torch.testing.assert_close(dense["opacity"], packed.opacity, rtol=1e-10, atol=1e-12)
-    torch.testing.assert_close(dense["depth"], packed.depth, rtol=1e-10, atol=1e-12)
-    torch.testing.assert_close(dense["rgb"], packed.rgb + (1 - packed.opacity)[:, None] * background,
+    torch.testing.assert_close(dense.opacity, packed.opacity, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(dense.depth, packed.depth, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(dense.rgb, packed.rgb + (1 - packed.opacity)[:, None] * background,
                                rtol=1e-10, atol=1e-12)
     with pytest.raises(ValueError, match="composite_intervals"):
         composite_intervals(sigma, rgb[:, :-1], t_mids, deltas)

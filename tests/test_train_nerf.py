@@ -218,7 +218,7 @@ def test_every_ablation_builds_and_runs(ablations, scene_dir, tmp_path):
     if "no-hierarchical" in ablations:
         config.sampler.n_coarse = 32  # keep the test fast; the switch itself sets 256 (checked above)
     scene = method.load_data(config)
-    task = method.build(config, scene, method.frame(config, scene), torch.device("cpu"))
+    task = method.build(config, scene, method.data_record(config, scene), torch.device("cpu"))
     assert task.coarse.pos_encoding.n_freqs == config.model.pos_freqs
     assert task.coarse.use_viewdirs == config.model.use_viewdirs
     assert (task.fine is None) == (config.sampler.n_fine == 0)
@@ -364,7 +364,7 @@ def test_ndc_scene_trains_and_eval_reuses_the_stored_normalisation(tmp_path):
     run = tmp_path / "run"
     assert ngp(["train", str(data), "--method", "nerf", *TINY_SET, "--set=lr=0.005", "--set=lr_final=0.0005", "--steps", "250",
                 "--val-every", "0", "--out", str(run), "--no-progress"]) == 0
-    stored = Normalization.from_dict(read_run(run).frame["normalization"])
+    stored = Normalization.from_dict(read_run(run).data_record["normalization"])
     assert stored != Normalization()  # recentred and rescaled for NDC
     # a copy of the scene whose bounds differ: recomputing the normalisation would move the frame
     copy = tmp_path / "copy"
@@ -374,7 +374,7 @@ def test_ndc_scene_trains_and_eval_reuses_the_stored_normalisation(tmp_path):
     np.save(copy / "poses_bounds.npy", rows)
     method = get_method("nerf")
     copy_config = build_config(method, overrides={"data.path": str(copy)})
-    recomputed = method.frame(copy_config, method.load_data(copy_config))["normalization"]
+    recomputed = method.data_record(copy_config, method.load_data(copy_config))["normalization"]
     assert recomputed["scale"] != pytest.approx(stored.scale)
     a, b = run / "eval_test" / "metrics.json", tmp_path / "eval_copy" / "metrics.json"
     assert ngp(["eval", str(run), "--split", "test", "--no-lpips"]) == 0

@@ -34,7 +34,7 @@ def build_task(method_name: str, data: Path, comm=None, **overrides):
     config = build_config(method, overrides={"data.path": str(data), **overrides})
     loaded = method.load_data(config)
     torch.manual_seed(0)
-    return method.build(config, loaded, method.frame(config, loaded), torch.device("cpu"), comm), config
+    return method.build(config, loaded, method.data_record(config, loaded), torch.device("cpu"), comm), config
 
 
 def validator(task, count: int | None = None):

@@ -21,26 +21,16 @@ for i > k. The reference gets the same numbers from autograd through a segmented
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import torch
 from torch.autograd.function import once_differentiable
 
 from ngpkit.errors import NgpError
 from ngpkit.ops.backend import use_native
+from ngpkit.ops.render_output import RenderOutput
 
 # A sample whose transmittance has fallen below this adds nothing (Instant-NGP's early ray termination):
 # no pixel changes by more than this much of its colour.
 TRANSMITTANCE_CUTOFF = 1e-4
-
-
-class Composited(NamedTuple):
-    """Per-ray outputs of compositing; `weights` is per sample (for losses such as distortion)."""
-
-    rgb: torch.Tensor  # (R, 3)
-    opacity: torch.Tensor  # (R,)
-    depth: torch.Tensor  # (R,)
-    weights: torch.Tensor  # (S,)
 
 
 def packed_info_from_indices(ray_indices: torch.Tensor, n_rays: int) -> torch.Tensor:
@@ -95,15 +85,14 @@ def composite_torch(
     ray_indices: torch.Tensor,
     n_rays: int,
     transmittance_threshold: float = TRANSMITTANCE_CUTOFF,
-) -> Composited:
+) -> RenderOutput:
     """Pure-PyTorch reference: exclusive optical depth per ray = global cumsum minus the ray's start value."""
     deltas, t_mids = deltas.detach(), t_mids.detach()
     x = sigmas * deltas
     if x.numel() == 0:
         zero = sigmas.sum() * 0  # keeps the graph connected for empty batches
-        return Composited(
-            rgbs.new_zeros(n_rays, 3) + zero, sigmas.new_zeros(n_rays) + zero, sigmas.new_zeros(n_rays) + zero, x
-        )
+        return RenderOutput(rgb=rgbs.new_zeros(n_rays, 3) + zero, depth=sigmas.new_zeros(n_rays) + zero,
+                            opacity=sigmas.new_zeros(n_rays) + zero, weights=x)
     trans = torch.exp(-exclusive_optical_depth(x, ray_indices, packed_info_from_indices(ray_indices, n_rays)))
     alpha = -torch.expm1(-x)
     keep = (trans >= transmittance_threshold).to(x.dtype).detach()
@@ -111,7 +100,7 @@ def composite_torch(
     rgb = rgbs.new_zeros(n_rays, 3).index_add(0, ray_indices, w[:, None] * rgbs)
     opacity = x.new_zeros(n_rays).index_add(0, ray_indices, w)
     depth = x.new_zeros(n_rays).index_add(0, ray_indices, w * t_mids)
-    return Composited(rgb, opacity, depth, w)
+    return RenderOutput(rgb=rgb, depth=depth, opacity=opacity, weights=w)
 
 
 class _CompositeNative(torch.autograd.Function):
@@ -152,7 +141,7 @@ def composite(
     *,
     packed_info: torch.Tensor | None = None,
     transmittance_threshold: float = TRANSMITTANCE_CUTOFF,
-) -> Composited:
+) -> RenderOutput:
     """Composite packed samples into per-ray colour, opacity and depth (see the module docstring).
 
     `packed_info` may be passed when the sampler already has it (it must match `ray_indices`);
@@ -177,4 +166,5 @@ def composite(
         packed_info.contiguous(),
         transmittance_threshold,
     )
-    return Composited(*out)
+    rgb, opacity, depth, w = out
+    return RenderOutput(rgb=rgb, depth=depth, opacity=opacity, weights=w)

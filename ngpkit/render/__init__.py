@@ -7,7 +7,7 @@ rounds (`RoundMarch`) that drives a marcher for training's visible samples and f
 packed samples) is `ngpkit.volume`, which samplers share.
 """
 
-from ngpkit.render.packed import Rendered, render_packed, sample_points
+from ngpkit.render.packed import render_packed, sample_points
 from ngpkit.render.rounds import RoundMarch, render_rounds
 
-__all__ = ["Rendered", "RoundMarch", "render_packed", "render_rounds", "sample_points"]
+__all__ = ["RoundMarch", "render_packed", "render_rounds", "sample_points"]

@@ -18,7 +18,7 @@ import torch
 
 from ngpkit.errors import NgpError
 from ngpkit.ops.packed_samples import PackedSamples
-from ngpkit.volume import TRANSMITTANCE_CUTOFF, composite, transmittance
+from ngpkit.volume import TRANSMITTANCE_CUTOFF, RenderOutput, composite, transmittance
 
 FieldFn = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 DensityFn = Callable[[torch.Tensor], torch.Tensor]  # points [S,3] -> sigma [S]
@@ -38,18 +38,6 @@ class SplitField:
         the colour evaluates it again (twice the work on the coloured samples: simple fields)."""
         return SplitField(geometry=lambda points: (field_fn(points, points)[0], points),
                           color=lambda points, dirs: field_fn(points, dirs)[1])
-
-
-@dataclass
-class Rendered:
-    """Per-ray render outputs; `weights` is per sample for render_packed and empty for round-based rendering."""
-
-    rgb: torch.Tensor  # (R, 3), background included
-    opacity: torch.Tensor  # (R,)
-    depth: torch.Tensor  # (R,)
-    weights: torch.Tensor  # (S,)
-    n_samples: int
-    sigmas: torch.Tensor | None = None  # (S,) the field's densities (render_packed; with their gradients)
 
 
 def sample_points(origins: torch.Tensor, dirs: torch.Tensor, samples: PackedSamples,
@@ -122,7 +110,7 @@ def render_packed(
     background: torch.Tensor | None = None,
     transmittance_threshold: float = TRANSMITTANCE_CUTOFF,
     view_dirs: torch.Tensor | None = None,
-) -> Rendered:
+) -> RenderOutput:
     """Differentiable render of all given samples (training): one field call, one compositing pass
     (`view_dirs`: see `sample_points`)."""
     points, ray_dirs = sample_points(origins, dirs, samples, view_dirs)
@@ -132,4 +120,5 @@ def render_packed(
         packed_info=samples.packed_info, transmittance_threshold=transmittance_threshold,
     )  # fmt: skip
     rgb = with_background(out.rgb, out.opacity, background)
-    return Rendered(rgb, out.opacity, out.depth, out.weights, samples.n_samples, sigma)
+    return RenderOutput(rgb=rgb, depth=out.depth, opacity=out.opacity, weights=out.weights, n_samples=samples.n_samples,
+                        sigmas=sigma)

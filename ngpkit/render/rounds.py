@@ -14,14 +14,13 @@ from ngpkit.ops.packed_samples import PackedSamples
 from ngpkit.ops.raymarch import Marched
 from ngpkit.render.packed import (
     DensityFn,
-    Rendered,
     SplitField,
     render_packed,
     sample_points,
     visible_mask,
     with_background,
 )
-from ngpkit.volume import TRANSMITTANCE_CUTOFF, transmittance
+from ngpkit.volume import TRANSMITTANCE_CUTOFF, RenderOutput, transmittance
 
 # (origins, dirs, t_near, t_far, max_samples_per_ray, start jitter per ray in [0, 1) or None) -> Marched
 MarchFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int, torch.Tensor | None], Marched]
@@ -151,7 +150,7 @@ def render_rounds(
     transmittance_threshold: float = TRANSMITTANCE_CUTOFF,
     alpha_threshold: float = 0.0,
     view_dirs: torch.Tensor | None = None,
-) -> Rendered:
+) -> RenderOutput:
     """Inference render in rounds (`RoundMarch`, no gradients, no jitter): each round marches
     every live ray for k = clamp(samples_per_round / live rays, 1, max_steps_per_round) more
     samples, evaluates the geometry half of `field` once on every marched sample and its colour
@@ -182,7 +181,7 @@ def render_rounds(
             step.attenuate(1.0 - out.opacity)
             total += shaded.n_samples
     opacity = 1.0 - march.transmittance
-    return Rendered(with_background(rgb, opacity, background), opacity, depth, origins.new_zeros(0), total)
+    return RenderOutput(rgb=with_background(rgb, opacity, background), depth=depth, opacity=opacity, n_samples=total)
 
 
 def _shade_visible(field: SplitField, step: Round, view_dirs: torch.Tensor | None, alpha_threshold: float,

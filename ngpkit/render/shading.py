@@ -10,7 +10,7 @@ import torch
 
 from ngpkit.encodings.sh import sh_encode
 from ngpkit.fields.ngp import NgpField
-from ngpkit.volume import composite_intervals
+from ngpkit.volume import RenderOutput, composite_intervals
 
 
 def color_per_ray(field: NgpField, h: torch.Tensor, ray_dirs: torch.Tensor, samples_per_ray: int,
@@ -42,7 +42,7 @@ def color_per_ray(field: NgpField, h: torch.Tensor, ray_dirs: torch.Tensor, samp
 
 def render_intervals(field: NgpField, origins: torch.Tensor, dirs: torch.Tensor, view_dirs: torch.Tensor | None,
                      t_mids: torch.Tensor, deltas: torch.Tensor, appearance: torch.Tensor | None,
-                     background: torch.Tensor) -> dict[str, torch.Tensor]:
+                     background: torch.Tensor) -> RenderOutput:
     """rgb (R, 3), depth (R,), opacity (R,) of rays o + t d with K intervals each (midpoints and
     lengths (R, K)), the colour seen along `view_dirs` where given (NDC) else `dirs`
     (`volume.composite_intervals`' quadrature)."""

@@ -24,7 +24,7 @@ FORMAT_VERSION = 2  # the layout of config.json
 class RunInfo:
     method: Method
     config: Any  # the method's config tree
-    frame: dict  # the method's frame (see Method.frame)
+    data_record: dict  # what the method keeps about its data, RUN/frame.json (Method.data_record)
     preset: str | None = None
     ablations: list[str] = field(default_factory=list)
 
@@ -41,7 +41,7 @@ def write_run(run_dir: Path, info: RunInfo, details: dict | None = None) -> None
     write_json(run_dir / CONFIG, {"format": FORMAT_VERSION, "method": info.method.name, "preset": info.preset,
                                   "ablations": list(info.ablations), "config": to_dict(info.config),
                                   "environment": environment(details)})
-    write_json(run_dir / FRAME, info.frame)
+    write_json(run_dir / FRAME, info.data_record)
 
 
 def read_environment(run_dir: Path) -> dict:
@@ -88,12 +88,12 @@ def read_run(run_dir: Path) -> RunInfo:
             raise RunError(f"{run_dir / CONFIG}: preset: expected a name or null, got {preset!r}")
         if not isinstance(ablations, list) or not all(isinstance(a, str) for a in ablations):
             raise RunError(f"{run_dir / CONFIG}: ablations: expected a list of names, got {ablations!r}")
-        frame = read_json(run_dir / FRAME)
+        record = read_json(run_dir / FRAME)
         try:
-            method.check_frame(frame)
+            method.check_data_record(record)
         except NgpError as exc:
             raise RunError(f"{run_dir / FRAME}: {exc}") from None
-        return RunInfo(method, config, frame, preset, list(ablations))
+        return RunInfo(method, config, record, preset, list(ablations))
     except KeyError as exc:
         raise RunError(f"{run_dir / CONFIG}: missing key {exc}") from exc
     except NgpError as exc:

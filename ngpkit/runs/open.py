@@ -22,14 +22,13 @@ from ngpkit.tasks.config import apply_overrides, field_paths, resolve_key
 class OpenRun:
     info: RunInfo
     task: Any
-    data: Any  # radiance: the Scene in the method's frame; image / SDF: None unless loaded
+    scene: Any  # radiance: the task's Scene, in the method's frame; image / SDF: None
     render_settings: dict[str, Any] = dataclasses.field(default_factory=dict)  # set on it, by dotted path
     config: Any = None  # the config the task was built with
-    loaded: Any = None  # the method's data before the run's frame is applied (what the task was built on)
-
-    @property
-    def scene(self):
-        return self.data
+    # the method's data (docs/design.md, "Glossary") before its normalisation, what the task was
+    # built on: a radiance run's Scene as read (or RUN/scene.json's), an image, a mesh; None when
+    # not loaded
+    data: Any = None
 
 
 RENDER_SETTINGS = "sampler.render."  # the section of the config fields that only rendering reads
@@ -72,19 +71,19 @@ def reopen_with_render_settings(opened: OpenRun, render_settings: dict[str, Any]
     weights, built on the data already loaded (the images are not read or held twice)."""
     config, resolved = apply_render_settings(opened.config, render_settings)
     device = getattr(opened.task, "device", torch.device("cpu"))
-    return _built(opened.info, config, opened.loaded, device, opened.task.state_dict(), resolved)
+    return _built(opened.info, config, opened.data, device, opened.task.state_dict(), resolved)
 
 
 def _built(info: RunInfo, config: Any, loaded: Any, device: torch.device, task_state: dict,
            resolved: dict[str, Any], run_dir: Path | None = None) -> OpenRun:
     """The run's task built from `config` on `loaded` with the weights `task_state` (read from
     `run_dir`'s checkpoint, named when they do not fit)."""
-    task = info.method.build(config, loaded, info.frame, device)
+    task = info.method.build(config, loaded, info.data_record, device)
     try:
         task.load_state_dict(task_state)
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:  # another method's or size's weights
         raise checkpoint_mismatch(run_dir, info.method.name, exc) from None
-    return OpenRun(info, task, task.scene if info.method.family == "radiance" else loaded, resolved, config, loaded)
+    return OpenRun(info, task, task.scene if info.method.family == "radiance" else None, resolved, config, loaded)
 
 
 def checkpoint_mismatch(run_dir: Path | None, method: str, exc: Exception) -> RunError:

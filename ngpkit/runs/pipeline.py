@@ -140,7 +140,7 @@ def _started(method: Method, config: Any, run_dir: Path, device: torch.device, p
     data = load_method_data(method, config)
     config = method.settle(config, data)  # what the data decides (Instant-NGP's `sampler:auto`), saved as such
     check_training_memory(method.name, config, data, device)  # before anything is allocated or written
-    info = RunInfo(method, config, method.frame(config, data), preset, list(ablations or []))
+    info = RunInfo(method, config, method.data_record(config, data), preset, list(ablations or []))
     main = comm.is_main
     if main and method.family == "radiance":
         write_scene(run_dir, data)  # render / export / view reopen the run from it, without the images
@@ -149,7 +149,7 @@ def _started(method: Method, config: Any, run_dir: Path, device: torch.device, p
                                   "started": time.strftime("%Y-%m-%d %H:%M:%S")})
     rng = RunRandom(config.loop.seed)  # the run's one seeding: the initial weights and every draw after
     with rng.initial_weights():
-        task = method.build(config, data, info.frame, device, comm)
+        task = method.build(config, data, info.data_record, device, comm)
     trainer = Trainer(task, config.loop, config.optim, run_dir, step_lock=step_lock, started_at=started_at, comm=comm,
                       rng=rng)
     trainer.validator = _validator(method, task, config, trainer.budget)  # timed on the run's clock
@@ -180,7 +180,7 @@ def _resumed(run_dir: Path, device: torch.device, overrides: dict | None, step_l
     data = load_method_data(info.method, info.config)
     rng = RunRandom(info.config.loop.seed)  # the streams the checkpoint then restores
     with rng.initial_weights():
-        task = info.method.build(info.config, data, info.frame, device, comm)
+        task = info.method.build(info.config, data, info.data_record, device, comm)
     trainer = Trainer(task, info.config.loop, info.config.optim, Path(run_dir), step_lock=step_lock,
                       started_at=started_at, comm=comm, rng=rng)
     trainer.validator = _validator(info.method, task, info.config, trainer.budget)  # timed on the run's clock

@@ -87,7 +87,7 @@ def check_scene_dict(d: dict, where: str, available: int | None = None) -> None:
     rigid camera-to-world matrices, image sizes in [1, MAX_SIDE], near < far, a known kind and
     background, a valid normalization), and the render buffers of its largest view are refused
     up front when they exceed the memory available (`available`: default what is free now)."""
-    from ngpkit.tasks.frames import check_normalization
+    from ngpkit.tasks.data_records import check_normalization
 
     missing = [key for key in _SCENE_FIELDS if key not in d]
     if missing:

@@ -9,6 +9,7 @@ divided by the aabb's half-extent (so the region of interest lies in [-1, 1]^3, 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Annotated, ClassVar, Literal
 
@@ -27,10 +28,10 @@ from ngpkit.metrics import mse_to_psnr
 from ngpkit.samplers.pdf import hierarchical_samples
 from ngpkit.samplers.stratified import stratified_samples
 from ngpkit.tasks.config import Loop, Optim, SceneData
-from ngpkit.tasks.protocol import RenderOutput, StepOutput
+from ngpkit.tasks.protocol import StepOutput
 from ngpkit.tasks.radiance import RadianceTask
 from ngpkit.tasks.validation import Relation, at_least, between, positive
-from ngpkit.volume import composite_dense
+from ngpkit.volume import RenderOutput, composite_dense
 
 
 @dataclass
@@ -189,8 +190,10 @@ class NerfTask(RadianceTask):
         return sigma.reshape(shape), rgb.reshape(*shape, 3)
 
     def _render(self, origins, dirs, near, far, background: torch.Tensor, train: bool,
-                generator: torch.Generator | None) -> dict:
-        """Coarse and final (fine) composites; depth converted to distance along the world ray."""
+                generator: torch.Generator | None) -> tuple[RenderOutput, RenderOutput]:
+        """(coarse, final) composites, the final the fine network's (the coarse one's without
+        hierarchical sampling); outside training the final's depth is the distance along the
+        method-frame ray (NDC depths mapped back), in training the ray parameter."""
         sampler = self.config.sampler
         viewdirs = dirs / dirs.norm(dim=-1, keepdim=True)
         world_o, world_d = origins, dirs
@@ -205,21 +208,21 @@ class NerfTask(RadianceTask):
         coarse = composite_dense(sigma, rgb, t_c, dnorm, background=background)
         final = coarse
         if self.fine is not None:
-            t_all = hierarchical_samples(t_c, coarse["weights"].detach(), sampler.n_fine,
+            t_all = hierarchical_samples(t_c, coarse.weights.detach(), sampler.n_fine,
                                          deterministic=not (train and sampler.perturb), generator=generator)
             pts = origins[:, None, :] + dirs[:, None, :] * t_all[..., None]
             sigma, rgb = self._field(self.fine, pts, viewdirs, noise_gen)
             final = composite_dense(sigma, rgb, t_all, dnorm, background=background)
         if not train:
-            final["distance"] = self._distance(final, world_o, world_d, dnorm)
-        return {"coarse": coarse, "final": final}
+            final = dataclasses.replace(final, depth=self._distance(final, world_o, world_d, dnorm))
+        return coarse, final
 
-    def _distance(self, out: dict, world_o, world_d, dnorm) -> torch.Tensor:
+    def _distance(self, out: RenderOutput, world_o, world_d, dnorm) -> torch.Tensor:
         """Expected distance along the (method-frame) ray from the composite's expected t."""
         if not self.ndc:
-            return out["depth"] * dnorm
-        opacity = out["opacity"].clamp_min(1e-10)
-        return ndc_to_distance(out["depth"] / opacity, world_o, world_d, near=1.0) * out["opacity"]
+            return out.depth * dnorm
+        opacity = out.opacity.clamp_min(1e-10)
+        return ndc_to_distance(out.depth / opacity, world_o, world_d, near=1.0) * out.opacity
 
     @torch.no_grad()
     def query(self, points: torch.Tensor, dirs: torch.Tensor):
@@ -234,8 +237,8 @@ class NerfTask(RadianceTask):
     @torch.no_grad()
     def render_rays(self, origins, dirs, near, far) -> RenderOutput:
         background = torch.tensor(render_color(self.scene.background), device=origins.device)
-        out = self._render(origins, dirs, near, far, background, train=False, generator=None)["final"]
-        return RenderOutput(rgb=out["rgb"], depth=out["distance"], opacity=out["opacity"])
+        _, final = self._render(origins, dirs, near, far, background, train=False, generator=None)
+        return RenderOutput(rgb=final.rgb, depth=final.depth, opacity=final.opacity)
 
     def samples_per_ray(self) -> int:
         """Field evaluations per ray in training: the coarse pass, and the fine pass on all samples."""
@@ -254,10 +257,10 @@ class NerfTask(RadianceTask):
 
     def _loss(self, batch, target: torch.Tensor, bg: torch.Tensor, part: slice, generator: torch.Generator):
         """(coarse + fine MSE, fine MSE detached) on the rays `part` of the batch."""
-        out = self._render(batch.origins[part], batch.directions[part], batch.near[part], batch.far[part],
-                           bg[part], train=True, generator=generator)
-        mse_fine = torch.mean((out["final"]["rgb"] - target[part]) ** 2)
-        loss = mse_fine + torch.mean((out["coarse"]["rgb"] - target[part]) ** 2) if self.fine is not None else mse_fine
+        coarse, final = self._render(batch.origins[part], batch.directions[part], batch.near[part], batch.far[part],
+                                     bg[part], train=True, generator=generator)
+        mse_fine = torch.mean((final.rgb - target[part]) ** 2)
+        loss = mse_fine + torch.mean((coarse.rgb - target[part]) ** 2) if self.fine is not None else mse_fine
         return loss, mse_fine.detach()
 
     def train_step(self, step: int, generator: torch.Generator) -> StepOutput:

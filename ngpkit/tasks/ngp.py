@@ -40,9 +40,9 @@ from ngpkit.tasks.ngp_rays import NdcRays, SceneFrameRays
 from ngpkit.tasks.ngp_sampling import SamplingContext, Shading
 from ngpkit.tasks.ngp_samplings import settled, strategy_for
 from ngpkit.tasks.ngp_saved import upgrade_saved_config as upgrade_saved_layout
-from ngpkit.tasks.protocol import RenderOutput, StepOutput
+from ngpkit.tasks.protocol import StepOutput
 from ngpkit.tasks.radiance import RadianceTask
-from ngpkit.volume import packed_weights
+from ngpkit.volume import RenderOutput, packed_weights
 
 # the method's module (ngpkit.tasks.registry) offers its configuration beside the task
 __all__ = ["PRESETS", "SAVED_RUN_DEFAULTS", "NgpConfig", "NgpModel", "NgpOptim", "NgpRays", "NgpTask",

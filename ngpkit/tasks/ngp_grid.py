@@ -20,8 +20,8 @@ from ngpkit.render.rounds import render_rounds, visible_samples_in_rounds
 from ngpkit.samplers.occupancy import OccupancyGrid
 from ngpkit.tasks.ngp_rays import MarchedRays
 from ngpkit.tasks.ngp_sampling import Drawn, Sampling, SamplingContext, Shading
-from ngpkit.tasks.protocol import RenderOutput
 from ngpkit.tasks.validation import at_least, between, fraction
+from ngpkit.volume import RenderOutput
 
 
 @dataclass

@@ -19,8 +19,8 @@ from ngpkit.render.shading import render_intervals
 from ngpkit.samplers.proposal import ProposalSampler, ProposalSamples, Spacing, anneal_factor, interlevel_loss
 from ngpkit.tasks.ngp_rays import MarchedRays
 from ngpkit.tasks.ngp_sampling import Drawn, Sampling, SamplingContext, Shading
-from ngpkit.tasks.protocol import RenderOutput
 from ngpkit.tasks.validation import Relation, at_least, between
+from ngpkit.volume import RenderOutput
 
 
 @dataclass
@@ -174,7 +174,7 @@ class ProposalSampling(Sampling):
         out = render_intervals(self.context.field, rays.origins.to(device), rays.dirs.to(device),
                                None if rays.view_dirs is None else rays.view_dirs.to(device),
                                proposed.t_mids, proposed.t_deltas, shading.appearance, background.to(device))
-        return RenderOutput(rgb=out["rgb"].cpu(), depth=out["depth"].cpu(), opacity=out["opacity"].cpu())
+        return RenderOutput(rgb=out.rgb.cpu(), depth=out.depth.cpu(), opacity=out.opacity.cpu())
 
     def camera_renderer(self, task, cameras, index: int, near: float):
         """With `sampler.render.stride` s > 1, the first network is evaluated on every s-th

@@ -23,7 +23,7 @@ from ngpkit.distributed import Comm, RowShare
 from ngpkit.fields.ngp import NgpField
 from ngpkit.ops.packed_samples import PackedSamples
 from ngpkit.tasks.ngp_rays import MarchedRays
-from ngpkit.tasks.protocol import RenderOutput
+from ngpkit.volume import RenderOutput
 
 
 @dataclass

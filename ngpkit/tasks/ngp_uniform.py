@@ -17,8 +17,8 @@ from ngpkit.render.shading import render_intervals
 from ngpkit.samplers.proposal import packed_from_edges
 from ngpkit.tasks.ngp_rays import MarchedRays
 from ngpkit.tasks.ngp_sampling import Drawn, Sampling, Shading
-from ngpkit.tasks.protocol import RenderOutput
 from ngpkit.tasks.validation import at_least
+from ngpkit.volume import RenderOutput
 
 
 @dataclass
@@ -68,4 +68,4 @@ class UniformSampling(Sampling):
                                None if rays.view_dirs is None else rays.view_dirs.to(device),
                                0.5 * (edges[:, 1:] + edges[:, :-1]), edges[:, 1:] - edges[:, :-1], shading.appearance,
                                background.to(device))
-        return RenderOutput(rgb=out["rgb"].cpu(), depth=out["depth"].cpu(), opacity=out["opacity"].cpu())
+        return RenderOutput(rgb=out.rgb.cpu(), depth=out.depth.cpu(), opacity=out.opacity.cpu())

@@ -52,15 +52,6 @@ class Validator(Protocol):
         """Metrics on held-out data at `step`; writes renders to out_dir when given."""
 
 
-@dataclass
-class RenderOutput:
-    """Per-ray results of a radiance render."""
-
-    rgb: torch.Tensor  # (R, 3), background included
-    depth: torch.Tensor  # (R,) expected distance along the ray, in the method's frame
-    opacity: torch.Tensor  # (R,)
-
-
 class RadianceQuery(Protocol):
     """A trained radiance field as export and the viewer see it."""
 

@@ -13,7 +13,7 @@ from ngpkit.cameras import Cameras, generate_rays, image_pixels
 from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Scene
 from ngpkit.errors import NgpError
-from ngpkit.tasks.protocol import RenderOutput
+from ngpkit.volume import RenderOutput
 
 # (cameras, index, pixel-centre xs, ys, near, far) -> the chunk's render
 PixelRenderer = Callable[[Cameras, int, torch.Tensor, torch.Tensor, float, float], RenderOutput]

@@ -1,6 +1,6 @@
 """The registry of methods. A method is one config tree (a dataclass of sections; presets and
 ablations are dotted overrides of it) plus how to read its data, what to store about that data
-in the run (`frame`), and how to build its task. Commands are generic over this registry
+in the run (its data record), and how to build its task. Commands are generic over this registry
 (docs/design.md, "Adding a method")."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from typing import Any, Literal
 import torch
 
 from ngpkit.errors import NgpError
-from ngpkit.tasks.frames import check_image_frame, check_radiance_frame, check_sdf_frame
+from ngpkit.tasks.data_records import check_image_record, check_radiance_record, check_sdf_record
 
 Family = Literal["radiance", "image", "sdf"]
 
@@ -28,14 +28,15 @@ class Method:
     presets: dict[str, dict]
     ablations: dict[str, dict]
     load_data: Callable[[Any], Any]  # config -> the training data (Scene, image, mesh)
-    frame: Callable[[Any, Any], dict]  # (config, data) -> JSON the run keeps to reopen without recomputing
-    # (config, data or None, frame, device, comm) -> task; comm: the data-parallel workers
+    # (config, data) -> the data record: JSON the run keeps (RUN/frame.json) to reopen without recomputing
+    data_record: Callable[[Any, Any], dict]
+    # (config, data or None, data record, device, comm) -> task; comm: the data-parallel workers
     # (ngpkit.distributed.Comm; None: one process), for the methods that train under --nproc
     build: Callable[[Any, Any, dict, torch.device, Any], Any]
     # dotted config fields -> the value runs saved before that field existed were trained with
     saved_run_defaults: dict[str, Any] = field(default_factory=dict)
-    # frame.json as read back -> NgpError naming a missing or malformed field (ngpkit.tasks.frames)
-    check_frame: Callable[[dict], None] = lambda frame: None
+    # the data record as read back -> NgpError naming a missing or malformed field (ngpkit.tasks.data_records)
+    check_data_record: Callable[[dict], None] = lambda record: None
     # (saved config tree, the kind of its scene or None) -> the tree in today's layout, for
     # methods whose sections were reorganised (the module's `upgrade_saved_layout`)
     upgrade_layout: Callable[[dict, str | None], dict] | None = None
@@ -89,21 +90,21 @@ def _radiance(name: str, summary: str, module: str, config_cls: str, task_cls: s
 
         mod = importlib.import_module(module)
 
-        def frame(config, scene) -> dict:
+        def data_record(config, scene) -> dict:
             return {"normalization": normalization(scene, config).to_dict()}
 
-        def build(config, scene, frame_info: dict, device: torch.device, comm=None):
+        def build(config, scene, record: dict, device: torch.device, comm=None):
             from ngpkit.cameras import Normalization
             from ngpkit.data.normalize import apply_normalization
 
             if scene is None:
                 raise NgpError(f"method '{name}' needs its scene to build")
-            scene = apply_normalization(scene, Normalization.from_dict(frame_info["normalization"]))
+            scene = apply_normalization(scene, Normalization.from_dict(record["normalization"]))
             return getattr(mod, task_cls)(scene, config, device, comm)
 
         return Method(name, summary, "radiance", getattr(mod, config_cls), mod.PRESETS,
-                      getattr(mod, "ABLATIONS", {}), load_radiance_scene, frame, build,
-                      getattr(mod, "SAVED_RUN_DEFAULTS", {}), check_radiance_frame,
+                      getattr(mod, "ABLATIONS", {}), load_radiance_scene, data_record, build,
+                      getattr(mod, "SAVED_RUN_DEFAULTS", {}), check_radiance_record,
                       getattr(mod, "upgrade_saved_layout", None), getattr(mod, "settle_config", lambda c, d: c))
 
     return factory
@@ -134,11 +135,11 @@ def _image() -> Method:
     def load(config):
         return load_image(config.data)  # in memory, or streamed from a tiled cache when large
 
-    def build(config, image, frame_info: dict, device: torch.device, comm=None):  # one process
-        return ImageTask(config, image, device, source=frame_info.get("source"))
+    def build(config, image, record: dict, device: torch.device, comm=None):  # one process
+        return ImageTask(config, image, device, source=record.get("source"))
 
     return Method("image", "fit an image with a 2D hash grid (Instant-NGP §5.1)", "image", ImageConfig, {}, {},
-                  load, lambda config, image: {"source": source_info(image)}, build, check_frame=check_image_frame)
+                  load, lambda config, image: {"source": source_info(image)}, build, check_data_record=check_image_record)
 
 
 def _sdf() -> Method:
@@ -150,17 +151,17 @@ def _sdf() -> Method:
             raise NgpError("no mesh given")
         return MeshSDF.from_file(config.data.path, config.data.margin, config.data.sign)
 
-    def frame(config, data) -> dict:
+    def data_record(config, data) -> dict:
         gt, norm = data
         return {"normalization": dataclasses.asdict(norm), "mesh_closed": gt.closed}
 
-    def build(config, data, frame_info: dict, device: torch.device, comm=None):  # one process
-        n = frame_info["normalization"]
+    def build(config, data, record: dict, device: torch.device, comm=None):  # one process
+        n = record["normalization"]
         norm = MeshNormalization(center=tuple(n["center"]), scale=float(n["scale"]))
         return SdfTask(config, None if data is None else data[0], norm, device)
 
     return Method("sdf", "fit a mesh's signed distance with a 3D hash grid (Instant-NGP §5.2)", "sdf", SdfConfig,
-                  {}, {}, load, frame, build, check_frame=check_sdf_frame)
+                  {}, {}, load, data_record, build, check_data_record=check_sdf_record)
 
 
 _FACTORIES: dict[str, Callable[[], Method]] = {

@@ -1,4 +1,4 @@
-"""Checks of RUN/frame.json, the method's record of its data (`Method.frame`), as a run reads it
+"""Checks of RUN/frame.json, the method's data record (`Method.data_record`), as a run reads it
 back: each field a task is built from is there and well formed, or one NgpError names it (the
 caller adds the file), never a KeyError or a silently wrong transform.
 """
@@ -12,14 +12,14 @@ from typing import Any
 from ngpkit.errors import NgpError
 
 
-def _field(frame: dict, key: str, parse: Callable[[Any], Any]) -> Any:
-    """`parse(frame[key])`; NgpError naming the field when it is missing or `parse` refuses it."""
-    if not isinstance(frame, dict):
-        raise NgpError(f"expected an object, got {type(frame).__name__}")
-    if key not in frame:
+def _field(record: dict, key: str, parse: Callable[[Any], Any]) -> Any:
+    """`parse(record[key])`; NgpError naming the field when it is missing or `parse` refuses it."""
+    if not isinstance(record, dict):
+        raise NgpError(f"expected an object, got {type(record).__name__}")
+    if key not in record:
         raise NgpError(f"missing field '{key}'")
     try:
-        return parse(frame[key])
+        return parse(record[key])
     except (KeyError, TypeError, ValueError, IndexError) as exc:
         raise NgpError(f"field '{key}' is malformed ({type(exc).__name__}: {str(exc)[:160]})") from None
 
@@ -42,8 +42,8 @@ def check_normalization(value: dict) -> None:
         raise ValueError(f"'scale' must be positive, got {norm.scale}")
 
 
-def check_radiance_frame(frame: dict) -> None:
-    _field(frame, "normalization", check_normalization)
+def check_radiance_record(record: dict) -> None:
+    _field(record, "normalization", check_normalization)
 
 
 def _mesh_normalization(value: dict) -> None:
@@ -55,8 +55,8 @@ def _mesh_normalization(value: dict) -> None:
         raise ValueError(f"'scale' must be positive, got {scale}")
 
 
-def check_sdf_frame(frame: dict) -> None:
-    _field(frame, "normalization", _mesh_normalization)
+def check_sdf_record(record: dict) -> None:
+    _field(record, "normalization", _mesh_normalization)
 
 
 MAX_IMAGE_SIDE = 1 << 24  # 16.8 million pixels a side: beyond any image that fits a disk
@@ -72,5 +72,5 @@ def _image_source(value: dict) -> None:
         raise ValueError(f"'linear' must be true or false, got {value['linear']!r}")
 
 
-def check_image_frame(frame: dict) -> None:
-    _field(frame, "source", _image_source)
+def check_image_record(record: dict) -> None:
+    _field(record, "source", _image_source)
