@@ -88,3 +88,16 @@ class PoseRefinement(nn.Module):
                 return 0.0, 0.0
             degrees = torch.rad2deg(self.delta[:, :3].norm(dim=-1)).mean()
             return float(degrees), float(self.delta[:, 3:].norm(dim=-1).mean())
+
+
+def corrected_c2w(c2w: torch.Tensor, train_views: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """Camera-to-world poses (N, 4, 4) with the corrections `delta` (one (w, u) row per view of
+    `train_views`, as `PoseRefinement.delta` holds them) applied as `PoseRefinement.forward`
+    applies them to rays: rotation exp([w]x) R about the camera's centre, centre t + u; the other
+    views as given. In the frame the rays were corrected in (the method's)."""
+    out = c2w.clone()
+    views = torch.as_tensor(train_views, dtype=torch.int64).reshape(-1)
+    delta = delta.detach().to(c2w.dtype)
+    out[views, :3, :3] = so3_exp(delta[:, :3]) @ c2w[views, :3, :3]
+    out[views, :3, 3] = c2w[views, :3, 3] + delta[:, 3:]
+    return out

@@ -115,13 +115,14 @@ def render_settings(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def open_radiance_run(run: Path, data: Path | None, device: str, command: str,
-                      settings: dict[str, Any] | None = None):
+                      settings: dict[str, Any] | None = None, images: bool = False):
     """(task, scene in the method's frame) of a NeRF / Instant-NGP run, with render-time `settings`
-    (`add_render_settings`); a clear error for other methods."""
+    (`add_render_settings`); a clear error for other methods. Without `images` (and `data`) the
+    cameras come from RUN/scene.json and the scene has no pixels; with it the run's dataset is read."""
     from ngpkit.runs import open_run
 
     check_device(device)
-    opened = open_run(run, data, device, images=False, render_settings=settings)  # cameras from RUN/scene.json
+    opened = open_run(run, data, device, images=images, render_settings=settings)
     if opened.info.method.family != "radiance":
         name = opened.info.method.name
         raise NgpError(f"{run}: `ngp {command}` works on radiance fields; this is a {name} run (see `ngp {name} --help`)")

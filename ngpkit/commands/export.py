@@ -1,4 +1,5 @@
-"""`ngp export mesh|pointcloud RUN`: geometry from a trained NeRF or Instant-NGP run."""
+"""`ngp export mesh|pointcloud RUN`: geometry from a trained NeRF or Instant-NGP run; `ngp export
+nerfstudio|colmap RUN`: its scene for other tools (`ngpkit.commands.export_scene`)."""
 
 from __future__ import annotations
 
@@ -6,11 +7,12 @@ import argparse
 from pathlib import Path
 
 from ngpkit.commands.common import add_device, open_radiance_run
+from ngpkit.commands.export_scene import add_scene_exports
 from ngpkit.memory import Need
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("export", help="export a mesh or point cloud from a trained run")
+    p = subparsers.add_parser("export", help="export a mesh, a point cloud or the scene (nerfstudio, COLMAP) of a trained run")
     sub = p.add_subparsers(dest="export_kind", metavar="KIND", required=True)
     m = sub.add_parser("mesh", help="marching-cubes mesh with vertex colours (PLY or OBJ), or textured (GLB or OBJ)")
     m.add_argument("run", type=Path, help="run directory of a NeRF or Instant-NGP run")
@@ -41,6 +43,7 @@ def register(subparsers) -> None:
     c.add_argument("--min-opacity", type=float, default=0.9, help="keep pixels rendered at least this opaque (default 0.9)")
     add_device(c)
     c.set_defaults(func=run_pointcloud)
+    add_scene_exports(sub)
 
 
 DEFAULT_TEXTURE_SIZE = 2048

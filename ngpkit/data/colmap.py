@@ -2,7 +2,8 @@
 images (.bin or .txt, .bin preferred when both exist), optional points3D, and the images in
 images/ (or images_F/ for a downscale that F divides, as in the mip-NeRF 360 layout).
 
-- Camera models PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV (radial-tangential) and
+- Camera models PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV (radial-tangential),
+  FULL_OPENCV without its rational terms (k4 = k5 = k6 = 0: OpenCV's k1 k2 p1 p2 k3) and
   OPENCV_FISHEYE (equidistant); others raise DatasetError naming the file and model.
 - Poses: COLMAP stores world-to-camera in OpenCV axes (x right, y down, z forward); we take
   c2w = inv(w2c) and negate its y and z columns to get OpenGL axes.
@@ -34,7 +35,7 @@ from ngpkit.data.scene import Scene
 from ngpkit.data.views import ViewSpec, check_pose, holdout_splits, load_views, near_far_from_aabb, normalize_views
 from ngpkit.errors import DatasetError
 
-SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE")
+SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE")
 
 
 REQUIRED = ("cameras", "images")  # model files a reconstruction needs (points3D is optional)
@@ -86,6 +87,12 @@ def camera_intrinsics(cam: ColmapCamera, source: Path) -> tuple[float, float, fl
         return p[0], p[0], p[1], p[2], (OPENCV if np.any(dist) else PINHOLE), dist
     if cam.model == "OPENCV":
         dist = np.array([p[4], p[5], p[6], p[7], 0, 0], dtype=np.float64)
+        return p[0], p[1], p[2], p[3], (OPENCV if np.any(dist) else PINHOLE), dist
+    if cam.model == "FULL_OPENCV":
+        if np.any(p[9:12]):
+            raise DatasetError(f"{source}: camera {cam.id}: FULL_OPENCV with rational terms k4 k5 k6 "
+                               f"{p[9:12].tolist()} is not supported (OpenCV's k1 k2 p1 p2 k3 are)")
+        dist = np.array([p[4], p[5], p[6], p[7], p[8], 0], dtype=np.float64)
         return p[0], p[1], p[2], p[3], (OPENCV if np.any(dist) else PINHOLE), dist
     if cam.model == "OPENCV_FISHEYE":
         return p[0], p[1], p[2], p[3], OPENCV_FISHEYE, np.array([p[4], p[5], 0, 0, p[6], p[7]], dtype=np.float64)
