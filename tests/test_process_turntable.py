@@ -93,7 +93,7 @@ def test_process_json_reports_quality_per_image(processed) -> None:
 
 def test_mapping_progress_never_counts_past_the_images(processed) -> None:
     _, report, err = processed
-    counts = [int(n) for n, total in re.findall(r"mapping \(incremental\):[^|]*\|[^|]*\| (\d+)/(\d+)", err) if int(total) == VIEWS]
+    counts = [int(n) for n, total in re.findall(r"mapping \(incremental\): (\d+)/(\d+) img", err) if int(total) == VIEWS]
     assert counts, err[-2000:]
     assert max(counts) <= VIEWS and counts[-1] == report["images_registered"]
 
