@@ -140,6 +140,21 @@ def test_the_command_writes_a_decimated_textured_mesh(run_dir, tmp_path, capsys)
     assert 0 < len(trimesh.load(tmp_path / "plain.ply", process=False).faces) <= 330
 
 
+def test_a_textured_mesh_is_decimated_by_default(run_dir, tmp_path, monkeypatch):
+    """Without --faces, --texture decimates to DEFAULT_TEXTURE_FACES (an undecimated surface would
+    keep xatlas busy for minutes); a plain mesh keeps every face."""
+    import ngpkit.commands.export as export_command
+
+    lo, hi = _density_range(open_run(run_dir).task)
+    common = ["export", "mesh", str(run_dir), "--res", "24", "--threshold", str(lo + 0.3 * (hi - lo)), "--min-piece", "0"]
+    assert ngp([*common, "--out", str(tmp_path / "full.ply")]) == 0
+    full = len(trimesh.load(tmp_path / "full.ply", process=False).faces)
+    monkeypatch.setattr(export_command, "DEFAULT_TEXTURE_FACES", full // 4)
+    assert ngp([*common, "--out", str(tmp_path / "m.glb"), "--texture", "--texture-size", "32"]) == 0
+    faces = len(trimesh.load(tmp_path / "m.glb", force="mesh", process=False).faces)
+    assert full > 200 and 0 < faces <= 1.1 * (full // 4)
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--out", "m.glb"], "mesh output must be .ply or .obj (.glb with --texture)"),
     (["--out", "m.ply", "--texture-size", "64"], "--texture-size sets the size of a baked texture: add --texture"),

@@ -25,7 +25,9 @@ def register(subparsers) -> None:
     m.add_argument("--min-piece", type=float, default=0.01,
                    help="drop floaters: pieces with fewer faces than this fraction of the largest (default 0.01; "
                         "0 keeps all)")
-    m.add_argument("--faces", type=int, help="decimate the mesh to about this many faces (quadric error)")
+    m.add_argument("--faces", type=int, help="decimate the mesh to about this many faces (quadric error; with "
+                        "--texture the default is 50,000, as nerfstudio's textured export: unwrapping a "
+                        "full marching-cubes surface takes xatlas tens of minutes)")
     m.add_argument("--texture", action="store_true",
                    help="unwrap the mesh into a UV atlas and bake a texture from the field (the colour seen along "
                         "each surface point's normal) instead of vertex colours")
@@ -47,6 +49,9 @@ def register(subparsers) -> None:
 
 
 DEFAULT_TEXTURE_SIZE = 2048
+# faces a textured mesh is decimated to unless --faces says otherwise: xatlas unwraps 50k faces in
+# seconds, a 512^3 marching-cubes surface (about a million) in tens of minutes
+DEFAULT_TEXTURE_FACES = 50_000
 GRID_VALUE_BYTES = 4  # a float32 density per grid point
 GRID_COPIES = 2  # the sampled grid and its negation, which marching cubes reads (inside = below the level)
 SURFACE_VERTEX_BYTES = 1000  # a vertex with its faces, normals, colours, trimesh's copies and pieces
@@ -101,7 +106,7 @@ def run_mesh(args: argparse.Namespace) -> int:
         size = args.texture_size or DEFAULT_TEXTURE_SIZE
         with phase(f"{extracting}, unwrapping it and baking a {size}x{size} texture"):
             files, dropped, faces = export_textured_mesh(task, args.out, args.res, args.threshold, args.min_piece,
-                                                         args.faces, size)
+                                                         args.faces or DEFAULT_TEXTURE_FACES, size)
         print(f"wrote {', '.join(map(str, files))}: {faces:,} faces, a {size}x{size} texture; {dropped} piece(s) "
               f"smaller than {args.min_piece:g} of the largest dropped (--min-piece)")
         return 0
