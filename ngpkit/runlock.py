@@ -147,6 +147,18 @@ def acquire(run_dir: Path, command: str) -> RunLock:
     return RunLock(key, run_dir)
 
 
+def moved(lock: RunLock, run_dir: Path) -> None:
+    """`lock`'s run directory was renamed to `run_dir` (its lock file, and the flock on it, moved
+    with it): this process's hold is keyed by the new path, so that the old path is free to be
+    locked anew (re-entrancy goes by path: without this, acquiring the old path again would only
+    count up the moved hold and lock nothing)."""
+    if lock.released or _held.get(lock.key) is not lock._hold:
+        return
+    key = Path(os.path.realpath(Path(run_dir) / LOCK_FILE))
+    _held[key] = _held.pop(lock.key)
+    lock.key, lock.run_dir = key, Path(run_dir)
+
+
 def holds(run_dir: Path) -> bool:
     """Whether this process holds RUN's lock."""
     return Path(os.path.realpath(Path(run_dir) / LOCK_FILE)) in _held

@@ -189,3 +189,27 @@ def test_out_onto_an_existing_run_refuses_and_force_moves_it_aside(scene, tmp_pa
 
         claim_new_run(scene.parent, [scene], force=True)
     assert scene.is_dir()
+
+
+
+def test_force_locks_the_new_run_directory_for_its_whole_life(tmp_path):
+    """--force moves the old run aside and holds the lock of the new folder at RUN, so a second
+    `--out RUN --force` started meanwhile is refused (it once locked only the moved-aside folder's
+    lock file, and both trainers wrote into RUN)."""
+    from ngpkit.runs.claim import claim_new_run
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "old.txt").write_text("the previous run")
+    claim = claim_new_run(run, [], force=True)
+    try:
+        probe = subprocess.run([sys.executable, "-c", "import sys\nfrom ngpkit import runlock\n"
+                                "runlock.acquire(sys.argv[1], 'ngp test')", str(run)], capture_output=True, text=True)
+        assert probe.returncode != 0 and f"in use by pid {os.getpid()} on host {HOST}" in probe.stderr, probe.stderr
+        assert (claim.aside / "old.txt").read_text() == "the previous run" and list(run.iterdir()) == [run / ".lock"]
+        assert not list(tmp_path.glob(".run.claiming-*"))
+        free = subprocess.run([sys.executable, "-c", "import sys\nfrom ngpkit import runlock\n"
+                               "runlock.acquire(sys.argv[1], 'ngp test')", str(claim.aside)], capture_output=True, text=True)
+        assert free.returncode == 0, free.stderr  # the old folder's lock was let go
+    finally:
+        claim.lock.release()

@@ -68,16 +68,27 @@ def claim_new_run(run_dir: Path, inputs: list[Path], force: bool = False, comman
         if not force:
             raise RunError(f"{run_dir}: {what}; --resume {run_dir} continues it, --force moves it aside (renamed, "
                            "nothing deleted) and starts a new run there, or choose another --out")
+        # The new folder is made and locked under a hidden name, then renamed into place: at no
+        # instant is there an unlocked folder at run_dir that a second writer could take.
+        staging = run_dir.with_name(f".{run_dir.name}.claiming-{os.getpid()}")
+        staging.mkdir()
+        try:
+            new_lock = runlock.acquire(staging, command)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
         aside = aside_name(run_dir)
         os.rename(run_dir, aside)  # the old lock, still held, moves with it
+        runlock.moved(lock, aside)
         print(f"moved the previous {run_dir} aside to {aside} (nothing deleted)", flush=True)
-        run_dir.mkdir()
         try:
-            new_lock = runlock.acquire(run_dir, command)
-        except BaseException:
-            os.rmdir(run_dir)
-            os.rename(aside, run_dir)
-            raise
+            os.rename(staging, run_dir)
+        except OSError:  # another writer made run_dir in between: it keeps it
+            new_lock.release()
+            shutil.rmtree(staging, ignore_errors=True)
+            raise RunError(f"{run_dir}: another writer started a run there while the previous one was being moved "
+                           f"aside to {aside} (nothing deleted); choose another --out") from None
+        runlock.moved(new_lock, run_dir)
     except BaseException:
         lock.release()
         raise
