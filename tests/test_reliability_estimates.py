@@ -117,3 +117,20 @@ def test_the_disk_a_path_takes_is_estimated(run_dir: Path, tmp_path: Path, capsy
     assert check_path_disk(out, True, 1000, 1000, 1000, 1, 30.0, free=GB).endswith("about 200.0 MB on disk")
     assert ngp(["render", str(run_dir), "--path", "orbit", "--frames", "2", "--no-progress", "--out", str(out)]) == 0
     assert "rendering 2 frames of 24x24 (0.0 min at 30 fps)" in capsys.readouterr().out and out.is_file()
+
+
+def test_the_path_estimate_is_printed_before_the_poses_are_sampled(run_dir: Path, tmp_path: Path, capsys,
+                                                                    monkeypatch) -> None:
+    """With --allow-many-frames a long path takes a while to sample: its estimate comes first."""
+    import ngpkit.cameras.paths as paths
+
+    seen = []
+
+    def make_path(*args, **kwargs):
+        seen.append(capsys.readouterr().out)
+        raise NgpError("stopped after the estimate")
+
+    monkeypatch.setattr(paths, "make_path", make_path)
+    assert ngp(["render", str(run_dir), "--path", "orbit", "--frames", "200000", "--allow-many-frames",
+                "--out", str(tmp_path / "long.mp4")]) == 2
+    assert len(seen) == 1 and "rendering 200,000 frames of 24x24" in seen[0]

@@ -147,14 +147,19 @@ def run_path(args: argparse.Namespace, comm: Comm) -> int:
         check_frame_count(args.frames, args.allow_many_frames)
     task, scene = open_radiance_run(args.run, args.data, args.device, "render", render_settings(args))
     rig = scene.rig()
+    estimated = None
     if args.path != "file":  # the frames and their size are known before any pose is sampled
         w, h = output_size(rig, args.width, args.height, args.res, even=video)
-        check_path_disk(Path(out), video, args.frames or DEFAULT_FRAMES, w, h, len(outputs), args.fps or DEFAULT_FPS)
+        estimated = check_path_disk(Path(out), video, args.frames or DEFAULT_FRAMES, w, h, len(outputs),
+                                    args.fps or DEFAULT_FPS)
+        print(estimated, flush=True)  # before the poses: a long path takes a while to sample
     cameras, fps = make_path(args.path, rig, args.frames, args.width, args.height, args.res, views,
                              args.camera_path, args.fps, even=video)
     check_frame_count(len(cameras), args.allow_many_frames)
-    print(check_path_disk(Path(out), video, len(cameras), int(cameras.width[0]), int(cameras.height[0]),
-                          len(outputs), fps))
+    line = check_path_disk(Path(out), video, len(cameras), int(cameras.width[0]), int(cameras.height[0]),
+                           len(outputs), fps)
+    if line != estimated:
+        print(line)
     near, far = path_bounds(rig, cameras)
     if comm.distributed:  # each worker renders its share of the frames; rank 0 writes them in order
         task = ShardedFrames(task, cameras, near, far, comm)
