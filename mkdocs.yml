@@ -40,6 +40,7 @@ nav:
       - Distributed training: distributed.md
       - Reliability: reliability.md
       - Your own photos (ngp process): process.md
+      - One command from a capture (ngp capture): capture.md
   - Reference:
       - Command line: cli.md
       - Python API: api.md

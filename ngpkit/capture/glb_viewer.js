@@ -292,7 +292,7 @@
     var radius = Math.max(1e-6, 0.5 * Math.sqrt([0, 1, 2].reduce(function (s, k) {
       return s + Math.pow(bounds.max[k] - bounds.min[k], 2); }, 0)));
     var fov = Math.PI / 4;
-    var home = { yaw: 0.6, pitch: 0.35, distance: radius / Math.sin(fov / 2) * 1.05 };
+    var home = { yaw: 0.6, pitch: 0.35, distance: radius / Math.sin(fov / 2) * 0.8 }; // the bounding sphere overstates a box's size
     var view = { yaw: home.yaw, pitch: home.pitch, distance: home.distance };
     var ready = false, queued = false;
 

@@ -14,11 +14,11 @@ from ngpkit.errors import NgpError
 DEFAULT_MINUTES = 10.0  # training's wall clock when neither --steps nor --max-minutes is given
 DEFAULT_FRAMES = 100  # frames kept from a video (as `ngp process video`)
 PREVIEW_SIDE = 540  # the video's longer side: a preview that costs minutes on a CPU
-VIDEO_FRAMES = 72
-VIDEO_FPS = 24.0
+VIDEO_FRAMES = 60  # a 3-second loop: the video stage's minutes stay few beside training's
+VIDEO_FPS = 20.0
 MESH_RES = 256
 MESH_THRESHOLD = 10.0
-MESH_FACES = 100_000  # xatlas unwraps a full-resolution marching-cubes surface slowly; decimate first
+MESH_FACES = 50_000  # xatlas's time grows faster than the faces (lego: 27 s at 50,000, 202 s at 100,000)
 TEXTURE_SIZE = 2048
 MIN_PIECE = 0.01
 
