@@ -10,6 +10,7 @@ import base64
 import json
 import os
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -168,3 +169,27 @@ def test_the_page_loads_in_headless_chromium(captured):
         assert f"PSNR (dB) {psnr:.2f}" in table and f"training steps {STEPS}" in table, table
         stats = check.pixel_stats(check.element_shot(driver, driver.find_element("id", "mesh-view")))
         assert stats["covered"] > 0.02 and stats["std"] > 5.0, stats  # the mesh, not a blank canvas
+
+
+def test_an_interrupted_training_resumes_from_its_checkpoint(captured, tmp_path, capsys):
+    import signal
+    import subprocess
+
+    from polling import until
+
+    video, _ = captured
+    out = tmp_path / "cap"
+    argv = ["capture", str(video), "--out", str(out), *TINY]
+    proc = subprocess.Popen([sys.executable, "-m", "ngpkit.cli", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    until(lambda: (out / "run" / "metrics.jsonl").is_file(), 120, "the first training step", process=proc)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1].startswith("ngp: interrupted (SIGTERM): training stopped with its checkpoint "
+                                                   "saved"), err
+    assert list(record(out)["stages"]) == ["process"] and (out / "run" / "checkpoint.pt").is_file()
+    assert ngp(argv) == 0
+    assert "resuming the training run" in capsys.readouterr().out
+    assert json.loads((out / "run" / "metrics.json").read_text())["final"]["step"] == STEPS
+    assert list(record(out)["stages"]) == list(STAGES)
