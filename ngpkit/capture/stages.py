@@ -261,7 +261,9 @@ def run_page(cap: Capture, resumable: bool) -> Done:
                f"Instant-NGP, {train.get('step', 0):,} steps; ngp capture, {time.strftime('%Y-%m-%d %H:%M')}")
     stages = [(name, r.seconds(name)) for name in ("process", "train", "eval", "video", "mesh")]
     total = sum(s for _, s in stages if s is not None)
-    files = write_index(cap.folder, source.stem or source.name, summary, train, evaluation, r.summary("video"),
+    generic = source.is_dir() and source.name.lower() in ("images", "photos", "frames")  # fox/images: "fox"
+    title = source.parent.name if generic else source.stem or source.name
+    files = write_index(cap.folder, title, summary, train, evaluation, r.summary("video"),
                         r.summary("mesh"), stages, total)
     return Done([str(p.relative_to(cap.folder)) for p in files], {"file": files[0].name})
 
