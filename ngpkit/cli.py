@@ -12,11 +12,13 @@ writes into a run directory holds the run's lock (`ngpkit.runlock`) from its sta
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import pkgutil
 import signal
 import sys
 import threading
+import warnings
 from pathlib import Path
 
 import ngpkit
@@ -125,6 +127,23 @@ def lock_run_outputs(args: argparse.Namespace | None) -> None:
         runlock.acquire(Path(run), f"ngp {args.command}")
 
 
+def _one_line(message, category, filename, lineno, line=None) -> str:
+    """A warning as the command line prints it: one line, the kind named unless it is the usual one."""
+    kind = "" if category is UserWarning else f" ({category.__name__})"
+    return f"ngp: warning{kind}: {message}\n"
+
+
+@contextlib.contextmanager
+def one_line_warnings():
+    """While a command runs, warnings print as one line each (not Python's file:line and source)."""
+    previous = warnings.formatwarning
+    warnings.formatwarning = _one_line
+    try:
+        yield
+    finally:
+        warnings.formatwarning = previous
+
+
 def _run(command, args: argparse.Namespace | None = None) -> int:
     """Run a command; user-facing errors print as one line (exit 2), and so do system errors the
     command did not name itself (a full disk, a permission, a missing file: OSError), with the
@@ -134,7 +153,7 @@ def _run(command, args: argparse.Namespace | None = None) -> int:
 
     retain_freed_memory()  # training steps and render chunks reuse their memory instead of page-faulting it
     temporaries.forget_cleaned()  # each command removes the stale temporaries where it writes
-    with StopOnSignals() as stop, runlock.command_scope():
+    with StopOnSignals() as stop, runlock.command_scope(), one_line_warnings():
         try:
             lock_run_outputs(args)
             result = command()

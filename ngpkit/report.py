@@ -19,7 +19,7 @@ import numpy as np
 
 from ngpkit import runlock
 from ngpkit.errors import NgpError, RunError
-from ngpkit.evaluation import PROTOCOL
+from ngpkit.evaluation import PROTOCOL, views_named
 from ngpkit.runio import CHECKPOINT, atomic_write_text, read_json, write_json
 
 if TYPE_CHECKING:
@@ -142,7 +142,7 @@ def _evaluated(run_dir: Path, split: str, every: int, data: Path | None, out_dir
     views = HeldOut(views.split, views.indices[::every])
     render_settings = opened.render_settings
     out_dir = Path(out_dir) if out_dir is not None else eval_dir(run_dir, views.split, render_settings)
-    with phase(f"rendering and scoring {len(views.indices)} {views.label} views"):
+    with phase(f"rendering and scoring {len(views.indices)} {views_named(views.label)}"):
         result = evaluate_views(opened.task, scene, views, out_dir, with_lpips=with_lpips and lpips_available(),
                                 comm=comm)
     if result is None:  # a data-parallel worker other than rank 0: its views went to rank 0

@@ -4,6 +4,8 @@ are skipped with one warning (or rejected with strict=True)."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -119,6 +121,19 @@ def test_missing_images_warn_once_and_skip(tmp_path):
     assert scene.splits["train"].tolist() == [0, 1, 2] and scene.splits["val"].tolist() == [3, 4]
     with pytest.warns(UserWarning, match=r"skipping 3 of 8 frames whose image is missing"):
         load_scene(tmp_path)
+
+
+def test_the_command_line_prints_a_warning_as_one_line(tmp_path):
+    """`ngp data info` on a dataset with a missing image: the warning is one line naming the
+    frame, not Python's two lines of file, line number and source."""
+    make_blender(tmp_path, {"train": 3, "val": 1})
+    (tmp_path / "train/r_1.png").unlink()
+    done = subprocess.run([sys.executable, "-m", "ngpkit.cli", "data", "info", str(tmp_path)], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("ngp: warning: ") and "train/r_1" in lines[0], done.stderr
+    assert "warnings.warn" not in done.stderr and ".py:" not in done.stderr
 
 
 def test_missing_images_strict_and_none_left(tmp_path):

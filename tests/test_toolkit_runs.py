@@ -121,6 +121,12 @@ def test_eval_adds_its_result_to_the_report(trained, tmp_path, capsys):
     compare = np.asarray(Image.open(elsewhere / f"{stem}_compare.png"))
     assert compare.shape[0] >= 128 + 18 and compare.shape[1] > 3 * 128
     assert "Traceback" not in capsys.readouterr().err
+    # trained on after the evaluation: `ngp runs` says which step the evaluation scored
+    assert main(["train", "--resume", str(run), "--steps", "23", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(["runs", str(tmp_path)]) == 0
+    line = capsys.readouterr().out.splitlines()[2]  # the header, its rule, the run
+    assert "val (1 views at step 21)" in line and " 23 " in line
 
 
 def test_ngp_runs_lists_every_method_with_what_each_figure_means(trained, tmp_path, capsys):

@@ -182,12 +182,14 @@ def run_eval(cap: Capture, resumable: bool) -> Done:
 
 
 def describe_eval(summary: dict) -> str:
+    from ngpkit.evaluation import views_named
+
     if "skipped" in summary:
         return summary["skipped"]
     m = summary["mean"]
     shown = "  ".join(f"{name} {m[key]:.{digits}f}" for name, key, digits in
                       (("PSNR", "psnr", 2), ("SSIM", "ssim", 4), ("LPIPS", "lpips", 4)) if m.get(key) is not None)
-    return f"{summary['views']} {summary['label']} views: {shown}"
+    return f"{summary['views']} {views_named(summary['label'])}: {shown}"
 
 
 # --- video --------------------------------------------------------------------------------------

@@ -78,10 +78,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"ngp: interrupted ({stop}): training stopped with its checkpoint saved; the same command resumes it",
               file=sys.stderr)
         return 130
+    from ngpkit.evaluation import views_named
+
     evaluation = records["eval"]["summary"]
     if "mean" in evaluation:
         m = evaluation["mean"]
-        print(f"held-out ({evaluation['views']} {evaluation['label']} views): PSNR {m['psnr']:.2f}"
+        print(f"held-out ({evaluation['views']} {views_named(evaluation['label'])}): PSNR {m['psnr']:.2f}"
               + "".join(f"  {k.upper()} {m[k]:.4f}" for k in ("ssim", "lpips") if m.get(k) is not None))
     for name in ("video", "mesh", "page"):
         print(f"{name}: {args.out / records[name]['summary']['file']}")

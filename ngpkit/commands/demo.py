@@ -29,7 +29,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ngpkit.data.synthetic import generate
-    from ngpkit.evaluation import held_out
+    from ngpkit.evaluation import held_out, views_named
     from ngpkit.imsave import save_png
     from ngpkit.metrics import psnr
     from ngpkit.ops.native import load
@@ -62,9 +62,9 @@ def run(args: argparse.Namespace) -> int:
         scores.append(psnr(out["rgb"], gt))
         save_png(run_dir / "novel_views" / f"{Path(scene.names[index]).name}.png", np.concatenate([out["rgb"], gt], 1))
     elapsed = time.perf_counter() - start
-    print(f"validation PSNR {summary.get('psnr', float('nan')):.2f} dB ({summary.get('split', '?')} views) after "
-          f"{summary.get('step', 0)} steps; novel-view PSNR {np.mean(scores):.2f} dB over {len(scores)} "
-          f"{views.label} views")
+    print(f"validation PSNR {summary.get('psnr', float('nan')):.2f} dB ({views_named(summary.get('split', '?'))}) "
+          f"after {summary.get('step', 0)} steps; novel-view PSNR {np.mean(scores):.2f} dB over {len(scores)} "
+          f"{views_named(views.label)}")
     print(f"renders: {run_dir / 'novel_views'}   total time {elapsed:.0f} s")
     from ngpkit.report import write_report
 

@@ -65,7 +65,8 @@ def run_rows(root: Path) -> list[dict]:
             "val_on": _figure_source(final, s["method"]),
             "iou": final.get("iou"), "chamfer": final.get("chamfer"),
             "eval_split": ev[split].get("label", split) if split else None,
-            "eval_views": ev[split].get("views") if split else None, "eval_psnr": mean.get("psnr"),
+            "eval_views": ev[split].get("views") if split else None, "eval_step": ev[split].get("step") if split else None,
+            "eval_psnr": mean.get("psnr"),
             "ssim": mean.get("ssim"), "lpips": mean.get("lpips"), "finished": s["finished"], "status": s["status"],
         })
     return rows
@@ -85,6 +86,8 @@ def format_table(rows: list[dict]) -> str:
             continue
         steps = f(r["steps"], "d") + ("" if r["finished"] or r["steps"] is None else "*")
         evaluated = None if r["eval_split"] is None else f"{r['eval_split']} ({r['eval_views']} views)"
+        if evaluated and r["eval_step"] is not None and r["eval_step"] != r["steps"]:  # scored before the run went on
+            evaluated = f"{evaluated[:-1]} at step {r['eval_step']})"
         body.append([r["name"], r["method"], r["data"] or "-", steps, f(r["minutes"], ".1f"), f(r["psnr"], ".2f"),
                      r["val_on"] or "-", evaluated or "-", f(r["eval_psnr"], ".2f"), f(r["ssim"], ".4f"),
                      f(r["lpips"], ".4f"), f(r["iou"], ".4f"), r["resolution"] or "-", r["date"] or "-", r["status"]])

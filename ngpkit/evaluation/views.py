@@ -31,6 +31,11 @@ class HeldOut:
         return self.split if self.honest else TRAINING_VIEWS
 
 
+def views_named(label: str) -> str:
+    """A figure's label as a noun phrase: "test" -> "test views"; "training views" stays."""
+    return label if label.endswith(" views") else f"{label} views"
+
+
 def held_out(scene: Scene, split: str = "auto", preference: tuple[str, ...] = HELD_OUT_SPLITS,
              strict: bool = False) -> HeldOut:
     """The views of `split` ("auto": the first non-empty split of `preference`). With "auto" and
