@@ -1,6 +1,7 @@
 """`ngp bench ngp DATA`: reference vs native step speed on the same batch, peak memory, and
 validation PSNR after fixed training budgets (optionally swept over a config field).
 `ngp bench frames RUN`: a trained run's frame time and PSNR by render-time setting.
+`ngp bench paper CLAIM`: the papers' claims beside their published values (commands/bench_paper.py).
 Everything is measured side by side in one process, so ratios are meaningful on a noisy machine."""
 
 from __future__ import annotations
@@ -9,14 +10,15 @@ import argparse
 import json
 from pathlib import Path
 
+from ngpkit.commands.bench_paper import add_paper_parser
 from ngpkit.commands.common import add_json, add_render_settings, json_or_text, print_json, render_settings
 from ngpkit.errors import NgpError
 
 
 def register(subparsers) -> None:
-    bench = subparsers.add_parser("bench", help="benchmark a method's training, or a trained run's frames",
-                                  description="Benchmarks, measured side by side in one process.")
-    targets = bench.add_subparsers(dest="target", required=True, metavar="{ngp,frames}")
+    bench = subparsers.add_parser("bench", help="benchmark a method's training, a trained run's frames, or a paper's "
+                                                "claims", description="Benchmarks, measured side by side.")
+    targets = bench.add_subparsers(dest="target", required=True, metavar="{ngp,frames,paper}")
     p = targets.add_parser("ngp",
                            help="Instant-NGP training: kernel paths, memory, PSNR vs time",
                            description="Benchmark Instant-NGP on a dataset: reference vs native step speed on "
@@ -56,6 +58,7 @@ def register(subparsers) -> None:
     add_render_settings(f)
     add_json(f)
     f.set_defaults(func=run_frames)
+    add_paper_parser(targets)
 
 
 def run_frames(args: argparse.Namespace) -> int:
@@ -83,7 +86,7 @@ def _value(text: str):
 
 def run(args: argparse.Namespace) -> int:
     from ngpkit.bench.ngp import bench_ngp
-    from ngpkit.tasks import get_method
+    from ngpkit.tasks import build_config, get_method
     from ngpkit.tasks.config import parse_set, resolve_key
 
     method = get_method(args.method)
@@ -100,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
     overrides = {"data.downscale": args.downscale, **parse_set(args.set)}
     sweep, values = None, None
     if args.sweep:
-        sweep = resolve_key(method.default_config(), args.sweep)
+        # against the --set overrides: a key of a chosen section (sampler=grid) is known only then
+        sweep = resolve_key(build_config(method, overrides=overrides), args.sweep)
         values = [_value(v) for v in args.values.split(",")]
     with json_or_text(args.json):  # the figures as text as they come; with --json on stderr
         results = bench_ngp(method, args.data, budgets, overrides, sweep, values, args.val_views, args.repeats,

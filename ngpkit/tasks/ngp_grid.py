@@ -63,6 +63,9 @@ class GridSamplerConfig:
     """Update the occupancy grid every this many steps."""
     warmup: Annotated[int, at_least(0)] = 256
     """Steps during which every cell is updated."""
+    update_fraction: Annotated[float, between(0, 1, open_low=True)] = 0.25
+    """After the warm-up, each update evaluates this fraction of the cells uniformly at random
+    plus as many random occupied ones (Instant-NGP: 1/4)."""
     decay: Annotated[float, fraction()] = 0.95
     """EMA decay of the cells' densities."""
     threshold: Annotated[float, at_least(0)] = 0.01
@@ -93,7 +96,8 @@ class GridSampling(Sampling):
         self.grid = OccupancyGrid(torch.tensor([[0.0] * 3, [1.0] * 3]), n_cascades=context.n_cascades,
                                   resolution=config.resolution, decay=config.decay,
                                   threshold=config.threshold, warmup_steps=config.warmup,
-                                  update_interval=config.update_every)
+                                  update_interval=config.update_every,
+                                  samples_fraction=config.update_fraction)
         self.occupied = [1.0] * context.n_cascades  # occupied fraction per cascade, as of the last grid update
 
     # --- training -------------------------------------------------------------------------
