@@ -137,7 +137,7 @@ class NgpTask(RadianceTask):
         mlp = list(self.field.density_mlp.parameters()) + list(self.field.color_mlp.parameters()) + mlp
         tables = list(self.field.encoding.parameters()) + tables
         optim = self.config.optim
-        return [{"params": tables, "weight_decay": 0.0},
+        return [{"params": tables, "weight_decay": 0.0, **({"lazy": True} if optim.lazy_tables else {})},
                 {"params": mlp, "weight_decay": optim.weight_decay}] + \
             ([{"params": [self.appearance.codes], "weight_decay": 0.0}] if self.appearance is not None else []) + \
             ([{"params": [self.pose_refinement.delta], "weight_decay": 0.0, "lr_scale": optim.pose_lr / optim.lr}]

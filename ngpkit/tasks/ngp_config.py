@@ -121,6 +121,10 @@ class NgpOptim(Optim):
     """Steps between decays."""
     decay_factor: Annotated[float, between(0, 1, open_low=True)] = 0.33
     """Learning-rate factor per decay."""
+    lazy_tables: bool = False
+    """Update only the hash-table entries this step's gradient touched (lazy Adam,
+    `ngpkit.train.lazy_adam`; untouched entries and their moments stay as they are); off: dense
+    Adam over every entry, as the paper."""
     pose_lr: Annotated[float, positive()] = 1e-3
     """Learning rate of the pose corrections (`model.pose_refine`), scheduled as the others."""
     pose_rotation_l2: Annotated[float, at_least(0)] = 1e-3

@@ -7,6 +7,7 @@ import torch
 
 from ngpkit.tasks.config import Optim
 from ngpkit.tasks.protocol import Task
+from ngpkit.train.lazy_adam import LazyAdam
 
 
 def build_optimizer(task: Task, optim: Optim) -> torch.optim.Adam:
@@ -20,7 +21,9 @@ def build_optimizer(task: Task, optim: Optim) -> torch.optim.Adam:
     # fused=True: one pass over each parameter instead of several (≈7× faster on a 5M-entry
     # hash table on the 2-core CPU); same math and state_dict as the default implementation.
     fused = all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for g in groups for p in g["params"])
-    return torch.optim.Adam(groups, lr=optim.lr, betas=tuple(optim.betas), eps=optim.eps, fused=fused)
+    # groups marked lazy (the hash tables with optim.lazy_tables) update only their touched entries
+    adam = LazyAdam if any(g.get("lazy") for g in groups) else torch.optim.Adam
+    return adam(groups, lr=optim.lr, betas=tuple(optim.betas), eps=optim.eps, fused=fused)
 
 
 def set_learning_rate(optimizer: torch.optim.Optimizer, base_lr: float, factor: float) -> float:
