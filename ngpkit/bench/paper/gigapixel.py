@@ -16,6 +16,7 @@ from ngpkit.bench.paper.values import figure6, source_line
 CLAIM = "gigapixel"
 CURVE_POINTS = 4  # validations per run (every minutes / CURVE_POINTS of training, and at the end)
 TILE = 256
+CROP = 256  # the image task's eval.val_crop_size
 
 
 @dataclass
@@ -87,6 +88,7 @@ def run_gigapixel(s: GigapixelSettings, out: Path) -> dict:
 def gigapixel_markdown(summary: dict) -> str:
     s, img, paper = summary["settings"], summary["image"], summary["paper"]
     pixels = img["width"] * img["height"]
+    crop = min(CROP, img["width"], img["height"])  # the image task's crops shrink to fit a small image
     table = markdown_table(
         ["T", "parameters, paper", "parameters, ours", "parameter bytes", "PSNR paper (dB)", "PSNR ours (dB)",
          "steps", "M samples/s", "peak RSS"],
@@ -95,10 +97,10 @@ def gigapixel_markdown(summary: dict) -> str:
           f"{r['peak_rss_gb']:.2f} GB"] for r in summary["rows"]])
     return "\n\n".join([
         "# Instant-NGP's Figure 6 on a CPU: one image, three hash-table sizes",
-        f"Ours: {Path(img['path']).name}, {img['width']}x{img['height']} ({pixels / 1e6:,.0f} M pixels), streamed "
+        f"Ours: {Path(img['path']).name}, {img['width']}x{img['height']} ({count_label(pixels)} pixels), streamed "
         f"from its tiled cache; finest resolution {max(16, img['width'] // 2)} (half the width, as the paper); "
         f"{s['minutes']:g} minutes per run (wall clock, --max-minutes); PSNR over {s['crops']} fixed random "
-        f"256x256 crops. Paper: {paper['image']['width']:,}x{paper['image']['height']:,} pixels on a GPU.",
+        f"{crop}x{crop} crops. Paper: {paper['image']['width']:,}x{paper['image']['height']:,} pixels on a GPU.",
         table, f"Source of the paper's values: {summary['source']} (unverified: {'; '.join(paper['unverified'])}).",
         ""])
 

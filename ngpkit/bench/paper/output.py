@@ -29,7 +29,10 @@ def seconds_label(seconds: float) -> str:
 
 
 def megabytes(n: int | None) -> str:
-    return "—" if n is None else f"{n / 2**20:.1f} MB"
+    """Bytes as MB (KB below 0.1 MB)."""
+    if n is None:
+        return "—"
+    return f"{n / 2**10:.0f} KB" if n < 2**20 / 10 else f"{n / 2**20:.1f} MB"
 
 
 def count_label(n: int | None) -> str:

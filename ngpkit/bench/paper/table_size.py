@@ -147,7 +147,7 @@ def size_markdown(summary: dict) -> str:
     cache_text = ", ".join(f"{k} {v / 2**20:g} MiB" for k, v in caches.items()) or "unknown"
     parts = ["# Instant-NGP's Figure 4 on a CPU: quality, speed and memory against the hash-table size",
              f"Ours: {s['minutes']:g} minutes per run (wall clock, --max-minutes), validated every "
-             f"{s['minutes'] / CURVE_POINTS:g} minutes of training; the NeRF at downscale {s['downscale']}, scored "
+             f"{s['minutes'] / CURVE_POINTS:.3g} minutes of training; the NeRF at downscale {s['downscale']}, scored "
              f"at the end by the evaluation protocol (every {s['eval_every']}th held-out view), the SDF by the IoU of "
              f"its inside on fixed uniform points. This CPU's caches (one instance each): {cache_text}; a hashed "
              f"level's table is 2^T x 2 features x {ENTRY_BYTES} bytes.",

@@ -145,10 +145,11 @@ def speedup_text(sp: dict | None) -> str:
 
 def time_markdown(summary: dict) -> str:
     s = summary["settings"]
+    factors = [60 * m / p for m, p in zip(s["minutes"], paper_budgets())]
+    times = (f"the paper's training times x {factors[0]:.3g}" if max(factors) <= 1.01 * min(factors) else
+             f"training times {', '.join(seconds_label(round(60 * m, 2)) for m in s['minutes'])} for the paper's")
     parts = ["# Instant-NGP's Table 2 on a CPU: hash against frequency encoding",
-             f"Ours: downscale {s['downscale']}, the paper's training times x "
-             f"{', '.join(f'{60 * m / p:g}' for m, p in zip(s['minutes'], paper_budgets()))} (training time, the "
-             f"steps alone); PSNR of the validation during one run on {s['val_views']} held-out views at the run's "
+             f"Ours: downscale {s['downscale']}, {times} (training time, the steps alone); PSNR of the validation during one run on {s['val_views']} held-out views at the run's "
              "resolution (read between validations in log time); Ours: Frequency has the paper's Appendix D network "
              "(frequency encoding, 16 position frequencies, density MLP 7 x 256, colour MLP 1 x 256, lr 1e-3) with "
              "the view direction in spherical harmonics. Paper: 800x800 test views, one RTX 3090."]
