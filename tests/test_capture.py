@@ -10,6 +10,7 @@ import base64
 import json
 import os
 import re
+import shutil
 import sys
 from pathlib import Path
 
@@ -128,6 +129,20 @@ def test_a_changed_option_redoes_only_the_stages_it_affects(captured, capsys, tm
     assert now["mesh.glb"] == before["mesh.glb"] and now["run/checkpoint.pt"] == before["run/checkpoint.pt"]
     assert now["video.mp4"] != before["video.mp4"] and after["video"]["summary"]["frames"] == 4
     assert ngp(["capture", str(video), "--out", str(out), *TINY]) == 0  # back as it was, for the tests after
+
+
+def test_a_mesh_too_large_for_memory_is_refused_before_it_starts(captured, capsys, tmp_path):
+    video, out = captured
+    copy = tmp_path / "cap"
+    shutil.copytree(out, copy)
+    argv = [a if a != "48" else "20000" for a in TINY]  # --mesh-res 20000: 32 TB of grid
+    capsys.readouterr()
+    assert ngp(["capture", str(video), "--out", str(copy), *argv]) == 2
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.startswith("ngp: error:")]
+    assert len(lines) == 1 and lines[0].startswith("ngp: error: capture 5/6 mesh: the mesh at --mesh-res 20000 needs"), err
+    assert "lower --mesh-res" in lines[0] and "Traceback" not in err
+    assert "mesh" not in record(copy)["stages"]  # its old record is gone: nothing looks finished
 
 
 def test_bad_input_is_one_line_naming_the_stage(tmp_path, capsys):

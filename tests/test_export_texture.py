@@ -17,7 +17,7 @@ from ngpkit.cli import main as ngp
 from ngpkit.data.synthetic import scene_sdf, texture
 from ngpkit.errors import NgpError
 from ngpkit.export.geometry import export_textured_mesh
-from ngpkit.export.texture import Z_UP_TO_Y_UP, dilate, rasterize_uv
+from ngpkit.export.texture import Z_UP_TO_Y_UP, dilate, rasterize_uv, unit_normals
 from ngpkit.runs import open_run
 
 FACES = 20_000
@@ -112,6 +112,17 @@ def test_rasterizing_covers_each_texel_of_a_triangle_once():
     filled[1, 1] = True
     grown = dilate(image, filled, passes=1)
     assert grown[0, 1, 0] == grown[1, 0, 0] == 1.0 and grown[0, 0, 0] == 0.0
+
+
+def test_normals_that_cancel_take_the_faces_own():
+    """Interpolated vertex normals that cancel (a fold) or a degenerate face: a unit direction, never
+    the zero vector (the colour network would look along NaN)."""
+    triangles = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 0, 0], [1, 0, 0], [2, 0, 0]],
+                          [[0, 0, 0], [0, 2, 0], [0, 0, 1]]], np.float64)
+    normal = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    unit = unit_normals(normal, triangles)
+    np.testing.assert_allclose(unit, [[0, 0, 1], [0, 0, 1], [1, 0, 0]])
+    assert np.isfinite(unit).all()
 
 
 def test_bad_options_are_one_line_errors(field, tmp_path):

@@ -12,9 +12,9 @@ from PIL import Image
 from tiny_run import make_tiny_run
 
 from ngpkit.cli import main as ngp
-from ngpkit.commands.export import mesh_needs
 from ngpkit.commands.render import MAX_PATH_FRAMES, check_path_disk
 from ngpkit.errors import DatasetError, NgpError
+from ngpkit.export.geometry import mesh_needs
 from ngpkit.imageio_utils import check_tiled_tiff
 from ngpkit.memory import check_needs
 

@@ -236,9 +236,12 @@ def mesh_inputs(cap: Capture) -> dict:
 
 
 def run_mesh(cap: Capture, resumable: bool) -> Done:
-    from ngpkit.export.geometry import export_textured_mesh
+    from ngpkit.export.geometry import export_textured_mesh, mesh_needs
+    from ngpkit.memory import check_needs
 
     o = cap.options
+    check_needs(mesh_needs(o.mesh_res), f"the mesh at --mesh-res {o.mesh_res}", "cpu",
+                hint="lower --mesh-res (each halving needs 1/8 of the memory)")
     task, _ = open_trained(cap)
     _, dropped, faces = export_textured_mesh(task, cap.folder / MESH, o.mesh_res, o.mesh_threshold, o.min_piece,
                                              o.faces, o.texture_size)

@@ -8,7 +8,6 @@ from pathlib import Path
 
 from ngpkit.commands.common import add_device, open_radiance_run
 from ngpkit.commands.export_scene import add_scene_exports
-from ngpkit.memory import Need
 
 
 def register(subparsers) -> None:
@@ -52,25 +51,9 @@ DEFAULT_TEXTURE_SIZE = 2048
 # faces a textured mesh is decimated to unless --faces says otherwise: xatlas unwraps 50k faces in
 # seconds, a 512^3 marching-cubes surface (about a million) in tens of minutes
 DEFAULT_TEXTURE_FACES = 50_000
-GRID_VALUE_BYTES = 4  # a float32 density per grid point
-GRID_COPIES = 2  # the sampled grid and its negation, which marching cubes reads (inside = below the level)
-SURFACE_VERTEX_BYTES = 1000  # a vertex with its faces, normals, colours, trimesh's copies and pieces
-SURFACE_VERTICES_PER_SLICE = 4  # vertices per R^2 grid points: a surface crossing the grid a few times
-
-
-def mesh_needs(res: int) -> list[Need]:
-    """The memory of a --res marching-cubes export: the grid (all of it at once, on the CPU,
-    whatever the device) and an estimate of the surface's buffers."""
-    points = float(res) ** 3
-    return [Need("density grid", points * GRID_VALUE_BYTES, f"--res {res}: {points:,.0f} float32 points"),
-            Need("its negated copy for marching cubes", points * GRID_VALUE_BYTES * (GRID_COPIES - 1)),
-            Need("surface vertices and faces (estimate)",
-                 float(res) ** 2 * SURFACE_VERTICES_PER_SLICE * SURFACE_VERTEX_BYTES)]
-
-
 def run_mesh(args: argparse.Namespace) -> int:
     from ngpkit.errors import NgpError
-    from ngpkit.export.geometry import export_mesh
+    from ngpkit.export.geometry import export_mesh, mesh_needs
     from ngpkit.memory import available_bytes, check_needs, format_bytes
     from ngpkit.progress import phase
 

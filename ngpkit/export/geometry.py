@@ -18,9 +18,25 @@ import torch
 
 from ngpkit.cameras import CameraRig, generate_rays, image_pixels
 from ngpkit.errors import NgpError
+from ngpkit.memory import Need
 from ngpkit.meshes.marching import marching_cubes, sample_grid, write_mesh
 from ngpkit.runio import atomic_write_bytes
 from ngpkit.tasks.protocol import RadianceQuery
+
+GRID_VALUE_BYTES = 4  # a float32 density per grid point
+GRID_COPIES = 2  # the sampled grid and its negation, which marching cubes reads (inside = below the level)
+SURFACE_VERTEX_BYTES = 1000  # a vertex with its faces, normals, colours, trimesh's copies and pieces
+SURFACE_VERTICES_PER_SLICE = 4  # vertices per R^2 grid points: a surface crossing the grid a few times
+
+
+def mesh_needs(res: int) -> list[Need]:
+    """The memory of a --res marching-cubes export: the grid (all of it at once, on the CPU,
+    whatever the device) and an estimate of the surface's buffers."""
+    points = float(res) ** 3
+    return [Need("density grid", points * GRID_VALUE_BYTES, f"--res {res}: {points:,.0f} float32 points"),
+            Need("its negated copy for marching cubes", points * GRID_VALUE_BYTES * (GRID_COPIES - 1)),
+            Need("surface vertices and faces (estimate)",
+                 float(res) ** 2 * SURFACE_VERTICES_PER_SLICE * SURFACE_VERTEX_BYTES)]
 
 
 def _vertex_colors(field: RadianceQuery, vertices: np.ndarray, normals: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:

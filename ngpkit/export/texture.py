@@ -132,6 +132,22 @@ def dilate(image: np.ndarray, filled: np.ndarray, passes: int = 8) -> np.ndarray
     return image
 
 
+def unit_normals(normal: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """The interpolated normals (T, 3) made unit length; where they cancel (opposite vertex normals
+    across a fold, a degenerate vertex), the face's own normal (T, 3, 3 corners), else +z: a zero
+    direction would give the colour network a NaN to look along."""
+    length = np.linalg.norm(normal, axis=1)
+    bad = length < 1e-12
+    if bad.any():
+        tri = triangles[bad]
+        normal, length = normal.copy(), length.copy()
+        normal[bad] = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        length[bad] = np.linalg.norm(normal[bad], axis=1)
+        still = length < 1e-12
+        normal[still], length[still] = (0.0, 0.0, 1.0), 1.0
+    return normal / length[:, None]
+
+
 def bake_texture(color_at: Callable[[np.ndarray, np.ndarray], np.ndarray], vertices: np.ndarray,
                  normals: np.ndarray, faces: np.ndarray, uvs: np.ndarray, size: int) -> np.ndarray:
     """(size, size, 3) uint8: at each texel inside the atlas, `color_at(points, inward dirs)` of
@@ -142,8 +158,7 @@ def bake_texture(color_at: Callable[[np.ndarray, np.ndarray], np.ndarray], verti
     corners = faces[hits[:, 0].astype(np.int64)]
     w = hits[:, 1:]
     points = np.einsum("tk,tkd->td", w, vertices[corners])
-    normal = np.einsum("tk,tkd->td", w, normals[corners])
-    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    normal = unit_normals(np.einsum("tk,tkd->td", w, normals[corners]), vertices[corners])
     image = np.zeros((size, size, 3), np.float32)
     image[rows, cols] = color_at(points, -normal)
     filled = np.zeros((size, size), bool)
