@@ -25,7 +25,7 @@ from ngpkit.ops.composite import TRANSMITTANCE_CUTOFF, composite, exclusive_opti
 from ngpkit.ops.render_output import RenderOutput
 
 __all__ = ["TRANSMITTANCE_CUTOFF", "TRANSMITTANCE_EPS", "RenderOutput", "composite", "composite_dense",
-           "composite_intervals", "dense_weights", "packed_weights", "render_weights", "sample_deltas", "shade_intervals",
+           "composite_intervals", "dense_weights", "packed_weights", "render_weights", "sample_deltas",
            "transmittance"]
 
 TRANSMITTANCE_EPS = 1e-10
@@ -89,12 +89,7 @@ def composite_intervals(sigma: torch.Tensor, rgb: torch.Tensor, t_mids: torch.Te
     if rgb.shape != (*sigma.shape, 3) or t_mids.shape != sigma.shape or deltas.shape != sigma.shape:
         raise ValueError(f"composite_intervals: need sigma, t_mids, deltas (R, K) and rgb (R, K, 3), got "
                          f"{tuple(sigma.shape)}, {tuple(t_mids.shape)}, {tuple(deltas.shape)}, {tuple(rgb.shape)}")
-    return shade_intervals(dense_weights(sigma, deltas, transmittance_threshold), rgb, t_mids, background)
-
-
-def shade_intervals(weights: torch.Tensor, rgb: torch.Tensor, t_mids: torch.Tensor,
-                    background: torch.Tensor | None = None) -> RenderOutput:
-    """`composite_intervals` from the weights (R, K) (`dense_weights`) instead of the densities."""
+    weights = dense_weights(sigma, deltas, transmittance_threshold)
     color = torch.einsum("rk,rkc->rc", weights, rgb)
     opacity = weights.sum(dim=-1)
     if background is not None:

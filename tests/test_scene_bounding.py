@@ -16,9 +16,8 @@ from ngpkit.cameras.poses import look_at
 from ngpkit.data.normalize import apply_normalization, surround_extent, unit_cube_normalization
 from ngpkit.data.scene import Scene
 from ngpkit.fields.ngp import NgpField
-from ngpkit.render.shading import COLOR_WEIGHT_CUTOFF, color_per_ray, render_intervals
+from ngpkit.render.shading import color_per_ray
 from ngpkit.tasks.ngp import n_cascades_for
-from ngpkit.volume import composite_intervals
 
 
 def surround_scene(center=(1.0, -2.0, 0.5), radius: float = 4.0, far: float = 10.0, n: int = 12,
@@ -153,47 +152,6 @@ def test_colour_per_ray_is_the_colour_of_each_sample_with_its_rays_direction(pre
             color_per_ray(field, h, dirs, k, None)
         with pytest.raises(ValueError, match="6 x 3"):
             color_per_ray(field, h, dirs, 3, code)
-        rows = torch.tensor([22, 0, 5, 13, 5])  # any rows of any rays, in any order
-        torch.testing.assert_close(color_per_ray(field, h, dirs, k, code, rows), expected[rows], rtol=1e-6, atol=1e-6)
-
-
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_intervals_are_coloured_only_where_their_weight_shows(precision, monkeypatch):
-    """`render_intervals` colours only the samples whose weight exceeds COLOR_WEIGHT_CUTOFF: depth
-    and opacity are those of every sample, and each pixel differs from the quadrature over every
-    sample's colour by at most the skipped weights times their colours (< K x the cutoff)."""
-    import ngpkit.render.shading as shading
-
-    torch.manual_seed(2)
-    field = NgpField(n_levels=4, log2_T=12, n_min=4, n_max=64, appearance_dim=3)
-    field.color_mlp.precision = precision
-    n_rays, k = 64, 16
-    origins = torch.rand(n_rays, 3) * 0.2
-    dirs = torch.nn.functional.normalize(torch.rand(n_rays, 3) + 0.5, dim=-1)
-    t_edges = torch.linspace(0.0, 1.5, k + 1).expand(n_rays, k + 1)
-    t_mids, deltas = (t_edges[:, 1:] + t_edges[:, :-1]) / 2, t_edges[:, 1:] - t_edges[:, :-1]
-    code, background = torch.randn(3), torch.tensor([0.2, 0.5, 0.9])
-    coloured = []
-    full_colour = shading.color_per_ray
-    monkeypatch.setattr(shading, "color_per_ray", lambda *a, **kw: coloured.append(kw.get("rows", a[-1])) or full_colour(*a, **kw))
-    # thin air, then a surface at a random sample of each ray (from faint to opaque), then whatever lies behind
-    surface = torch.randint(2, k - 2, (n_rays, 1))
-    index = torch.arange(k).expand(n_rays, k)
-    sigma = torch.where(index < surface, 1e-5, torch.where(index == surface, torch.rand(n_rays, 1) * 200, 5.0))
-    geometry = field.geometry
-    monkeypatch.setattr(field, "geometry", lambda x: (sigma.reshape(-1), geometry(x)[1]))
-    with torch.no_grad():
-        field.encoding.table.uniform_(-1, 1)
-        out = render_intervals(field, origins, dirs, None, t_mids, deltas, code, background)
-        points = origins[:, None, :] + dirs[:, None, :] * t_mids[..., None]
-        _, h = field.geometry(points.view(-1, 3))
-        rgb = full_colour(field, h, dirs, k, code).view(n_rays, k, 3)
-        reference = composite_intervals(sigma.view(n_rays, k), rgb, t_mids, deltas, background=background)
-    assert 0 < coloured[0].numel() < n_rays * k // 2  # most samples lie behind opaque ones or in thin air
-    torch.testing.assert_close(out.depth, reference.depth, rtol=0, atol=0)
-    torch.testing.assert_close(out.opacity, reference.opacity, rtol=0, atol=0)
-    error = (out.rgb - reference.rgb).abs().max()
-    assert 0 < error <= k * COLOR_WEIGHT_CUTOFF
 
 
 def test_contraction_keeps_the_subject_cube_and_maps_all_of_space_into_the_encoding():

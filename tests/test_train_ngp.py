@@ -20,7 +20,6 @@ from ngpkit.errors import NgpError
 from ngpkit.metrics import psnr
 from ngpkit.ops.mlp import bf16_uses_amx
 from ngpkit.render.packed import render_packed, sample_points
-from ngpkit.render.shading import COLOR_WEIGHT_CUTOFF
 from ngpkit.runio import load_checkpoint
 
 TINY_FIELD = {"n_levels": 8, "log2_T": 14, "model.n_max": 256, "target_samples": 1 << 13, "val_views": 2}
@@ -78,8 +77,7 @@ def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir
         out = task.render_rays(batch.origins, batch.directions, batch.near, None)
         background = torch.tensor(render_color(task.scene.background))
         ref = render_packed(task._field_fn, o, d, samples, background=background)
-    # colour skipped where a sample's weight is below COLOR_WEIGHT_CUTOFF: at most that much per sample
-    torch.testing.assert_close(out.rgb, ref.rgb, rtol=0, atol=8 * COLOR_WEIGHT_CUTOFF)
+    torch.testing.assert_close(out.rgb, ref.rgb, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(out.opacity, ref.opacity, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(out.depth, ref.depth, rtol=1e-4, atol=1e-5)
     # whole images share the first network's histograms over cells of sampler.render.stride pixels:

@@ -64,16 +64,12 @@ class MLP(nn.Module):
         return fused_mlp(x, list(self.weights), hidden_activation="relu",
                          output_activation=self.output_activation, precision=self.precision)
 
-    def forward_grouped(self, x: torch.Tensor, group_input: torch.Tensor,
-                        row_group: torch.Tensor | None = None) -> torch.Tensor:
+    def forward_grouped(self, x: torch.Tensor, group_input: torch.Tensor) -> torch.Tensor:
         """The MLP of the rows [x_i | group_input[i // (N / G)]] (x (N, A), group_input (G, B)):
         the first layer's product with the columns shared by a group is computed once per group
-        (`fused_mlp`'s group_bias) instead of once per row. `row_group` (N,): each row's group
-        instead, for rows that are not N / G consecutive ones per group."""
+        (`fused_mlp`'s group_bias) instead of once per row."""
         split, w0 = x.shape[1], self.weights[0]
         bias = group_input.to(w0.dtype) @ w0[:, split:].t()
-        if row_group is not None:  # rows of any groups, in any order: one bias row per row
-            bias = bias.index_select(0, row_group)
         return fused_mlp(x, [w0[:, :split].contiguous(), *self.weights[1:]], hidden_activation="relu",
                          output_activation=self.output_activation, precision=self.precision, group_bias=bias)
 
