@@ -124,7 +124,8 @@ class NgpOptim(Optim):
     lazy_tables: bool = False
     """Update only the hash-table entries this step's gradient touched (lazy Adam,
     `ngpkit.train.lazy_adam`; untouched entries and their moments stay as they are); off: dense
-    Adam over every entry, as the paper."""
+    Adam over every entry, as the paper. Measured off by default: on lego it trails dense Adam by
+    0.5-0.6 dB at 500 and 2,000 steps (docs/measurements.md, "The optimiser")."""
     pose_lr: Annotated[float, positive()] = 1e-3
     """Learning rate of the pose corrections (`model.pose_refine`), scheduled as the others."""
     pose_rotation_l2: Annotated[float, at_least(0)] = 1e-3
