@@ -72,7 +72,7 @@ def run_claim(capsys, *argv: str) -> tuple[int, str, str]:
 
 def test_nerf_ablations_table_rho_and_resume(data, tmp_path, in_process, capsys):
     out = tmp_path / "out"
-    argv = ["nerf-ablations", "--scene", str(data["scene"]), "--minutes", "0.01", "--downscale", "1",
+    argv = ["nerf-ablations", "--scene", str(data["scene"]), "--max-minutes", "0.01", "--downscale", "1",
             "--eval-every", "2", "--val-views", "1", "--no-lpips", "--out", str(out)]
     code, stdout, stderr = run_claim(capsys, *argv)
     assert code == 0, stderr
@@ -111,7 +111,7 @@ def test_nerf_ablations_table_rho_and_resume(data, tmp_path, in_process, capsys)
 
 def test_time_table_speedup_in_child_processes(data, tmp_path, capsys):
     out = tmp_path / "out"
-    argv = ["ngp-time-table", "--scene", str(data["scene"]), "--minutes", "0.005,0.01,0.02,0.03,0.05",
+    argv = ["ngp-time-table", "--scene", str(data["scene"]), "--max-minutes", "0.005,0.01,0.02,0.03,0.05",
             "--downscale", "1", "--val-views", "1", "--eval-every", "5", "--out", str(out)]
     code, stdout, stderr = run_claim(capsys, *argv)
     assert code == 0, stderr
@@ -134,7 +134,7 @@ def test_time_table_speedup_in_child_processes(data, tmp_path, capsys):
 def test_time_table_paper_column_on_a_paper_scene(tmp_path, data, in_process, capsys):
     lego = tmp_path / "lego"
     lego.symlink_to(data["scene"], target_is_directory=True)
-    code, _, stderr = run_claim(capsys, "ngp-time-table", "--scene", str(lego), "--minutes",
+    code, _, stderr = run_claim(capsys, "ngp-time-table", "--scene", str(lego), "--max-minutes",
                                 "0.002,0.003,0.004,0.005,0.006", "--downscale", "1", "--val-views", "1",
                                 "--eval-every", "5", "--out", str(tmp_path / "out"))
     assert code == 0, stderr
@@ -146,7 +146,7 @@ def test_time_table_paper_column_on_a_paper_scene(tmp_path, data, in_process, ca
 def test_table_size_three_tasks(data, tmp_path, in_process, capsys):
     out = tmp_path / "out"
     argv = ["ngp-table-size", "--image", str(data["image"]), "--mesh", str(data["mesh"]), "--scene",
-            str(data["scene"]), "--log2-T", "10,12", "--minutes", "0.01", "--downscale", "1", "--val-views", "1",
+            str(data["scene"]), "--log2-T", "10,12", "--max-minutes", "0.01", "--downscale", "1", "--val-views", "1",
             "--eval-every", "5", "--out", str(out)]
     code, _, stderr = run_claim(capsys, *argv)
     assert code == 0, stderr
@@ -166,7 +166,7 @@ def test_table_size_three_tasks(data, tmp_path, in_process, capsys):
 
 def test_gigapixel_figure6(tmp_path, in_process, capsys):
     out = tmp_path / "out"
-    code, _, stderr = run_claim(capsys, "gigapixel", "--size", "64", "--minutes", "0.01", "--crops", "4",
+    code, _, stderr = run_claim(capsys, "gigapixel", "--size", "64", "--max-minutes", "0.01", "--crops", "4",
                                 "--out", str(out))
     assert code == 0, stderr
     assert (out / "gigapixel-data" / "texture_64.tif").is_file()
@@ -178,15 +178,15 @@ def test_gigapixel_figure6(tmp_path, in_process, capsys):
     assert [(r["log2_T"], r["paper_params"], r["paper_psnr"]) for r in results["rows"]] == NGP_FIGURE6
     assert all(r["psnr"] is not None and r["params"] > 0 for r in results["rows"])
     in_process.ran.clear()
-    code, _, stderr = run_claim(capsys, "gigapixel", "--size", "64", "--minutes", "0.01", "--crops", "4",
+    code, _, stderr = run_claim(capsys, "gigapixel", "--size", "64", "--max-minutes", "0.01", "--crops", "4",
                                 "--out", str(out))
     assert code == 0 and in_process.ran == [] and "3 finished earlier" in stderr
 
 
 @pytest.mark.parametrize("argv, message", [
     (["nerf-ablations", "--scene", "no/such/scene"], "--scene no/such/scene: no such folder"),
-    (["nerf-ablations", "--scene", "{scene}", "--minutes", "0"], "--minutes must be positive"),
-    (["ngp-time-table", "--scene", "{scene}", "--minutes", "1,2,3"], "give 5 rising training times"),
+    (["nerf-ablations", "--scene", "{scene}", "--max-minutes", "0"], "--max-minutes must be positive"),
+    (["ngp-time-table", "--scene", "{scene}", "--max-minutes", "1,2,3"], "give 5 rising training times"),
     (["ngp-table-size", "--log2-T", "14"], "give the data of at least one task"),
     (["ngp-table-size", "--image", "{image}", "--downscale", "2"], "--downscale: these set the NeRF task"),
     (["ngp-table-size", "--image", "{image}", "--log2-T", "14,x"], "--log2-T expects comma-separated integers"),

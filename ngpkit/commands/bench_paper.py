@@ -26,7 +26,7 @@ def add_paper_parser(targets) -> None:
                                       "training time per row, scored on held-out views; Spearman's rho between our "
                                       "PSNR column and the paper's.")
     p.add_argument("--scene", type=Path, required=True, help="a Blender-format scene, e.g. nerf_synthetic/lego")
-    p.add_argument("--minutes", type=float, default=2.5, help="training time per row (wall clock, as --max-minutes)")
+    p.add_argument("--max-minutes", dest="minutes", type=float, default=2.5, help="training time per row (wall clock)")
     p.add_argument("--preset", default="cpu-small", help="NeRF preset the rows start from")
     p.add_argument("--no-lpips", action="store_true", help="skip LPIPS (PSNR and SSIM only)")
     _radiance_options(p, 8, "100x100", 3, 4)
@@ -35,11 +35,11 @@ def add_paper_parser(targets) -> None:
     p = claims.add_parser("ngp-time-table", help="Instant-NGP's Table 2: hash against frequency encoding over time",
                           description="Instant-NGP with the hash encoding and with the frequency encoding and the "
                                       "paper's larger MLPs, validated at the paper's training times (1 s, 5 s, 15 s, "
-                                      "1 min, 5 min, or --minutes) in one run each; the speed-up of hash over "
+                                      "1 min, 5 min, or --max-minutes) in one run each; the speed-up of hash over "
                                       "frequency at equal PSNR.")
     p.add_argument("--scene", type=Path, action="append", required=True,
                    help="a Blender-format scene (repeatable: one table each)")
-    p.add_argument("--minutes", default=None, metavar="M,M,M,M,M",
+    p.add_argument("--max-minutes", dest="minutes", default=None, metavar="M,M,M,M,M",
                    help="our training times for the paper's 1 s, 5 s, 15 s, 1 min and 5 min, in minutes "
                         "(default: the paper's own)")
     _radiance_options(p, 4, "200x200", 5, 4)
@@ -53,7 +53,7 @@ def add_paper_parser(targets) -> None:
     p.add_argument("--mesh", type=Path, help="mesh to fit as an SDF, e.g. bunny.obj")
     p.add_argument("--scene", type=Path, help="Blender-format scene for Instant-NGP, e.g. nerf_synthetic/lego")
     p.add_argument("--log2-T", default="14,16,18,20,22", metavar="K,K,...", help="hash-table sizes, log2")
-    p.add_argument("--minutes", type=float, default=1.0, help="training time per run (wall clock)")
+    p.add_argument("--max-minutes", dest="minutes", type=float, default=1.0, help="training time per run (wall clock)")
     p.add_argument("--downscale", type=_positive, default=None, help="with --scene: image downscale (default 4)")
     p.add_argument("--val-views", type=_positive, default=None, help="with --scene: validation views (default 3)")
     p.add_argument("--eval-every", type=_positive, default=None,
@@ -72,7 +72,7 @@ def add_paper_parser(targets) -> None:
     p.add_argument("--work", type=Path, default=None,
                    help="folder for the generated image and the tile cache (default: OUT/gigapixel-data)")
     p.add_argument("--log2-T", default="12,17,22", metavar="K,K,...", help="hash-table sizes, log2")
-    p.add_argument("--minutes", type=float, default=5.0, help="training time per run (wall clock)")
+    p.add_argument("--max-minutes", dest="minutes", type=float, default=5.0, help="training time per run (wall clock)")
     p.add_argument("--crops", type=_positive, default=64, help="fixed random 256x256 crops scored")
     p.add_argument("--out", type=Path, default=Path("paper-claims"), help=OUT_HELP)
     p.set_defaults(func=run_gigapixel)
@@ -93,7 +93,7 @@ def _positive(text: str) -> int:
     return positive_int(text)
 
 
-def _minutes(value: float, option: str = "--minutes") -> float:
+def _minutes(value: float, option: str = "--max-minutes") -> float:
     if not value > 0:
         raise NgpError(f"{option} must be positive, got {value:g}")
     return value
@@ -154,9 +154,9 @@ def run_time_table(args: argparse.Namespace) -> int:
     settings = TimeTableSettings(scenes, downscale=args.downscale, val_views=args.val_views,
                                  eval_every=args.eval_every)
     if args.minutes is not None:
-        minutes = [_minutes(m) for m in _numbers(args.minutes, "--minutes")]
+        minutes = [_minutes(m) for m in _numbers(args.minutes, "--max-minutes")]
         if len(minutes) != len(paper_budgets()) or minutes != sorted(minutes):
-            raise NgpError(f"--minutes {args.minutes}: give {len(paper_budgets())} rising training times, one for each "
+            raise NgpError(f"--max-minutes {args.minutes}: give {len(paper_budgets())} rising training times, one for each "
                            "of the paper's 1 s, 5 s, 15 s, 1 min and 5 min")
         settings.minutes = minutes
     return _print_table(run(settings, args.out))
