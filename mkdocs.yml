@@ -48,5 +48,6 @@ nav:
       - The design: design.md
       - Instant-NGP parity: ngp-parity.md
   - Measurements:
+      - The papers' claims on a CPU: paper-claims.md
       - Measured figures: figures.md
       - Behind the defaults: measurements.md

@@ -86,7 +86,8 @@ def test_nerf_ablations_table_rho_and_resume(data, tmp_path, in_process, capsys)
     assert [r[3] for r in body] == ["—", "—", "8", "8", "8", "8", "5", "15", "8"]  # L of cpu-small's rows
     assert body[0][4] == body[3][4] == "(64, -)"  # 16 + 16 + 32 queries as coarse samples
     results = json.loads((out / "nerf-ablations.json").read_text())
-    assert -1.0 <= results["spearman_rho"] <= 1.0 and "Spearman's rho" in markdown
+    assert -1.0 <= results["against_mean"]["rho"] <= 1.0 and "Spearman's rho" in markdown
+    assert results["against_scene"] == {}  # "scene" is not one of the paper's scenes
     assert (out / "nerf-ablations.png").stat().st_size > 0
     assert "\r" not in stderr and "[9/9] 9) Complete Model" in stderr and "overall: 9/9 cells done" in stderr
 
@@ -109,9 +110,29 @@ def test_nerf_ablations_table_rho_and_resume(data, tmp_path, in_process, capsys)
     assert code == 0 and len(in_process.ran) == 9, "another budget is another config: every cell runs"
 
 
+def test_nerf_ablations_on_a_paper_scene_add_its_column():
+    from ngpkit.bench.paper.nerf_ablations import AblationSettings, ablation_cells, ablation_markdown, ablation_summary
+
+    settings = AblationSettings(Path("somewhere/lego"))
+    cells = ablation_cells(settings)
+    ours = [20.0, 21.0, 24.0, 25.0, 23.0, 24.5, 26.0, 22.0, 24.6]  # made up
+    results = [{"steps": 100, "train_seconds": 60.0, "train_views": 100,
+                "eval": {"psnr": p, "ssim": 0.9, "lpips": 0.1, "views": 25, "label": "val"}} for p in ours]
+    summary = ablation_summary(settings, cells, results)
+    rows = table_rows(ablation_markdown(summary))
+    header, body = rows[0], rows[1:]
+    assert header[7:10] == ["PSNR paper", "PSNR paper, lego", "PSNR ours"]
+    assert [float(r[8]) for r in body] == [26.38, 27.75, 29.93, 31.42, 27.97, 31.53, 30.77, 32.50, 32.54]
+    assert [float(r[9]) for r in body] == ours
+    from ngpkit.bench.paper.stats import spearman
+
+    assert summary["against_scene"]["rho"] == pytest.approx(spearman([float(r[8]) for r in body], ours))
+    assert {"paper_higher": "complete", "paper_lower": "L5"} in summary["against_scene"]["swapped_pairs"]
+
+
 def test_time_table_speedup_in_child_processes(data, tmp_path, capsys):
     out = tmp_path / "out"
-    argv = ["ngp-time-table", "--scene", str(data["scene"]), "--max-minutes", "0.005,0.01,0.02,0.03,0.05",
+    argv = ["ngp-time-table", "--scene", str(data["scene"]), "--train-minutes", "0.005,0.01,0.02,0.03,0.05",
             "--downscale", "1", "--val-views", "1", "--eval-every", "5", "--out", str(out)]
     code, stdout, stderr = run_claim(capsys, *argv)
     assert code == 0, stderr
@@ -134,7 +155,7 @@ def test_time_table_speedup_in_child_processes(data, tmp_path, capsys):
 def test_time_table_paper_column_on_a_paper_scene(tmp_path, data, in_process, capsys):
     lego = tmp_path / "lego"
     lego.symlink_to(data["scene"], target_is_directory=True)
-    code, _, stderr = run_claim(capsys, "ngp-time-table", "--scene", str(lego), "--max-minutes",
+    code, _, stderr = run_claim(capsys, "ngp-time-table", "--scene", str(lego), "--train-minutes",
                                 "0.002,0.003,0.004,0.005,0.006", "--downscale", "1", "--val-views", "1",
                                 "--eval-every", "5", "--out", str(tmp_path / "out"))
     assert code == 0, stderr
@@ -186,7 +207,7 @@ def test_gigapixel_figure6(tmp_path, in_process, capsys):
 @pytest.mark.parametrize("argv, message", [
     (["nerf-ablations", "--scene", "no/such/scene"], "--scene no/such/scene: no such folder"),
     (["nerf-ablations", "--scene", "{scene}", "--max-minutes", "0"], "--max-minutes must be positive"),
-    (["ngp-time-table", "--scene", "{scene}", "--max-minutes", "1,2,3"], "give 5 rising training times"),
+    (["ngp-time-table", "--scene", "{scene}", "--train-minutes", "1,2,3"], "give 5 rising training times"),
     (["ngp-table-size", "--log2-T", "14"], "give the data of at least one task"),
     (["ngp-table-size", "--image", "{image}", "--downscale", "2"], "--downscale: these set the NeRF task"),
     (["ngp-table-size", "--image", "{image}", "--log2-T", "14,x"], "--log2-T expects comma-separated integers"),

@@ -28,6 +28,16 @@ NERF_TABLE2 = [
     ("Complete Model", 31.01, 0.947, 0.081),
 ]
 
+# NeRF, Table 6 (per scene), the lego column: (PSNR, SSIM, LPIPS), rows 1 to 9
+NERF_TABLE6_LEGO = [(26.38, 0.882, 0.178), (27.75, 0.903, 0.128), (29.93, 0.947, 0.088), (31.42, 0.951, 0.072),
+                    (27.97, 0.930, 0.081), (31.53, 0.957, 0.055), (30.77, 0.947, 0.071), (32.50, 0.961, 0.050),
+                    (32.54, 0.961, 0.050)]
+# and the PSNR of every scene for the complete model and for row 1 (No PE, VD, H)
+NERF_TABLE6_COMPLETE = {"chair": 33.00, "drums": 25.01, "ficus": 30.13, "hotdog": 36.18, "lego": 32.54,
+                        "materials": 29.62, "mic": 32.91, "ship": 28.65}
+NERF_TABLE6_ROW1 = {"chair": 28.44, "drums": 23.11, "ficus": 25.17, "hotdog": 32.24, "lego": 26.38,
+                    "materials": 24.69, "mic": 28.16, "ship": 25.12}
+
 # Instant-NGP (Müller et al. 2022), Table 2, scene by scene then the average
 NGP_SCENES = ["mic", "ficus", "chair", "hotdog", "materials", "drums", "ship", "lego", "avg"]
 NGP_TABLE2 = {
@@ -53,6 +63,19 @@ def test_nerf_table2_equals_the_second_transcription():
     assert [(r["label"], r["psnr"], r["ssim"], r["lpips"]) for r in rows] == NERF_TABLE2
     assert [r["images"] for r in rows] == [100, 100, 100, 100, 25, 50, 100, 100, 100]
     assert [r["L"] for r in rows] == [None, None, 10, 10, 10, 10, 5, 15, 10]
+
+
+def test_nerf_table6_equals_the_second_transcription():
+    lego = values.nerf_scene_rows("lego")
+    assert [r["name"] for r in lego] == [r["name"] for r in values.nerf_rows()]
+    assert [(r["psnr"], r["ssim"], r["lpips"]) for r in lego] == NERF_TABLE6_LEGO
+    assert {scene: values.nerf_scene_rows(scene)[-1]["psnr"] for scene in NERF_TABLE6_COMPLETE} == NERF_TABLE6_COMPLETE
+    assert {scene: values.nerf_scene_rows(scene)[0]["psnr"] for scene in NERF_TABLE6_ROW1} == NERF_TABLE6_ROW1
+    assert values.nerf_scene_rows("fern") == []
+    # the complete model's row of Table 6 is Instant-NGP's "NeRF (~hours)" row, per scene
+    ngp_nerf = {r["label"]: r for r in values.paper_values()["ngp_table2"]["rows"]}["NeRF (~hours)"]["psnr"]
+    order = values.paper_values()["ngp_table2"]["scene_order"]
+    assert {scene: ngp_nerf[order.index(scene)] for scene in NERF_TABLE6_COMPLETE} == NERF_TABLE6_COMPLETE
 
 
 def test_ngp_table2_equals_the_second_transcription():

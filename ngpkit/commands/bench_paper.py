@@ -35,13 +35,13 @@ def add_paper_parser(targets) -> None:
     p = claims.add_parser("ngp-time-table", help="Instant-NGP's Table 2: hash against frequency encoding over time",
                           description="Instant-NGP with the hash encoding and with the frequency encoding and the "
                                       "paper's larger MLPs, validated at the paper's training times (1 s, 5 s, 15 s, "
-                                      "1 min, 5 min, or --max-minutes) in one run each; the speed-up of hash over "
+                                      "1 min, 5 min, or --train-minutes) in one run each; the speed-up of hash over "
                                       "frequency at equal PSNR.")
     p.add_argument("--scene", type=Path, action="append", required=True,
                    help="a Blender-format scene (repeatable: one table each)")
-    p.add_argument("--max-minutes", dest="minutes", default=None, metavar="M,M,M,M,M",
-                   help="our training times for the paper's 1 s, 5 s, 15 s, 1 min and 5 min, in minutes "
-                        "(default: the paper's own)")
+    p.add_argument("--train-minutes", dest="minutes", default=None, metavar="M,M,M,M,M",
+                   help="our training times (the steps alone; the runs have no wall-clock limit) for the paper's 1 s, "
+                        "5 s, 15 s, 1 min and 5 min, in minutes (default: the paper's own)")
     _radiance_options(p, 4, "200x200", 5, 4)
     p.set_defaults(func=run_time_table)
 
@@ -154,10 +154,10 @@ def run_time_table(args: argparse.Namespace) -> int:
     settings = TimeTableSettings(scenes, downscale=args.downscale, val_views=args.val_views,
                                  eval_every=args.eval_every)
     if args.minutes is not None:
-        minutes = [_minutes(m) for m in _numbers(args.minutes, "--max-minutes")]
+        minutes = [_minutes(m, "--train-minutes") for m in _numbers(args.minutes, "--train-minutes")]
         if len(minutes) != len(paper_budgets()) or minutes != sorted(minutes):
-            raise NgpError(f"--max-minutes {args.minutes}: give {len(paper_budgets())} rising training times, one for each "
-                           "of the paper's 1 s, 5 s, 15 s, 1 min and 5 min")
+            raise NgpError(f"--train-minutes {args.minutes}: give {len(paper_budgets())} rising training times, one for "
+                           "each of the paper's 1 s, 5 s, 15 s, 1 min and 5 min")
         settings.minutes = minutes
     return _print_table(run(settings, args.out))
 

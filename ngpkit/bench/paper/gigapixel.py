@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ngpkit.bench.paper.cells import Cell, make_cell, run_cells
-from ngpkit.bench.paper.output import count_label, fmt, markdown_table, megabytes, write_outputs
+from ngpkit.bench.paper.output import count_label, fmt, markdown_table, megabytes, seconds_label, write_outputs
 from ngpkit.bench.paper.values import figure6, source_line
 
 CLAIM = "gigapixel"
@@ -99,7 +99,7 @@ def gigapixel_markdown(summary: dict) -> str:
         "# Instant-NGP's Figure 6 on a CPU: one image, three hash-table sizes",
         f"Ours: {Path(img['path']).name}, {img['width']}x{img['height']} ({count_label(pixels)} pixels), streamed "
         f"from its tiled cache; finest resolution {max(16, img['width'] // 2)} (half the width, as the paper); "
-        f"{s['minutes']:g} minutes per run (wall clock, --max-minutes); PSNR over {s['crops']} fixed random "
+        f"{seconds_label(60 * s['minutes'])} per run (wall clock, --max-minutes); PSNR over {s['crops']} fixed random "
         f"{crop}x{crop} crops. Paper: {paper['image']['width']:,}x{paper['image']['height']:,} pixels on a GPU.",
         table, f"Source of the paper's values: {summary['source']} (unverified: {'; '.join(paper['unverified'])}).",
         ""])

@@ -22,10 +22,10 @@ def fmt(value: Any, digits: int = 2, unit: str = "") -> str:
 def seconds_label(seconds: float) -> str:
     """1 s, 15 s, 1 min, 2.5 min, 1 h."""
     if seconds < 60:
-        return f"{seconds:g} s"
+        return f"{seconds:.3g} s"
     if seconds < 3600:
-        return f"{seconds / 60:g} min"
-    return f"{seconds / 3600:g} h"
+        return f"{seconds / 60:.3g} min"
+    return f"{seconds / 3600:.3g} h"
 
 
 def megabytes(n: int | None) -> str:

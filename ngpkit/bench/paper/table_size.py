@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ngpkit.bench.paper.cells import Cell, make_cell, run_cells
-from ngpkit.bench.paper.output import fmt, markdown_table, megabytes, write_outputs
+from ngpkit.bench.paper.output import fmt, markdown_table, megabytes, seconds_label, write_outputs
 from ngpkit.bench.paper.stats import rising_prefix
 from ngpkit.bench.paper.values import figure4, source_line
 
@@ -146,8 +146,8 @@ def size_markdown(summary: dict) -> str:
     s, caches, paper = summary["settings"], summary["caches"], summary["paper"]
     cache_text = ", ".join(f"{k} {v / 2**20:g} MiB" for k, v in caches.items()) or "unknown"
     parts = ["# Instant-NGP's Figure 4 on a CPU: quality, speed and memory against the hash-table size",
-             f"Ours: {s['minutes']:g} minutes per run (wall clock, --max-minutes), validated every "
-             f"{s['minutes'] / CURVE_POINTS:.3g} minutes of training; the NeRF at downscale {s['downscale']}, scored "
+             f"Ours: {seconds_label(60 * s['minutes'])} per run (wall clock, --max-minutes), validated every "
+             f"{seconds_label(60 * s['minutes'] / CURVE_POINTS)} of training; the NeRF at downscale {s['downscale']}, scored "
              f"at the end by the evaluation protocol (every {s['eval_every']}th held-out view), the SDF by the IoU of "
              f"its inside on fixed uniform points. This CPU's caches (one instance each): {cache_text}; a hashed "
              f"level's table is 2^T x 2 features x {ENTRY_BYTES} bytes.",

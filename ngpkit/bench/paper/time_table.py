@@ -192,6 +192,8 @@ def plot_time(figure, scenes: list[dict]) -> None:
         ax.set_xscale("log")
         ax.set_xlabel("training time (s)")
         ax.set_ylabel("PSNR (dB)")
-        ax.set_title(f"{sc['scene']}: {speedup_text(sp)[:60]}", fontsize=9)
+        ratio = "—" if sp["speedup"] is None else f"{'>= ' if sp['how'] == 'by' else ''}{sp['speedup']:.1f}x"
+        ax.set_title(f"{sc['scene']}: hash over frequency at equal PSNR {ratio} (dotted: frequency's final PSNR)",
+                     fontsize=9)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)

@@ -1,5 +1,5 @@
-"""The papers' published values (`values.json` beside this module): NeRF's Table 2, Instant-NGP's
-Table 2, its frequency baseline (Appendix D), Figure 4's cache cliff and Figure 6. Each block
+"""The papers' published values (`values.json` beside this module): NeRF's Table 2 (and its
+per-scene Table 6), Instant-NGP's Table 2, its frequency baseline (Appendix D), Figure 4's cache cliff and Figure 6. Each block
 carries its source (paper, table or figure, page), its metrics' units, what it was verified
 against and what could not be verified; reading checks that they are there."""
 
@@ -13,7 +13,7 @@ from typing import Any
 from ngpkit.errors import NgpError
 
 VALUES_FILE = Path(__file__).with_name("values.json")
-BLOCKS = ("nerf_table2", "ngp_table2", "ngp_frequency_baseline", "ngp_figure4", "ngp_figure6")
+BLOCKS = ("nerf_table2", "nerf_table6", "ngp_table2", "ngp_frequency_baseline", "ngp_figure4", "ngp_figure6")
 SOURCE_FIELDS = ("paper", "where", "metrics", "verified", "unverified")
 
 
@@ -50,6 +50,16 @@ def paper_values() -> dict:
 def nerf_rows() -> list[dict]:
     """NeRF's Table 2, rows 1 to 9 in the paper's order."""
     return paper_values()["nerf_table2"]["rows"]
+
+
+def nerf_scene_rows(scene: str) -> list[dict]:
+    """NeRF's Table 6 for one of its scenes: [{name, psnr, ssim, lpips}] in Table 2's row order;
+    empty for another scene."""
+    table = paper_values()["nerf_table6"]
+    if scene not in table["scene_order"]:
+        return []
+    column = table["scene_order"].index(scene)
+    return [{"name": r["name"], **{m: r[m][column] for m in ("psnr", "ssim", "lpips")}} for r in table["rows"]]
 
 
 def ngp_scene_rows(scene: str) -> list[dict]:
