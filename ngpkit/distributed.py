@@ -117,6 +117,15 @@ class Comm:
         self._run(what, lambda: dist.all_reduce(t, dist.ReduceOp.SUM))
         return t.tolist()
 
+    def sum_tensor(self, t: torch.Tensor, what: str = "summing a map") -> torch.Tensor:
+        """`t` summed element-wise over the workers, in place (`t` itself when not distributed)."""
+        if self.distributed:
+            moved = t.to(self.device)
+            self._run(what, lambda: dist.all_reduce(moved, dist.ReduceOp.SUM))
+            if moved is not t:
+                t.copy_(moved)
+        return t
+
     def average_gradients(self, params: Iterable[torch.nn.Parameter], weight: float, loss: float,
                           samples: int) -> tuple[int, float, int]:
         """Replace every gradient by the average over the workers weighted by `weight` (this

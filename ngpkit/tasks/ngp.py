@@ -22,6 +22,7 @@ from torch.profiler import record_function
 
 from ngpkit.cameras.refinement import PoseRefinement
 from ngpkit.data.background import render_color, training_colors, training_targets
+from ngpkit.data.error_map import ErrorMapSampler
 from ngpkit.data.normalize import surround_extent
 from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Scene
@@ -129,6 +130,9 @@ class NgpTask(RadianceTask):
                                                                      self.box))
         self.chunk = self.sampling.chunk
         self.pixel_sampler = PixelSampler(scene, "train", device="cpu") if scene.images else None
+        # `rays.error_map`: pixels drawn where the training views are not fitted yet (instant-ngp's rule)
+        self.error_map = ErrorMapSampler(self.require_pixel_sampler(), self.comm.sum_tensor) \
+            if rays.error_map else None
         self.n_rays = rays.initial_rays or max(self.target_samples // 512, rays.min_rays)
 
     # --- protocol -------------------------------------------------------------------------
@@ -157,6 +161,7 @@ class NgpTask(RadianceTask):
     def state_dict(self) -> dict:
         return {"field": self.field.state_dict(), "domain_scale": self.field.domain_scale, "n_rays": self.n_rays,
                 **self.sampling.state(),
+                **({"error_map": self.error_map.state()} if self.error_map is not None else {}),
                 **({"appearance": self.appearance.state_dict()} if self.appearance is not None else {}),
                 **({"pose_refinement": self.pose_refinement.state_dict()} if self.pose_refinement is not None else {})}
 
@@ -169,6 +174,8 @@ class NgpTask(RadianceTask):
         if self.pose_refinement is not None:
             self.pose_refinement.load_state_dict(state["pose_refinement"])
         self.sampling.load(state)
+        if self.error_map is not None:
+            self.error_map.load(state["error_map"])
         self.n_rays = int(state["n_rays"])
 
     # --- the field ------------------------------------------------------------------------
@@ -264,7 +271,8 @@ class NgpTask(RadianceTask):
         # The named ranges mark the stages for `ngp bench ngp DATA --profile` (free without a profiler).
         limits = self.config.rays
         with record_function("sample rays"):
-            batch = self.require_pixel_sampler().sample(self.n_rays, generator, jitter=limits.pixel_jitter)
+            pixels = self.error_map or self.require_pixel_sampler()
+            batch = pixels.sample(self.n_rays, generator, jitter=limits.pixel_jitter)
             jitter = torch.rand(len(batch), generator=generator)
             target, bg = self.targets(batch, generator)  # the same draws, in the same order, as at their use
         n_global = len(batch)
@@ -287,8 +295,11 @@ class NgpTask(RadianceTask):
                                 render_d.to(self.device), packed, background=bg,
                                 view_dirs=None if rays.view_dirs is None else rays.view_dirs.to(self.device))
         with record_function("loss"):
-            mse_loss = torch.mean((out.rgb - target) ** 2)
+            squared = (out.rgb - target) ** 2
+            mse_loss = torch.mean(squared)
             loss = mse_loss
+            if self.error_map is not None:
+                self.error_map.record(batch, squared.detach().mean(-1), rays=n_global)
             if self.distortion > 0 and packed.n_samples:
                 weights = packed_weights(out.sigmas, packed.deltas, packed.ray_indices, packed.packed_info)
                 mids, deltas = drawn.distortion_coords or (packed.t_mids, packed.deltas)

@@ -82,6 +82,10 @@ class NgpRays:
     """March forward-facing scenes in NeRF's NDC instead of the box of the training frusta (fern,
     10 minutes: 25.13 dB on the test views in NDC, 24.34 in the box at the same step count; the
     small synthetic forward-facing scene of the tests: 19.17 in NDC, 23.21 in the box)."""
+    error_map: bool = False
+    """Draw the training pixels in proportion to a running map of each training image's loss
+    (instant-ngp's error-map sampling, `ngpkit.data.error_map`; a tenth of them uniformly), so
+    that steps go where the images are not yet fitted; off: every pixel equally likely."""
     relations: ClassVar[tuple[Relation, ...]] = (
         (("min_rays", "max_rays"), lambda s: s.min_rays <= s.max_rays, "min_rays ({min_rays}) must not exceed max_rays ({max_rays})"),
     )
