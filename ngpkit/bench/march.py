@@ -7,12 +7,9 @@ Blender scenes); compositing runs forward + backward over `n_samples` samples in
 
 from __future__ import annotations
 
-import statistics
-import time
-from collections.abc import Callable
-
 import torch
 
+from ngpkit.bench.timing import median_seconds
 from ngpkit.ops.backend import get_backend, set_backend
 from ngpkit.ops.composite import composite
 from ngpkit.ops.raymarch import GridMeta, block_radius, march_rays
@@ -35,16 +32,6 @@ def camera_rays(n_rays: int, radius: float = 4.0, seed: int = 0) -> tuple[torch.
     origins = torch.nn.functional.normalize(torch.randn(n_rays, 3, generator=g), dim=1) * radius
     targets = (torch.rand(n_rays, 3, generator=g) - 0.5) * 1.5
     return origins, torch.nn.functional.normalize(targets - origins, dim=1)
-
-
-def _median_ms(fn: Callable[[], object], repeats: int) -> float:
-    fn()  # warm-up (and native build)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times)
 
 
 def bench(
@@ -93,8 +80,8 @@ def bench(
         for name in (("torch", "native") if reference else ("native",)):
             set_backend(name)
             result["march_samples"] = float(march().samples.n_samples)
-            result[f"march_ms_{name}"] = _median_ms(march, repeats if name == "native" else max(1, repeats // 2))
-            result[f"composite_ms_{name}"] = _median_ms(comp, repeats)
+            result[f"march_ms_{name}"] = median_seconds(march, repeats if name == "native" else max(1, repeats // 2)) * 1e3
+            result[f"composite_ms_{name}"] = median_seconds(comp, repeats) * 1e3
     finally:
         set_backend(previous)
     result["composite_samples"] = float(s)

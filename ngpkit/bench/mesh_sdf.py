@@ -10,22 +10,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 
 import torch
 
+from ngpkit.bench.timing import median_seconds
 from ngpkit.ops.mesh_sdf import signed_distance
-
-
-def _median_s(fn, repeats: int) -> float:
-    fn()  # warm-up (and native build)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def bench(mesh_path: str | None = None, n_points: int = 1_000_000, repeats: int = 3,
@@ -52,7 +41,7 @@ def bench(mesh_path: str | None = None, n_points: int = 1_000_000, repeats: int 
                     "threads": torch.get_num_threads(), "queries_per_s": {}}
     for sign in signs:
         for set_name, pts in sets.items():
-            seconds = _median_s(lambda: signed_distance(pts, gt.prepared, sign), repeats)
+            seconds = median_seconds(lambda: signed_distance(pts, gt.prepared, sign), repeats)
             result["queries_per_s"][f"{sign}/{set_name}"] = n_points / seconds
     return result
 

@@ -41,7 +41,7 @@ from ngpkit.errors import NgpError
 from ngpkit.progress import phase
 
 CSRC = Path(__file__).parent / "csrc"
-KERNELS = ("composite", "hashgrid", "mesh_sdf", "mlp", "pdf", "raymarch")
+KERNELS = ("composite", "hashgrid", "memprobe", "mesh_sdf", "mlp", "pdf", "raymarch")
 CFLAGS = ("-O3", "-march=native", "-fopenmp")
 LDFLAGS = ("-fopenmp",)
 READY = "ready.json"

@@ -7,6 +7,7 @@
 
 void bind_composite(pybind11::module_& m);
 void bind_hashgrid(pybind11::module_& m);
+void bind_memprobe(pybind11::module_& m);
 void bind_mesh_sdf(pybind11::module_& m);
 void bind_mlp(pybind11::module_& m);
 void bind_pdf(pybind11::module_& m);
@@ -18,8 +19,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     const char* name;
     void (*bind)(pybind11::module_&);
   };
-  const Entry entries[] = {{"composite", bind_composite}, {"hashgrid", bind_hashgrid}, {"mesh_sdf", bind_mesh_sdf},
-                           {"mlp", bind_mlp},             {"pdf", bind_pdf},           {"raymarch", bind_raymarch}};
+  const Entry entries[] = {{"composite", bind_composite}, {"hashgrid", bind_hashgrid}, {"memprobe", bind_memprobe},
+                           {"mesh_sdf", bind_mesh_sdf},   {"mlp", bind_mlp},           {"pdf", bind_pdf},
+                           {"raymarch", bind_raymarch}};
   for (const Entry& e : entries) {
     pybind11::module_ sub = m.def_submodule(e.name);
     e.bind(sub);
