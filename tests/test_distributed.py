@@ -127,6 +127,21 @@ def test_two_ngp_workers_with_half_the_batch_match_one_process(scene_dir, tmp_pa
     assert not bool(reference["task"]["grid"]["occupancy"].all())  # the grid did change
 
 
+def test_two_ngp_workers_with_the_error_map_match_one_process(scene_dir, tmp_path):
+    """Each worker deposits its share of the batch's losses; the windows' maps are summed over the
+    workers, so both draw the global batch that one process draws."""
+    overrides = {**TINY_NGP, "rays.error_map": True, "rays.error_map_window": 3}
+    one = _train("ngp", scene_dir, overrides, tmp_path / "one")
+    ranks = _two_workers(tmp_path, "ngp", scene_dir, overrides)
+    _assert_same(one, ranks[0], _initial("ngp", scene_dir, overrides), atol=1e-4, stray=_ADAM_STRAYS)
+    for k in one:
+        assert torch.equal(ranks[0][k], ranks[1][k]), k
+    state, reference = load_checkpoint(tmp_path / "run"), load_checkpoint(tmp_path / "one")
+    assert reference["task"]["error_map"]["window"] > 3 * 1.5  # two windows ended: the map drew batches
+    for key in ("cdf", "density"):
+        assert torch.allclose(state["task"]["error_map"][key], reference["task"]["error_map"][key], rtol=1e-3), key
+
+
 def test_two_ngp_workers_with_proposal_sampling_match_one_process(scene_dir, tmp_path):
     """Each worker draws the jitter of the global batch's partitions from the shared stream and
     keeps its rays': the stream stays in step on both, and every ray is sampled as in one process."""

@@ -12,7 +12,6 @@ import torch
 from test_pixels import tiny_scene
 from tiny_run import build_task, trainer, validator
 
-import ngpkit.data.error_map as error_map_module
 from ngpkit.cli import main as ngp
 from ngpkit.data.error_map import UNIFORM_SHARE, ErrorMapSampler, window_resolution
 from ngpkit.data.pixels import PixelSampler
@@ -131,9 +130,8 @@ def scene_dir(tmp_path_factory):
     return generate(tmp_path_factory.mktemp("error_map") / "scene", res=32, views=16)
 
 
-def test_training_with_the_error_map_beats_a_constant_colour(scene_dir, tmp_path, monkeypatch):
-    monkeypatch.setattr(error_map_module, "FIRST_WINDOW", 16)
-    task = build_task("ngp", scene_dir, **TINY)[0]
+def test_training_with_the_error_map_beats_a_constant_colour(scene_dir, tmp_path):
+    task = build_task("ngp", scene_dir, **TINY, **{"rays.error_map_window": 16})[0]
     check = validator(task)
     trainer(task, tmp_path / "run", 200, log_every=10).fit()
     assert task.error_map.resolution is not None and task.error_map.window > 16 * 1.5**2  # three windows ended
@@ -143,9 +141,9 @@ def test_training_with_the_error_map_beats_a_constant_colour(scene_dir, tmp_path
     assert after > constant + 3.0, (after, constant)
 
 
-def test_training_with_the_error_map_resumes_exactly(scene_dir, tmp_path, monkeypatch):
-    monkeypatch.setattr(error_map_module, "FIRST_WINDOW", 8)
-    common = ["--method", "ngp", *[f"--set={k}={json.dumps(v)}" for k, v in TINY.items()], "--no-progress",
+def test_training_with_the_error_map_resumes_exactly(scene_dir, tmp_path):
+    sets = {**TINY, "rays.error_map_window": 8}
+    common = ["--method", "ngp", *[f"--set={k}={json.dumps(v)}" for k, v in sets.items()], "--no-progress",
               "--val-every", "0"]
     assert ngp(["train", str(scene_dir), *common, "--steps", "60", "--out", str(tmp_path / "a")]) == 0
     assert ngp(["train", str(scene_dir), *common, "--steps", "25", "--out", str(tmp_path / "b")]) == 0

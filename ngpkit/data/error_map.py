@@ -47,14 +47,14 @@ class ErrorMapSampler:
     data-parallel workers (each deposits its share of the batch)."""
 
     def __init__(self, pixels: PixelSampler, reduce: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                 first_window: int | None = None):
+                 first_window: int = FIRST_WINDOW):
         self.pixels = pixels
         self.reduce = reduce
         self.views = len(pixels)
         self.max_side = int(min(int(pixels.heights.min()), int(pixels.widths.min())))
         self._local = torch.full((int(pixels._view_ids.max()) + 1,), -1, dtype=torch.int64)
         self._local[pixels._view_ids.cpu()] = torch.arange(self.views)
-        self.window, self.since = first_window or FIRST_WINDOW, 0
+        self.window, self.since = first_window, 0
         self.errors: torch.Tensor | None = None  # (V, res, res) float64: this window's deposits
         self.cdf: torch.Tensor | None = None  # (V * res * res,) float64, cumulative p(v, c); None: uniform
         self.density: torch.Tensor | None = None  # (V, res, res): p(v, c) / n(v, c) * N, a pixel's pdf over uniform's

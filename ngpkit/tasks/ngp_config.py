@@ -45,6 +45,9 @@ class NgpModel:
     views use the mean of the training embeddings."""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """MLP matrix products; auto: bf16 where the CPU has AMX (lego 10 min: 30.08 dB vs 29.66 fp32), else fp32."""
+    table_precision: Literal["fp32", "fp16"] = "fp32"
+    """Grid-table values the encoding reads: fp32, or rounded to fp16 (the paper's storage) from
+    fp32 master weights that Adam updates (`ngpkit.encodings.hashgrid`)."""
     pose_refine: bool | None = None
     """Learn a per-training-image SE(3) correction of the camera poses (nerfacto's camera
     optimiser; `ngpkit.cameras.refinement`) with its own learning rate (`optim.pose_lr`); held-out
@@ -86,6 +89,9 @@ class NgpRays:
     """Draw the training pixels in proportion to a running map of each training image's loss
     (instant-ngp's error-map sampling, `ngpkit.data.error_map`; a tenth of them uniformly), so
     that steps go where the images are not yet fitted; off: every pixel equally likely."""
+    error_map_window: Annotated[int, at_least(1)] = 128
+    """With `error_map`: steps of the first window over which the map is gathered before it draws
+    the pixels (instant-ngp's 128); each later window is 1.5 times as long."""
     relations: ClassVar[tuple[Relation, ...]] = (
         (("min_rays", "max_rays"), lambda s: s.min_rays <= s.max_rays, "min_rays ({min_rays}) must not exceed max_rays ({max_rays})"),
     )
