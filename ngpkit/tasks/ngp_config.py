@@ -85,7 +85,9 @@ class NgpRays:
     error_map: bool = False
     """Draw the training pixels in proportion to a running map of each training image's loss
     (instant-ngp's error-map sampling, `ngpkit.data.error_map`; a tenth of them uniformly), so
-    that steps go where the images are not yet fitted; off: every pixel equally likely."""
+    that steps go where the images are not yet fitted; off: every pixel equally likely. lego 10
+    minutes: 35.12 dB with it against 34.61, but LPIPS 0.0137 against 0.0115 (sharper edges, grain
+    on flat faces; docs/measurements.md, "Error-map sampling")."""
     error_map_window: Annotated[int, at_least(1)] = 128
     """With `error_map`: steps of the first window over which the map is gathered before it draws
     the pixels (instant-ngp's 128); each later window is 1.5 times as long."""
