@@ -177,10 +177,12 @@ def test_compaction_clamps_its_alpha_threshold_to_the_mean_alpha(scene_dir, tmp_
     assert _task(scene_dir, **{"sampler.render.alpha_threshold": 0.0}).sampling.render_alpha_threshold == 0.0
 
 
-@pytest.mark.parametrize("sampler", ["occupancy", "proposal"])
-def test_resume_is_exact(scene_dir, tmp_path, sampler):
+@pytest.mark.parametrize("sampler,table_precision", [("occupancy", "fp32"), ("proposal", "fp32"), ("occupancy", "fp16")])
+def test_resume_is_exact(scene_dir, tmp_path, sampler, table_precision):
+    """fp16: the tables read rounded to half are remade from the resumed float32 tables, as in training."""
     sets = TINY_SET if sampler == "occupancy" else [f"--set={k}={json.dumps(v)}" for k, v in
                                                     {**TINY_FIELD, "sampler": "proposal"}.items()]
+    sets = [*sets, f"--set=model.table_precision={table_precision}"]
     common = ["--method", "ngp", *sets, "--no-progress", "--val-every", "0"]
     assert ngp(["train", str(scene_dir), *common, "--steps", "40", "--out", str(tmp_path / "a")]) == 0
     assert ngp(["train", str(scene_dir), *common, "--steps", "20", "--out", str(tmp_path / "b")]) == 0

@@ -15,6 +15,7 @@ from collections.abc import Callable
 
 import torch
 
+from ngpkit.bench.timing import median_seconds
 from ngpkit.ops.hashgrid import HashGridMeta, _HashEncodeNative, hash_encode_torch, new_table
 from ngpkit.ops.native import load
 
@@ -69,9 +70,12 @@ def bench_hashgrid(
     repeats: int = 5,
     include_reference: bool = True,
     seed: int = 0,
+    half: bool = False,
 ) -> dict:
     """Median forward / backward (table gradient) milliseconds and samples per second, native and
-    reference, with the native speed-up; the native entry is absent where the kernel did not build."""
+    reference, with the native speed-up; the native entry is absent where the kernel did not build.
+    half: also the native kernels reading a float16 copy of the table ("native_fp16", the same
+    points), and the milliseconds of making that copy from the float32 table ("half_copy_ms")."""
     generator = torch.Generator().manual_seed(seed)
     meta = HashGridMeta.create(dim, n_levels, n_features, log2_T, n_min, n_max)
     x = sample_points(n_points, dim, pattern, generator)
@@ -92,6 +96,10 @@ def bench_hashgrid(
     impls: dict[str, Callable] = {}
     if load("hashgrid") is not None:
         impls["native"] = _HashEncodeNative.apply
+        if half:
+            table_half = new_table(meta, torch.float16)
+            result["half_copy_ms"] = median_seconds(lambda: table_half.copy_(table.detach()), repeats) * 1e3
+            impls["native_fp16"] = lambda x, t, m: _HashEncodeNative.apply(x, t, m, table_half)
     if include_reference:
         impls["reference"] = hash_encode_torch
     for name, encode in impls.items():
@@ -113,6 +121,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--pattern", choices=["random", "rays", "both"], default="both")
     parser.add_argument("--no-reference", action="store_true")
+    parser.add_argument("--half", action="store_true", help="also time the kernels on a float16 copy of the table")
     args = parser.parse_args()
     patterns = ["random", "rays"] if args.pattern == "both" else [args.pattern]
     for pattern in patterns:
@@ -124,6 +133,7 @@ def main() -> None:
             pattern=pattern,
             repeats=args.repeats,
             include_reference=not args.no_reference,
+            half=args.half,
         )
         print(json.dumps(result, indent=1))
 

@@ -1,5 +1,5 @@
 """The hash grid's memory-traffic floor on this CPU, from the machine's measured access rates,
-beside the native kernels' times on the same points (docs/design.md, "The hash grid on a CPU").
+beside the native kernels' times on the same points (docs/design.md, "Hardware").
 
 Per call of N points the kernels must move, level by level:
 

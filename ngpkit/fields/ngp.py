@@ -75,10 +75,10 @@ class MLP(nn.Module):
 
 
 def make_position_encoding(kind: str, n_levels: int, n_features: int, log2_T: int, n_min: int, n_max: int,
-                           freq_bands: int) -> nn.Module:
+                           freq_bands: int, table_precision: str = "fp32") -> nn.Module:
     if kind in ("hash", "dense"):
         return HashGridEncoding(dim=3, n_levels=n_levels, n_features=n_features, log2_T=log2_T,
-                                n_min=n_min, n_max=n_max, kind=kind)
+                                n_min=n_min, n_max=n_max, kind=kind, table_precision=table_precision)
     if kind == "frequency":
         return FrequencyEncoding(3, freq_bands, include_input=True)
     raise ValueError(f"unknown position encoding '{kind}' (hash, dense, frequency)")
@@ -114,16 +114,19 @@ def domain_resolution(n_max: int, domain_scale: float, contracted: bool = False)
 
 class NgpField(nn.Module):
     """density(x) and (density, rgb)(x, d) for points x in the box 0.5 +- 0.5 `domain_scale`
-    ([0, 1]^3 by default), or anywhere with `contracted` (`contract`), and unit directions d."""
+    ([0, 1]^3 by default), or anywhere with `contracted` (`contract`), and unit directions d.
+    `table_precision`: the grid encodings' tables read in float32 or rounded to float16
+    (`HashGridEncoding`); the frequency encoding has no table."""
 
     def __init__(self, encoding: str = "hash", n_levels: int = 16, n_features: int = 2, log2_T: int = 19,
                  n_min: int = 16, n_max: int = 2048, hidden: int = 64, density_layers: int = 1,
                  color_layers: int = 2, geo_features: int = 16, freq_bands: int = 12, appearance_dim: int = 0,
-                 domain_scale: float = 1.0, contracted: bool = False):
+                 domain_scale: float = 1.0, contracted: bool = False, table_precision: str = "fp32"):
         super().__init__()
         self.domain_scale = float(domain_scale)
         self.contracted = bool(contracted)
-        self.encoding = make_position_encoding(encoding, n_levels, n_features, log2_T, n_min, n_max, freq_bands)
+        self.encoding = make_position_encoding(encoding, n_levels, n_features, log2_T, n_min, n_max, freq_bands,
+                                               table_precision)
         self.frequency = encoding == "frequency"
         self.density_mlp = MLP(self.encoding.output_dim, hidden, density_layers, geo_features)
         self.appearance_dim = appearance_dim

@@ -23,6 +23,12 @@ dense, with (N_l + 1)^d rows.
 
 The native path differentiates with respect to the table and (first order only) the points;
 the reference supports any order through autograd.
+
+Half-precision tables (`table_precision="fp16"`): the float table stays the parameter (the
+optimiser's master weights, and the gradient is float); the encoding reads its values rounded
+to half (round to nearest even) and computes in float. The reference rounds the table to half
+and back, then runs the float reference; the native kernel reads a half copy (`half=`), widening
+rows on load.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ import torch
 
 from ngpkit.errors import NgpError
 from ngpkit.ops.backend import use_native
+from ngpkit.ops.rounding import round_values
 
 PRIMES = (1, 2654435761, 805459861)
 _MAX_LEVEL_ENTRIES = 2**31 - 1  # the kernel indexes within a level in 32 bits
@@ -176,9 +183,15 @@ def hash_indices_torch(x: torch.Tensor, meta: HashGridMeta) -> tuple[torch.Tenso
     return torch.stack([p[0] for p in pairs], 1), torch.stack([p[1] for p in pairs], 1)
 
 
-def hash_encode_torch(x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta) -> torch.Tensor:
-    """Pure-PyTorch reference: (N, d) points -> (N, L*F) features, autograd through the gathers."""
+def hash_encode_torch(x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta,
+                      table_precision: str = "fp32") -> torch.Tensor:
+    """Pure-PyTorch reference: (N, d) points -> (N, L*F) features, autograd through the gathers.
+    table_precision "fp16": the table's values are read rounded to half."""
     _check(x, table, meta)
+    if table_precision == "fp16":
+        table = round_values(table, torch.float16)
+    elif table_precision != "fp32":
+        raise NgpError(f"hash_encode: table_precision must be 'fp32' or 'fp16', got {table_precision!r}")
     x = clamp_unit(x.to(table.dtype))
     outs = []
     for level in range(meta.n_levels):
@@ -193,16 +206,19 @@ def _native_args(meta: HashGridMeta) -> tuple[list[int], list[int], list[int], i
 
 
 class _HashEncodeNative(torch.autograd.Function):
-    """Native forward/backward; first-order gradients for the table and the points."""
+    """Native forward/backward; first-order gradients for the table and the points. `half`: a
+    float16 copy of a float32 table, whose values the encoding reads (the gradient is the table's)."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta) -> torch.Tensor:
+    def forward(ctx, x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta,
+                half: torch.Tensor | None = None) -> torch.Tensor:
         from ngpkit.ops.native import load
 
         ext = load("hashgrid")
         ctx.meta = meta
-        ctx.save_for_backward(x, table)
-        return ext.forward(x, table, *_native_args(meta), torch.get_num_threads())
+        read = table if half is None else half
+        ctx.save_for_backward(x, table, read)
+        return ext.forward(x, read, *_native_args(meta), torch.get_num_threads())
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -210,13 +226,13 @@ class _HashEncodeNative(torch.autograd.Function):
         from ngpkit.ops.native import load
 
         ext = load("hashgrid")
-        x, table = ctx.saved_tensors
+        x, table, read = ctx.saved_tensors
         grad_out = grad_out.contiguous()
         args = _native_args(ctx.meta)
         threads = torch.get_num_threads()
-        grad_x = ext.backward_x(grad_out, x, table, *args, threads) if ctx.needs_input_grad[0] else None
+        grad_x = ext.backward_x(grad_out, x, read, *args, threads) if ctx.needs_input_grad[0] else None
         grad_table = ext.backward_table(grad_out, x, table, *args, threads) if ctx.needs_input_grad[1] else None
-        return grad_x, grad_table, None
+        return grad_x, grad_table, None, None
 
 
 def new_table(meta: HashGridMeta, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -234,15 +250,24 @@ def new_table(meta: HashGridMeta, dtype: torch.dtype = torch.float32) -> torch.T
     return table
 
 
-def hash_encode(x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta) -> torch.Tensor:
+def hash_encode(x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta,
+                half: torch.Tensor | None = None) -> torch.Tensor:
     """Encode points x (N, d) in [0, 1]^d (clamped) with the grid `table` (E, F) -> (N, L*F).
 
     Differentiable with respect to the table and x. The native kernel (CPU, float32/float64)
     gives first-order gradients only; use backend 'torch' for second-order terms (for example an
     eikonal loss). Other dtypes and devices use the reference.
+    `half`: the table rounded to float16 (`table.half()`, kept current by the caller): the
+    encoding reads these values (float32 tables only) and the gradient is still the table's.
     """
     _check(x, table, meta)
     x = x.to(table.dtype)
+    if half is not None:
+        if table.dtype != torch.float32 or half.dtype != torch.float16 or half.shape != table.shape:
+            raise NgpError("hash_encode: half must be a float16 copy of a float32 table")
+        if use_native("hashgrid", x, table):
+            return _HashEncodeNative.apply(x.contiguous(), table.contiguous(), meta, half.contiguous())
+        return hash_encode_torch(x, table, meta, "fp16")
     if use_native("hashgrid", x, table) and table.dtype in (torch.float32, torch.float64):
         return _HashEncodeNative.apply(x.contiguous(), table.contiguous(), meta)
     return hash_encode_torch(x, table, meta)

@@ -14,7 +14,7 @@ Precision:
   flowing back into each layer) are rounded to bfloat16, products are accumulated in fp32, and
   outputs, dx and dW are fp32. On CPUs with AMX this runs on the tile unit; elsewhere the fp32 kernel
   applies the same roundings, so the math is the same on every machine (up to fp32 summation order).
-  The reference applies the same roundings too (``_RoundBF16`` / ``_RoundGradBF16``).
+  The reference applies the same roundings too (``round_values`` / ``_RoundGradBF16``).
 
 The native kernel ignores torch.autocast (precision is chosen by the argument, the output is fp32);
 the reference, being plain torch, follows autocast like any torch code.
@@ -34,6 +34,7 @@ from torch.autograd.function import once_differentiable
 
 from ngpkit.errors import NgpError
 from ngpkit.ops.backend import get_backend, use_native
+from ngpkit.ops.rounding import round_values
 
 HIDDEN_ACTIVATIONS = ("relu", "none")
 OUTPUT_ACTIVATIONS = ("none", "relu", "sigmoid", "exp")
@@ -61,18 +62,6 @@ def _check(x: torch.Tensor, weights: Sequence[torch.Tensor], hidden: str, output
                                    or group_bias.shape[0] == 0 or x.shape[0] % group_bias.shape[0]):
         raise NgpError(f"fused_mlp: group_bias must be (G, {weights[0].shape[0]}) with G dividing the "
                        f"{x.shape[0]} rows, got shape {tuple(group_bias.shape)}")
-
-
-class _RoundBF16(torch.autograd.Function):
-    """Forward: round to bfloat16 (kept in the input dtype). Backward: identity."""
-
-    @staticmethod
-    def forward(ctx, t: torch.Tensor) -> torch.Tensor:
-        return t.to(torch.bfloat16).to(t.dtype)
-
-    @staticmethod
-    def backward(ctx, g: torch.Tensor) -> torch.Tensor:
-        return g
 
 
 class _RoundGradBF16(torch.autograd.Function):
@@ -112,7 +101,7 @@ def fused_mlp_torch(
     last = len(weights) - 1
     for k, w in enumerate(weights):
         if bf16:
-            z = _RoundGradBF16.apply(_RoundBF16.apply(h) @ _RoundBF16.apply(w).t())
+            z = _RoundGradBF16.apply(round_values(h, torch.bfloat16) @ round_values(w, torch.bfloat16).t())
         else:
             z = h @ w.t()
         if k == 0 and group_bias is not None:

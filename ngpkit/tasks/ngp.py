@@ -113,7 +113,8 @@ class NgpTask(RadianceTask):
                               hidden=model.hidden, density_layers=model.density_layers,
                               color_layers=model.color_layers, freq_bands=model.freq_bands,
                               appearance_dim=appearance_dim_for(scene.kind, model.appearance_dim),
-                              domain_scale=domain_scale, contracted=contracted).to(device)
+                              domain_scale=domain_scale, contracted=contracted,
+                              table_precision=model.table_precision).to(device)
         self.appearance = AppearanceEmbedding(scene.train_indices(), self.field.appearance_dim).to(device) \
             if self.field.appearance_dim else None  # one vector per training image
         refine = model.pose_refine if model.pose_refine is not None else False

@@ -45,6 +45,11 @@ class NgpModel:
     views use the mean of the training embeddings."""
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """MLP matrix products; auto: bf16 where the CPU has AMX (lego 10 min: 30.08 dB vs 29.66 fp32), else fp32."""
+    table_precision: Literal["fp32", "fp16"] = "fp32"
+    """Grid-table values the encoding reads: fp32, or rounded to fp16 (the paper's storage) from
+    fp32 master weights that Adam updates (`ngpkit.encodings.hashgrid`). fp16 on lego (AVX-512
+    CPU): 8 % more field samples a second (the encoding's forward 1.5x as fast), but 25.28 dB
+    against 25.94 at 500 steps and 30.42 against 30.62 at 2,000, so fp32 stays the default."""
     pose_refine: bool | None = None
     """Learn a per-training-image SE(3) correction of the camera poses (nerfacto's camera
     optimiser; `ngpkit.cameras.refinement`) with its own learning rate (`optim.pose_lr`); held-out

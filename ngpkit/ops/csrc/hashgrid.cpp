@@ -7,6 +7,9 @@
 // The forward pass walks the points in chunks, level by level within each chunk (see forward_impl).
 // Rows of hashed levels (random access into megabytes) are prefetched: in the forward pass all
 // rows of a block right before its gather, in the backward pass the next block's during a scatter.
+// A table may also be stored in half precision (at::Half) while the points, the weights and the
+// sums stay float: rows are widened on load (F16C's vcvtph2ps where the CPU has it), so the result
+// is the float kernel's on the table rounded to half. The table gradient is always float.
 // The table backward gives each thread whole levels, so no two threads write the same rows and no
 // atomics are needed, and its result does not depend on the thread count. It walks the points in
 // chunks (all levels of a chunk, then the next chunk) so that the chunk's incoming gradient rows
@@ -14,6 +17,9 @@
 #include <torch/extension.h>
 
 #include <omp.h>
+#if defined(__F16C__)
+#include <immintrin.h>
+#endif
 #if defined(__linux__)
 #include <sys/mman.h>
 #endif
@@ -21,6 +27,7 @@
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -161,8 +168,8 @@ inline void corners(const T* __restrict x, int64_t n0, int count, const Level& l
     corners_kind<T, D, true, kWantDx>(x + n0 * D, count, lv, b);
 }
 
-template <typename T, int D>
-inline void prefetch_rows(const T* tab, int F, int count, const Block<T, D>& b) {
+template <typename TT, typename T, int D>
+inline void prefetch_rows(const TT* tab, int F, int count, const Block<T, D>& b) {
   for (int c = 0; c < (1 << D); ++c)
     for (int j = 0; j < count; ++j) __builtin_prefetch(tab + int64_t(b.row[c][j]) * F, 0, 3);
 }
@@ -173,9 +180,36 @@ struct VecOf {
   typedef T type __attribute__((vector_size(N * sizeof(T))));
 };
 
+// The FC values of a table row as a vector of T: a plain load, or half widened to float.
+template <typename T, int FC, typename TT>
+inline typename VecOf<T, FC>::type load_row(const TT* p) {
+  using V = typename VecOf<T, FC>::type;
+  V v;
+  if constexpr (std::is_same_v<TT, T>) {
+    std::memcpy(&v, p, sizeof(V));
+  } else {
+    static_assert(std::is_same_v<TT, at::Half> && std::is_same_v<T, float>, "hashgrid: half rows widen to float");
+#if defined(__F16C__)
+    if constexpr (FC == 8) {
+      const __m256 w = _mm256_cvtph_ps(_mm_loadu_si128(reinterpret_cast<const __m128i*>(p)));
+      std::memcpy(&v, &w, sizeof(V));
+      return v;
+    } else if constexpr (FC == 4 || FC == 2) {
+      __m128i bits = _mm_setzero_si128();
+      std::memcpy(&bits, p, FC * sizeof(at::Half));
+      const __m128 w = _mm_cvtph_ps(bits);
+      std::memcpy(&v, &w, sizeof(V));
+      return v;
+    }
+#endif
+    for (int f = 0; f < FC; ++f) v[f] = static_cast<float>(p[f]);
+  }
+  return v;
+}
+
 // out[j] = sum_c w_c t[row_c] for the points of a block at one level (FC > 0: compile-time F).
-template <typename T, int D, int FC>
-inline void gather_block(const T* __restrict tab, T* __restrict out, int64_t out_stride, int F_rt, int count,
+template <typename TT, typename T, int D, int FC>
+inline void gather_block(const TT* __restrict tab, T* __restrict out, int64_t out_stride, int F_rt, int count,
                          const Block<T, D>& b) {
   constexpr int C = 1 << D;
   const int F = FC > 0 ? FC : F_rt;
@@ -185,17 +219,15 @@ inline void gather_block(const T* __restrict tab, T* __restrict out, int64_t out
       using V = typename VecOf<T, FC>::type;
       V acc = {};
       for (int c = 0; c < C; ++c) {
-        V t;
-        std::memcpy(&t, tab + int64_t(b.row[c][j]) * FC, sizeof(V));
-        acc += b.w[c][j] * t;
+        acc += b.w[c][j] * load_row<T, FC>(tab + int64_t(b.row[c][j]) * FC);
       }
       std::memcpy(o, &acc, sizeof(V));
     } else {
       for (int f = 0; f < F; ++f) o[f] = T(0);
       for (int c = 0; c < C; ++c) {
-        const T* t = tab + int64_t(b.row[c][j]) * F;
+        const TT* t = tab + int64_t(b.row[c][j]) * F;
         const T w = b.w[c][j];
-        for (int f = 0; f < F; ++f) o[f] += w * t[f];
+        for (int f = 0; f < F; ++f) o[f] += w * static_cast<T>(t[f]);
       }
     }
   }
@@ -230,8 +262,8 @@ inline void scatter_block(const T* __restrict g, int64_t g_stride, T* __restrict
   }
 }
 
-template <typename T, int D, int FC>
-void forward_impl(const T* x, const T* table, T* out, int64_t n, int F_rt, const std::vector<Level>& levels,
+template <typename TT, typename T, int D, int FC>
+void forward_impl(const T* x, const TT* table, T* out, int64_t n, int F_rt, const std::vector<Level>& levels,
                   int threads) {
   const int F = FC > 0 ? FC : F_rt;
   const int L = static_cast<int>(levels.size());
@@ -248,14 +280,14 @@ void forward_impl(const T* x, const T* table, T* out, int64_t n, int F_rt, const
       const int64_t n_blocks = (c1 - c0 + kBlock - 1) / kBlock;
       for (int l = 0; l < L; ++l) {
         const Level& lv = levels[l];
-        const T* tab = table + lv.offset * F;
+        const TT* tab = table + lv.offset * F;
 #pragma omp for schedule(static) nowait
         for (int64_t blk = 0; blk < n_blocks; ++blk) {
           const int64_t n0 = c0 + blk * kBlock;
           const int count = static_cast<int>(std::min<int64_t>(kBlock, c1 - n0));
           corners<T, D, false>(x, n0, count, lv, b);
           if (!lv.dense) prefetch_rows(tab, F, count, b);
-          gather_block<T, D, FC>(tab, out + n0 * LF + int64_t(l) * F, LF, F, count, b);
+          gather_block<TT, T, D, FC>(tab, out + n0 * LF + int64_t(l) * F, LF, F, count, b);
         }
       }
     }
@@ -326,8 +358,8 @@ void backward_table_impl(const T* grad_out, const T* x, T* grad, int64_t n, int 
 }
 
 // d loss / d x_i = sum_l N_l [0 <= x_i <= 1] sum_c (d w_c / d frac_i) <g_l, t_c>.
-template <typename T, int D, int FC>
-void backward_x_impl(const T* grad_out, const T* x, const T* table, T* grad_x, int64_t n, int F_rt,
+template <typename TT, typename T, int D, int FC>
+void backward_x_impl(const T* grad_out, const T* x, const TT* table, T* grad_x, int64_t n, int F_rt,
                      const std::vector<Level>& levels, int threads) {
   constexpr int C = 1 << D;
   const int F = FC > 0 ? FC : F_rt;
@@ -347,15 +379,23 @@ void backward_x_impl(const T* grad_out, const T* x, const T* table, T* grad_x, i
       for (int l = 0; l < L; ++l) {
         const Level& lv = levels[l];
         corners<T, D, true>(x, n0, count, lv, b);
-        const T* __restrict tab = table + lv.offset * F;
+        const TT* __restrict tab = table + lv.offset * F;
         if (!lv.dense) prefetch_rows(tab, F, count, b);
         for (int j = 0; j < count; ++j) {
           const T* __restrict g = grad_out + (n0 + j) * LF + int64_t(l) * F;
           T d[D] = {};
           for (int c = 0; c < C; ++c) {
-            const T* t = tab + int64_t(b.row[c][j]) * F;
+            const TT* t = tab + int64_t(b.row[c][j]) * F;
             T dot = T(0);
-            for (int f = 0; f < F; ++f) dot += g[f] * t[f];
+            if constexpr (FC > 0 && !std::is_same_v<TT, T>) {
+              using V = typename VecOf<T, FC>::type;
+              V gv;
+              std::memcpy(&gv, g, sizeof(V));
+              const V prod = gv * load_row<T, FC>(t);
+              for (int f = 0; f < FC; ++f) dot += prod[f];
+            } else {
+              for (int f = 0; f < F; ++f) dot += g[f] * static_cast<T>(t[f]);
+            }
             for (int i = 0; i < D; ++i) {
               T dw = ((c >> i) & 1) ? T(1) : T(-1);
               for (int k = 0; k < D; ++k) {
@@ -398,6 +438,21 @@ void backward_x_impl(const T* grad_out, const T* x, const T* table, T* grad_x, i
     TORCH_CHECK(false, "hashgrid: dim must be 2 or 3, got ", DIM); \
   }
 
+// Runs CODE with T (points, weights, sums) and TT (table rows) bound: TT = T for float and double
+// tables, TT = at::Half with float points for half tables.
+#define HG_DISPATCH_TABLE(TABLE, NAME, ...)                                     \
+  if ((TABLE).scalar_type() == torch::kHalf) {                                  \
+    using T = float;                                                            \
+    using TT = at::Half;                                                        \
+    __VA_ARGS__;                                                                \
+  } else {                                                                      \
+    AT_DISPATCH_FLOATING_TYPES((TABLE).scalar_type(), NAME, [&] {               \
+      using T = scalar_t;                                                       \
+      using TT = scalar_t;                                                      \
+      __VA_ARGS__;                                                              \
+    });                                                                         \
+  }
+
 // Small batches run on one thread: a parallel region costs more than it saves below a few
 // thousand points (and results do not depend on the thread count).
 int thread_count(int64_t requested, int64_t n) {
@@ -409,7 +464,9 @@ void check_inputs(const torch::Tensor& x, const torch::Tensor& table, const std:
   TORCH_CHECK(x.dim() == 2 && (x.size(1) == 2 || x.size(1) == 3), "hashgrid: x must be (N, 2|3)");
   TORCH_CHECK(table.dim() == 2, "hashgrid: table must be (E, F)");
   TORCH_CHECK(x.is_contiguous() && table.is_contiguous(), "hashgrid: contiguous tensors expected");
-  TORCH_CHECK(x.scalar_type() == table.scalar_type(), "hashgrid: x and table must share a dtype");
+  TORCH_CHECK(x.scalar_type() == table.scalar_type() ||
+                  (x.scalar_type() == torch::kFloat && table.scalar_type() == torch::kHalf),
+              "hashgrid: x and table must share a dtype (or float points and a half table)");
   TORCH_CHECK(!offsets.empty() && table.size(0) == offsets.back(), "hashgrid: table rows != level offsets total");
 }
 
@@ -419,13 +476,12 @@ torch::Tensor forward(const torch::Tensor& x, const torch::Tensor& table, const 
   check_inputs(x, table, offsets);
   const auto levels = make_levels(res, offsets, dense, log2_T);
   const int64_t n = x.size(0), F = table.size(1);
-  auto out = torch::empty({n, int64_t(levels.size()) * F}, table.options());
+  auto out = torch::empty({n, int64_t(levels.size()) * F}, x.options());
   advise_hugepages(out.data_ptr(), out.nbytes());  // fewer page faults on a fresh output
-  AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "hashgrid_forward", [&] {
+  HG_DISPATCH_TABLE(table, "hashgrid_forward",
     HG_DISPATCH(x.size(1), F,
-      forward_impl<scalar_t, D, FC>(x.data_ptr<scalar_t>(), table.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), n,
-                                    static_cast<int>(F), levels, thread_count(threads, n)));
-  });
+      forward_impl<TT, T, D, FC>(x.data_ptr<T>(), table.data_ptr<TT>(), out.data_ptr<T>(), n, static_cast<int>(F),
+                                 levels, thread_count(threads, n))));
   return out;
 }
 
@@ -455,16 +511,15 @@ torch::Tensor backward_x(const torch::Tensor& grad_out, const torch::Tensor& x, 
   check_inputs(x, table, offsets);
   const auto levels = make_levels(res, offsets, dense, log2_T);
   const int64_t n = x.size(0), F = table.size(1);
-  TORCH_CHECK(grad_out.is_contiguous() && grad_out.scalar_type() == table.scalar_type() && grad_out.dim() == 2 &&
+  TORCH_CHECK(grad_out.is_contiguous() && grad_out.scalar_type() == x.scalar_type() && grad_out.dim() == 2 &&
                   grad_out.size(0) == n && grad_out.size(1) == int64_t(levels.size()) * F,
-              "hashgrid: grad_out must be a contiguous (N, L*F) tensor of the table dtype");
+              "hashgrid: grad_out must be a contiguous (N, L*F) tensor of the points' dtype");
   auto grad_x = torch::empty_like(x);
-  AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "hashgrid_backward_x", [&] {
+  HG_DISPATCH_TABLE(table, "hashgrid_backward_x",
     HG_DISPATCH(x.size(1), F,
-      backward_x_impl<scalar_t, D, FC>(grad_out.data_ptr<scalar_t>(), x.data_ptr<scalar_t>(),
-                                       table.data_ptr<scalar_t>(), grad_x.data_ptr<scalar_t>(), n,
-                                       static_cast<int>(F), levels, thread_count(threads, n)));
-  });
+      backward_x_impl<TT, T, D, FC>(grad_out.data_ptr<T>(), x.data_ptr<T>(), table.data_ptr<TT>(),
+                                    grad_x.data_ptr<T>(), n, static_cast<int>(F), levels,
+                                    thread_count(threads, n))));
   return grad_x;
 }
 
@@ -475,7 +530,7 @@ void bind_hashgrid(pybind11::module_& m) {
   m.def(
       "advise_hugepages", [](torch::Tensor t) { advise_hugepages(t.data_ptr(), t.nbytes()); },
       "ask for transparent huge pages on a tensor's storage (call before first touch)");
-  m.def("forward", &forward, "encode points: (N, d), (E, F) -> (N, L*F)");
+  m.def("forward", &forward, "encode points: (N, d), (E, F) -> (N, L*F); a half table gives float features");
   m.def("backward_table", &backward_table, "gradient of the table: (N, L*F) -> (E, F)");
   m.def("backward_x", &backward_x, "gradient of the points: (N, L*F) -> (N, d)");
 }
