@@ -48,8 +48,9 @@ class NgpModel:
     table_precision: Literal["fp32", "fp16"] = "fp32"
     """Grid-table values the encoding reads: fp32, or rounded to fp16 (the paper's storage) from
     fp32 master weights that Adam updates (`ngpkit.encodings.hashgrid`). fp16 on lego (AVX-512
-    CPU): 8 % more field samples a second (the encoding's forward 1.5x as fast), but 25.28 dB
-    against 25.94 at 500 steps and 30.42 against 30.62 at 2,000, so fp32 stays the default."""
+    CPU): 8 % more field samples a second (the encoding's forward 1.5x as fast), 2,000 steps 11 %
+    sooner and level there (30.74 dB against 30.72, two seeds), but 0.50 dB behind at 500 steps,
+    so fp32 stays the default."""
     pose_refine: bool | None = None
     """Learn a per-training-image SE(3) correction of the camera poses (nerfacto's camera
     optimiser; `ngpkit.cameras.refinement`) with its own learning rate (`optim.pose_lr`); held-out
