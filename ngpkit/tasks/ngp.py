@@ -131,7 +131,7 @@ class NgpTask(RadianceTask):
                                                                      self.box))
         self.chunk = self.sampling.chunk
         self.pixel_sampler = PixelSampler(scene, "train", device="cpu") if scene.images else None
-        # `rays.error_map`: pixels drawn where the training views are not fitted yet (instant-ngp's rule)
+        # `rays.error_map`: pixels drawn where the training views are not fitted yet (Instant-NGP's official rule)
         self.error_map = ErrorMapSampler(self.require_pixel_sampler(), self.comm.sum_tensor, rays.error_map_window) \
             if rays.error_map else None
         self.n_rays = rays.initial_rays or max(self.target_samples // 512, rays.min_rays)

@@ -90,14 +90,14 @@ class NgpRays:
     small synthetic forward-facing scene of the tests: 19.17 in NDC, 23.21 in the box)."""
     error_map: bool = False
     """Draw the training pixels in proportion to a running map of each training image's loss
-    (instant-ngp's error-map sampling, `ngpkit.data.error_map`; a tenth of them uniformly), so
+    (Instant-NGP's official error-map sampling, `ngpkit.data.error_map`; a tenth of them uniformly), so
     that steps go where the images are not yet fitted; off: every pixel equally likely. lego 10
     minutes: 35.12 dB with it against 34.61, but LPIPS 0.0137 against 0.0115 (sharper edges, grain
     on flat faces); the fox 5 minutes: 28.49 against 28.19 dB, LPIPS 0.325 against 0.347
     (docs/measurements.md, "Error-map sampling")."""
     error_map_window: Annotated[int, at_least(1)] = 128
     """With `error_map`: steps of the first window over which the map is gathered before it draws
-    the pixels (instant-ngp's 128); each later window is 1.5 times as long."""
+    the pixels (the official Instant-NGP code's 128); each later window is 1.5 times as long."""
     relations: ClassVar[tuple[Relation, ...]] = (
         (("min_rays", "max_rays"), lambda s: s.min_rays <= s.max_rays, "min_rays ({min_rays}) must not exceed max_rays ({max_rays})"),
     )
