@@ -93,8 +93,8 @@ class NgpRays:
     (Instant-NGP's official error-map sampling, `ngpkit.data.error_map`; a tenth of them uniformly), so
     that steps go where the images are not yet fitted; off: every pixel equally likely. lego 10
     minutes: 35.12 dB with it against 34.61, but LPIPS 0.0137 against 0.0115 (sharper edges, grain
-    on flat faces); the fox 5 minutes: 28.49 against 28.19 dB, LPIPS 0.325 against 0.347
-    (docs/measurements.md, "Error-map sampling")."""
+    on flat faces); the fox 5 minutes: 28.49 against 28.19 dB, LPIPS 0.325 against 0.347; fern 10
+    minutes: 26.37 against 26.79 dB (docs/measurements.md, "Error-map sampling")."""
     error_map_window: Annotated[int, at_least(1)] = 128
     """With `error_map`: steps of the first window over which the map is gathered before it draws
     the pixels (the official Instant-NGP code's 128); each later window is 1.5 times as long."""
