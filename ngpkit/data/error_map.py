@@ -51,7 +51,8 @@ class ErrorMapSampler:
         self.pixels = pixels
         self.reduce = reduce
         self.views = len(pixels)
-        self.max_side = int(min(int(pixels.heights.min()), int(pixels.widths.min())))
+        self.heights, self.widths = pixels.heights.cpu(), pixels.widths.cpu()  # (V,) pixels of each view
+        self.max_side = int(min(int(self.heights.min()), int(self.widths.min())))
         self._local = torch.full((int(pixels._view_ids.max()) + 1,), -1, dtype=torch.int64)
         self._local[pixels._view_ids.cpu()] = torch.arange(self.views)
         self.window, self.since = first_window, 0
@@ -68,8 +69,8 @@ class ErrorMapSampler:
     def _cell_pixels(self, res: int) -> torch.Tensor:
         """(V, res, res) pixel counts of every cell."""
         k = torch.arange(res + 1)
-        rows = torch.diff(k[None, :] * self.pixels.heights.cpu()[:, None] // res, dim=1)  # (V, res)
-        cols = torch.diff(k[None, :] * self.pixels.widths.cpu()[:, None] // res, dim=1)
+        rows = torch.diff(k[None, :] * self.heights[:, None] // res, dim=1)  # (V, res)
+        cols = torch.diff(k[None, :] * self.widths[:, None] // res, dim=1)
         return (rows[:, :, None] * cols[:, None, :]).double()
 
     @property
@@ -86,16 +87,12 @@ class ErrorMapSampler:
         u = torch.rand(n, 3, generator=generator, dtype=torch.float64, device=generator.device).cpu()
         flat = torch.searchsorted(self.cdf, u[:, 0] * self.cdf[-1], right=True).clamp_(max=self.cdf.numel() - 1)
         local, cell = flat // (res * res), flat % (res * res)
-        r0, r1 = self._edges(res, cell // res, local, self.pixels.heights.cpu())
-        c0, c1 = self._edges(res, cell % res, local, self.pixels.widths.cpu())
+        r0, r1 = self._edges(res, cell // res, local, self.heights)
+        c0, c1 = self._edges(res, cell % res, local, self.widths)
         row = torch.minimum(r0 + (u[:, 1] * (r1 - r0)).long(), r1 - 1)
         col = torch.minimum(c0 + (u[:, 2] * (c1 - c0)).long(), c1 - 1)
         device = self.pixels.device
-        local, row, col = local.to(device), row.to(device), col.to(device)
-        if self.pixels.masks is not None:
-            local, row, col = self.pixels._unmasked(local, row, col, generator)
-        offset = torch.rand(n, 2, generator=generator, device=generator.device).to(device) if jitter else None
-        return self.pixels._batch(local, row, col, offset)
+        return self.pixels.batch_at(local.to(device), row.to(device), col.to(device), generator, jitter)
 
     # --- learning the map ------------------------------------------------------------------
     def record(self, batch: RayBatch, loss: torch.Tensor, rays: int | None = None) -> None:
@@ -103,7 +100,7 @@ class ErrorMapSampler:
         of it, `rays` then the whole batch's count) and end the window when its steps are done."""
         local = self._local[batch.view.cpu().long()]
         px, py = batch.px.cpu().double(), batch.py.cpu().double()
-        heights, widths = self.pixels.heights.cpu()[local].double(), self.pixels.widths.cpu()[local].double()
+        heights, widths = self.heights[local].double(), self.widths[local].double()
         if self.errors is None:  # the window's first step: its cell count follows its rays
             res = window_resolution(self.window, rays or len(batch), self.views, self.max_side)
             self.errors = torch.zeros(self.views, res, res, dtype=torch.float64)
@@ -127,8 +124,8 @@ class ErrorMapSampler:
         if self.density is None:
             return torch.ones_like(px)
         res = self.resolution
-        return self.density[local, self._cell_of(res, py, self.pixels.heights.cpu()[local]),
-                            self._cell_of(res, px, self.pixels.widths.cpu()[local])]
+        return self.density[local, self._cell_of(res, py, self.heights[local]),
+                            self._cell_of(res, px, self.widths[local])]
 
     @staticmethod
     def _cell_of(res: int, position: torch.Tensor, size: torch.Tensor) -> torch.Tensor:

@@ -171,11 +171,18 @@ class PixelSampler:
         different sizes are weighted by their pixel counts. With `jitter`, each ray passes through
         a uniformly random point of its pixel instead of the centre."""
         local, row, col = self._draw(n, generator)
+        return self.batch_at(local, row, col, generator, jitter)
+
+    def batch_at(self, local: torch.Tensor, row: torch.Tensor, col: torch.Tensor, generator: torch.Generator,
+                 jitter: bool = False) -> RayBatch:
+        """The training batch of drawn pixels (row, col) of the split's views `local` (on the
+        sampler's device): masked pixels redrawn, and with `jitter` each ray through a uniformly
+        random point of its pixel (the draws `sample` makes after its own)."""
         if self.masks is not None:
             local, row, col = self._unmasked(local, row, col, generator)
         offset = None
         if jitter:
-            offset = torch.rand(n, 2, generator=generator, device=generator.device).to(self.device)
+            offset = torch.rand(len(local), 2, generator=generator, device=generator.device).to(self.device)
         return self._batch(local, row, col, offset)
 
     def _draw(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
