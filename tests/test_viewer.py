@@ -254,6 +254,36 @@ def test_fair_lock_survives_an_interrupted_waiter():
     assert got.is_set() and lock.waiting == 0
 
 
+def test_fair_lock_sees_a_ctrl_c_that_another_thread_received():
+    """Linux may hand a process-directed SIGINT (Ctrl-C) to any thread; a main thread queued for
+    the lock must raise KeyboardInterrupt while the holder still holds it, not wait for ever for a
+    notification (the hang a plain Condition.wait() has)."""
+    lock = FairLock()
+    lock.acquire()
+    interrupted, released = threading.Event(), threading.Event()
+
+    def interrupt_through_this_thread() -> None:
+        if lock.wait_for_waiters(1, timeout=30):
+            signal.pthread_kill(threading.get_ident(), signal.SIGINT)  # this thread takes it, not the main one
+        if not interrupted.wait(30):  # only so that a hang ends: the holder gives the lock up
+            released.set()
+            lock.release()
+
+    sender = threading.Thread(target=interrupt_through_this_thread)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    sender.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            lock.acquire()
+        interrupted.set()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        interrupted.set()
+        sender.join()
+    assert not released.is_set()  # raised while queued, not once the holder let go
+    assert lock.waiting == 0
+
+
 def test_trainer_holds_the_step_lock_during_each_step(run_dir):
     import torch
     from tiny_run import trainer

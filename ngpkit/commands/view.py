@@ -50,15 +50,19 @@ def start_viewer(task, scene, host: str, port: int, run_dir: Path, lock=None, tr
 
 
 def wait_until_interrupted(viewer, training: str | None = None) -> None:
-    """Serve until Ctrl-C; `training` ("finished" / "interrupted") is shown in the panel."""
+    """Serve until Ctrl-C; `training` ("finished" / "interrupted") is shown in the panel. Sleeps
+    in slices (`WAIT_SLICE_S`): a Ctrl-C that the kernel delivered to one of the server's threads
+    does not wake a sleeping main thread, which sees it at the end of its slice."""
     import time
+
+    from ngpkit.viewer.lock import WAIT_SLICE_S
 
     if training is not None:
         viewer.training_done(training)
     print("viewer running; press Ctrl-C to stop", flush=True)
     try:
         while True:
-            time.sleep(3600)
+            time.sleep(WAIT_SLICE_S)
     except KeyboardInterrupt:
         pass
     finally:

@@ -4,11 +4,18 @@ A ticket lock: waiters acquire in arrival order (threading.Lock promises no orde
 loop that releases and re-acquires at once could keep it for ever), so a frame tile is rendered at
 the training loop's next release. A waiter interrupted while queued (Ctrl-C raising
 KeyboardInterrupt in the main thread) withdraws its ticket, so the lock keeps working after it.
+Waits are sliced (`WAIT_SLICE_S`): Linux may hand a process-directed SIGINT to any thread, and
+then nothing wakes a main thread blocked on a lock, so it looks at its pending signals between
+slices instead of waiting for a notification that may never come.
 """
 
 from __future__ import annotations
 
 import threading
+
+# Longest uninterrupted wait of a queued thread: how late, at most, a Ctrl-C that the kernel
+# delivered to another thread is raised in the main thread while it waits for the lock.
+WAIT_SLICE_S = 0.25
 
 
 class FairLock:
@@ -27,7 +34,7 @@ class FairLock:
             self._cond.notify_all()  # for wait_for_waiters
             try:
                 while ticket != self._serving:
-                    self._cond.wait()
+                    self._cond.wait(WAIT_SLICE_S)
             except BaseException:
                 if ticket == self._serving:  # our turn came as we were interrupted: pass it on
                     self._advance()
