@@ -5,8 +5,8 @@
 // Points are processed in blocks of kBlock: a vectorisable pass computes the 2^d corner rows and
 // weights of a block for one level, then a second pass gathers (forward) or scatters (backward).
 // The forward pass walks the points in chunks, level by level within each chunk (see forward_impl).
-// Rows of hashed levels (random access into megabytes) are prefetched: in the forward pass all
-// rows of a block right before its gather, in the backward pass the next block's during a scatter.
+// Rows of hashed levels (random access into megabytes) are prefetched a block ahead: the next
+// block's rows while the current block is gathered (forward) or scattered (backward).
 // A table may also be stored in half precision (at::Half) while the points, the weights and the
 // sums stay float: rows are widened on load (F16C's vcvtph2ps where the CPU has it), so the result
 // is the float kernel's on the table rounded to half. The table gradient is always float.
@@ -35,6 +35,10 @@ namespace {
 constexpr int kBlock = 64;         // points per corner pass
 constexpr int64_t kChunk = 16384;  // points per backward chunk (one barrier each)
 constexpr int64_t kForwardChunk = 32768;  // points per level-major forward pass (its output: 4 MiB at L F = 32)
+// Points per forward block (<= kBlock): two blocks' rows (2 x 32 x 8 lines, 32 KiB) fit the L1
+// while one is gathered and the next prefetched; with 64 they do not.
+constexpr int kForwardBlock = 32;
+static_assert(kForwardBlock <= kBlock, "a forward block fills part of a Block");
 constexpr uint32_t kPrime1 = 2654435761u;
 constexpr uint32_t kPrime2 = 805459861u;
 
@@ -270,24 +274,36 @@ void forward_impl(const T* x, const TT* table, T* out, int64_t n, int F_rt, cons
   const int64_t LF = int64_t(L) * F;
 #pragma omp parallel num_threads(threads)
   {
-    Block<T, D> b;
+    Block<T, D> b[2];
+    const int64_t thread = omp_get_thread_num(), n_threads = omp_get_num_threads();
     // Level-major within chunks: all points of a chunk read one level's table before the next
     // level's, so the working set is one level's rows (4 MiB at T = 2^19, F = 2), which stays in
     // the last-level cache, instead of every level's at once (64 MiB for 16 levels), which does
-    // not. Levels write disjoint columns, so no barrier is needed between them.
+    // not. Levels write disjoint columns, so no barrier is needed between them. Each thread takes
+    // a contiguous run of the chunk's blocks and works one block ahead: the next block's corners
+    // are computed and its rows prefetched before the current block is gathered, so the rows
+    // arrive while the gather runs instead of just before it.
     for (int64_t c0 = 0; c0 < n; c0 += kForwardChunk) {
       const int64_t c1 = std::min(n, c0 + kForwardChunk);
-      const int64_t n_blocks = (c1 - c0 + kBlock - 1) / kBlock;
+      const int64_t n_blocks = (c1 - c0 + kForwardBlock - 1) / kForwardBlock;
+      const int64_t per_thread = (n_blocks + n_threads - 1) / n_threads;
+      const int64_t first = std::min(n_blocks, thread * per_thread), last = std::min(n_blocks, first + per_thread);
+      if (first == last) continue;
+      auto start = [&](int64_t blk) { return c0 + blk * kForwardBlock; };
+      auto count = [&](int64_t blk) { return static_cast<int>(std::min<int64_t>(kForwardBlock, c1 - start(blk))); };
       for (int l = 0; l < L; ++l) {
         const Level& lv = levels[l];
         const TT* tab = table + lv.offset * F;
-#pragma omp for schedule(static) nowait
-        for (int64_t blk = 0; blk < n_blocks; ++blk) {
-          const int64_t n0 = c0 + blk * kBlock;
-          const int count = static_cast<int>(std::min<int64_t>(kBlock, c1 - n0));
-          corners<T, D, false>(x, n0, count, lv, b);
-          if (!lv.dense) prefetch_rows(tab, F, count, b);
-          gather_block<TT, T, D, FC>(tab, out + n0 * LF + int64_t(l) * F, LF, F, count, b);
+        auto prepare = [&](int64_t blk, Block<T, D>& into) {
+          corners<T, D, false>(x, start(blk), count(blk), lv, into);
+          if (!lv.dense) prefetch_rows(tab, F, count(blk), into);
+        };
+        int cur = 0;
+        prepare(first, b[0]);
+        for (int64_t blk = first; blk < last; ++blk) {
+          if (blk + 1 < last) prepare(blk + 1, b[cur ^ 1]);
+          gather_block<TT, T, D, FC>(tab, out + start(blk) * LF + int64_t(l) * F, LF, F, count(blk), b[cur]);
+          cur ^= 1;
         }
       }
     }
