@@ -117,6 +117,36 @@ def test_newton_inversion_converges_to_roundoff() -> None:
         assert float((d - d_true).abs().max()) < 1e-7
 
 
+@pytest.mark.parametrize("name", ["opencv", "fisheye"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_newton_stops_once_converged_where_all_its_steps_would_end(name, dtype, monkeypatch) -> None:
+    """The early stop (`NEWTON_STOP_ULPS`) takes fewer steps than `NEWTON_ITERS` and lands within a
+    few units in the last place of where every step would: on a mild lens (a phone's) and on the
+    strong wide-angle one above."""
+    import ngpkit.cameras.rays as rays_module
+
+    model, strong = MODELS[name]
+    mild = [0.058, -0.081, -9.8e-4, 1.6e-4, 0.0, 0.0] if name == "opencv" else [0.01, -0.002, 0.0, 0.0, 0.001, 0.0]
+    rng = np.random.default_rng(3)
+    px = torch.from_numpy(rng.uniform(0, 640, 4000)).to(dtype)
+    py = torch.from_numpy(rng.uniform(0, 480, 4000)).to(dtype)
+    inner = "_distort_opencv" if name == "opencv" else "_fisheye_theta_d"
+    for dist in (mild, strong):
+        cams = random_cameras(model, dist, 1, rng)
+        steps = {}
+        for label, ulps in (("early", rays_module.NEWTON_STOP_ULPS), ("all", 0)):
+            calls = []
+            original = getattr(rays_module, inner)
+            monkeypatch.setattr(rays_module, inner, lambda *a, _f=original, _c=calls: _c.append(1) or _f(*a))
+            monkeypatch.setattr(rays_module, "NEWTON_STOP_ULPS", ulps)
+            steps[label] = (pixel_directions_camera(cams, 0, px, py), len(calls))
+            monkeypatch.undo()
+        (early, n_early), (full, n_full) = steps["early"], steps["all"]
+        assert n_early < n_full
+        ulp = torch.finfo(dtype).eps * float(full.abs().max())
+        assert float((early - full).abs().max()) <= 64 * ulp
+
+
 def test_mixed_models_in_one_batch() -> None:
     """Views with different models in one batch each use their own model."""
     rng = np.random.default_rng(3)

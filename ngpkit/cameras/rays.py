@@ -21,6 +21,18 @@ import torch
 from ngpkit.cameras.types import OPENCV, OPENCV_FISHEYE, PINHOLE, Cameras
 
 NEWTON_ITERS = 10  # quadratic convergence: 10 steps reach float32/float64 round-off from the distorted guess
+# Newton stops early once no update exceeds this many units in the last place of 1 (or of the
+# largest coordinate): the rays have converged, and further steps only move some of them back
+# and forth by one ulp (on the fox's lens, after 3 steps, 2 % of the rays do so for ever).
+NEWTON_STOP_ULPS = 4
+
+
+def _converged(update: torch.Tensor, values: torch.Tensor) -> bool:
+    """Whether the largest Newton step is within `NEWTON_STOP_ULPS` of round-off."""
+    if update.numel() == 0:
+        return True
+    scale = max(1.0, float(values.abs().max()))
+    return float(update.abs().max()) <= NEWTON_STOP_ULPS * torch.finfo(values.dtype).eps * scale
 
 
 def focal_from_fov(width: float, angle: float) -> float:
@@ -69,7 +81,8 @@ def _distort_opencv(x, y, k1, k2, p1, p2, k3):
 
 def _undistort_opencv(xd, yd, k1, k2, p1, p2, k3):
     """Invert the radial-tangential model by Newton's method on the 2x2 system, starting from the
-    distorted point; a singular Jacobian (far outside the lens's valid domain) stops that ray."""
+    distorted point, for at most `NEWTON_ITERS` steps and until they converge (`_converged`); a
+    singular Jacobian (far outside the lens's valid domain) stops that ray."""
     x, y = xd.clone(), yd.clone()
     for _ in range(NEWTON_ITERS):
         fx_, fy_, j00, j01, j10, j11 = _distort_opencv(x, y, k1, k2, p1, p2, k3)
@@ -80,6 +93,8 @@ def _undistort_opencv(xd, yd, k1, k2, p1, p2, k3):
         dx = torch.where(ok, (j11 * rx - j01 * ry) / safe, torch.zeros_like(det))
         dy = torch.where(ok, (j00 * ry - j10 * rx) / safe, torch.zeros_like(det))
         x, y = x - dx, y - dy
+        if _converged(torch.maximum(dx.abs(), dy.abs()), torch.maximum(x.abs(), y.abs())):
+            break
     return x, y
 
 
@@ -93,7 +108,8 @@ def _fisheye_theta_d(theta, k1, k2, k3, k4):
 
 def _undistort_fisheye_theta(theta_d, k1, k2, k3, k4):
     """Angle from the optical axis whose distorted radius is theta_d, by Newton on
-    theta (1 + k1 t^2 + k2 t^4 + k3 t^6 + k4 t^8) = theta_d, kept in [0, pi]."""
+    theta (1 + k1 t^2 + k2 t^4 + k3 t^6 + k4 t^8) = theta_d, kept in [0, pi], until it
+    converges (`_converged`)."""
     theta = theta_d.clone()
     for _ in range(NEWTON_ITERS):
         t2 = theta * theta
@@ -101,7 +117,10 @@ def _undistort_fisheye_theta(theta_d, k1, k2, k3, k4):
         df = 1.0 + t2 * (3.0 * k1 + t2 * (5.0 * k2 + t2 * (7.0 * k3 + t2 * 9.0 * k4)))
         ok = df.abs() > 1e-12
         step = torch.where(ok, f / torch.where(ok, df, torch.ones_like(df)), torch.zeros_like(df))
-        theta = (theta - step).clamp(0.0, math.pi)
+        moved = (theta - step).clamp(0.0, math.pi)
+        theta, update = moved, moved - theta
+        if _converged(update, theta):
+            break
     return theta
 
 
