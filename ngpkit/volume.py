@@ -21,12 +21,12 @@ from __future__ import annotations
 
 import torch
 
-from ngpkit.ops.composite import TRANSMITTANCE_CUTOFF, composite, exclusive_optical_depth, transmittance
+from ngpkit.ops.composite import TRANSMITTANCE_CUTOFF, composite, exclusive_optical_depth, interval_alpha, transmittance
 from ngpkit.ops.render_output import RenderOutput
 
 __all__ = ["TRANSMITTANCE_CUTOFF", "TRANSMITTANCE_EPS", "RenderOutput", "composite", "composite_dense",
-           "composite_intervals", "dense_weights", "packed_weights", "render_weights", "sample_deltas",
-           "transmittance"]
+           "composite_intervals", "dense_weights", "interval_alpha", "packed_weights", "render_weights",
+           "sample_deltas", "transmittance"]
 
 TRANSMITTANCE_EPS = 1e-10
 
@@ -102,7 +102,7 @@ def dense_weights(sigma: torch.Tensor, deltas: torch.Tensor, transmittance_thres
     samples whose transmittance is below `transmittance_threshold` get none (as the packed renderer's)."""
     tau = sigma * deltas
     transmittance = torch.exp(-(torch.cumsum(tau, dim=-1) - tau))  # exclusive: the depth in front of each sample
-    weights = transmittance * -torch.expm1(-tau)
+    weights = transmittance * interval_alpha(tau)
     return weights * (transmittance >= transmittance_threshold) if transmittance_threshold > 0 else weights
 
 
@@ -110,4 +110,4 @@ def packed_weights(sigmas: torch.Tensor, deltas: torch.Tensor, ray_indices: torc
                    packed_info: torch.Tensor) -> torch.Tensor:
     """Volume-rendering weights T_i (1 - exp(-sigma_i d_i)) per packed sample, differentiable."""
     tau = sigmas * deltas
-    return torch.exp(-exclusive_optical_depth(tau, ray_indices, packed_info)) * -torch.expm1(-tau)
+    return torch.exp(-exclusive_optical_depth(tau, ray_indices, packed_info)) * interval_alpha(tau)

@@ -128,3 +128,25 @@ def test_composite_intervals_matches_the_packed_compositor():
                                rtol=1e-10, atol=1e-12)
     with pytest.raises(ValueError, match="composite_intervals"):
         composite_intervals(sigma, rgb[:, :-1], t_mids, deltas)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_interval_alpha_is_expm1_to_float32_rounding_forward_and_backward(seed):
+    """`interval_alpha` (float64 exp on the CPU, for speed) against -expm1(-tau) in float64, on
+    fresh random optical depths over 15 decades and the edge cases 0, inf and 1e10."""
+    from ngpkit.volume import interval_alpha
+
+    g = torch.Generator().manual_seed(seed)
+    tau = torch.cat([torch.rand(20000, generator=g) * 10.0,
+                     10.0 ** (torch.rand(20000, generator=g) * 15.0 - 12.0),
+                     torch.tensor([0.0, float("inf"), 1e10])]).requires_grad_(True)
+    alpha = interval_alpha(tau)
+    ref = -torch.expm1(-tau.detach().double())
+    assert alpha.dtype == torch.float32
+    seen = ref > 1e-9  # below that an interval adds nothing a float32 pixel can hold
+    rel = ((alpha.detach().double() - ref).abs() / ref.clamp_min(1e-300))[seen]
+    assert float(rel.max()) <= 1.2e-7  # float32 rounding (half an ulp is 6e-8)
+    assert float((alpha.detach().double() - ref).abs().max()) <= 1e-15 + 1.2e-7 * float(ref.max())
+    assert alpha[-3:].tolist() == [0.0, 1.0, 1.0]
+    (grad,) = torch.autograd.grad(alpha.sum(), tau)
+    torch.testing.assert_close(grad.double(), torch.exp(-tau.detach().double()), rtol=2e-7, atol=1e-30)

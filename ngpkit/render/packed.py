@@ -18,7 +18,7 @@ import torch
 
 from ngpkit.errors import NgpError
 from ngpkit.ops.packed_samples import PackedSamples
-from ngpkit.volume import TRANSMITTANCE_CUTOFF, RenderOutput, composite, transmittance
+from ngpkit.volume import TRANSMITTANCE_CUTOFF, RenderOutput, composite, interval_alpha, transmittance
 
 FieldFn = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 DensityFn = Callable[[torch.Tensor], torch.Tensor]  # points [S,3] -> sigma [S]
@@ -97,7 +97,7 @@ def visible_mask(sigma: torch.Tensor, samples: PackedSamples, alpha_threshold: f
     trans = transmittance(sigma, deltas, samples.ray_indices, samples.packed_info)
     if transmittance_in is not None:
         trans = trans * transmittance_in.to(trans.dtype)[samples.ray_indices]
-    alpha = -torch.expm1(-sigma * deltas)
+    alpha = interval_alpha(sigma * deltas)
     return (alpha >= alpha_threshold) & (trans >= transmittance_threshold)
 
 

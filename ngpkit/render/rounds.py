@@ -20,7 +20,7 @@ from ngpkit.render.packed import (
     visible_mask,
     with_background,
 )
-from ngpkit.volume import TRANSMITTANCE_CUTOFF, RenderOutput, transmittance
+from ngpkit.volume import TRANSMITTANCE_CUTOFF, RenderOutput, interval_alpha, transmittance
 
 # (origins, dirs, t_near, t_far, max_samples_per_ray, start jitter per ray in [0, 1) or None) -> Marched
 MarchFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int, torch.Tensor | None], Marched]
@@ -125,7 +125,7 @@ def visible_samples_in_rounds(march_fn: MarchFn, density_fn: DensityFn, origins:
                              torch.zeros(n_rays, 2, dtype=torch.int64)), 0
     ray_indices, t0, t1 = torch.cat(rays), torch.cat(t0s), torch.cat(t1s)
     sigma, before = torch.cat(sigmas), torch.cat(trans_before)
-    alpha = -torch.expm1(-sigma * (t1 - t0))
+    alpha = interval_alpha(sigma * (t1 - t0))
     keep = (alpha >= alpha_threshold(alpha)) & (before >= transmittance_threshold)
     order = torch.sort(ray_indices[keep], stable=True)  # rounds were appended in order: stable keeps each ray's
     counts = torch.bincount(order.values, minlength=n_rays)
