@@ -133,7 +133,8 @@ def test_composite_intervals_matches_the_packed_compositor():
 @pytest.mark.parametrize("seed", [0, 1])
 def test_interval_alpha_is_expm1_to_float32_rounding_forward_and_backward(seed):
     """`interval_alpha` (float64 exp on the CPU, for speed) against -expm1(-tau) in float64, on
-    fresh random optical depths over 15 decades and the edge cases 0, inf and 1e10."""
+    fresh random optical depths over 15 decades and the edge cases 0, inf and 1e10; its gradient
+    against expm1's in float32 and the closed form exp(-tau)."""
     from ngpkit.volume import interval_alpha
 
     g = torch.Generator().manual_seed(seed)
@@ -149,4 +150,6 @@ def test_interval_alpha_is_expm1_to_float32_rounding_forward_and_backward(seed):
     assert float((alpha.detach().double() - ref).abs().max()) <= 1e-15 + 1.2e-7 * float(ref.max())
     assert alpha[-3:].tolist() == [0.0, 1.0, 1.0]
     (grad,) = torch.autograd.grad(alpha.sum(), tau)
-    torch.testing.assert_close(grad.double(), torch.exp(-tau.detach().double()), rtol=2e-7, atol=1e-30)
+    (expm1_grad,) = torch.autograd.grad((-torch.expm1(-tau)).sum(), tau)  # expm1's own: 1 - alpha
+    torch.testing.assert_close(grad, expm1_grad, rtol=0, atol=1.2e-7)
+    assert float((grad.double() - torch.exp(-tau.detach().double())).abs().max()) <= 1.2e-7

@@ -35,13 +35,32 @@ TRANSMITTANCE_CUTOFF = 1e-4
 
 def interval_alpha(tau: torch.Tensor) -> torch.Tensor:
     """1 - exp(-tau): the opacity of intervals of optical depth `tau` >= 0, as -expm1(-tau). On
-    the CPU in float32 or narrower it is computed in float64 and rounded: torch's CPU expm1 runs
-    about 10x slower than its exp there (a 4096 x 32 tensor 0.66 ms against 0.04), and in float64
-    1 - exp(-tau) is off by at most 1.1e-16, far below a float32 alpha's resolution wherever an
-    interval adds anything to a pixel. Differentiable; float64 inputs and other devices use expm1."""
+    the CPU in float32 or narrower it is computed in float64 and rounded (`_IntervalAlpha`):
+    torch's CPU expm1 runs about 10x slower than its exp there (a 4096 x 32 tensor 0.66 ms against
+    0.04), and in float64 1 - exp(-tau) is off by at most 1.1e-16, far below a float32 alpha's
+    resolution wherever an interval adds anything to a pixel. Float64 inputs and other devices
+    use expm1."""
     if tau.device.type != "cpu" or tau.dtype == torch.float64:
         return -torch.expm1(-tau)
-    return (1.0 - torch.exp(-tau.double())).to(tau.dtype)
+    return _IntervalAlpha.apply(tau)
+
+
+class _IntervalAlpha(torch.autograd.Function):
+    """`interval_alpha` on the CPU: the float64 detour in the forward pass only; the gradient is
+    expm1's own, d alpha / d tau = 1 - alpha, from the saved result (no float64 tensor is kept)."""
+
+    @staticmethod
+    def forward(ctx, tau: torch.Tensor) -> torch.Tensor:
+        wide = tau.double().neg_()
+        alpha = wide.exp_().neg_().add_(1.0).to(tau.dtype)
+        ctx.save_for_backward(alpha)
+        return alpha
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (alpha,) = ctx.saved_tensors
+        return grad * (1.0 - alpha)
 
 
 def packed_info_from_indices(ray_indices: torch.Tensor, n_rays: int) -> torch.Tensor:
