@@ -119,6 +119,22 @@ def test_a_resumed_sampler_draws_what_an_uninterrupted_one_would():
     for a, b in zip(whole, head + tail):
         assert torch.equal(a, b)
     assert torch.equal(straight.cdf, resumed.cdf) and torch.equal(straight.errors, resumed.errors)
+    assert torch.equal(straight.density, resumed.density)
+    assert set(first.state()) == {"window", "since", "errors", "pmf"}  # the drawn map once, as its pmf
+
+
+def test_a_checkpoint_from_before_the_pmf_still_resumes():
+    """States written with the map's cdf and density (and no pmf) draw as the same map does."""
+    em, g = sampler(), torch.Generator().manual_seed(5)
+    for _ in range(12):
+        batch = em.sample(300, g)
+        em.record(batch, batch.rgba[:, 0] * batch.px)
+    assert em.pmf is not None
+    old = {"window": em.window, "since": em.since, "errors": em.errors, "cdf": em.cdf, "density": em.density}
+    resumed = sampler()
+    resumed.load(old)
+    a, b = em.sample(500, torch.Generator().manual_seed(9)), resumed.sample(500, torch.Generator().manual_seed(9))
+    assert torch.equal(a.px, b.px) and torch.equal(a.view, b.view)
 
 
 TINY = {"n_levels": 8, "log2_T": 14, "model.n_max": 256, "target_samples": 1 << 13, "sampler": "grid",
@@ -150,9 +166,9 @@ def test_training_with_the_error_map_resumes_exactly(scene_dir, tmp_path):
     assert ngp(["train", "--resume", str(tmp_path / "b"), "--steps", "60", "--no-progress"]) == 0
     a, b = load_checkpoint(tmp_path / "a"), load_checkpoint(tmp_path / "b")
     maps = a["task"]["error_map"]
-    assert maps["window"] > 8 and maps["cdf"] is not None  # windows ended: the map drew the later batches
+    assert maps["window"] > 8 and maps["pmf"] is not None  # windows ended: the map drew the later batches
     for key, value in a["task"]["field"].items():
         assert torch.equal(value, b["task"]["field"][key]), key
-    for key in ("cdf", "density", "errors"):
+    for key in ("pmf", "errors"):
         assert torch.equal(maps[key], b["task"]["error_map"][key]), key
     assert json.loads((tmp_path / "a" / "config.json").read_text())["config"]["rays"]["error_map"] is True

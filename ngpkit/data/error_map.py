@@ -57,6 +57,7 @@ class ErrorMapSampler:
         self._local[pixels._view_ids.cpu()] = torch.arange(self.views)
         self.window, self.since = first_window, 0
         self.errors: torch.Tensor | None = None  # (V, res, res) float64: this window's deposits
+        self.pmf: torch.Tensor | None = None  # (V, res, res) float64: p(v, c), drawn from; None: uniform
         self.cdf: torch.Tensor | None = None  # (V * res * res,) float64, cumulative p(v, c); None: uniform
         self.density: torch.Tensor | None = None  # (V, res, res): p(v, c) / n(v, c) * N, a pixel's pdf over uniform's
 
@@ -141,18 +142,27 @@ class ErrorMapSampler:
         uniform = pixels / pixels.sum()
         total = float(errors.clamp_min(0).sum())
         share = errors.clamp_min(0) / total if total > 0 else uniform
-        pmf = (1 - UNIFORM_SHARE) * share + UNIFORM_SHARE * uniform
-        self.cdf = torch.cumsum(pmf.reshape(-1), 0)
-        self.density = pmf / pixels.clamp_min(1) * pixels.sum()
+        self._draw_from((1 - UNIFORM_SHARE) * share + UNIFORM_SHARE * uniform)
         self.errors, self.since = None, 0
         self.window = int(self.window * WINDOW_GROWTH)
+
+    def _draw_from(self, pmf: torch.Tensor) -> None:
+        """Draw from now on by `pmf` (V, res, res), the probability of each cell (float64): its
+        cumulative sum and each pixel's pdf relative to uniform follow from it."""
+        pixels = self._cell_pixels(int(pmf.shape[-1]))
+        self.pmf = pmf
+        self.cdf = torch.cumsum(pmf.reshape(-1), 0)
+        self.density = pmf / pixels.clamp_min(1) * pixels.sum()
 
     # --- checkpoints -----------------------------------------------------------------------
     def state(self) -> dict:
         """Everything `load` needs for a resumed run to draw what an uninterrupted one would."""
-        return {"window": self.window, "since": self.since, "errors": self.errors, "cdf": self.cdf,
-                "density": self.density}
+        return {"window": self.window, "since": self.since, "errors": self.errors, "pmf": self.pmf}
 
     def load(self, state: dict) -> None:
         self.window, self.since = int(state["window"]), int(state["since"])
-        self.errors, self.cdf, self.density = state["errors"], state["cdf"], state["density"]
+        self.errors, self.pmf, self.cdf, self.density = state["errors"], None, None, None
+        if state.get("pmf") is not None:
+            self._draw_from(state["pmf"])
+        elif state.get("cdf") is not None:  # checkpoints from before the pmf was stored instead
+            self.cdf, self.density = state["cdf"], state["density"]
