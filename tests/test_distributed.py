@@ -138,7 +138,7 @@ def test_two_ngp_workers_with_the_error_map_match_one_process(scene_dir, tmp_pat
         assert torch.equal(ranks[0][k], ranks[1][k]), k
     state, reference = load_checkpoint(tmp_path / "run"), load_checkpoint(tmp_path / "one")
     assert reference["task"]["error_map"]["window"] > 3 * 1.5  # two windows ended: the map drew batches
-    for key in ("cdf", "density"):
+    for key in ("pmf",):  # the drawn map (its cdf and density follow from it)
         assert torch.allclose(state["task"]["error_map"][key], reference["task"]["error_map"][key], rtol=1e-3), key
 
 
