@@ -67,3 +67,24 @@ def check_needs(needs: list[Need], what: str, device: torch.device | str = "cpu"
     parts = "; ".join(f"{n.what} {format_bytes(n.bytes)}" + (f" ({n.because})" if n.because else "") for n in big)
     raise NgpError(f"{what} needs at least {format_bytes(total)} of memory but {format_bytes(available)} is "
                    f"available on {torch.device(device).type}: {parts}" + (f"; {hint}" if hint else ""))
+
+
+def release_freed_memory() -> None:
+    """Hand the memory that freed tensors left in the C allocator's heap back to the system
+    (glibc's malloc_trim; nothing elsewhere), so that one long process running several heavy
+    stages (`ngp capture`) peaks at its largest stage's memory and not at their sum. After
+    `ngp eval` of the fox this returns 0.55 GB of 1.33 GB."""
+    import ctypes
+    import ctypes.util
+    import gc
+
+    gc.collect()
+    if torch.cuda.is_available():
+        torch.cuda.empty_cache()
+    name = ctypes.util.find_library("c")
+    try:
+        trim = ctypes.CDLL(name).malloc_trim if name else None
+    except (OSError, AttributeError):  # not glibc (musl, macOS): its allocator returns memory itself
+        trim = None
+    if trim is not None:
+        trim(0)

@@ -125,3 +125,25 @@ def test_procedural_paths_check_frames_and_size(rig):
         make_path("orbit", rig, frames=2, width=20000, height=20, even=True)
     with pytest.raises(NgpError, match="one frame's buffers 6.4 GB"):
         check_path_size(1, 10000, 10000, False, available=GB)
+
+
+def _resident_mb() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) / 1e3 for line in f if line.startswith("VmRSS"))
+
+
+def test_freed_heap_memory_goes_back_to_the_system():
+    import platform
+
+    import numpy as np
+
+    from ngpkit.memory import release_freed_memory
+
+    blocks = [np.ones(4096) for _ in range(4000)]  # 128 MB in 32 kB blocks: the heap, not mmap
+    last = blocks[-1]  # the heap's top stays in use, so free() alone cannot shrink the heap
+    del blocks
+    before = _resident_mb()
+    release_freed_memory()
+    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        assert _resident_mb() < before - 64, "malloc_trim returned less than half of the freed 128 MB"
+    assert last.sum() == 4096

@@ -16,6 +16,7 @@ from ngpkit.capture.options import CaptureOptions, check_options
 from ngpkit.capture.record import CaptureRecord
 from ngpkit.capture.stages import STAGES, Capture, Stage
 from ngpkit.errors import NgpError
+from ngpkit.memory import release_freed_memory
 from ngpkit.progress import format_duration, phase, write_line
 
 
@@ -55,6 +56,8 @@ def run_stage(cap: Capture, stage: Stage, k: int, n: int) -> dict:
             result = stage.run(cap, resumable)
     except (NgpError, OSError) as exc:
         raise _failure(label, stage, exc) from None
+    finally:
+        release_freed_memory()  # the next stage starts from this one's live memory, not its peak
     entry = cap.record.finish(stage.name, inputs, result.outputs, result.summary, time.perf_counter() - start)
     write_line(f"{label}: {stage.describe(result.summary)}")
     return entry

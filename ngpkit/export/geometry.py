@@ -20,6 +20,7 @@ from ngpkit.cameras import CameraRig, generate_rays, image_pixels
 from ngpkit.errors import NgpError
 from ngpkit.memory import Need
 from ngpkit.meshes.marching import marching_cubes, sample_grid, write_mesh
+from ngpkit.meshes.pieces import keep_large_pieces
 from ngpkit.runio import atomic_write_bytes
 from ngpkit.tasks.protocol import RadianceQuery
 
@@ -87,14 +88,10 @@ def radiance_surface(field: RadianceQuery, resolution: int = 256, threshold: flo
                        f"({vmin:.4g} .. {vmax:.4g}); choose a value inside it")
     verts, faces = marching_cubes(-volume, -threshold, tuple(lo), tuple(hi))
     mesh = trimesh.Trimesh(verts, faces, process=True)
-    dropped = 0
-    if min_piece > 0 and len(mesh.faces):
-        pieces = mesh.split(only_watertight=False)
-        largest = max(len(p.faces) for p in pieces)
-        kept = [p for p in pieces if len(p.faces) >= min_piece * largest]
-        dropped = len(pieces) - len(kept)
-        mesh = trimesh.util.concatenate(kept)
-    return mesh, dropped
+    if min_piece <= 0:
+        return mesh, 0
+    vertices, faces, dropped = keep_large_pieces(np.asarray(mesh.vertices), np.asarray(mesh.faces), min_piece)
+    return trimesh.Trimesh(vertices, faces, process=False), dropped
 
 
 def export_mesh(field: RadianceQuery, out: Path, resolution: int = 256, threshold: float = 10.0,
