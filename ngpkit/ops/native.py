@@ -13,6 +13,10 @@ process builds while holding a file lock; the others say they are waiting and th
 result. A finished build is marked by `ready.json` and later imported without invoking ninja.
 A failed build warns once and `load` returns None for every family, so callers fall back to the
 PyTorch reference; `build()` raises instead (what `ngp build-kernels` reports).
+
+$NGPKIT_NATIVE_ARCH names another -march target than `native`: x86-64-v3 builds the AVX2 + FMA
+paths on a CPU that has AVX-512, so that they are tested and timed there (`docs/design.md`,
+Hardware); it is a build of its own, under its own key.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import importlib.util
 import json
 import os
 import platform
+import re
 import shutil
 import subprocess
 import sys
@@ -43,6 +48,7 @@ from ngpkit.progress import phase
 CSRC = Path(__file__).parent / "csrc"
 KERNELS = ("composite", "hashgrid", "memprobe", "mesh_sdf", "mlp", "pdf", "raymarch")
 CFLAGS = ("-O3", "-march=native", "-fopenmp")
+ARCH_VARIABLE = "NGPKIT_NATIVE_ARCH"
 LDFLAGS = ("-fopenmp",)
 READY = "ready.json"
 _UNBUILT = object()
@@ -78,10 +84,19 @@ def cache_root() -> Path:
     return Path(os.environ.get("NGPKIT_CACHE", Path.home() / ".cache" / "ngpkit"))
 
 
+def target_arch() -> str:
+    """The -march target of the build: $NGPKIT_NATIVE_ARCH (e.g. x86-64-v3), else `native`."""
+    arch = os.environ.get(ARCH_VARIABLE, "").strip() or "native"
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.+-]*", arch):
+        raise NativeBuildError(f"${ARCH_VARIABLE}={arch!r} is not a compiler -march target (e.g. native, x86-64-v3)")
+    return arch
+
+
 def native_spec() -> ExtensionSpec:
-    """The spec of `ngpkit_native` from the package's csrc/ folder."""
+    """The spec of `ngpkit_native` from the package's csrc/ folder, for `target_arch()`."""
+    cflags = tuple(f"-march={target_arch()}" if flag == "-march=native" else flag for flag in CFLAGS)
     return ExtensionSpec("ngpkit_native", tuple([CSRC / "bindings.cpp"] + [CSRC / f"{name}.cpp" for name in KERNELS]),
-                         tuple(sorted(CSRC.glob("*.h"))))
+                         tuple(sorted(CSRC.glob("*.h"))), cflags)
 
 
 def _compiler() -> str:

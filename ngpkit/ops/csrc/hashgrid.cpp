@@ -4,6 +4,7 @@
 //
 // Points are processed in blocks of kBlock: a vectorisable pass computes the 2^d corner rows and
 // weights of a block for one level, then a second pass gathers (forward) or scatters (backward).
+// The corner passes read the points clamped into one array per axis, once per chunk for all levels.
 // The forward pass walks the points in chunks, level by level within each chunk (see forward_impl).
 // Rows of hashed levels (random access into megabytes) are prefetched a block ahead: the next
 // block's rows while the current block is gathered (forward) or scattered (backward).
@@ -92,23 +93,51 @@ struct Block {
   T scale_mask[D][kBlock];  // N_l where 0 <= x <= 1, else 0 (d pos / d x)
 };
 
-// Corner rows and weights of points n0..n0+count-1 at one level. Straight-line code (no branch on
-// the level kind inside the loop) so that the compiler vectorises it across points.
-template <typename T, int D, bool kHash, bool kWantDx>
-inline void corners_kind(const T* __restrict x, int count, const Level& lv, Block<T, D>& __restrict b) {
+// x clamped to [0, 1] (NaN -> 0), the one place the encoding clamps.
+template <typename T>
+inline T clamp_unit(T raw) {
+  const T v = raw > T(0) ? raw : T(0);
+  return v < T(1) ? v : T(1);
+}
+
+// Points p0..p1-1 of x (N, D) clamped, one array per axis: cols[i][p - p0] (each of at least
+// p1 - p0 values). The corner passes read these with unit stride; reading the (N, D) rows instead,
+// the compiler de-interleaves D strided streams per level, which without AVX-512 took as long as
+// the rest of the corner pass (AVX2 build, 262,144 points along rays: the forward 27.6 -> 20.3 ms).
+template <typename T, int D>
+inline void clamp_columns(const T* __restrict x, int64_t p0, int64_t p1, T* const* cols) {
+  for (int64_t p = p0; p < p1; ++p)
+    for (int i = 0; i < D; ++i) cols[i][p - p0] = clamp_unit(x[p * D + i]);
+}
+
+// Corner rows and weights of `count` points at one level: from the rows of x (clamped here; with
+// kWantDx the derivative terms too) or, kColumns, from clamped columns (`clamp_columns`).
+// Straight-line code (no branch on the level kind inside the loop) so that the compiler
+// vectorises it across points.
+template <typename T, int D, bool kHash, bool kWantDx, bool kColumns>
+inline void corners_kind(const T* __restrict x, const T* const* cols, int count, const Level& lv,
+                         Block<T, D>& __restrict b) {
+  static_assert(!(kWantDx && kColumns), "hashgrid: d/dx needs the unclamped rows");
   constexpr int C = 1 << D;
   const T scale = static_cast<T>(lv.cells);
   const int32_t max_cell = static_cast<int32_t>(lv.cells) - 1;
   const uint32_t s1 = lv.stride1, s2 = lv.stride2, mask = lv.mask;
+  const T* __restrict col0 = kColumns ? cols[0] : nullptr;
+  const T* __restrict col1 = kColumns ? cols[1] : nullptr;
+  const T* __restrict col2 = kColumns ? cols[D - 1] : nullptr;
 #pragma omp simd
   for (int j = 0; j < count; ++j) {
     uint32_t ci[D];
     T f[D];
 #pragma GCC unroll 3
     for (int i = 0; i < D; ++i) {
-      const T raw = x[j * D + i];
-      T v = raw > T(0) ? raw : T(0);  // NaN -> 0
-      v = v < T(1) ? v : T(1);
+      T raw = T(0), v;
+      if constexpr (kColumns) {
+        v = i == 0 ? col0[j] : (i == 1 ? col1[j] : col2[j]);
+      } else {
+        raw = x[j * D + i];
+        v = clamp_unit(raw);
+      }
       const T p = v * scale;
       int32_t k = static_cast<int32_t>(p);  // p >= 0: truncation is floor
       k = k < max_cell ? k : max_cell;
@@ -167,9 +196,20 @@ inline void corners_kind(const T* __restrict x, int count, const Level& lv, Bloc
 template <typename T, int D, bool kWantDx>
 inline void corners(const T* __restrict x, int64_t n0, int count, const Level& lv, Block<T, D>& b) {
   if (lv.dense)
-    corners_kind<T, D, false, kWantDx>(x + n0 * D, count, lv, b);
+    corners_kind<T, D, false, kWantDx, false>(x + n0 * D, nullptr, count, lv, b);
   else
-    corners_kind<T, D, true, kWantDx>(x + n0 * D, count, lv, b);
+    corners_kind<T, D, true, kWantDx, false>(x + n0 * D, nullptr, count, lv, b);
+}
+
+// corners of the points from `at` on of clamped columns `cols` (`clamp_columns`).
+template <typename T, int D>
+inline void corners_of_columns(T* const* cols, int64_t at, int count, const Level& lv, Block<T, D>& b) {
+  const T* from[D];
+  for (int i = 0; i < D; ++i) from[i] = cols[i] + at;
+  if (lv.dense)
+    corners_kind<T, D, false, false, true>(nullptr, from, count, lv, b);
+  else
+    corners_kind<T, D, true, false, true>(nullptr, from, count, lv, b);
 }
 
 template <typename TT, typename T, int D>
@@ -275,6 +315,9 @@ void forward_impl(const T* x, const TT* table, T* out, int64_t n, int F_rt, cons
 #pragma omp parallel num_threads(threads)
   {
     Block<T, D> b[2];
+    std::vector<T> columns(static_cast<size_t>(D) * kForwardChunk);
+    T* cols[D];
+    for (int i = 0; i < D; ++i) cols[i] = columns.data() + static_cast<size_t>(i) * kForwardChunk;
     const int64_t thread = omp_get_thread_num(), n_threads = omp_get_num_threads();
     // Level-major within chunks: all points of a chunk read one level's table before the next
     // level's, so the working set is one level's rows (4 MiB at T = 2^19, F = 2), which stays in
@@ -291,11 +334,13 @@ void forward_impl(const T* x, const TT* table, T* out, int64_t n, int F_rt, cons
       if (first == last) continue;
       auto start = [&](int64_t blk) { return c0 + blk * kForwardBlock; };
       auto count = [&](int64_t blk) { return static_cast<int>(std::min<int64_t>(kForwardBlock, c1 - start(blk))); };
+      const int64_t p0 = start(first);
+      clamp_columns<T, D>(x, p0, std::min(c1, start(last)), cols);
       for (int l = 0; l < L; ++l) {
         const Level& lv = levels[l];
         const TT* tab = table + lv.offset * F;
         auto prepare = [&](int64_t blk, Block<T, D>& into) {
-          corners<T, D, false>(x, start(blk), count(blk), lv, into);
+          corners_of_columns<T, D>(cols, start(blk) - p0, count(blk), lv, into);
           if (!lv.dense) prefetch_rows(tab, F, count(blk), into);
         };
         int cur = 0;
@@ -323,18 +368,19 @@ std::vector<int> level_order(const std::vector<Level>& levels) {
 
 // Scatter points begin..end of one level into its gradient rows; on hashed levels the rows of
 // the next block are prefetched (for writing) while the current block is scattered.
+// `cols`: the clamped columns of points begin..end (`clamp_columns`).
 template <typename T, int D, int FC>
-void scatter_level(const T* grad_out, const T* x, T* g_tab, int64_t LF, int l, int F, int64_t begin, int64_t end,
+void scatter_level(const T* grad_out, T* const* cols, T* g_tab, int64_t LF, int l, int F, int64_t begin, int64_t end,
                    const Level& lv, Block<T, D>* b) {
   int cur = 0;
   int count = static_cast<int>(std::min<int64_t>(kBlock, end - begin));
-  corners<T, D, false>(x, begin, count, lv, b[0]);
+  corners_of_columns<T, D>(cols, 0, count, lv, b[0]);
   for (int64_t n0 = begin; n0 < end; n0 += kBlock) {
     const int64_t n1 = n0 + kBlock;
     int next_count = 0;
     if (n1 < end) {
       next_count = static_cast<int>(std::min<int64_t>(kBlock, end - n1));
-      corners<T, D, false>(x, n1, next_count, lv, b[cur ^ 1]);
+      corners_of_columns<T, D>(cols, n1 - begin, next_count, lv, b[cur ^ 1]);
       if (!lv.dense)
         for (int c = 0; c < (1 << D); ++c)
           for (int j = 0; j < next_count; ++j) __builtin_prefetch(g_tab + int64_t(b[cur ^ 1].row[c][j]) * F, 1, 3);
@@ -352,6 +398,10 @@ void backward_table_impl(const T* grad_out, const T* x, T* grad, int64_t n, int 
   const int L = static_cast<int>(levels.size());
   const int64_t LF = int64_t(L) * F;
   const std::vector<int> order = level_order(levels);
+  std::vector<T> columns(static_cast<size_t>(D) * kChunk);  // the chunk's clamped points, shared by the threads
+  T* cols[D];
+  for (int i = 0; i < D; ++i) cols[i] = columns.data() + static_cast<size_t>(i) * kChunk;
+  constexpr int64_t kClampSlice = 1024;  // points per slice of the shared clamping pass
 #pragma omp parallel num_threads(threads)
   {
     Block<T, D> b[2];
@@ -361,13 +411,20 @@ void backward_table_impl(const T* grad_out, const T* x, T* grad, int64_t n, int 
       const int64_t end = (order[li] + 1 < L) ? levels[order[li] + 1].offset : total_rows;
       std::memset(grad + lv.offset * F, 0, sizeof(T) * (end - lv.offset) * F);
     }
-    // The implicit barrier of each loop keeps one level's rows to one thread at a time.
+    // The implicit barrier of each loop keeps one level's rows to one thread at a time, and the
+    // columns of a chunk from being rewritten while a level still reads them.
     for (int64_t c0 = 0; c0 < n; c0 += kChunk) {
       const int64_t c1 = std::min(n, c0 + kChunk);
+#pragma omp for schedule(static)
+      for (int64_t s0 = c0; s0 < c1; s0 += kClampSlice) {
+        T* at[D];
+        for (int i = 0; i < D; ++i) at[i] = cols[i] + (s0 - c0);
+        clamp_columns<T, D>(x, s0, std::min(c1, s0 + kClampSlice), at);
+      }
 #pragma omp for schedule(dynamic, 1)
       for (int li = 0; li < L; ++li) {
         const int l = order[li];
-        scatter_level<T, D, FC>(grad_out, x, grad + levels[l].offset * F, LF, l, F, c0, c1, levels[l], b);
+        scatter_level<T, D, FC>(grad_out, cols, grad + levels[l].offset * F, LF, l, F, c0, c1, levels[l], b);
       }
     }
   }
