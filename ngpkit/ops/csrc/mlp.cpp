@@ -25,7 +25,7 @@
 namespace ngp_mlp {
 
 // ---------------------------------------------------------------------------------------------
-// fp32 engine: C[M, N] (+)= A(m, k) B[k, N], A read as scalars through strides, N a multiple of 16.
+// fp32 engine: C[M, N] (+)= A(m, k) B[k, N], A read as scalars through strides, N a multiple of kF32Pad.
 
 #if defined(__AVX512F__)
 template <int MR, int NV, bool ACC>
@@ -122,13 +122,48 @@ inline void tail8(int rem, int K, const float* A, long ars, long acs, const floa
   }
 }
 
+// The last 8 columns of an N that is 8 more than a multiple of 16: a 12-row x 8-column block,
+// 12 accumulators, 1 B vector and 1 broadcast.
+template <int MR, bool ACC>
+inline void ukernel8x1(int K, const float* __restrict A, long ars, long acs, const float* __restrict B, long ldb,
+                       float* __restrict C, long ldc) {
+  __m256 c[MR];
+#pragma GCC unroll 12
+  for (int r = 0; r < MR; ++r) c[r] = ACC ? _mm256_loadu_ps(C + r * ldc) : _mm256_setzero_ps();
+  for (int k = 0; k < K; ++k) {
+    const __m256 b = _mm256_loadu_ps(B + k * ldb);
+#pragma GCC unroll 12
+    for (int r = 0; r < MR; ++r) c[r] = _mm256_fmadd_ps(_mm256_broadcast_ss(A + r * ars + k * acs), b, c[r]);
+  }
+#pragma GCC unroll 12
+  for (int r = 0; r < MR; ++r) _mm256_storeu_ps(C + r * ldc, c[r]);
+}
+
+template <bool ACC, int R>
+inline void tail8x1(int rem, int K, const float* A, long ars, long acs, const float* B, long ldb, float* C, long ldc) {
+  if constexpr (R > 0) {
+    if (rem == R)
+      ukernel8x1<R, ACC>(K, A, ars, acs, B, ldb, C, ldc);
+    else
+      tail8x1<ACC, R - 1>(rem, K, A, ars, acs, B, ldb, C, ldc);
+  }
+}
+
+// N a multiple of 8 (kF32Pad).
 template <bool ACC>
 void gemm(int M, int N, int K, const float* A, long ars, long acs, const float* B, long ldb, float* C, long ldc) {
-  constexpr int MR = 6;
-  for (int n = 0; n < N; n += 16) {
+  constexpr int MR = 6, MR1 = 12;
+  int n = 0;
+  for (; n + 16 <= N; n += 16) {
     int m = 0;
     for (; m + MR <= M; m += MR) ukernel8<MR, ACC>(K, A + m * ars, ars, acs, B + n, ldb, C + m * ldc + n, ldc);
     if (m < M) tail8<ACC, MR - 1>(M - m, K, A + m * ars, ars, acs, B + n, ldb, C + m * ldc + n, ldc);
+  }
+  if (n < N) {
+    int m = 0;
+    for (; m + MR1 <= M; m += MR1)
+      ukernel8x1<MR1, ACC>(K, A + m * ars, ars, acs, B + n, ldb, C + m * ldc + n, ldc);
+    if (m < M) tail8x1<ACC, MR1 - 1>(M - m, K, A + m * ars, ars, acs, B + n, ldb, C + m * ldc + n, ldc);
   }
 }
 #else
@@ -151,9 +186,9 @@ struct NetF32 {
   Geometry g;
   int hid = kRelu, out = kNone;
   bool emu = false;                      // bf16 emulation: round every matmul operand
-  std::vector<std::vector<float>> wt;    // wt[l]: (w[l], p16[l+1])   forward operand, W^T
-  std::vector<std::vector<float>> wp;    // wp[l]: (w[l+1], p16[l])   backward operand, W padded
-  std::vector<size_t> dw_off;            // offsets of the private dW_l: (w[l+1], p16[l])
+  std::vector<std::vector<float>> wt;    // wt[l]: (w[l], pf[l+1])   forward operand, W^T
+  std::vector<std::vector<float>> wp;    // wp[l]: (w[l+1], pf[l])   backward operand, W padded
+  std::vector<size_t> dw_off;            // offsets of the private dW_l: (w[l+1], pf[l])
   size_t dw_size = 0;
 };
 
@@ -165,7 +200,7 @@ NetF32 pack_f32(const Geometry& g, const std::vector<torch::Tensor>& ws, int hid
   n.emu = emu;
   for (int l = 0; l < g.L; ++l) {
     const float* W = ws[l].data_ptr<float>();
-    const int in = g.w[l], o = g.w[l + 1], pi = g.p16[l], po = g.p16[l + 1];
+    const int in = g.w[l], o = g.w[l + 1], pi = g.pf[l], po = g.pf[l + 1];
     std::vector<float> t(static_cast<size_t>(in) * po, 0.f), p(static_cast<size_t>(o) * pi, 0.f);
     for (int r = 0; r < o; ++r)
       for (int c = 0; c < in; ++c) {
@@ -184,23 +219,23 @@ NetF32 pack_f32(const Geometry& g, const std::vector<torch::Tensor>& ws, int hid
 // Per-thread block buffers of the fp32 engine.
 struct WorkF32 {
   Arena<float> mem;
-  float* xb;                  // (B, p16[0])
+  float* xb;                  // (B, pf[0])
   std::vector<float*> h;      // h[l], l = 0..L-2: hidden activations (B, w[l+1])
-  float* ob;                  // (B, p16[L])
-  float* dz[2];               // (B, max p16)
+  float* ob;                  // (B, pf[L])
+  float* dz[2];               // (B, max pf)
   float* dw;                  // private dW, NetF32::dw_size
   static size_t size(const NetF32& n) {
-    const int B = kBlockF32, mx = *std::max_element(n.g.p16.begin(), n.g.p16.end());
-    size_t s = static_cast<size_t>(B) * (n.g.p16[0] + n.g.p16[n.g.L] + 2 * mx) + n.dw_size;
+    const int B = kBlockF32, mx = *std::max_element(n.g.pf.begin(), n.g.pf.end());
+    size_t s = static_cast<size_t>(B) * (n.g.pf[0] + n.g.pf[n.g.L] + 2 * mx) + n.dw_size;
     for (int l = 1; l < n.g.L; ++l) s += static_cast<size_t>(B) * n.g.w[l];
     return s + 64;
   }
   explicit WorkF32(const NetF32& n) : mem(size(n)) {
-    const int B = kBlockF32, mx = *std::max_element(n.g.p16.begin(), n.g.p16.end());
+    const int B = kBlockF32, mx = *std::max_element(n.g.pf.begin(), n.g.pf.end());
     float* p = mem.p;
-    xb = p, p += B * n.g.p16[0];
+    xb = p, p += B * n.g.pf[0];
     for (int l = 1; l < n.g.L; ++l) h.push_back(p), p += B * n.g.w[l];
-    ob = p, p += B * n.g.p16[n.g.L];
+    ob = p, p += B * n.g.pf[n.g.L];
     dz[0] = p, p += B * mx;
     dz[1] = p, p += B * mx;
     dw = p;
@@ -220,7 +255,7 @@ struct GroupBias {
 void f32_forward_block(const NetF32& n, WorkF32& wk, const float* x, int rows, float* y, bool hidden_only,
                        int64_t row0 = 0, GroupBias gb = {}) {
   const Geometry& g = n.g;
-  const int w0 = g.w[0], p0 = g.p16[0];
+  const int w0 = g.w[0], p0 = g.pf[0];
   for (int r = 0; r < rows; ++r) {
     float* d = wk.xb + r * p0;
     const float* s = x + static_cast<long>(r) * w0;
@@ -233,7 +268,7 @@ void f32_forward_block(const NetF32& n, WorkF32& wk, const float* x, int rows, f
   for (int l = 0; l < layers; ++l) {
     const bool last = l == g.L - 1;
     float* c = last ? wk.ob : wk.h[l];
-    const int N = g.p16[l + 1];
+    const int N = g.pf[l + 1];
     gemm<false>(rows, N, g.w[l], a, lda, 1, n.wt[l].data(), N, c, N);
     if (l == 0 && gb.bias != nullptr) {
       const int w1 = g.w[1];
@@ -254,7 +289,7 @@ void f32_forward_block(const NetF32& n, WorkF32& wk, const float* x, int rows, f
     lda = N;
   }
   if (hidden_only) return;
-  const int wl = g.w[g.L], pl = g.p16[g.L];
+  const int wl = g.w[g.L], pl = g.pf[g.L];
   for (int r = 0; r < rows; ++r)
     for (int o = 0; o < wl; ++o) y[static_cast<long>(r) * wl + o] = act_scalar(wk.ob[r * pl + o], n.out);
 }
@@ -263,7 +298,7 @@ void f32_backward_block(const NetF32& n, WorkF32& wk, const float* x, const floa
                         float* dx) {
   const Geometry& g = n.g;
   f32_forward_block(n, wk, x, rows, nullptr, true);
-  const int wl = g.w[g.L], pl = g.p16[g.L];
+  const int wl = g.w[g.L], pl = g.pf[g.L];
   float* dz = wk.dz[0];
   int ldz = pl;
   for (int r = 0; r < rows; ++r)
@@ -274,7 +309,7 @@ void f32_backward_block(const NetF32& n, WorkF32& wk, const float* x, const floa
     }
   for (int l = g.L - 1; l >= 0; --l) {
     const float* ap = l == 0 ? wk.xb : wk.h[l - 1];
-    const int pin = g.p16[l];
+    const int pin = g.pf[l];
     gemm<true>(g.w[l + 1], pin, rows, dz, 1, ldz, ap, pin, wk.dw + n.dw_off[l], pin);
     if (l == 0 && dx == nullptr) break;
     float* dn = dz == wk.dz[0] ? wk.dz[1] : wk.dz[0];
@@ -347,7 +382,7 @@ void run_blocks(const Net& n, int64_t N, int block, bool amx, std::vector<torch:
   if (!dws) return;
   const Geometry& g = n.g;
   for (int l = 0; l < g.L; ++l) {
-    const int o = g.w[l + 1], in = g.w[l], ld = g.p16[l];
+    const int o = g.w[l + 1], in = g.w[l], ld = g.pf[l];
     float* d = (*dws)[l].data_ptr<float>();
     for (int r = 0; r < o; ++r)
       for (int c = 0; c < in; ++c) {

@@ -22,6 +22,14 @@ constexpr int kBlockAmx = 128;  // rows per block, AMX engine (multiple of 32)
 
 inline int rup(int v, int m) { return (v + m - 1) / m * m; }
 
+// Columns the fp32 engine pads each width to: its micro-kernel's vector (16 floats with AVX-512, 8
+// without), so that a 3-wide colour output costs 8 columns of AVX2 work and not 16.
+#if defined(__AVX512F__)
+constexpr int kF32Pad = 16;
+#else
+constexpr int kF32Pad = 8;
+#endif
+
 // Zero-initialised 64-byte aligned storage.
 template <class T>
 struct Arena {
@@ -69,7 +77,8 @@ inline float dact_scalar(float y, int a) {
 struct Geometry {
   int L = 0;
   std::vector<int> w;    // widths w[0..L]
-  std::vector<int> p16;  // widths rounded up to 16
+  std::vector<int> p16;  // widths rounded up to 16 (the AMX engine's tiles)
+  std::vector<int> pf;   // widths rounded up to kF32Pad (the fp32 engine's)
 };
 
 Geometry check(const torch::Tensor& x, const std::vector<torch::Tensor>& ws, int64_t hid, int64_t out) {
@@ -93,7 +102,10 @@ Geometry check(const torch::Tensor& x, const std::vector<torch::Tensor>& ws, int
     g.w.push_back(static_cast<int>(W.size(0)));
   }
   TORCH_CHECK(g.w[0] >= 1, "fused_mlp: x has no columns");
-  for (int v : g.w) g.p16.push_back(rup(v, 16));
+  for (int v : g.w) {
+    g.p16.push_back(rup(v, 16));
+    g.pf.push_back(rup(v, kF32Pad));
+  }
   return g;
 }
 
