@@ -46,6 +46,10 @@ def test_select_keeps_rays_and_repacks():
     assert picked.n_rays == 3 and picked.n_samples == 6
     assert picked.packed_info.tolist() == [[0, 3], [3, 0], [3, 3]]
     torch.testing.assert_close(picked.t0, samples.t0[keep])
+    by_position = samples.select(keep.nonzero().squeeze(1))  # the positions instead of the mask: the same samples
+    for a, b in zip((picked.ray_indices, picked.t0, picked.t1, picked.packed_info),
+                    (by_position.ray_indices, by_position.t0, by_position.t1, by_position.packed_info)):
+        assert torch.equal(a, b)
 
 
 def test_visible_samples_drop_low_alpha_and_occluded_ones():

@@ -34,12 +34,16 @@ class PackedSamples:
         return (self.t0 + self.t1) * 0.5
 
     def select(self, keep: torch.Tensor) -> PackedSamples:
-        """The samples where `keep` (bool [S]) is set, still packed and ordered; every ray stays (with
-        fewer or no samples)."""
-        ray_indices = self.ray_indices[keep]
+        """The samples where `keep` (bool [S]) is set, or at the increasing positions `keep`
+        (int64 [K]), still packed and ordered; every ray stays (with fewer or no samples). Callers
+        that pick from other per-sample tensors too pass the positions (`keep.nonzero()` once,
+        then `index_select`: a boolean index finds the positions again each time)."""
+        if keep.dtype == torch.bool:
+            keep = keep.nonzero().squeeze(1)
+        ray_indices = self.ray_indices.index_select(0, keep)
         counts = torch.bincount(ray_indices, minlength=self.n_rays)
         packed_info = torch.stack([torch.cumsum(counts, 0) - counts, counts], dim=1)
-        return PackedSamples(ray_indices, self.t0[keep], self.t1[keep], packed_info)
+        return PackedSamples(ray_indices, self.t0.index_select(0, keep), self.t1.index_select(0, keep), packed_info)
 
     def to(self, device: torch.device | str) -> PackedSamples:
         return PackedSamples(*(t.to(device) for t in (self.ray_indices, self.t0, self.t1, self.packed_info)))

@@ -1,6 +1,7 @@
 """Stateless volume rendering over packed samples; the field is a callback. The one renderer of
 every marching radiance method, in training (`render_packed`) and inference
-(`ngpkit.render.rounds.render_rounds`, which calls `render_packed` once per round).
+(`ngpkit.render.rounds.render_rounds`, which composites each round's shaded samples with the same
+`composite`).
 
 `field_fn(points[S,3], dirs[S,3]) -> (sigma[S], rgb[S,3])` evaluates the radiance field; samples come from a
 sampler (e.g. OccupancyGrid.march) as ngpkit.ops.packed_samples.PackedSamples. Fields are evaluated at the

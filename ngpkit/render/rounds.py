@@ -12,15 +12,8 @@ import torch
 
 from ngpkit.ops.packed_samples import PackedSamples
 from ngpkit.ops.raymarch import Marched
-from ngpkit.render.packed import (
-    DensityFn,
-    SplitField,
-    render_packed,
-    sample_points,
-    visible_mask,
-    with_background,
-)
-from ngpkit.volume import TRANSMITTANCE_CUTOFF, RenderOutput, interval_alpha, transmittance
+from ngpkit.render.packed import DensityFn, SplitField, sample_points, visible_mask, with_background
+from ngpkit.volume import TRANSMITTANCE_CUTOFF, RenderOutput, composite, interval_alpha, transmittance
 
 # (origins, dirs, t_near, t_far, max_samples_per_ray, start jitter per ray in [0, 1) or None) -> Marched
 MarchFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, int, torch.Tensor | None], Marched]
@@ -172,9 +165,10 @@ def render_rounds(
         if not step.samples.n_samples:
             continue
         vd = None if view_dirs is None else view_dirs[step.rays]
-        shaded, shade_fn = _shade_visible(field, step, vd, alpha_threshold, transmittance_threshold)
+        shaded, sigma, colors = _shade_visible(field, step, vd, alpha_threshold, transmittance_threshold)
         if shaded.n_samples:
-            out = render_packed(shade_fn, step.origins, step.dirs, shaded, transmittance_threshold=0.0, view_dirs=vd)
+            out = composite(sigma, colors, shaded.deltas, shaded.t_mids, shaded.ray_indices, shaded.n_rays,
+                            packed_info=shaded.packed_info, transmittance_threshold=0.0)
             t_in = step.transmittance
             rgb[step.rays] += t_in[:, None] * out.rgb
             depth[step.rays] += t_in * out.depth
@@ -185,15 +179,12 @@ def render_rounds(
 
 
 def _shade_visible(field: SplitField, step: Round, view_dirs: torch.Tensor | None, alpha_threshold: float,
-                   transmittance_threshold: float):
-    """(the visible samples of a round, a field_fn that returns their precomputed densities and colours)."""
+                   transmittance_threshold: float) -> tuple[PackedSamples, torch.Tensor, torch.Tensor]:
+    """(the visible samples of a round, their densities, their colours)."""
     samples = step.samples
     points, ray_dirs = sample_points(step.origins, step.dirs, samples, view_dirs)
     sigma, features = field.geometry(points)
     keep = visible_mask(sigma, samples, alpha_threshold, transmittance_threshold, step.transmittance)
-    sigma, rgb = sigma.reshape(-1)[keep], field.color(features[keep], ray_dirs[keep])
-
-    def precomputed(points, dirs):
-        return sigma, rgb
-
-    return samples.select(keep), precomputed
+    keep = keep.nonzero().squeeze(1)  # the positions once, for every tensor picked from
+    colors = field.color(features.index_select(0, keep), ray_dirs.index_select(0, keep))
+    return samples.select(keep), sigma.reshape(-1).index_select(0, keep), colors
