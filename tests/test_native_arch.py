@@ -21,11 +21,8 @@ X86_64_V3 = {"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "movbe", "xsave"}
 
 
 def _cpu_flags() -> set[str]:
-    try:
-        line = next(li for li in Path("/proc/cpuinfo").read_text().splitlines() if li.startswith("flags"))
-    except (OSError, StopIteration):
-        return set()
-    return set(line.split(":", 1)[1].split())
+    """The CPU's feature flags, from the line the native build's key reads."""
+    return set(native._cpu_flags().partition(":")[2].split())
 
 
 def test_the_target_is_native_unless_the_variable_names_another(monkeypatch):

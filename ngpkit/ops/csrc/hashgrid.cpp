@@ -315,9 +315,10 @@ void forward_impl(const T* x, const TT* table, T* out, int64_t n, int F_rt, cons
 #pragma omp parallel num_threads(threads)
   {
     Block<T, D> b[2];
-    std::vector<T> columns(static_cast<size_t>(D) * kForwardChunk);
+    const size_t span = static_cast<size_t>(std::min<int64_t>(n, kForwardChunk));  // a thread's points of a chunk, at most
+    std::vector<T> columns(static_cast<size_t>(D) * span);
     T* cols[D];
-    for (int i = 0; i < D; ++i) cols[i] = columns.data() + static_cast<size_t>(i) * kForwardChunk;
+    for (int i = 0; i < D; ++i) cols[i] = columns.data() + static_cast<size_t>(i) * span;
     const int64_t thread = omp_get_thread_num(), n_threads = omp_get_num_threads();
     // Level-major within chunks: all points of a chunk read one level's table before the next
     // level's, so the working set is one level's rows (4 MiB at T = 2^19, F = 2), which stays in
@@ -398,9 +399,10 @@ void backward_table_impl(const T* grad_out, const T* x, T* grad, int64_t n, int 
   const int L = static_cast<int>(levels.size());
   const int64_t LF = int64_t(L) * F;
   const std::vector<int> order = level_order(levels);
-  std::vector<T> columns(static_cast<size_t>(D) * kChunk);  // the chunk's clamped points, shared by the threads
+  const size_t span = static_cast<size_t>(std::min<int64_t>(n, kChunk));
+  std::vector<T> columns(static_cast<size_t>(D) * span);  // the chunk's clamped points, shared by the threads
   T* cols[D];
-  for (int i = 0; i < D; ++i) cols[i] = columns.data() + static_cast<size_t>(i) * kChunk;
+  for (int i = 0; i < D; ++i) cols[i] = columns.data() + static_cast<size_t>(i) * span;
   constexpr int64_t kClampSlice = 1024;  // points per slice of the shared clamping pass
 #pragma omp parallel num_threads(threads)
   {
