@@ -33,6 +33,7 @@ import shutil
 import subprocess
 import sys
 import sysconfig
+import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -52,6 +53,7 @@ ARCH_VARIABLE = "NGPKIT_NATIVE_ARCH"
 LDFLAGS = ("-fopenmp",)
 READY = "ready.json"
 _UNBUILT = object()
+_first_load = threading.Lock()
 _extension: ModuleType | None | object = _UNBUILT
 
 
@@ -278,5 +280,7 @@ def load(name: str) -> ModuleType | None:
     if name not in KERNELS:
         raise ValueError(f"unknown native kernel family {name!r} (known: {', '.join(KERNELS)})")
     if _extension is _UNBUILT:
-        _extension = _build()
+        with _first_load:  # threads rendering chunks side by side may all arrive first
+            if _extension is _UNBUILT:
+                _extension = _build()
     return None if _extension is None else getattr(_extension, name)

@@ -13,6 +13,7 @@ from ngpkit.cameras import Cameras, generate_rays, image_pixels
 from ngpkit.data.pixels import PixelSampler
 from ngpkit.data.scene import Scene
 from ngpkit.errors import NgpError
+from ngpkit.render.workers import map_in_workers
 from ngpkit.volume import RenderOutput
 
 # (cameras, index, pixel-centre xs, ys, near, far) -> the chunk's render
@@ -64,13 +65,13 @@ class RadianceTask:
         the task, which a viewer and validation may render from two threads)."""
         width, height = int(cameras.width[index]), int(cameras.height[index])
         px, py = image_pixels(width, height)
-        rgb, depth, opacity = [], [], []
-        for start in range(0, px.numel(), self.chunk):
+
+        def chunk(start: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
             sl = slice(start, start + self.chunk)
             out = render_pixels(cameras, index, px[sl], py[sl], near, far)
-            rgb.append(out.rgb.float().cpu())
-            depth.append(out.depth.float().cpu())
-            opacity.append(out.opacity.float().cpu())
+            return out.rgb.float().cpu(), out.depth.float().cpu(), out.opacity.float().cpu()
+
+        rgb, depth, opacity = zip(*map_in_workers(chunk, range(0, px.numel(), self.chunk), self.device))
         return {
             "rgb": torch.cat(rgb).clamp(0, 1).reshape(height, width, 3).numpy(),
             "depth": (torch.cat(depth) / self.normalization.scale).reshape(height, width).numpy(),
@@ -108,11 +109,12 @@ class RadianceTask:
         stride = self.NEAR_STRIDE
         ys, xs = torch.arange(0, opacity.shape[0], stride), torch.arange(0, opacity.shape[1], stride)
         px, py = (xs.float() + 0.5).repeat(len(ys)), (ys.float() + 0.5).repeat_interleave(len(xs))
-        cut_opacity = []
-        for start in range(0, px.numel(), self.chunk):
+
+        def chunk(start: int) -> torch.Tensor:
             sl = slice(start, start + self.chunk)
-            cut_opacity.append(self.render_pixels(cameras, index, px[sl], py[sl], near, cut, **self.cut_options)
-                               .opacity.float().cpu())
+            return self.render_pixels(cameras, index, px[sl], py[sl], near, cut, **self.cut_options).opacity.float().cpu()
+
+        cut_opacity = map_in_workers(chunk, range(0, px.numel(), self.chunk), self.device)
         whole = float(opacity[::stride, ::stride].astype(np.float64).sum())
         return float(torch.cat(cut_opacity).double().sum()) / whole if whole > 0 else 0.0
 

@@ -13,6 +13,8 @@
 
 #include <torch/extension.h>
 
+#include "no_gil.h"
+
 #include <cmath>
 #include <vector>
 
@@ -142,6 +144,6 @@ std::vector<torch::Tensor> composite_backward(torch::Tensor g_rgb, torch::Tensor
 }
 
 void bind_composite(pybind11::module_& m) {
-  m.def("forward", &composite_forward, "packed compositing forward: rgb, opacity, depth, weights, transmittance");
-  m.def("backward", &composite_backward, "packed compositing backward: d sigmas, d rgbs");
+  m.def("forward", &composite_forward, "packed compositing forward: rgb, opacity, depth, weights, transmittance", kNoGil);
+  m.def("backward", &composite_backward, "packed compositing backward: d sigmas, d rgbs", kNoGil);
 }

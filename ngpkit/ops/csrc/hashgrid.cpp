@@ -17,6 +17,8 @@
 // stay in cache while every level reads its columns.
 #include <torch/extension.h>
 
+#include "no_gil.h"
+
 #include <omp.h>
 #if defined(__F16C__)
 #include <immintrin.h>
@@ -605,7 +607,7 @@ void bind_hashgrid(pybind11::module_& m) {
   m.def(
       "advise_hugepages", [](torch::Tensor t) { advise_hugepages(t.data_ptr(), t.nbytes()); },
       "ask for transparent huge pages on a tensor's storage (call before first touch)");
-  m.def("forward", &forward, "encode points: (N, d), (E, F) -> (N, L*F); a half table gives float features");
-  m.def("backward_table", &backward_table, "gradient of the table: (N, L*F) -> (E, F)");
-  m.def("backward_x", &backward_x, "gradient of the points: (N, L*F) -> (N, d)");
+  m.def("forward", &forward, "encode points: (N, d), (E, F) -> (N, L*F); a half table gives float features", kNoGil);
+  m.def("backward_table", &backward_table, "gradient of the table: (N, L*F) -> (E, F)", kNoGil);
+  m.def("backward_x", &backward_x, "gradient of the points: (N, L*F) -> (N, d)", kNoGil);
 }

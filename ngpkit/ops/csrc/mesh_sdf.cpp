@@ -12,6 +12,8 @@
 
 #include <torch/extension.h>
 
+#include "no_gil.h"
+
 #include <algorithm>
 #include <cmath>
 #include <limits>
@@ -404,7 +406,7 @@ torch::Tensor mesh_winding_number(torch::Tensor points, torch::Tensor tri, torch
 }
 
 void bind_mesh_sdf(pybind11::module_& m) {
-  m.def("bvh_build", &bvh_build, "BVH over triangles (F, 9)");
-  m.def("mesh_sdf_query", &mesh_sdf_query, "signed distance queries");
-  m.def("mesh_winding_number", &mesh_winding_number, "fast generalised winding numbers");
+  m.def("bvh_build", &bvh_build, "BVH over triangles (F, 9)", kNoGil);
+  m.def("mesh_sdf_query", &mesh_sdf_query, "signed distance queries", kNoGil);
+  m.def("mesh_winding_number", &mesh_winding_number, "fast generalised winding numbers", kNoGil);
 }

@@ -13,6 +13,8 @@
 //         Rows are sample-major; dW needs dZ transposed (16x16 fp32 shuffles) and the activations in
 //         the sample-pair (VNNI) layout, both written by the epilogues of the previous step.
 #include <torch/extension.h>
+
+#include "no_gil.h"
 #include <ATen/Parallel.h>
 #include <omp.h>
 
@@ -477,11 +479,11 @@ std::tuple<torch::Tensor, std::vector<torch::Tensor>> backward(const torch::Tens
 
 void bind_mlp(pybind11::module_& m) {
   m.doc() = "ngpkit fused tiny MLP (fp32 AVX-512 / AVX2 / portable, bf16 AMX)";
-  m.def("forward", &ngp_mlp::forward, "y = MLP(x); (x, weights, hidden_act, output_act, bf16)");
+  m.def("forward", &ngp_mlp::forward, "y = MLP(x); (x, weights, hidden_act, output_act, bf16)", kNoGil);
   m.def("forward_grouped", &ngp_mlp::forward_grouped,
         "y = MLP(x) with bias[i / group_rows] added to row i's first layer; fp32 inference "
-        "(x, weights, bias, group_rows, hidden_act, output_act)");
-  m.def("backward", &ngp_mlp::backward, "(dx, dWs) from (x, weights, y, dy, hidden_act, output_act, bf16, need_dx)");
+        "(x, weights, bias, group_rows, hidden_act, output_act)", kNoGil);
+  m.def("backward", &ngp_mlp::backward, "(dx, dWs) from (x, weights, y, dy, hidden_act, output_act, bf16, need_dx)", kNoGil);
   m.def("amx_available", &ngp_mlp::amx_ok, "whether bf16 runs on AMX tiles on this machine");
   m.def("set_amx_enabled", &ngp_mlp::set_amx_enabled, "allow (default) or forbid the AMX engine (for tests)");
 }

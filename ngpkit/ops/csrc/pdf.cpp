@@ -12,6 +12,8 @@
 
 #include <torch/extension.h>
 
+#include "no_gil.h"
+
 #include <algorithm>
 #include <vector>
 
@@ -77,5 +79,5 @@ torch::Tensor invert_cdf(const torch::Tensor& bins, const torch::Tensor& weights
 
 void bind_pdf(pybind11::module_& m) {
   m.doc() = "Inverse-CDF sampling of piecewise-constant PDFs (CPU, OpenMP)";
-  m.def("invert_cdf", &invert_cdf, "samples (R, N) at the sorted u (R, N) of the PDFs weights (R, M) over bins (R, M+1)");
+  m.def("invert_cdf", &invert_cdf, "samples (R, N) at the sorted u (R, N) of the PDFs weights (R, M) over bins (R, M+1)", kNoGil);
 }

@@ -20,6 +20,8 @@
 // copied to their offsets, so the output is exactly sized after a single marching pass.
 
 #include <torch/extension.h>
+
+#include "no_gil.h"
 #include <omp.h>
 
 #include <algorithm>
@@ -310,5 +312,5 @@ std::vector<torch::Tensor> march(torch::Tensor qo, torch::Tensor qd, torch::Tens
 }
 
 void bind_raymarch(pybind11::module_& m) {
-  m.def("march", &march, "occupancy-grid ray marching: ray_indices, t0, t1, packed_info, t_resume");
+  m.def("march", &march, "occupancy-grid ray marching: ray_indices, t0, t1, packed_info, t_resume", kNoGil);
 }
