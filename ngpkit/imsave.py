@@ -16,10 +16,16 @@ def to_uint8(img: np.ndarray) -> np.ndarray:
     return (np.clip(np.nan_to_num(img), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
+# zlib level of every PNG written: 1 instead of Pillow's 6 encodes a 1080x1920 render in 0.17 s
+# instead of 0.89 (a labelled comparison 0.44 instead of 1.65) for files about a fifth larger;
+# PNG is lossless either way (docs/measurements.md, "Evaluation's own time").
+PNG_COMPRESS_LEVEL = 1
+
+
 def save_png(path: Path, img: np.ndarray) -> None:
     """Save a float image in [0, 1] (H, W), (H, W, 3) or (H, W, 4) as PNG via a temp file + rename."""
     buf = io.BytesIO()
-    Image.fromarray(to_uint8(img)).save(buf, format="PNG")
+    Image.fromarray(to_uint8(img)).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
     atomic_write_bytes(Path(path), buf.getvalue())
 
 

@@ -13,6 +13,7 @@ than a float64 torch convolution here). LPIPS lives in ngpkit.lpips.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -64,6 +65,20 @@ def _valid_blur(x: np.ndarray, taps: np.ndarray, axis: int) -> np.ndarray:
     return out.take(np.arange(r, x.shape[axis] - r), axis=axis)
 
 
+def _blurred_moments(stack: np.ndarray, taps: np.ndarray) -> np.ndarray:
+    """The separable 'valid' blur of each image moment of `stack` (M, H, W, C) along H and W, the
+    moments shared by one thread per core: scipy's filters release the GIL, and each moment's
+    numbers are the same whichever thread filters it (a 1080x1920 view's SSIM took 4.9 s on one)."""
+    def blur(part: np.ndarray) -> np.ndarray:
+        return _valid_blur(_valid_blur(part, taps, 1), taps, 2)
+
+    workers = min(torch.get_num_threads(), stack.shape[0])
+    if workers < 2:
+        return blur(stack)
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return np.concatenate(list(pool.map(blur, np.split(stack, stack.shape[0]))))
+
+
 def ssim(
     pred: ArrayLike,
     gt: ArrayLike,
@@ -87,7 +102,7 @@ def ssim(
 
     taps = gaussian_window(window, sigma).numpy()
     stack = np.stack([p, g, p * p, g * g, p * g])  # (5, H, W, C): one separable filter for all moments
-    mu_x, mu_y, e_xx, e_yy, e_xy = _valid_blur(_valid_blur(stack, taps, 1), taps, 2)
+    mu_x, mu_y, e_xx, e_yy, e_xy = _blurred_moments(stack, taps)
     var_x, var_y, cov = e_xx - mu_x**2, e_yy - mu_y**2, e_xy - mu_x * mu_y
     c1, c2 = (k1 * data_range) ** 2, (k2 * data_range) ** 2
     num = (2.0 * mu_x * mu_y + c1) * (2.0 * cov + c2)

@@ -72,6 +72,14 @@ def test_ssim_matches_skimage(kind):
     assert ssim(torch.from_numpy(a).float(), torch.from_numpy(b).float()) == pytest.approx(ours, abs=1e-6)
 
 
+def test_ssim_is_the_same_number_on_one_thread_or_several(monkeypatch):
+    a, b = noisy(structured_image(40, 52), 0.05, 6), structured_image(40, 52)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 4)  # the moments shared by 4 threads
+    shared = ssim(a, b)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 1)
+    assert ssim(a, b) == shared and shared == pytest.approx(skimage_ssim(a, b), abs=1e-9)
+
+
 def test_ssim_identity_and_constants():
     img = structured_image(32, 32)
     assert ssim(img, img) == pytest.approx(1.0, abs=1e-12)
