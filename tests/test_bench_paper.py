@@ -144,7 +144,13 @@ def test_time_table_speedup_in_child_processes(data, tmp_path, capsys):
     results = json.loads((out / "ngp-time-table.json").read_text())
     scene = results["scenes"][0]
     runs = scene["runs"]
-    assert len(runs["hash"]["curve"]) >= 3 and len(runs["frequency"]["curve"]) >= 3
+    # each rung is validated where the segment of steps that passes it ends (`train_ladder`): the hash grid's
+    # short steps meet the rungs one by one, while one step of the 7 x 256 frequency MLP can pass several on a
+    # slow machine; the speed-up reads only its last point
+    assert len(runs["hash"]["curve"]) >= 3 and len(runs["frequency"]["curve"]) >= 1
+    for method in ("hash", "frequency"):
+        seconds = [point[0] for point in runs[method]["curve"]]
+        assert seconds == sorted(set(seconds)), (method, seconds)
     assert runs["frequency"]["param_count"] > runs["hash"]["param_count"] / 100  # the 7 x 256 MLP
     assert scene["speedup"]["target_psnr"] == runs["frequency"]["curve"][-1][1]
     assert "\r" not in stderr and "overall: 2/2 cells done" in stderr
