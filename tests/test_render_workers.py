@@ -13,7 +13,6 @@ import pytest
 import torch
 from test_render_settings import COMMON, GRID
 
-import ngpkit.tasks.ngp_proposal as ngp_proposal
 import ngpkit.tasks.radiance as radiance
 from ngpkit.cli import main as ngp
 from ngpkit.data.synthetic import generate
@@ -81,8 +80,8 @@ def test_a_frame_and_its_floater_report_are_the_same_as_rendered_serially(task, 
     index = int(scene.split_indices("train")[0])
     together = task.render_view(scene, index)
     near_together = task.near_weight_share(scene, index, together["opacity"])
-    for module in (radiance, ngp_proposal):
-        monkeypatch.setattr(module, "map_in_workers", functools.partial(map_in_workers, workers=1))
+    # every chunked loop of a render (its frame, the proposal networks' shared histograms, the floater report)
+    monkeypatch.setattr(radiance, "map_in_workers", functools.partial(map_in_workers, workers=1))
     serial = task.render_view(scene, index)
     assert set(together) == set(serial)
     for key in serial:

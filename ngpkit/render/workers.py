@@ -42,11 +42,7 @@ def map_in_workers(fn: Callable[[Item], Result], items: Iterable[Item], device: 
 
     pool = ThreadPoolExecutor(max_workers=min(workers, len(items)), initializer=start)
     try:
-        results = list(pool.map(run, items))
-    except BaseException:
-        pool.shutdown(wait=True, cancel_futures=True)  # an error or Ctrl-C: no further chunk starts
-        raise
+        return list(pool.map(run, items))
     finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # after an error or Ctrl-C no further chunk starts
         torch.set_num_threads(threads)  # what threads created from now on start with, as before
-    pool.shutdown(wait=True)
-    return results

@@ -16,7 +16,6 @@ from torch.profiler import record_function
 from ngpkit.cameras import generate_rays
 from ngpkit.distributed import RowShare
 from ngpkit.render.shading import render_intervals
-from ngpkit.render.workers import map_in_workers
 from ngpkit.samplers.proposal import ProposalSampler, ProposalSamples, Spacing, anneal_factor, interlevel_loss
 from ngpkit.tasks.ngp_rays import MarchedRays
 from ngpkit.tasks.ngp_sampling import Drawn, Sampling, SamplingContext, Shading
@@ -203,14 +202,13 @@ class ProposalSampling(Sampling):
         px, py = xs.repeat(len(ys)), ys.repeat_interleave(len(xs))
         device = self.context.device
 
-        def chunk(start: int) -> torch.Tensor:
-            sl = slice(start, start + task.chunk)
+        def chunk(sl: slice) -> torch.Tensor:
             o, d = generate_rays(cameras, index, px[sl], py[sl], normalize=task.normalize_dirs)
             rays = task.rays.march(o, d, torch.full((o.shape[0],), float(near)))
             return self.proposal.first_histogram(rays.origins.to(device), rays.dirs.to(device),
                                                  self.spacing_of(rays), self.render_samples[0])
 
-        weights = map_in_workers(chunk, range(0, px.numel(), task.chunk), device)
+        weights = task.map_chunks(chunk, px.numel())
         return torch.cat(weights).view(len(ys), len(xs), -1), ys, xs
 
     @staticmethod

@@ -5,6 +5,7 @@ with depth in the dataset's units, and the query protocol export and the viewer 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -18,6 +19,7 @@ from ngpkit.volume import RenderOutput
 
 # (cameras, index, pixel-centre xs, ys, near, far) -> the chunk's render
 PixelRenderer = Callable[[Cameras, int, torch.Tensor, torch.Tensor, float, float], RenderOutput]
+Chunk = TypeVar("Chunk")  # what one chunk of rays gives
 
 
 class RadianceTask:
@@ -66,17 +68,21 @@ class RadianceTask:
         width, height = int(cameras.width[index]), int(cameras.height[index])
         px, py = image_pixels(width, height)
 
-        def chunk(start: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-            sl = slice(start, start + self.chunk)
+        def chunk(sl: slice) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
             out = render_pixels(cameras, index, px[sl], py[sl], near, far)
             return out.rgb.float().cpu(), out.depth.float().cpu(), out.opacity.float().cpu()
 
-        rgb, depth, opacity = zip(*map_in_workers(chunk, range(0, px.numel(), self.chunk), self.device))
+        rgb, depth, opacity = zip(*self.map_chunks(chunk, px.numel()))
         return {
             "rgb": torch.cat(rgb).clamp(0, 1).reshape(height, width, 3).numpy(),
             "depth": (torch.cat(depth) / self.normalization.scale).reshape(height, width).numpy(),
             "opacity": torch.cat(opacity).reshape(height, width).numpy(),
         }
+
+    def map_chunks(self, fn: Callable[[slice], Chunk], n_rays: int) -> list[Chunk]:
+        """`fn` of each slice of `self.chunk` rays of `n_rays`, in order, the chunks rendered side by
+        side by `map_in_workers`."""
+        return map_in_workers(fn, [slice(s, s + self.chunk) for s in range(0, n_rays, self.chunk)], self.device)
 
     def render_pixels(self, cameras: Cameras, index: int, px: torch.Tensor, py: torch.Tensor, near: float,
                       far: float, **render_options) -> RenderOutput:
@@ -110,11 +116,10 @@ class RadianceTask:
         ys, xs = torch.arange(0, opacity.shape[0], stride), torch.arange(0, opacity.shape[1], stride)
         px, py = (xs.float() + 0.5).repeat(len(ys)), (ys.float() + 0.5).repeat_interleave(len(xs))
 
-        def chunk(start: int) -> torch.Tensor:
-            sl = slice(start, start + self.chunk)
+        def chunk(sl: slice) -> torch.Tensor:
             return self.render_pixels(cameras, index, px[sl], py[sl], near, cut, **self.cut_options).opacity.float().cpu()
 
-        cut_opacity = map_in_workers(chunk, range(0, px.numel(), self.chunk), self.device)
+        cut_opacity = self.map_chunks(chunk, px.numel())
         whole = float(opacity[::stride, ::stride].astype(np.float64).sum())
         return float(torch.cat(cut_opacity).double().sum()) / whole if whole > 0 else 0.0
 
