@@ -125,6 +125,9 @@ def test_bench_frames_times_and_scores_each_variant(runs, capsys):
             assert psnr == pytest.approx(-10 * torch.log10(torch.tensor(mse)).item(), abs=1e-4)
     assert fast["psnr"] != trained["psnr"]  # the variant's setting took effect
     assert result["views"] == [int(i) for i in open_run(run).scene.split_indices("train")[0:3:2]]
+    machine = result["machine"]  # what else ran and whether the machine's speed held (ngpkit.bench.machine)
+    assert machine["before"]["gemm_gflops"] > 0 and machine["after"]["reads_per_s"] > 0 and machine["seconds"] > 0
+    assert machine["others_share"] is None or 0.0 <= machine["others_share"] <= 1.0
 
 
 @pytest.mark.parametrize("layout, argv, message", [

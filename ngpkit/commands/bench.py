@@ -2,7 +2,8 @@
 validation PSNR after fixed training budgets (optionally swept over a config field).
 `ngp bench frames RUN`: a trained run's frame time and PSNR by render-time setting.
 `ngp bench paper CLAIM`: the papers' claims beside their published values (commands/bench_paper.py).
-Everything is measured side by side in one process, so ratios are meaningful on a noisy machine."""
+Everything is measured side by side in one process, so ratios are meaningful on a noisy machine;
+both say what else ran and whether the machine's speed held (`ngpkit.bench.machine`)."""
 
 from __future__ import annotations
 
@@ -63,17 +64,20 @@ def register(subparsers) -> None:
 
 def run_frames(args: argparse.Namespace) -> int:
     from ngpkit.bench.frames import bench_frames, format_frames, parse_samples
+    from ngpkit.bench.machine import MachineWatch
     from ngpkit.commands.render import parse_views, select_views
 
     variants = [parse_samples(text) for text in (args.samples or ["trained"])]
     positions = parse_views(args.views)
-    with json_or_text(args.json):
+    with json_or_text(args.json), MachineWatch() as watch:
         result = bench_frames(args.run, args.data, variants, args.split, positions, args.repeats,
                               render_settings(args), lambda split, name, views: select_views(split, name, views, 1))
+    result["machine"] = watch.report.as_dict()
     if args.json:
         print_json(result)
     else:
         print(format_frames(result))
+        print(watch.report.summary())
     return 0
 
 
@@ -85,6 +89,7 @@ def _value(text: str):
 
 
 def run(args: argparse.Namespace) -> int:
+    from ngpkit.bench.machine import MachineWatch
     from ngpkit.bench.ngp import bench_ngp
     from ngpkit.tasks import build_config, get_method
     from ngpkit.tasks.config import parse_set, resolve_key
@@ -107,8 +112,11 @@ def run(args: argparse.Namespace) -> int:
         sweep = resolve_key(build_config(method, overrides=overrides), args.sweep)
         values = [_value(v) for v in args.values.split(",")]
     with json_or_text(args.json):  # the figures as text as they come; with --json on stderr
-        results = bench_ngp(method, args.data, budgets, overrides, sweep, values, args.val_views, args.repeats,
-                            args.skip_reference, by=by, profile=args.profile)
+        with MachineWatch() as watch:
+            results = bench_ngp(method, args.data, budgets, overrides, sweep, values, args.val_views, args.repeats,
+                                args.skip_reference, by=by, profile=args.profile)
+        results["machine"] = watch.report.as_dict()
+        print(watch.report.summary(), flush=True)
     if args.json:
         print_json(results)
     return 0
