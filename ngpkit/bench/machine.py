@@ -1,9 +1,9 @@
 """What else ran on the machine during a benchmark, and whether the machine's speed held.
 
 A shared machine's speed moves by large factors over hours without any process of ours to show
-for it (docs/measurements.md, "Machines"), and a benchmark beside another job measures neither.
-`MachineWatch` around a benchmark reports two things, so that its figures say what they are
-worth:
+for it (the machines paragraph that opens docs/measurements.md), and a benchmark beside another
+job measures neither. `MachineWatch` around a benchmark reports two things, so that its figures
+say what they are worth:
 
 - the share of all CPUs' time that other processes used while it ran: the busy time of
   `/proc/stat` (Linux) less this process's and its waited-for children's CPU time;
