@@ -18,6 +18,7 @@ Neither makes figures from different runs comparable; they say when figures from
 
 from __future__ import annotations
 
+import functools
 import os
 import resource
 import statistics
@@ -28,6 +29,8 @@ from types import TracebackType
 
 import torch
 
+from ngpkit.ops.hashgrid import HashGridMeta, new_table
+
 PROC_STAT = Path("/proc/stat")
 BUSY_FIELDS = (0, 1, 2, 5, 6, 7)  # user, nice, system, irq, softirq, steal (idle and iowait are not)
 OTHERS_WARN = 0.05  # other processes' share of the CPUs above which the figures are suspect
@@ -35,9 +38,10 @@ DRIFT_WARN = 0.15  # the gauge's change from start to end above which the machin
 
 GEMM_SIZE = 512  # the matrix product: 0.27 GFLOP a call
 GEMM_REPEATS = 100
-TABLE_ROWS = 1 << 22  # random reads of 8-byte rows from a 32 MiB table (2 floats, as a hash level's)
+TABLE_LOG2_ROWS = 22  # random reads of 8-byte rows from a 32 MiB table (2 floats, as a hash level's)
 READS = 1 << 20
 READ_REPEATS = 20
+WARM_CALLS = 20
 
 
 @dataclass(frozen=True)
@@ -140,15 +144,26 @@ def gauge() -> Gauge:
     the AVX-512 machine (2026-12-24) eight gauges in a row read medians of 134-165 GFLOP/s and
     46-56 M reads a second, the machine's own unsteadiness within seconds; hence the 15 % before
     a change is called one."""
-    generator = torch.Generator().manual_seed(0)
-    a = torch.rand(GEMM_SIZE, GEMM_SIZE, generator=generator)
-    b = torch.rand(GEMM_SIZE, GEMM_SIZE, generator=generator)
-    table = torch.rand(TABLE_ROWS, 2, generator=generator)
-    rows = torch.randint(0, TABLE_ROWS, (READS,), generator=generator)
-    a @ b, table.index_select(0, rows)  # warm: the first call allocates and loads
+    a, b, table, rows = _gauge_inputs()
+    for _ in range(WARM_CALLS):  # a process's first calls run slower (the threads and the clock rise)
+        a @ b, table.index_select(0, rows)
     gemm = statistics.median(_seconds(lambda: a @ b) for _ in range(GEMM_REPEATS))
     reads = statistics.median(_seconds(lambda: table.index_select(0, rows)) for _ in range(READ_REPEATS))
     return Gauge(2.0 * GEMM_SIZE**3 / gemm / 1e9, READS / reads)
+
+
+@functools.cache
+def _gauge_inputs() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The gauge's operands, made once and kept, the table allocated as the hash grid's are
+    (`new_table`: advised to huge pages before its first touch). A plain table read at 51-61 M
+    rows a second in a process's first gauge and 96-114 M in its second, seconds later (most
+    likely its pages moved to huge ones meanwhile); allocated this way, 99-118 M in both."""
+    generator = torch.Generator().manual_seed(0)
+    meta = HashGridMeta.create(dim=3, n_levels=1, n_features=2, log2_T=TABLE_LOG2_ROWS, n_min=256, n_max=256)
+    table = new_table(meta)  # one hashed level of 2^TABLE_LOG2_ROWS rows ((256 + 1)^3 is larger)
+    table.copy_(torch.rand(table.shape, generator=generator))
+    return (torch.rand(GEMM_SIZE, GEMM_SIZE, generator=generator), torch.rand(GEMM_SIZE, GEMM_SIZE, generator=generator),
+            table, torch.randint(0, table.shape[0], (READS,), generator=generator))
 
 
 def _seconds(fn) -> float:
