@@ -21,7 +21,6 @@ from __future__ import annotations
 import functools
 import os
 import resource
-import statistics
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,6 +28,7 @@ from types import TracebackType
 
 import torch
 
+from ngpkit.bench.timing import median_seconds
 from ngpkit.ops.hashgrid import HashGridMeta, new_table
 
 PROC_STAT = Path("/proc/stat")
@@ -140,15 +140,15 @@ def others_share(start: CpuTimes, end: CpuTimes) -> float | None:
 
 
 def gauge() -> Gauge:
-    """The fixed workload, at torch's thread count (about 0.6 s): the median call of each part. On
-    the AVX-512 machine (2026-12-24) eight gauges in a row read medians of 134-165 GFLOP/s and
-    46-56 M reads a second, the machine's own unsteadiness within seconds; hence the 15 % before
-    a change is called one."""
+    """The fixed workload, at torch's thread count (about 0.6 s): the median call of each part
+    (`median_seconds`). On the AVX-512 machine (2026-12-24) eight matrix-product gauges in a row
+    read medians of 134-165 GFLOP/s, the machine's own unsteadiness within seconds; hence the 15 %
+    before a change is called one."""
     a, b, table, rows = _gauge_inputs()
     for _ in range(WARM_CALLS):  # a process's first calls run slower (the threads and the clock rise)
         a @ b, table.index_select(0, rows)
-    gemm = statistics.median(_seconds(lambda: a @ b) for _ in range(GEMM_REPEATS))
-    reads = statistics.median(_seconds(lambda: table.index_select(0, rows)) for _ in range(READ_REPEATS))
+    gemm = median_seconds(lambda: a @ b, GEMM_REPEATS)
+    reads = median_seconds(lambda: table.index_select(0, rows), READ_REPEATS)
     return Gauge(2.0 * GEMM_SIZE**3 / gemm / 1e9, READS / reads)
 
 
@@ -164,12 +164,6 @@ def _gauge_inputs() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Ten
     table.copy_(torch.rand(table.shape, generator=generator))
     return (torch.rand(GEMM_SIZE, GEMM_SIZE, generator=generator), torch.rand(GEMM_SIZE, GEMM_SIZE, generator=generator),
             table, torch.randint(0, table.shape[0], (READS,), generator=generator))
-
-
-def _seconds(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
 
 
 class MachineWatch:
