@@ -148,9 +148,11 @@ class NgpOptim(Optim):
     """Loss weight of the corrections' mean squared rotation (radians^2)."""
     pose_translation_l2: Annotated[float, at_least(0)] = 1e-2
     """Loss weight of the corrections' mean squared translation (scene units^2)."""
-    budget_decay_start: Annotated[float, fraction()] = 0.5
+    budget_decay_start: Annotated[float, fraction()] = 0.8
     """Under a time budget (--max-minutes), where the step schedule above cannot see the end, the
-    learning rate also decays exponentially from this fraction of the budget ..."""
+    learning rate also decays exponentially from this fraction of the budget ... (lego, 4,000
+    steps, down to 0.1: 33.69 / 33.85 / 33.93 dB from 0.5 / 0.7 / 0.8; docs/measurements.md,
+    "The learning rate's decay under a time budget")"""
     budget_decay_final: Annotated[float, between(0, 1, open_low=True)] = 0.1
     """... to this factor at its end (1: no budget decay)."""
 
