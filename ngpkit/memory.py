@@ -8,6 +8,7 @@ The estimates themselves are made where the sizes are known: `ngpkit.tasks.memor
 from __future__ import annotations
 
 import os
+import resource
 from dataclasses import dataclass
 
 import torch
@@ -22,6 +23,11 @@ class Need:
     what: str
     bytes: float
     because: str = ""
+
+
+def peak_rss_gb() -> float:
+    """This process's peak resident memory so far, in GiB (Linux reports kB), to 3 decimals."""
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)
 
 
 def format_bytes(n: float) -> str:

@@ -20,7 +20,6 @@ import argparse
 import json
 import math
 import os
-import resource
 import sys
 import tempfile
 import time
@@ -31,6 +30,7 @@ import numpy as np
 import torch
 
 from ngpkit.bench.child import report, run_json_child
+from ngpkit.memory import peak_rss_gb
 
 CENTER = np.array([0.5, 0.5, 0.5])  # the scene frame of instant-ngp files with scale 1, offset 0
 OBJECT_RADIUS, BACKDROP_RADIUS, CAMERA_RADIUS = 0.3, 1.6, 0.9
@@ -175,7 +175,7 @@ def train_child(data: Path, storage: list[str], steps: int, out: Path, warmup: i
     t0 = time.perf_counter()
     session = start_session(method, config, out)
     load_seconds = time.perf_counter() - t0
-    rss_loaded = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    rss_loaded = peak_rss_gb()
     task, starts, rays = session.task, [], []
     train_step = task.train_step
 
@@ -201,7 +201,7 @@ def train_child(data: Path, storage: list[str], steps: int, out: Path, warmup: i
             "timed_steps": len(starts) - 1 - first, "rays_per_step": sum(rays[first:-1]) / (len(starts) - 1 - first),
             "rays_per_s": rays_per_s,
             "peak_rss_gb_after_load": round(rss_loaded, 3),
-            "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)}
+            "peak_rss_gb": peak_rss_gb()}
 
 
 def run_child(data: Path, storage: list[str], steps: int, warmup: int = 50) -> dict:

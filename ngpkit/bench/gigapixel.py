@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import sys
 import tempfile
 import time
@@ -24,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ngpkit.bench.child import report, run_json_child
+from ngpkit.memory import peak_rss_gb
 
 PERIODS = (4, 9, 19, 41, 89, 193, 419, 911, 1979, 4297, 8192)  # px, roughly doubling
 
@@ -115,7 +115,7 @@ def fit_child(image: Path, minutes: float, cache: Path, crops: int, out: Path) -
             "load_seconds": round(load_seconds, 1), "steps": int(summary["step"]),
             "train_seconds": round(summary["train_seconds"], 1), "samples_per_s": summary["samples_per_s"],
             "psnr_random_crops": summary["psnr"], "crops": crops, "crop_size": config.eval.val_crop_size,
-            "log2_T": config.model.log2_T, "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)}
+            "log2_T": config.model.log2_T, "peak_rss_gb": peak_rss_gb()}
 
 
 def main(argv: list[str] | None = None) -> int:

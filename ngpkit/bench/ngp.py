@@ -5,7 +5,6 @@ and with --profile where the time of a training step goes."""
 
 from __future__ import annotations
 
-import resource
 import statistics
 import tempfile
 import time
@@ -14,12 +13,9 @@ from typing import Any
 
 import torch
 
+from ngpkit.memory import peak_rss_gb
 from ngpkit.runs import start_session
 from ngpkit.tasks import Method, build_config
-
-
-def peak_rss_gb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
 
 
 def time_step(task, backend: str, n_rays: int, repeats: int) -> dict:

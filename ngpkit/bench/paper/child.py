@@ -13,17 +13,13 @@ training time reaches the next rung, where the loop's final validation scores it
 from __future__ import annotations
 
 import json
-import resource
 import sys
 from pathlib import Path
 
 from ngpkit.errors import NgpError
+from ngpkit.memory import peak_rss_gb
 
 LADDER_TOLERANCE = 0.03  # a rung is reached within this fraction of its training time
-
-
-def peak_rss_gb() -> float:
-    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)
 
 
 def parameters(task) -> tuple[int, int]:
