@@ -72,7 +72,9 @@ class NgpRays:
 
     target_samples: Annotated[int | None, at_least(1)] = None
     """Samples per step that the differentiable pass sees (after compaction); the ray count adapts
-    toward it. None: 2^18 on a GPU, 2^16 on a CPU."""
+    toward it. None: 2^18 on a GPU, 2^16 on a CPU (lego 10 minutes, AVX2: 33.96 dB at 2^16,
+    33.79 and 33.95 at 2^15 in 1.4-1.5x the steps, 33.60 at 2^17; docs/measurements.md, "Lego's
+    ten minutes by rays per step and by seed")."""
     initial_rays: Annotated[int | None, at_least(1)] = None
     """Rays in the first step; None: target_samples / 512 (the grid starts fully occupied)."""
     min_rays: Annotated[int, at_least(1)] = 64
