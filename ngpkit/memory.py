@@ -8,7 +8,6 @@ The estimates themselves are made where the sizes are known: `ngpkit.tasks.memor
 from __future__ import annotations
 
 import os
-import resource
 from dataclasses import dataclass
 
 import torch
@@ -27,6 +26,8 @@ class Need:
 
 def peak_rss_gb() -> float:
     """This process's peak resident memory so far, in GiB (Linux reports kB), to 3 decimals."""
+    import resource  # Unix only: imported here so that importing this module does not need it
+
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)
 
 

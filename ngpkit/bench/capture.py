@@ -200,7 +200,7 @@ def train_child(data: Path, storage: list[str], steps: int, out: Path, warmup: i
             "load_seconds": round(load_seconds, 2), "train_seconds": round(session.trainer.train_seconds, 2),
             "timed_steps": len(starts) - 1 - first, "rays_per_step": sum(rays[first:-1]) / (len(starts) - 1 - first),
             "rays_per_s": rays_per_s,
-            "peak_rss_gb_after_load": round(rss_loaded, 3),
+            "peak_rss_gb_after_load": rss_loaded,
             "peak_rss_gb": peak_rss_gb()}
 
 
