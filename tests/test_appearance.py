@@ -16,6 +16,7 @@ from ngpkit.cli import main as ngp
 from ngpkit.data.synthetic import generate
 from ngpkit.fields.appearance import HELD_OUT, REAL_CAPTURE_DIM
 from ngpkit.runio import load_checkpoint
+from ngpkit.tasks.ngp_sampling import Drawn
 
 TINY = {"n_levels": 4, "log2_T": 12, "model.n_max": 64, "target_samples": 1 << 11, "val_views": 1}
 
@@ -44,8 +45,8 @@ def test_each_image_has_its_own_colour_in_training(real):
     samples = SimpleNamespace(ray_indices=torch.arange(50) % 5)  # 50 samples on 5 rays
     points, dirs = torch.rand(50, 3), torch.nn.functional.normalize(torch.randn(50, 3), dim=-1)
     first, second = (torch.full((5,), int(v)) for v in task.scene.train_indices()[:2])
-    _, rgb_a = task._training_field_fn(first, samples)(points, dirs)
-    _, rgb_b = task._training_field_fn(second, samples)(points, dirs)
+    _, rgb_a = task._training_field_fn(first, Drawn(samples, 50))(points, dirs)
+    _, rgb_b = task._training_field_fn(second, Drawn(samples, 50))(points, dirs)
     assert (rgb_a - rgb_b).abs().max() > 1e-3
     # a training step's loss reaches the vectors of exactly the images in its batch
     generator = torch.Generator().manual_seed(2)

@@ -10,7 +10,7 @@ import torch
 from ngpkit.ops.composite import composite_torch, packed_info_from_indices, transmittance
 from ngpkit.ops.packed_samples import PackedSamples
 from ngpkit.ops.raymarch import Marched
-from ngpkit.render.packed import SplitField, render_packed, visible_samples
+from ngpkit.render.packed import SplitField, render_packed, sample_points, visible_samples
 from ngpkit.render.rounds import RoundMarch, render_rounds, visible_samples_in_rounds
 from ngpkit.samplers import OccupancyGrid
 
@@ -177,8 +177,17 @@ def test_visible_samples_in_rounds_are_those_of_one_pass_without_marching_behind
         seen.append(alpha)
         return 1e-2
 
-    rounds, marched = visible_samples_in_rounds(march, density, origins, dirs, t_near, t_far, jitter=jitter,
-                                                round_samples=8, max_samples_per_ray=1024, alpha_threshold=threshold)
+    asked = []
+
+    def recorded_density(points):
+        asked.append(points)
+        return density(points)
+
+    rounds, marched, sources = visible_samples_in_rounds(march, recorded_density, origins, dirs, t_near, t_far,
+                                                         jitter=jitter, round_samples=8, max_samples_per_ray=1024,
+                                                         alpha_threshold=threshold)
+    # `sources` points each visible sample at the marched point density_fn was asked for
+    assert torch.equal(torch.cat(asked)[sources], sample_points(origins, dirs, rounds)[0])
     assert len(jitters) > 2 and torch.equal(jitters[0], jitter) and all(j is None for j in jitters[1:])
     assert len(seen) == 1 and seen[0].numel() == marched
     assert marched < 0.5 * one.n_samples  # the samples behind the ball's front are not marched

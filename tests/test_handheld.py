@@ -19,6 +19,7 @@ from ngpkit.data.synthetic import generate
 from ngpkit.errors import NgpError
 from ngpkit.runio import load_checkpoint
 from ngpkit.tasks.ngp_rays import MarchedRays
+from ngpkit.tasks.ngp_sampling import Drawn
 from ngpkit.tasks.radiance import RadianceTask
 from ngpkit.volume import RenderOutput
 
@@ -58,10 +59,10 @@ def test_training_gradients_are_scaled_by_distance_to_the_camera(handheld):
     gen = torch.Generator().manual_seed(5)
     sigma_leaf = torch.rand(6, generator=gen).requires_grad_()
     rgb_leaf = torch.rand(6, 3, generator=gen).requires_grad_()
-    task._field_fn = lambda points, dirs, appearance=None: (sigma_leaf, rgb_leaf)  # observe what reaches the field
+    task._field_fn = lambda points, dirs, *rest: (sigma_leaf, rgb_leaf)  # observe what reaches the field
     views = torch.tensor([int(task.scene.train_indices()[0])])
     w_sigma, w_rgb = torch.randn(6, generator=gen), torch.randn(6, 3, generator=gen)
-    sigma, rgb = task._training_field_fn(views, samples)(torch.zeros(6, 3), torch.zeros(6, 3))
+    sigma, rgb = task._training_field_fn(views, Drawn(samples, 6))(torch.zeros(6, 3), torch.zeros(6, 3))
     assert torch.equal(sigma, sigma_leaf) and torch.equal(rgb, rgb_leaf)
     ((sigma * w_sigma).sum() + (rgb * w_rgb).sum()).backward()
     scale = torch.tensor([0.01, 0.09, 0.25, 0.81, 1.0, 1.0])
@@ -69,7 +70,7 @@ def test_training_gradients_are_scaled_by_distance_to_the_camera(handheld):
     torch.testing.assert_close(rgb_leaf.grad, w_rgb * scale[:, None])
     task.near_gradient_distance = 0.0  # off: the gradient passes unchanged
     sigma_leaf.grad = None
-    sigma, _ = task._training_field_fn(views, samples)(torch.zeros(6, 3), torch.zeros(6, 3))
+    sigma, _ = task._training_field_fn(views, Drawn(samples, 6))(torch.zeros(6, 3), torch.zeros(6, 3))
     (sigma * w_sigma).sum().backward()
     torch.testing.assert_close(sigma_leaf.grad, w_sigma)
 

@@ -164,7 +164,8 @@ def test_compaction_clamps_its_alpha_threshold_to_the_mean_alpha(scene_dir, tmp_
     assert float(alpha.max()) < 1e-2  # a fixed threshold would keep nothing
 
     def visible(step):
-        return task.sampling._march_visible(step, rays, None)
+        drawn = task.sampling._march_visible(step, rays, None)
+        return drawn.samples, drawn.marched
 
     kept, marched = visible(warmup - 1)
     assert task.sampling.trained_alpha_threshold == 0.0 and kept.n_samples == marched  # nothing opaque yet: all kept

@@ -64,9 +64,9 @@ def count_geometry(field) -> list[int]:
     seen: list[int] = []
     geometry = field.geometry
 
-    def counting(points):
+    def counting(points, precomputed=None):
         seen.append(points.shape[0])
-        return geometry(points)
+        return geometry(points, precomputed)
 
     field.geometry = counting
     return seen

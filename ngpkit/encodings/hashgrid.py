@@ -9,6 +9,7 @@ from torch import nn
 from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from ngpkit.errors import NgpError
+from ngpkit.ops.backend import use_native
 from ngpkit.ops.hashgrid import HashGridMeta, hash_encode, new_table
 
 INIT_RANGE = 1e-4  # table init U(-1e-4, 1e-4), as in the paper
@@ -84,12 +85,19 @@ class HashGridEncoding(nn.Module):
     def output_dim(self) -> int:
         return self.meta.output_dim
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, precomputed: torch.Tensor | None = None) -> torch.Tensor:
+        """`precomputed`: this call's output, computed earlier without gradients (`hash_encode`)."""
         if x.shape[-1] != self.meta.dim:
             raise NgpError(f"{type(self).__name__}: points must end in dimension {self.meta.dim}, got {tuple(x.shape)}")
         lead = x.shape[:-1]
-        out = hash_encode(x.reshape(-1, self.meta.dim), self.table, self.meta, self.half_table())
+        out = hash_encode(x.reshape(-1, self.meta.dim), self.table, self.meta, self.half_table(),
+                          None if precomputed is None else precomputed.reshape(-1, self.output_dim))
         return out.reshape(*lead, self.output_dim)
+
+    def skips_precomputed_forward(self) -> bool:
+        """Whether a `precomputed` output saves the forward (the native kernel runs this table);
+        the reference encodes again."""
+        return use_native("hashgrid", self.table) and self.table.dtype in (torch.float32, torch.float64)
 
     def half_table(self) -> torch.Tensor | None:
         """The float16 copy the encoding reads (None for float32 tables), current with the table."""

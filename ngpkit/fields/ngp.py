@@ -10,6 +10,7 @@ layers of 64) -> RGB (sigmoid). MLPs have no biases, as tiny-cuda-nn's. Fields s
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -17,7 +18,8 @@ from torch import nn
 from ngpkit.encodings.frequency import FrequencyEncoding
 from ngpkit.encodings.hashgrid import HashGridEncoding
 from ngpkit.encodings.sh import sh_encode
-from ngpkit.ops.mlp import fused_mlp
+from ngpkit.ops.backend import use_native
+from ngpkit.ops.mlp import fused_mlp, native_supports
 
 TRUNC_EXP_MAX = 30.0  # exp(30) = 1.1e13: opaque over any interval longer than 1e-11
 TRUNC_EXP_GRAD_MAX = 15.0
@@ -60,9 +62,16 @@ class MLP(nn.Module):
         self.output_activation = output_activation
         self.precision = "fp32"
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, precomputed: torch.Tensor | None = None) -> torch.Tensor:
+        """`precomputed`: this call's output, computed earlier without gradients (`fused_mlp`)."""
         return fused_mlp(x, list(self.weights), hidden_activation="relu",
-                         output_activation=self.output_activation, precision=self.precision)
+                         output_activation=self.output_activation, precision=self.precision, precomputed=precomputed)
+
+    def skips_precomputed_forward(self) -> bool:
+        """Whether a `precomputed` output saves the forward (the native kernel runs these weights)."""
+        weights = list(self.weights)
+        return use_native("mlp", *weights) and native_supports(weights[0].new_empty(0, weights[0].shape[1]),
+                                                               weights, self.precision) is None
 
     def forward_grouped(self, x: torch.Tensor, group_input: torch.Tensor) -> torch.Tensor:
         """The MLP of the rows [x_i | group_input[i // (N / G)]] (x (N, A), group_input (G, B)):
@@ -72,6 +81,35 @@ class MLP(nn.Module):
         bias = group_input.to(w0.dtype) @ w0[:, split:].t()
         return fused_mlp(x, [w0[:, :split].contiguous(), *self.weights[1:]], hidden_activation="relu",
                          output_activation=self.output_activation, precision=self.precision, group_bias=bias)
+
+
+@dataclass
+class GeometryRows:
+    """The geometry half's intermediate outputs at N points (`NgpField.geometry_rows`): the
+    position encoding (N, E) and the density MLP's output (N, F). A training step that evaluates
+    the densities of every marched sample without gradients, then renders the visible ones
+    differentiably, hands the visible rows to the second pass instead of encoding them twice."""
+
+    encoded: torch.Tensor
+    features: torch.Tensor
+
+    @staticmethod
+    def gather(parts: list[GeometryRows], index: torch.Tensor) -> GeometryRows:
+        """The rows `index` (K,) of the parts' concatenation, without concatenating them."""
+        first = parts[0]
+        index = index.to(first.encoded.device)
+        encoded = first.encoded.new_empty(index.shape[0], first.encoded.shape[1])
+        features = first.features.new_empty(index.shape[0], first.features.shape[1])
+        start = 0
+        for part in parts:
+            stop = start + part.encoded.shape[0]
+            at = ((index >= start) & (index < stop)).nonzero().squeeze(1)
+            if at.numel():
+                rows = index.index_select(0, at) - start
+                encoded.index_copy_(0, at, part.encoded.index_select(0, rows))
+                features.index_copy_(0, at, part.features.index_select(0, rows))
+            start = stop
+        return GeometryRows(encoded, features)
 
 
 def make_position_encoding(kind: str, n_levels: int, n_features: int, log2_T: int, n_min: int, n_max: int,
@@ -136,22 +174,37 @@ class NgpField(nn.Module):
         self.density_mlp.precision = precision
         self.color_mlp.precision = precision
 
-    def _encode(self, x: torch.Tensor) -> torch.Tensor:
+    def _encode(self, x: torch.Tensor, precomputed: torch.Tensor | None = None) -> torch.Tensor:
         x = to_domain(x, self.domain_scale, self.contracted)
         # The frequency encoding expects coordinates in [-1, 1].
-        return self.encoding(x * 2.0 - 1.0) if self.frequency else self.encoding(x)
+        return self.encoding(x * 2.0 - 1.0) if self.frequency else self.encoding(x, precomputed)
 
-    def geometry(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.density_mlp(self._encode(x))
+    def geometry(self, x: torch.Tensor, precomputed: GeometryRows | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(density, geometry features) at x; `precomputed`: `geometry_rows` of these points with
+        the current parameters, whose outputs the forward takes instead of computing them again
+        (the same values; the gradients as without)."""
+        encoded = self._encode(x, None if precomputed is None else precomputed.encoded)
+        h = self.density_mlp(encoded, None if precomputed is None else precomputed.features)
         return trunc_exp(h[:, 0].float()), h
+
+    @torch.no_grad()
+    def geometry_rows(self, x: torch.Tensor) -> tuple[torch.Tensor, GeometryRows | None]:
+        """(density, what `geometry` can take as `precomputed` for these points, or None where the
+        kernels in use would compute it again anyway): no gradients."""
+        encoded = self._encode(x)
+        h = self.density_mlp(encoded)
+        keep = not self.frequency and self.encoding.skips_precomputed_forward() \
+            and self.density_mlp.skips_precomputed_forward()
+        return trunc_exp(h[:, 0].float()), GeometryRows(encoded, h) if keep else None
 
     def density(self, x: torch.Tensor) -> torch.Tensor:
         return self.geometry(x)[0]
 
-    def forward(self, x: torch.Tensor, d: torch.Tensor,
-                appearance: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """appearance: (N, appearance_dim) per point, required when appearance_dim > 0."""
-        sigma, h = self.geometry(x)
+    def forward(self, x: torch.Tensor, d: torch.Tensor, appearance: torch.Tensor | None = None,
+                precomputed: GeometryRows | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """appearance: (N, appearance_dim) per point, required when appearance_dim > 0;
+        precomputed: see `geometry`."""
+        sigma, h = self.geometry(x, precomputed)
         return sigma, self.color(h, d, appearance)
 
     def color(self, h: torch.Tensor, d: torch.Tensor, appearance: torch.Tensor | None = None) -> torch.Tensor:

@@ -207,18 +207,20 @@ def _native_args(meta: HashGridMeta) -> tuple[list[int], list[int], list[int], i
 
 class _HashEncodeNative(torch.autograd.Function):
     """Native forward/backward; first-order gradients for the table and the points. `half`: a
-    float16 copy of a float32 table, whose values the encoding reads (the gradient is the table's)."""
+    float16 copy of a float32 table, whose values the encoding reads (the gradient is the table's).
+    `precomputed`: the forward's output, already computed (see `hash_encode`)."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta,
-                half: torch.Tensor | None = None) -> torch.Tensor:
+                half: torch.Tensor | None = None, precomputed: torch.Tensor | None = None) -> torch.Tensor:
         from ngpkit.ops.native import load
 
-        ext = load("hashgrid")
         ctx.meta = meta
         read = table if half is None else half
         ctx.save_for_backward(x, table, read)
-        return ext.forward(x, read, *_native_args(meta), torch.get_num_threads())
+        if precomputed is not None:
+            return precomputed
+        return load("hashgrid").forward(x, read, *_native_args(meta), torch.get_num_threads())
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -232,7 +234,7 @@ class _HashEncodeNative(torch.autograd.Function):
         threads = torch.get_num_threads()
         grad_x = ext.backward_x(grad_out, x, read, *args, threads) if ctx.needs_input_grad[0] else None
         grad_table = ext.backward_table(grad_out, x, table, *args, threads) if ctx.needs_input_grad[1] else None
-        return grad_x, grad_table, None, None
+        return grad_x, grad_table, None, None, None
 
 
 def new_table(meta: HashGridMeta, dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -251,7 +253,7 @@ def new_table(meta: HashGridMeta, dtype: torch.dtype = torch.float32) -> torch.T
 
 
 def hash_encode(x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta,
-                half: torch.Tensor | None = None) -> torch.Tensor:
+                half: torch.Tensor | None = None, precomputed: torch.Tensor | None = None) -> torch.Tensor:
     """Encode points x (N, d) in [0, 1]^d (clamped) with the grid `table` (E, F) -> (N, L*F).
 
     Differentiable with respect to the table and x. The native kernel (CPU, float32/float64)
@@ -259,15 +261,22 @@ def hash_encode(x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta,
     eikonal loss). Other dtypes and devices use the reference.
     `half`: the table rounded to float16 (`table.half()`, kept current by the caller): the
     encoding reads these values (float32 tables only) and the gradient is still the table's.
+    `precomputed` (N, L*F): this call's output as computed earlier (without gradients, from the
+    same x and table values): the native path returns it instead of encoding again and
+    differentiates as usual; the reference encodes again (the same values), as it must to
+    differentiate.
     """
     _check(x, table, meta)
     x = x.to(table.dtype)
+    if precomputed is not None and precomputed.shape != (x.shape[0], meta.output_dim):
+        raise NgpError(f"hash_encode: precomputed must be ({x.shape[0]}, {meta.output_dim}), "
+                       f"got {tuple(precomputed.shape)}")
     if half is not None:
         if table.dtype != torch.float32 or half.dtype != torch.float16 or half.shape != table.shape:
             raise NgpError("hash_encode: half must be a float16 copy of a float32 table")
         if use_native("hashgrid", x, table):
-            return _HashEncodeNative.apply(x.contiguous(), table.contiguous(), meta, half.contiguous())
+            return _HashEncodeNative.apply(x.contiguous(), table.contiguous(), meta, half.contiguous(), precomputed)
         return hash_encode_torch(x, table, meta, "fp16")
     if use_native("hashgrid", x, table) and table.dtype in (torch.float32, torch.float64):
-        return _HashEncodeNative.apply(x.contiguous(), table.contiguous(), meta)
+        return _HashEncodeNative.apply(x.contiguous(), table.contiguous(), meta, None, precomputed)
     return hash_encode_torch(x, table, meta)

@@ -115,12 +115,14 @@ _OUT_CODE = {"none": 0, "relu": 1, "sigmoid": 2, "exp": 3}
 
 
 class _FusedMLPFunction(torch.autograd.Function):
+    """The native forward (or its output `precomputed`, see `fused_mlp`) and backward."""
+
     @staticmethod
-    def forward(ctx, x: torch.Tensor, hid: int, out: int, bf16: bool, *weights: torch.Tensor) -> torch.Tensor:
+    def forward(ctx, x: torch.Tensor, hid: int, out: int, bf16: bool, precomputed: torch.Tensor | None,
+                *weights: torch.Tensor) -> torch.Tensor:
         from ngpkit.ops.native import load
 
-        ext = load("mlp")
-        y = ext.forward(x, list(weights), hid, out, bf16)
+        y = precomputed if precomputed is not None else load("mlp").forward(x, list(weights), hid, out, bf16)
         ctx.save_for_backward(x, y, *weights)
         ctx.codes = (hid, out, bf16)
         return y
@@ -133,7 +135,7 @@ class _FusedMLPFunction(torch.autograd.Function):
         x, y, *weights = ctx.saved_tensors
         hid, out, bf16 = ctx.codes
         dx, dws = load("mlp").backward(x, weights, y, dy.contiguous().float(), hid, out, bf16, ctx.needs_input_grad[0])
-        return (dx if ctx.needs_input_grad[0] else None, None, None, None, *dws)
+        return (dx if ctx.needs_input_grad[0] else None, None, None, None, None, *dws)
 
 
 def native_supports(x: torch.Tensor, weights: Sequence[torch.Tensor], precision: str = "fp32",
@@ -158,6 +160,7 @@ def fused_mlp(
     output_activation: str = "none",
     precision: str = "fp32",
     group_bias: torch.Tensor | None = None,
+    precomputed: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """(N, in) -> (N, out) through the bias-free MLP ``weights``; differentiable w.r.t. x and weights.
 
@@ -166,17 +169,26 @@ def fused_mlp(
     columns that are constant over each group (a ray's direction over its samples), computed once
     per group by the caller; the native kernel runs it for fp32 inference (no gradients).
 
+    ``precomputed`` (N, out): this call's output as computed earlier (without gradients, from the
+    same x and weights): the native path returns it instead of running the forward and
+    differentiates as usual (its backward recomputes the hidden layers from x either way); the
+    reference runs the forward again (the same values), as it must to differentiate.
+
     Dispatches to the native fused kernel where it is built and supports the call (see module doc),
     else to ``fused_mlp_torch``; both compute the same math.
     """
     _check(x, weights, hidden_activation, output_activation, precision, group_bias)
+    if precomputed is not None and (group_bias is not None or precomputed.shape != (x.shape[0], weights[-1].shape[0])):
+        raise NgpError(f"fused_mlp: precomputed must be ({x.shape[0]}, {weights[-1].shape[0]}) and comes without "
+                       f"group_bias, got {tuple(precomputed.shape)}")
     if use_native("mlp", x, *weights, *([] if group_bias is None else [group_bias])):
         reason = native_supports(x, weights, precision, group_bias)
         if reason is None:
             ws = [w.contiguous() for w in weights]
             hid, out = _HID_CODE[hidden_activation], _OUT_CODE[output_activation]
             if group_bias is None:
-                return _FusedMLPFunction.apply(x.contiguous(), hid, out, precision == "bf16", *ws)
+                return _FusedMLPFunction.apply(x.contiguous(), hid, out, precision == "bf16",
+                                               None if precomputed is None else precomputed.contiguous(), *ws)
             from ngpkit.ops.native import load
 
             return load("mlp").forward_grouped(x.contiguous(), ws, group_bias.contiguous(),

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -79,19 +80,30 @@ class RoundMarch:
             alive = alive[(marched.samples.packed_info[:, 1] == k) & (trans[alive] >= self.transmittance_threshold)]
 
 
+class VisibleInRounds(NamedTuple):
+    """What `visible_samples_in_rounds` found: the visible samples, how many were marched, and
+    each visible sample's position among the marched ones in the order the densities were asked."""
+
+    samples: PackedSamples
+    marched: int
+    sources: torch.Tensor  # (K,) int64
+
+
 @torch.no_grad()
 def visible_samples_in_rounds(march_fn: MarchFn, density_fn: DensityFn, origins: torch.Tensor,
                               dirs: torch.Tensor, t_near: torch.Tensor, t_far: torch.Tensor, *,
                               jitter: torch.Tensor | None, round_samples: int, max_samples_per_ray: int,
                               alpha_threshold: Callable[[torch.Tensor], float],
-                              transmittance_threshold: float = TRANSMITTANCE_CUTOFF) -> tuple[PackedSamples, int]:
+                              transmittance_threshold: float = TRANSMITTANCE_CUTOFF) -> VisibleInRounds:
     """The visible samples of `render.packed.visible_samples`, marched in rounds of `round_samples`
     per ray (`RoundMarch`): the samples behind an opaque point, which the one-pass estimator
     marches and evaluates only to drop (on a trained lego grid 71 % of them: a ray that hits the
     object marches 88 samples, most inside it), are never marched. The same samples as one pass
     up to the lattice's rounding where rays resume. `alpha_threshold(alpha of every marched
     sample) -> float` picks the threshold once all are known (called exactly once, with no
-    samples too). Returns (the visible samples of all rays, packed and ordered, the marched count)."""
+    samples too). Returns the visible samples of all rays, packed and ordered, the marched count,
+    and where each visible sample was in the order `density_fn` saw the marched ones (so that the
+    caller can pick what it computed along with the densities)."""
     n_rays = origins.shape[0]
     rays, t0s, t1s, sigmas, trans_before = [], [], [], [], []
     for step in RoundMarch(march_fn, origins, dirs, t_near, t_far, round_samples=round_samples,
@@ -114,17 +126,20 @@ def visible_samples_in_rounds(march_fn: MarchFn, density_fn: DensityFn, origins:
     if not rays:
         alpha_threshold(torch.zeros(0))  # called once per call, samples or not (it may be a collective)
         empty = torch.zeros(0)
-        return PackedSamples(torch.zeros(0, dtype=torch.int64), empty, empty.clone(),
-                             torch.zeros(n_rays, 2, dtype=torch.int64)), 0
+        none = torch.zeros(0, dtype=torch.int64)
+        return VisibleInRounds(PackedSamples(none, empty, empty.clone(), torch.zeros(n_rays, 2, dtype=torch.int64)),
+                               0, none.clone())
     ray_indices, t0, t1 = torch.cat(rays), torch.cat(t0s), torch.cat(t1s)
     sigma, before = torch.cat(sigmas), torch.cat(trans_before)
     alpha = interval_alpha(sigma * (t1 - t0))
     keep = (alpha >= alpha_threshold(alpha)) & (before >= transmittance_threshold)
-    order = torch.sort(ray_indices[keep], stable=True)  # rounds were appended in order: stable keeps each ray's
+    kept_at = keep.nonzero().squeeze(1)
+    order = torch.sort(ray_indices.index_select(0, kept_at), stable=True)  # rounds in order: stable keeps each ray's
     counts = torch.bincount(order.values, minlength=n_rays)
     packed_info = torch.stack([torch.cumsum(counts, 0) - counts, counts], dim=1)
-    kept = PackedSamples(order.values, t0[keep][order.indices], t1[keep][order.indices], packed_info)
-    return kept, int(ray_indices.numel())
+    sources = kept_at.index_select(0, order.indices)
+    kept = PackedSamples(order.values, t0.index_select(0, sources), t1.index_select(0, sources), packed_info)
+    return VisibleInRounds(kept, int(ray_indices.numel()), sources)
 
 
 @torch.no_grad()

@@ -29,7 +29,7 @@ from ngpkit.data.scene import Scene
 from ngpkit.distributed import Comm, shard_dataclass
 from ngpkit.errors import NgpError
 from ngpkit.fields.appearance import HELD_OUT, AppearanceEmbedding, appearance_dim_for
-from ngpkit.fields.ngp import NgpField, domain_resolution
+from ngpkit.fields.ngp import GeometryRows, NgpField, domain_resolution
 from ngpkit.metrics import mse_to_psnr
 from ngpkit.ops.mlp import resolve_precision
 from ngpkit.render.gradient_scaling import near_camera_scale, scale_gradient
@@ -38,7 +38,7 @@ from ngpkit.render.packed import render_packed
 from ngpkit.tasks.config import budget_decay
 from ngpkit.tasks.ngp_config import PRESETS, SAVED_RUN_DEFAULTS, NgpConfig, NgpModel, NgpOptim, NgpRays
 from ngpkit.tasks.ngp_rays import NdcRays, SceneFrameRays
-from ngpkit.tasks.ngp_sampling import SamplingContext, Shading
+from ngpkit.tasks.ngp_sampling import Drawn, SamplingContext, Shading
 from ngpkit.tasks.ngp_samplings import settled, strategy_for
 from ngpkit.tasks.ngp_saved import upgrade_saved_config as upgrade_saved_layout
 from ngpkit.tasks.protocol import StepOutput
@@ -185,23 +185,28 @@ class NgpTask(RadianceTask):
         """What held-out views are rendered with (reported in the eval JSON)."""
         return HELD_OUT if self.appearance is not None else None
 
-    def _field_fn(self, points: torch.Tensor, dirs: torch.Tensor, appearance: torch.Tensor | None = None):
-        """The field at points; with embeddings, `appearance` per point (default: the held-out one)."""
+    def _field_fn(self, points: torch.Tensor, dirs: torch.Tensor, appearance: torch.Tensor | None = None,
+                  precomputed: GeometryRows | None = None):
+        """The field at points; with embeddings, `appearance` per point (default: the held-out one);
+        `precomputed`: the geometry rows of these points (`NgpField.geometry`)."""
         if self.appearance is not None and appearance is None:
             appearance = self.appearance.held_out(points.shape[0])
-        return self.field(points.to(self.device), dirs.to(self.device), appearance)
+        return self.field(points.to(self.device), dirs.to(self.device), appearance, precomputed)
 
-    def _training_field_fn(self, views: torch.Tensor, samples):
-        """The field for a training batch: each sample sees its ray's image's embedding, and with
-        `near_gradient_distance` its outputs' gradients are scaled by min(1, (t / d)^2)
+    def _training_field_fn(self, views: torch.Tensor, drawn: Drawn):
+        """The field for a training batch's samples `drawn`: each sample sees its ray's image's
+        embedding, the geometry rows the strategy computed are taken instead of computed again,
+        and with `near_gradient_distance` its outputs' gradients are scaled by min(1, (t / d)^2)
         (`ngpkit.render.gradient_scaling`: fewer floaters in front of the training cameras)."""
+        samples = drawn.samples
         codes = self.appearance.for_samples(views, samples.ray_indices) if self.appearance is not None else None
-        if not self.near_gradient_distance:
-            return self._field_fn if codes is None else (lambda points, dirs: self._field_fn(points, dirs, codes))
-        scale = near_camera_scale(samples.t_mids.to(self.device), self.near_gradient_distance)
+        scale = near_camera_scale(samples.t_mids.to(self.device), self.near_gradient_distance) \
+            if self.near_gradient_distance else None
 
         def field_fn(points, dirs):
-            sigma, rgb = self._field_fn(points, dirs, codes)
+            sigma, rgb = self._field_fn(points, dirs, codes, drawn.geometry)
+            if scale is None:
+                return sigma, rgb
             return scale_gradient(sigma.reshape(-1), scale), scale_gradient(rgb, scale)
 
         return field_fn
@@ -292,7 +297,7 @@ class NgpTask(RadianceTask):
         samples = drawn.samples
         with record_function("render"):
             packed = samples.to(self.device)
-            out = render_packed(self._training_field_fn(batch.view, samples), render_o.to(self.device),
+            out = render_packed(self._training_field_fn(batch.view, drawn), render_o.to(self.device),
                                 render_d.to(self.device), packed, background=bg,
                                 view_dirs=None if rays.view_dirs is None else rays.view_dirs.to(self.device))
         with record_function("loss"):

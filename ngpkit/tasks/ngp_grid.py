@@ -13,7 +13,7 @@ from torch.profiler import record_function
 
 from ngpkit.cameras import ray_aabb
 from ngpkit.distributed import RowShare
-from ngpkit.ops.packed_samples import PackedSamples
+from ngpkit.fields.ngp import GeometryRows
 from ngpkit.ops.raymarch import Marched
 from ngpkit.render.packed import SplitField
 from ngpkit.render.rounds import render_rounds, visible_samples_in_rounds
@@ -104,12 +104,10 @@ class GridSampling(Sampling):
     def train_samples(self, rays: MarchedRays, step: int, generator: torch.Generator | RowShare,
                       jitter: torch.Tensor) -> Drawn:
         if self.compact:
-            samples, marched = self._march_visible(step, rays, jitter)
-        else:
-            with record_function("march"):
-                samples = self.march(rays.origins, rays.dirs, jitter, t_near=rays.t_near, t_far=rays.t_far).samples
-            marched = samples.n_samples
-        return Drawn(samples, marched)
+            return self._march_visible(step, rays, jitter)
+        with record_function("march"):
+            samples = self.march(rays.origins, rays.dirs, jitter, t_near=rays.t_near, t_far=rays.t_far).samples
+        return Drawn(samples, samples.n_samples)
 
     def after_step(self, step: int) -> None:
         if step % self.grid.update_interval:
@@ -141,13 +139,15 @@ class GridSampling(Sampling):
                                max_samples_per_ray=max_samples_per_ray or self.context.config.max_samples_per_ray,
                                threshold=threshold)
 
-    def _march_visible(self, step: int, rays: MarchedRays, jitter) -> tuple[PackedSamples, int]:
-        """(the samples the differentiable pass sees, the marched count) of a training batch:
+    def _march_visible(self, step: int, rays: MarchedRays, jitter) -> Drawn:
+        """The samples the differentiable pass sees of a training batch (and the marched count):
         marched in rounds that stop at opaque points (`visible_samples_in_rounds`), then all of
         them during the grid's warm-up, else those visible at alpha >= min(alpha_threshold, the
         mean alpha of the marched samples over all workers). The clamp, like the occupancy grid's,
         keeps the denser samples while every density is still small, where a fixed threshold could
-        drop them all and stop training; on lego the mean is far above 1e-2 after the warm-up."""
+        drop them all and stop training; on lego the mean is far above 1e-2 after the warm-up.
+        The density pass's encodings and density-MLP outputs of the visible samples go with them
+        (`Drawn.geometry`), so that the differentiable pass does not compute them again."""
         config, comm = self.context.config, self.context.comm
         field, device = self.context.field, self.context.device
 
@@ -155,9 +155,14 @@ class GridSampling(Sampling):
             with record_function("march"):
                 return self.march(o, d, j, max_samples_per_ray=k, t_near=tn, t_far=tf)
 
+        parts: list[GeometryRows] = []
+
         def density_fn(points):
             with record_function("density pass"):
-                return field.density(points.to(device)).float().cpu()
+                sigma, rows = field.geometry_rows(points.to(device))
+                if rows is not None:
+                    parts.append(rows)
+                return sigma.float().cpu()
 
         def threshold(alpha: torch.Tensor) -> float:
             if step < config.warmup:
@@ -171,10 +176,13 @@ class GridSampling(Sampling):
             return value
 
         with torch.no_grad():
-            return visible_samples_in_rounds(march_fn, density_fn, rays.origins, rays.dirs, rays.t_near, rays.t_far,
-                                             jitter=jitter, round_samples=config.compact_round,
-                                             max_samples_per_ray=config.max_samples_per_ray,
-                                             alpha_threshold=threshold)
+            samples, marched, sources = visible_samples_in_rounds(
+                march_fn, density_fn, rays.origins, rays.dirs, rays.t_near, rays.t_far, jitter=jitter,
+                round_samples=config.compact_round, max_samples_per_ray=config.max_samples_per_ray,
+                alpha_threshold=threshold)
+            with record_function("density pass"):
+                geometry = GeometryRows.gather(parts, sources) if parts and samples.n_samples else None
+        return Drawn(samples, marched, geometry=geometry)
 
     # --- rendering ------------------------------------------------------------------------
     @property

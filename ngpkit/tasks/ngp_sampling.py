@@ -20,7 +20,7 @@ from torch import nn
 
 from ngpkit.data.scene import Scene
 from ngpkit.distributed import Comm, RowShare
-from ngpkit.fields.ngp import NgpField
+from ngpkit.fields.ngp import GeometryRows, NgpField
 from ngpkit.ops.packed_samples import PackedSamples
 from ngpkit.tasks.ngp_rays import MarchedRays
 from ngpkit.volume import RenderOutput
@@ -56,6 +56,7 @@ class Drawn:
     marched: int
     distortion_coords: tuple[torch.Tensor, torch.Tensor] | None = None  # (midpoints, lengths) per sample
     extra: object = None  # the strategy's own, for its loss
+    geometry: GeometryRows | None = None  # the field's geometry rows of `samples`, from the strategy's density pass
 
 
 @dataclass
