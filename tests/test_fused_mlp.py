@@ -296,3 +296,23 @@ def test_group_bias_bad_shapes():
         fused_mlp(x, ws, group_bias=torch.randn(5, 16))  # 5 does not divide 12
     with pytest.raises(NgpError, match="group_bias"):
         fused_mlp(x, ws, group_bias=torch.randn(4, 8))  # not the first layer's width
+
+
+@pytest.mark.parametrize("out_act,expected", [("exp", torch.exp), ("sigmoid", torch.sigmoid)])
+def test_output_activation_over_its_whole_range(ext, native_backend, out_act, expected):
+    """The kernel's vector exp against torch's, elementwise, through an identity layer: every finite
+    input of exp's range and beyond (overflow to inf, underflow through the denormals to 0), the
+    infinities and NaN, in rows that fill the kernel's vectors and a ragged last block."""
+    z = torch.cat([torch.linspace(-110.0, 95.0, 20_001), torch.randn(4_000) * 3,
+                   torch.tensor([0.0, -0.0, float("inf"), -float("inf"), float("nan"), 88.72, -87.33, -103.9])])
+    x = z[:, None].contiguous()
+    y = fused_mlp(x, [torch.ones(1, 1)], hidden_activation="relu", output_activation=out_act)[:, 0]
+    want = expected(z)
+    assert torch.equal(torch.isnan(y), torch.isnan(want))
+    assert torch.equal(torch.isinf(y), torch.isinf(want))
+    finite = torch.isfinite(want)
+    tiny = torch.finfo(torch.float32).tiny
+    # within 4 ulp of the normal result, and within the smallest normal where the result is not one
+    err = (y[finite] - want[finite]).abs()
+    assert bool((err <= 4 * torch.finfo(torch.float32).eps * want[finite].abs() + tiny).all()), \
+        float((err / want[finite].abs().clamp_min(tiny)).max())

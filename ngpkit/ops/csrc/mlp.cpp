@@ -292,8 +292,9 @@ void f32_forward_block(const NetF32& n, WorkF32& wk, const float* x, int rows, f
   }
   if (hidden_only) return;
   const int wl = g.w[g.L], pl = g.pf[g.L];
+  activate(wk.ob, static_cast<long>(rows) * pl, n.out);
   for (int r = 0; r < rows; ++r)
-    for (int o = 0; o < wl; ++o) y[static_cast<long>(r) * wl + o] = act_scalar(wk.ob[r * pl + o], n.out);
+    for (int o = 0; o < wl; ++o) y[static_cast<long>(r) * wl + o] = wk.ob[r * pl + o];
 }
 
 void f32_backward_block(const NetF32& n, WorkF32& wk, const float* x, const float* y, const float* dy, int rows,

@@ -64,6 +64,88 @@ inline float act_scalar(float z, int a) {
   }
 }
 
+// Vector exp and output activations. Written by hand: the compiler does not vectorise std::exp
+// without -ffast-math, and the scalar expf of the colour MLP's sigmoid took about 30 % of its
+// forward (131,072 rows: 34.3 against 24.3 ms without the activation, one AVX2 thread).
+// exp(x) = 2^n e^r, n = round(x / ln 2), r = x - n ln 2 (ln 2 in two parts), e^r by its Taylor
+// polynomial of degree 7 (|r| <= ln 2 / 2: within about 2 ulp of expf); NaN stays NaN.
+constexpr float kExpTaylor[8] = {1.f / 5040.f, 1.f / 720.f, 1.f / 120.f, 1.f / 24.f, 1.f / 6.f, 0.5f, 1.f, 1.f};
+#if defined(__AVX512F__)
+inline __m512 exp512(__m512 x) {
+  const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
+                                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145751953125f), x);
+  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428606765330187045e-06f), r);
+  __m512 p = _mm512_set1_ps(kExpTaylor[0]);
+  for (int i = 1; i < 8; ++i) p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(kExpTaylor[i]));
+  return _mm512_scalef_ps(p, n);
+}
+
+inline __m512 act512(__m512 z, int a) {
+  switch (a) {
+    case kRelu: return _mm512_max_ps(z, _mm512_setzero_ps());
+    case kSigmoid:
+      return _mm512_div_ps(_mm512_set1_ps(1.f), _mm512_add_ps(_mm512_set1_ps(1.f), exp512(_mm512_sub_ps(_mm512_setzero_ps(), z))));
+    case kExp: return exp512(z);
+    default: return z;
+  }
+}
+#elif defined(__AVX2__) && defined(__FMA__)
+// The same polynomial; AVX2 has no scalef, so 2^n is applied as 2^(n/2) 2^(n - n/2), two normal
+// powers of two for every n the clamp to [-104, 89] leaves (overflow to inf and gradual underflow
+// as expf's). The clamp takes x as its second operand, which min/max return when it is NaN.
+inline __m256 exp256(__m256 x) {
+  x = _mm256_max_ps(_mm256_set1_ps(-104.f), _mm256_min_ps(_mm256_set1_ps(89.f), x));
+  const __m256 n = _mm256_round_ps(_mm256_mul_ps(x, _mm256_set1_ps(1.44269504088896341f)),
+                                   _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m256 r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693145751953125f), x);
+  r = _mm256_fnmadd_ps(n, _mm256_set1_ps(1.428606765330187045e-06f), r);
+  __m256 p = _mm256_set1_ps(kExpTaylor[0]);
+  for (int i = 1; i < 8; ++i) p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(kExpTaylor[i]));
+  const __m256i ni = _mm256_cvtps_epi32(n);
+  const __m256i half = _mm256_srai_epi32(ni, 1), rest = _mm256_sub_epi32(ni, half);
+  const __m256i bias = _mm256_set1_epi32(127);
+  const __m256 s1 = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(half, bias), 23));
+  const __m256 s2 = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(rest, bias), 23));
+  return _mm256_mul_ps(_mm256_mul_ps(p, s1), s2);
+}
+
+inline __m256 act256(__m256 z, int a) {
+  switch (a) {
+    case kRelu: return _mm256_max_ps(z, _mm256_setzero_ps());
+    case kSigmoid:
+      return _mm256_div_ps(_mm256_set1_ps(1.f), _mm256_add_ps(_mm256_set1_ps(1.f), exp256(_mm256_sub_ps(_mm256_setzero_ps(), z))));
+    case kExp: return exp256(z);
+    default: return z;
+  }
+}
+#endif
+
+// act applied in place to n contiguous floats, every one by the same vector code (a tail goes
+// through a padded copy), so that a value does not depend on where in a block it lies.
+inline void activate(float* p, long n, int a) {
+  if (a == kNone || n <= 0) return;
+#if defined(__AVX512F__) || (defined(__AVX2__) && defined(__FMA__))
+#if defined(__AVX512F__)
+  constexpr long V = 16;
+  const auto apply = [a](float* q) { _mm512_storeu_ps(q, act512(_mm512_loadu_ps(q), a)); };
+#else
+  constexpr long V = 8;
+  const auto apply = [a](float* q) { _mm256_storeu_ps(q, act256(_mm256_loadu_ps(q), a)); };
+#endif
+  long i = 0;
+  for (; i + V <= n; i += V) apply(p + i);
+  if (i < n) {
+    float tail[V] = {};
+    std::memcpy(tail, p + i, (n - i) * sizeof(float));
+    apply(tail);
+    std::memcpy(p + i, tail, (n - i) * sizeof(float));
+  }
+#else
+  for (long i = 0; i < n; ++i) p[i] = act_scalar(p[i], a);
+#endif
+}
+
 // d act / d z expressed through the activation's output y.
 inline float dact_scalar(float y, int a) {
   switch (a) {
