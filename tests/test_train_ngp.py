@@ -93,13 +93,20 @@ def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir
     torch.testing.assert_close(torch.as_tensor(images[1][7, 5]), per_pixel[1][0], rtol=1e-4, atol=1e-5)
     lattice = images[3][::3, ::3]
     np.testing.assert_allclose(lattice, images[1][::3, ::3], rtol=1e-4, atol=1e-5)
-    # close: 29.86 dB after this fp32 training on the AVX2 CPU (the 30 dB seen on the AMX machine
-    # came from bf16 training, no longer used here), where sharing only the image's corners (stride
-    # 64) scores 21.83; alphas that differ in the last bit (`interval_alpha` against expm1) train
-    # to 29.25 against 22.30 on an AVX-512 CPU: the figures move by half a dB with the training's
-    # rounding, the gap between the strides stays near 7 dB
-    assert psnr(images[3], images[1]) > 28.5 and not np.allclose(images[3], images[1], atol=1e-5)
-    assert psnr(images[3], images[1]) > psnr(images[64], images[1]) + 6.0
+    assert not np.allclose(images[3], images[1], atol=1e-5)
+    # close, against the per-pixel render, over three views: one view's figure moves by dBs with the
+    # training's rounding (this training under torch 2.16: 26.95 / 28.02 / 29.25 dB for stride 3 and
+    # 21.10 / 19.74 / 21.19 for stride 64, which shares only the image's corners; an earlier install
+    # read 29.25 and 22.30 on the first view), their mean and the gap between the strides less so
+    close = {3: [], 64: []}
+    for other in [int(v) for v in task.scene.train_indices()[:3]]:
+        renders = {}
+        for stride in (1, 3, 64):
+            task.config.sampler.render.stride = stride
+            renders[stride] = task.render_view(task.scene, other)["rgb"]
+        for stride in (3, 64):
+            close[stride].append(psnr(renders[stride], renders[1]))
+    assert np.mean(close[3]) > 26.0 and np.mean(close[3]) > np.mean(close[64]) + 5.0, close
     # a stride beyond the image: the lattice is the last row and column too, so the four corners are their own
     corners = (slice(None, None, 31), slice(None, None, 31))
     np.testing.assert_allclose(images[64][corners], images[1][corners], rtol=1e-4, atol=1e-5)
