@@ -9,8 +9,7 @@ from torch import nn
 from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from ngpkit.errors import NgpError
-from ngpkit.ops.backend import use_native
-from ngpkit.ops.hashgrid import HashGridMeta, hash_encode, new_table
+from ngpkit.ops.hashgrid import HashGridMeta, encodes_natively, hash_encode, new_table
 
 INIT_RANGE = 1e-4  # table init U(-1e-4, 1e-4), as in the paper
 
@@ -97,7 +96,7 @@ class HashGridEncoding(nn.Module):
     def skips_precomputed_forward(self) -> bool:
         """Whether a `precomputed` output saves the forward (the native kernel runs this table);
         the reference encodes again."""
-        return use_native("hashgrid", self.table) and self.table.dtype in (torch.float32, torch.float64)
+        return encodes_natively(self.table.new_empty(0, self.meta.dim), self.table)
 
     def half_table(self) -> torch.Tensor | None:
         """The float16 copy the encoding reads (None for float32 tables), current with the table."""

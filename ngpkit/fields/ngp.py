@@ -18,8 +18,7 @@ from torch import nn
 from ngpkit.encodings.frequency import FrequencyEncoding
 from ngpkit.encodings.hashgrid import HashGridEncoding
 from ngpkit.encodings.sh import sh_encode
-from ngpkit.ops.backend import use_native
-from ngpkit.ops.mlp import fused_mlp, native_supports
+from ngpkit.ops.mlp import fused_mlp, runs_natively
 
 TRUNC_EXP_MAX = 30.0  # exp(30) = 1.1e13: opaque over any interval longer than 1e-11
 TRUNC_EXP_GRAD_MAX = 15.0
@@ -70,8 +69,7 @@ class MLP(nn.Module):
     def skips_precomputed_forward(self) -> bool:
         """Whether a `precomputed` output saves the forward (the native kernel runs these weights)."""
         weights = list(self.weights)
-        return use_native("mlp", *weights) and native_supports(weights[0].new_empty(0, weights[0].shape[1]),
-                                                               weights, self.precision) is None
+        return runs_natively(weights[0].new_empty(0, weights[0].shape[1]), weights, self.precision)
 
     def forward_grouped(self, x: torch.Tensor, group_input: torch.Tensor) -> torch.Tensor:
         """The MLP of the rows [x_i | group_input[i // (N / G)]] (x (N, A), group_input (G, B)):

@@ -271,12 +271,15 @@ def hash_encode(x: torch.Tensor, table: torch.Tensor, meta: HashGridMeta,
     if precomputed is not None and precomputed.shape != (x.shape[0], meta.output_dim):
         raise NgpError(f"hash_encode: precomputed must be ({x.shape[0]}, {meta.output_dim}), "
                        f"got {tuple(precomputed.shape)}")
-    if half is not None:
-        if table.dtype != torch.float32 or half.dtype != torch.float16 or half.shape != table.shape:
-            raise NgpError("hash_encode: half must be a float16 copy of a float32 table")
-        if use_native("hashgrid", x, table):
-            return _HashEncodeNative.apply(x.contiguous(), table.contiguous(), meta, half.contiguous(), precomputed)
-        return hash_encode_torch(x, table, meta, "fp16")
-    if use_native("hashgrid", x, table) and table.dtype in (torch.float32, torch.float64):
-        return _HashEncodeNative.apply(x.contiguous(), table.contiguous(), meta, None, precomputed)
-    return hash_encode_torch(x, table, meta)
+    if half is not None and (table.dtype != torch.float32 or half.dtype != torch.float16 or half.shape != table.shape):
+        raise NgpError("hash_encode: half must be a float16 copy of a float32 table")
+    if encodes_natively(x, table):
+        return _HashEncodeNative.apply(x.contiguous(), table.contiguous(), meta,
+                                       None if half is None else half.contiguous(), precomputed)
+    return hash_encode_torch(x, table, meta, "fp32" if half is None else "fp16")
+
+
+def encodes_natively(x: torch.Tensor, table: torch.Tensor) -> bool:
+    """Whether `hash_encode` runs the native kernel for these points and table (else the
+    reference): where the native op is in use and the table is float32 or float64."""
+    return use_native("hashgrid", x, table) and table.dtype in (torch.float32, torch.float64)

@@ -153,6 +153,18 @@ def native_supports(x: torch.Tensor, weights: Sequence[torch.Tensor], precision:
     return None
 
 
+def runs_natively(x: torch.Tensor, weights: Sequence[torch.Tensor], precision: str = "fp32",
+                  group_bias: torch.Tensor | None = None) -> bool:
+    """Whether `fused_mlp` runs this call on the native kernel (else on the reference); raises
+    where backend 'native' is forced and the kernel cannot run it (`native_supports`)."""
+    if not use_native("mlp", x, *weights, *([] if group_bias is None else [group_bias])):
+        return False
+    reason = native_supports(x, weights, precision, group_bias)
+    if reason is not None and get_backend() == "native":
+        raise NgpError(f"fused_mlp: backend 'native' cannot run this call: {reason}")
+    return reason is None
+
+
 def fused_mlp(
     x: torch.Tensor,
     weights: Sequence[torch.Tensor],
@@ -181,20 +193,16 @@ def fused_mlp(
     if precomputed is not None and (group_bias is not None or precomputed.shape != (x.shape[0], weights[-1].shape[0])):
         raise NgpError(f"fused_mlp: precomputed must be ({x.shape[0]}, {weights[-1].shape[0]}) and comes without "
                        f"group_bias, got {tuple(precomputed.shape)}")
-    if use_native("mlp", x, *weights, *([] if group_bias is None else [group_bias])):
-        reason = native_supports(x, weights, precision, group_bias)
-        if reason is None:
-            ws = [w.contiguous() for w in weights]
-            hid, out = _HID_CODE[hidden_activation], _OUT_CODE[output_activation]
-            if group_bias is None:
-                return _FusedMLPFunction.apply(x.contiguous(), hid, out, precision == "bf16",
-                                               None if precomputed is None else precomputed.contiguous(), *ws)
-            from ngpkit.ops.native import load
+    if runs_natively(x, weights, precision, group_bias):
+        ws = [w.contiguous() for w in weights]
+        hid, out = _HID_CODE[hidden_activation], _OUT_CODE[output_activation]
+        if group_bias is None:
+            return _FusedMLPFunction.apply(x.contiguous(), hid, out, precision == "bf16",
+                                           None if precomputed is None else precomputed.contiguous(), *ws)
+        from ngpkit.ops.native import load
 
-            return load("mlp").forward_grouped(x.contiguous(), ws, group_bias.contiguous(),
-                                               x.shape[0] // group_bias.shape[0], hid, out)
-        if get_backend() == "native":
-            raise NgpError(f"fused_mlp: backend 'native' cannot run this call: {reason}")
+        return load("mlp").forward_grouped(x.contiguous(), ws, group_bias.contiguous(),
+                                           x.shape[0] // group_bias.shape[0], hid, out)
     return fused_mlp_torch(x, weights, hidden_activation, output_activation, precision, group_bias)
 
 
