@@ -83,11 +83,16 @@ def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir
     # whole images share the first network's histograms over cells of sampler.render.stride pixels:
     # a pixel on the cell lattice keeps its own (the same pixel exactly), the others the maximum of their
     # cell's corners (close, not equal); stride 1 is the per-pixel render
-    view = int(task.scene.train_indices()[0])
-    images = {}
-    for stride in (1, 3, 64):
-        task.config.sampler.render.stride = stride
-        images[stride] = task.render_view(task.scene, view)["rgb"]
+    def renders_by_stride(view: int) -> dict[int, np.ndarray]:
+        renders = {}
+        for stride in (1, 3, 64):
+            task.config.sampler.render.stride = stride
+            renders[stride] = task.render_view(task.scene, view)["rgb"]
+        return renders
+
+    views = [int(v) for v in task.scene.train_indices()[:3]]
+    view = views[0]
+    images = renders_by_stride(view)
     per_pixel = [task.render_rays(*_pixel_ray(task, view, x, y), None).rgb for x, y in ((0, 0), (5, 7))]
     torch.testing.assert_close(torch.as_tensor(images[1][0, 0]), per_pixel[0][0], rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(torch.as_tensor(images[1][7, 5]), per_pixel[1][0], rtol=1e-4, atol=1e-5)
@@ -98,14 +103,8 @@ def test_proposal_sampling_learns_the_scene_with_fixed_samples_per_ray(scene_dir
     # training's rounding (this training under torch 2.16: 26.95 / 28.02 / 29.25 dB for stride 3 and
     # 21.10 / 19.74 / 21.19 for stride 64, which shares only the image's corners; an earlier install
     # read 29.25 and 22.30 on the first view), their mean and the gap between the strides less so
-    close = {3: [], 64: []}
-    for other in [int(v) for v in task.scene.train_indices()[:3]]:
-        renders = {}
-        for stride in (1, 3, 64):
-            task.config.sampler.render.stride = stride
-            renders[stride] = task.render_view(task.scene, other)["rgb"]
-        for stride in (3, 64):
-            close[stride].append(psnr(renders[stride], renders[1]))
+    by_view = [images] + [renders_by_stride(other) for other in views[1:]]
+    close = {stride: [psnr(renders[stride], renders[1]) for renders in by_view] for stride in (3, 64)}
     assert np.mean(close[3]) > 26.0 and np.mean(close[3]) > np.mean(close[64]) + 5.0, close
     # a stride beyond the image: the lattice is the last row and column too, so the four corners are their own
     corners = (slice(None, None, 31), slice(None, None, 31))
