@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from ngpkit.ops.composite import composite_torch, packed_info_from_indices, transmittance
@@ -117,17 +118,24 @@ def ball(radius: float = 0.3, value: float = 400.0):
     return field
 
 
+def ball_scene(seed: int, spread: float):
+    """(grid, field, march, origins, dirs, generator): the ball's occupancy grid and 300 rays
+    towards it from z = -1, their origins spread over `spread` in x and y."""
+    grid = OccupancyGrid(torch.tensor([[0.0] * 3, [1.0] * 3]), resolution=32, warmup_steps=0)
+    field = ball()
+    grid.update(0, lambda p: field(p, p)[0], force=True)
+    g = torch.Generator().manual_seed(seed)
+    origins = torch.tensor([0.5, 0.5, -1.0]) + (torch.rand(300, 3, generator=g) - 0.5) * torch.tensor([spread] * 2 + [0.0])
+    dirs = torch.nn.functional.normalize(torch.tensor([0.0, 0.0, 1.0]) + 0.1 * torch.randn(300, 3, generator=g), dim=1)
+    march = lambda o, d, tn, tf, k, j: grid.march(o, d, tn, tf, max_samples_per_ray=k)  # noqa: E731
+    return grid, field, march, origins, dirs, g
+
+
 def test_rounds_with_compaction_match_the_full_render():
     """Rounds that shade only the visible samples (the geometry once per sample, the colour on
     the visible ones) give the render of every sample, and so does one differentiable pass over
     the visible samples of one march."""
-    grid = OccupancyGrid(torch.tensor([[0.0] * 3, [1.0] * 3]), resolution=32, warmup_steps=0)
-    field = ball()
-    grid.update(0, lambda p: field(p, p)[0], force=True)
-    g = torch.Generator().manual_seed(2)
-    origins = torch.tensor([0.5, 0.5, -1.0]) + (torch.rand(300, 3, generator=g) - 0.5) * torch.tensor([0.8, 0.8, 0.0])
-    dirs = torch.nn.functional.normalize(torch.tensor([0.0, 0.0, 1.0]) + 0.1 * torch.randn(300, 3, generator=g), dim=1)
-    march = lambda o, d, tn, tf, k, j: grid.march(o, d, tn, tf, max_samples_per_ray=k)  # noqa: E731
+    grid, field, march, origins, dirs, _ = ball_scene(seed=2, spread=0.8)
     white = torch.ones(3)
     colored = []
 
@@ -150,6 +158,31 @@ def test_rounds_with_compaction_match_the_full_render():
     visible = visible_samples(lambda p: field(p, p)[0], origins, dirs, samples, alpha_threshold=0.0)
     torch.testing.assert_close(render_packed(field, origins, dirs, visible, background=white).rgb, full.rgb,
                                atol=2e-4, rtol=0)
+
+
+@pytest.mark.parametrize("warped", [False, True])
+def test_rounds_colour_by_ray_is_the_colour_per_sample(warped):
+    """A field that colours by ray (`SplitField.color_by_ray`: each visible sample's features with
+    its ray's direction, one direction per ray that has visible samples) renders what the colour
+    of each sample with its direction renders; with `view_dirs` (rays marched in a warped space)
+    both see those directions."""
+    _, field, march, origins, dirs, g = ball_scene(seed=3, spread=1.2)
+    view_dirs = torch.nn.functional.normalize(torch.randn(300, 3, generator=g), dim=1) if warped else None
+    geometry = lambda p: (field(p, p)[0], p)  # noqa: E731
+    seen_rays = []
+
+    def by_ray(features, ray_dirs, ray_of):
+        seen_rays.append((ray_dirs.shape[0], torch.unique(ray_of).numel()))
+        return torch.sigmoid(features * 3.0 + ray_dirs.index_select(0, ray_of))
+
+    per_sample = render_rounds(SplitField(geometry, lambda f, d: torch.sigmoid(f * 3.0 + d)), march, origins, dirs,
+                               0.0, 3.0, background=torch.ones(3), view_dirs=view_dirs)
+    grouped = render_rounds(SplitField(geometry, lambda f, d: torch.zeros_like(f), by_ray), march, origins, dirs,
+                            0.0, 3.0, background=torch.ones(3), view_dirs=view_dirs)
+    torch.testing.assert_close(grouped.rgb, per_sample.rgb, atol=0, rtol=0)
+    torch.testing.assert_close(grouped.depth, per_sample.depth, atol=0, rtol=0)
+    assert seen_rays and all(rows == used for rows, used in seen_rays)  # only the rays with visible samples
+    assert 0.05 < float(per_sample.opacity.mean()) < 0.95  # rays that hit the ball and rays that miss it
 
 
 def test_visible_samples_in_rounds_are_those_of_one_pass_without_marching_behind_opaque_points():

@@ -275,6 +275,45 @@ def test_group_bias_parity(ext, native_backend, widths, out_act, n, groups):
     assert _rel(y, fused_mlp_torch(x, ws, output_activation=out_act).detach()) > 1e-3  # the bias is applied
 
 
+@pytest.mark.parametrize("widths,out_act", SHAPES)
+@pytest.mark.parametrize("n,groups", [(1, 1), (37, 5), (300, 400), (1000, 64)])
+def test_group_index_parity(ext, native_backend, widths, out_act, n, groups):
+    """Rows naming their group (`group_index`, any groups in any order, G need not divide N):
+    native = reference = the plain MLP of the rows with their group's shared columns appended."""
+    gen = torch.Generator().manual_seed(7 * n + groups + len(widths))
+    x, ws, _ = _problem(widths, n, seed=n + 5 * groups)
+    shared = torch.randn(groups, 5, generator=gen)
+    w_shared = torch.randn(widths[1], 5, generator=gen) * 0.4
+    index = torch.randint(0, groups, (n,), generator=gen)
+    with torch.no_grad():
+        bias = shared @ w_shared.t()
+        y = fused_mlp(x, ws, output_activation=out_act, group_bias=bias, group_index=index)
+        yr = fused_mlp_torch(x, ws, output_activation=out_act, group_bias=bias, group_index=index)
+        joined = torch.cat([x, shared.index_select(0, index)], dim=1)
+        plain = fused_mlp_torch(joined, [torch.cat([ws[0], w_shared], dim=1), *ws[1:]], output_activation=out_act)
+        # every row moved to the next group: other rows
+        other = fused_mlp(x, ws, output_activation=out_act, group_bias=bias, group_index=(index + 1) % groups)
+    assert _rel(y, yr) <= 1e-5, f"native vs reference: {_rel(y, yr):.2e}"
+    assert _rel(yr, plain) <= 1e-5, f"reference vs the joined input: {_rel(yr, plain):.2e}"
+    if groups > 1:
+        assert _rel(y, other) > 1e-3  # each row reads its own group's offset
+
+
+def test_group_index_bad_inputs(ext, native_backend):
+    x = torch.randn(12, 8)
+    ws = [torch.randn(16, 8), torch.randn(3, 16)]
+    bias = torch.randn(5, 16)
+    with torch.no_grad():
+        with pytest.raises(NgpError, match=r"group_index must lie in \[0, 5\)"):
+            fused_mlp(x, ws, group_bias=bias, group_index=torch.full((12,), 5))
+        with pytest.raises(NgpError, match="group_index must be int64"):
+            fused_mlp(x, ws, group_bias=bias, group_index=torch.zeros(11, dtype=torch.int64))
+        with pytest.raises(NgpError, match="group_index must be int64"):
+            fused_mlp(x, ws, group_bias=bias, group_index=torch.zeros(12, dtype=torch.int32))
+        with pytest.raises(NgpError, match="none was given"):
+            fused_mlp(x, ws, group_index=torch.zeros(12, dtype=torch.int64))
+
+
 def test_group_bias_gradients_use_the_reference(ext):
     """With gradients (training), the group bias runs the reference, whose gradient reaches the bias."""
     x, ws, grad = _problem((16, 32, 4), 40, seed=11)

@@ -16,7 +16,7 @@ from ngpkit.cameras.poses import look_at
 from ngpkit.data.normalize import apply_normalization, surround_extent, unit_cube_normalization
 from ngpkit.data.scene import Scene
 from ngpkit.fields.ngp import NgpField
-from ngpkit.render.shading import color_per_ray
+from ngpkit.render.shading import color_by_ray, color_per_ray
 from ngpkit.tasks.ngp import n_cascades_for
 
 
@@ -152,6 +152,30 @@ def test_colour_per_ray_is_the_colour_of_each_sample_with_its_rays_direction(pre
             color_per_ray(field, h, dirs, k, None)
         with pytest.raises(ValueError, match="6 x 3"):
             color_per_ray(field, h, dirs, 3, code)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_colour_by_ray_is_the_colour_of_each_sample_along_its_rays_direction(precision):
+    """`ngpkit.render.shading.color_by_ray` (a march's visible samples: samples of any rays in any
+    order, one direction encoding per ray) gives the colours of `color` with each sample's ray's
+    direction and the one appearance vector."""
+    torch.manual_seed(2)
+    field = NgpField(n_levels=4, log2_T=12, n_min=4, n_max=64, appearance_dim=5)
+    field.color_mlp.precision = precision
+    n_rays, n_samples = 7, 40
+    dirs = torch.nn.functional.normalize(torch.randn(n_rays, 3), dim=-1)
+    ray_of = torch.randint(0, n_rays, (n_samples,))
+    code = torch.randn(5)
+    with torch.no_grad():
+        field.encoding.table.uniform_(-1, 1)
+        _, h = field.geometry(torch.rand(n_samples, 3))
+        expected = field.color(h, dirs.index_select(0, ray_of), code.expand(n_samples, 5))
+        torch.testing.assert_close(color_by_ray(field, h, dirs, ray_of, code), expected, rtol=1e-6, atol=1e-6)
+        assert not torch.allclose(color_by_ray(field, h, dirs, (ray_of + 1) % n_rays, code), expected, atol=1e-4)
+        with pytest.raises(ValueError, match="appearance"):
+            color_by_ray(field, h, dirs, ray_of, None)
+        with pytest.raises(ValueError, match="one ray per sample"):
+            color_by_ray(field, h, dirs, ray_of[:-1], code)
 
 
 def test_contraction_keeps_the_subject_cube_and_maps_all_of_space_into_the_encoding():

@@ -105,7 +105,7 @@ def test_in_place_encoding_matches_and_writes_only_its_columns(degree):
     dirs = _random_dirs(500, seed=degree).float()
     buffer = torch.full((500, degree**2 + 7), 7.0)
     got = sh_encode(dirs, degree, out=buffer[:, 3 : 3 + degree**2])
-    assert torch.allclose(got, sh_encode(dirs, degree), rtol=0, atol=3e-7)
+    assert torch.equal(got, sh_encode(dirs, degree))
     assert torch.equal(buffer[:, 3 : 3 + degree**2], got)
     assert bool((buffer[:, :3] == 7.0).all() and (buffer[:, 3 + degree**2 :] == 7.0).all())
     with pytest.raises(NgpError, match="out must be"):

@@ -33,8 +33,8 @@ def sh_encode(dirs: torch.Tensor, degree: int = 4, out: torch.Tensor | None = No
     """Unit directions (..., 3) -> real SH values (..., degree**2), degree in 1..4.
 
     `out` (N, degree**2), e.g. columns of a larger feature buffer, receives the values in place
-    (directions (N, 3) without gradients): the same numbers as the differentiable expression below,
-    without a fresh tensor per term and the final stack (which dominated the colour pass)."""
+    (directions (N, 3) without gradients): the differentiable expression's numbers bit for bit, in
+    about half its time (no fresh tensor per term, no final stack)."""
     if not 1 <= degree <= MAX_DEGREE:
         raise NgpError(f"sh_encode: degree must lie in 1..{MAX_DEGREE}, got {degree}")
     if dirs.shape[-1] != 3:
@@ -73,33 +73,42 @@ def sh_encode(dirs: torch.Tensor, degree: int = 4, out: torch.Tensor | None = No
 
 def _sh_into(dirs: torch.Tensor, degree: int, out: torch.Tensor) -> torch.Tensor:
     """sh_encode's terms, each written in place into a row of a contiguous (degree**2, N) block
-    (scratch rows reused), then one transposing copy into `out`."""
-    x, y, z = dirs.to(torch.float32).t().contiguous()
-    rows = torch.empty(degree**2, dirs.shape[0], dtype=torch.float32, device=dirs.device)
+    (scratch rows reused), then one transposing copy into `out`. Every term multiplies in the
+    expression's order (constant, then the factors left to right), so the values are
+    sh_encode's bit for bit."""
+    x, y, z = dirs.t().contiguous()
+    rows = torch.empty(degree**2, dirs.shape[0], dtype=dirs.dtype, device=dirs.device)
     col = list(rows)
+    tmp, tmp2 = torch.empty_like(x), torch.empty_like(x)
+
+    def product(constant: float, factors: tuple[torch.Tensor, ...], into: torch.Tensor) -> None:
+        """into = constant * factors[0] * factors[1] * ..., left to right."""
+        acc = torch.mul(factors[0], constant, out=tmp if len(factors) > 1 else into)
+        for i, factor in enumerate(factors[1:], start=2):
+            acc = torch.mul(acc, factor, out=into if i == len(factors) else tmp)
+
     col[0].fill_(C0)
     if degree > 1:
-        torch.mul(y, -C1, out=col[1])
-        torch.mul(z, C1, out=col[2])
-        torch.mul(x, -C1, out=col[3])
+        product(-C1, (y,), col[1])
+        product(C1, (z,), col[2])
+        product(-C1, (x,), col[3])
     if degree > 2:
         xx, yy, zz = x * x, y * y, z * z
-        tmp = torch.empty_like(x)
-        torch.mul(torch.mul(x, y, out=tmp), C2_XY, out=col[4])
-        torch.mul(torch.mul(y, z, out=tmp), -C2_XY, out=col[5])
-        torch.mul(torch.sub(torch.mul(zz, 3, out=tmp), 1, out=tmp), C2_Z, out=col[6])
-        torch.mul(torch.mul(x, z, out=tmp), -C2_XY, out=col[7])
+        product(C2_XY, (x, y), col[4])
+        product(-C2_XY, (y, z), col[5])
+        product(C2_Z, (torch.sub(torch.mul(zz, 3, out=tmp2), 1, out=tmp2),), col[6])
+        product(-C2_XY, (x, z), col[7])
         x2_y2 = xx - yy
-        torch.mul(x2_y2, C2_XX, out=col[8])
+        product(C2_XX, (x2_y2,), col[8])
     if degree > 3:
-        torch.mul(torch.mul(torch.sub(torch.mul(xx, 3, out=tmp), yy, out=tmp), y, out=tmp), -C3_A, out=col[9])
-        torch.mul(torch.mul(torch.mul(x, y, out=tmp), z, out=tmp), C3_B, out=col[10])
+        product(-C3_A, (y, torch.sub(torch.mul(xx, 3, out=tmp2), yy, out=tmp2)), col[9])
+        product(C3_B, (x, y, z), col[10])
         five_zz_1 = torch.sub(torch.mul(zz, 5), 1)
-        torch.mul(torch.mul(five_zz_1, y, out=tmp), -C3_C, out=col[11])
-        torch.mul(torch.mul(torch.sub(torch.mul(zz, 5, out=tmp), 3, out=tmp), z, out=tmp), C3_D, out=col[12])
-        torch.mul(torch.mul(five_zz_1, x, out=tmp), -C3_C, out=col[13])
-        torch.mul(torch.mul(x2_y2, z, out=tmp), C3_E, out=col[14])
-        torch.mul(torch.mul(torch.sub(xx, torch.mul(yy, 3, out=tmp), out=tmp), x, out=tmp), -C3_A, out=col[15])
+        product(-C3_C, (y, five_zz_1), col[11])
+        product(C3_D, (z, torch.sub(torch.mul(zz, 5, out=tmp2), 3, out=tmp2)), col[12])
+        product(-C3_C, (x, five_zz_1), col[13])
+        product(C3_E, (z, x2_y2), col[14])
+        product(-C3_A, (x, torch.sub(xx, torch.mul(yy, 3, out=tmp2), out=tmp2)), col[15])
     out.copy_(rows.t())
     return out
 

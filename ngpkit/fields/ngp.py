@@ -71,14 +71,17 @@ class MLP(nn.Module):
         weights = list(self.weights)
         return runs_natively(weights[0].new_empty(0, weights[0].shape[1]), weights, self.precision)
 
-    def forward_grouped(self, x: torch.Tensor, group_input: torch.Tensor) -> torch.Tensor:
-        """The MLP of the rows [x_i | group_input[i // (N / G)]] (x (N, A), group_input (G, B)):
-        the first layer's product with the columns shared by a group is computed once per group
-        (`fused_mlp`'s group_bias) instead of once per row."""
+    def forward_grouped(self, x: torch.Tensor, group_input: torch.Tensor,
+                        group_index: torch.Tensor | None = None) -> torch.Tensor:
+        """The MLP of the rows [x_i | group_input[i // (N / G)]] (x (N, A), group_input (G, B)),
+        or [x_i | group_input[group_index[i]]] with `group_index` (N,): the first layer's product
+        with the columns shared by a group is computed once per group (`fused_mlp`'s group_bias)
+        instead of once per row."""
         split, w0 = x.shape[1], self.weights[0]
         bias = group_input.to(w0.dtype) @ w0[:, split:].t()
         return fused_mlp(x, [w0[:, :split].contiguous(), *self.weights[1:]], hidden_activation="relu",
-                         output_activation=self.output_activation, precision=self.precision, group_bias=bias)
+                         output_activation=self.output_activation, precision=self.precision, group_bias=bias,
+                         group_index=group_index)
 
 
 @dataclass
@@ -211,11 +214,15 @@ class NgpField(nn.Module):
         if self.appearance_dim and (appearance is None or appearance.shape != (h.shape[0], self.appearance_dim)):
             raise ValueError(f"NgpField: expected appearance vectors ({h.shape[0]}, {self.appearance_dim}), got "
                              f"{None if appearance is None else tuple(appearance.shape)}")
-        # one input buffer (features | SH | appearance), filled by slices (differentiable copies)
+        # one input buffer (features | SH | appearance), filled by slices (differentiable copies);
+        # the SH values written in place where no gradient flows to the directions (the same numbers)
         width = h.shape[1]
         inp = torch.empty(h.shape[0], width + 16 + self.appearance_dim, dtype=h.dtype, device=h.device)
         inp[:, :width] = h
-        inp[:, width:width + 16] = sh_encode(d)
+        if d.requires_grad and torch.is_grad_enabled():
+            inp[:, width:width + 16] = sh_encode(d)
+        else:
+            sh_encode(d, out=inp[:, width:width + 16])
         if self.appearance_dim:
             inp[:, width + 16:] = appearance
         return self.color_mlp(inp).float()

@@ -95,8 +95,8 @@ def exclusive_optical_depth(x: torch.Tensor, ray_indices: torch.Tensor, packed_i
         return x
     acc = torch.cumsum(x.double(), 0)
     excl = torch.cat([acc.new_zeros(1), acc[:-1]])
-    first = packed_info[:, 0][ray_indices]
-    return (excl - excl[first]).to(x.dtype)
+    first = packed_info[:, 0].index_select(0, ray_indices)
+    return (excl - excl.index_select(0, first)).to(x.dtype)
 
 
 @torch.no_grad()

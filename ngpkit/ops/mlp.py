@@ -42,7 +42,7 @@ PRECISIONS = ("fp32", "bf16")
 
 
 def _check(x: torch.Tensor, weights: Sequence[torch.Tensor], hidden: str, output: str, precision: str,
-           group_bias: torch.Tensor | None = None) -> None:
+           group_bias: torch.Tensor | None = None, group_index: torch.Tensor | None = None) -> None:
     if hidden not in HIDDEN_ACTIVATIONS:
         raise NgpError(f"fused_mlp: hidden_activation must be one of {HIDDEN_ACTIVATIONS}, got {hidden!r}")
     if output not in OUTPUT_ACTIVATIONS:
@@ -58,8 +58,19 @@ def _check(x: torch.Tensor, weights: Sequence[torch.Tensor], hidden: str, output
         if w.dim() != 2 or w.shape[1] != width:
             raise NgpError(f"fused_mlp: weights[{k}] must be (out, {width}), got shape {tuple(w.shape)}")
         width = w.shape[0]
-    if group_bias is not None and (group_bias.dim() != 2 or group_bias.shape[1] != weights[0].shape[0]
-                                   or group_bias.shape[0] == 0 or x.shape[0] % group_bias.shape[0]):
+    if group_index is not None:
+        if group_bias is None:
+            raise NgpError("fused_mlp: group_index names rows of a group_bias; none was given")
+        if group_index.shape != (x.shape[0],) or group_index.dtype != torch.int64:
+            raise NgpError(f"fused_mlp: group_index must be int64 ({x.shape[0]},), got {group_index.dtype} "
+                           f"{tuple(group_index.shape)}")
+        if group_bias.dim() != 2 or group_bias.shape[1] != weights[0].shape[0]:
+            raise NgpError(f"fused_mlp: group_bias must be (G, {weights[0].shape[0]}), got shape "
+                           f"{tuple(group_bias.shape)}")
+        if group_index.numel() and not (0 <= int(group_index.min()) and int(group_index.max()) < group_bias.shape[0]):
+            raise NgpError(f"fused_mlp: group_index must lie in [0, {group_bias.shape[0]})")
+    elif group_bias is not None and (group_bias.dim() != 2 or group_bias.shape[1] != weights[0].shape[0]
+                                     or group_bias.shape[0] == 0 or x.shape[0] % group_bias.shape[0]):
         raise NgpError(f"fused_mlp: group_bias must be (G, {weights[0].shape[0]}) with G dividing the "
                        f"{x.shape[0]} rows, got shape {tuple(group_bias.shape)}")
 
@@ -93,9 +104,10 @@ def fused_mlp_torch(
     output_activation: str = "none",
     precision: str = "fp32",
     group_bias: torch.Tensor | None = None,
+    group_index: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Reference: plain torch matmuls with exactly the math of the native kernel."""
-    _check(x, weights, hidden_activation, output_activation, precision, group_bias)
+    _check(x, weights, hidden_activation, output_activation, precision, group_bias, group_index)
     bf16 = precision == "bf16"
     h = x
     last = len(weights) - 1
@@ -105,7 +117,8 @@ def fused_mlp_torch(
         else:
             z = h @ w.t()
         if k == 0 and group_bias is not None:
-            z = z + group_bias.repeat_interleave(x.shape[0] // group_bias.shape[0], dim=0)
+            z = z + (group_bias.index_select(0, group_index) if group_index is not None
+                     else group_bias.repeat_interleave(x.shape[0] // group_bias.shape[0], dim=0))
         h = _activation(z, output_activation if k == last else hidden_activation)
     return h
 
@@ -173,6 +186,7 @@ def fused_mlp(
     precision: str = "fp32",
     group_bias: torch.Tensor | None = None,
     precomputed: torch.Tensor | None = None,
+    group_index: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """(N, in) -> (N, out) through the bias-free MLP ``weights``; differentiable w.r.t. x and weights.
 
@@ -180,6 +194,8 @@ def fused_mlp(
     i // (N / G), i.e. one vector per group of N / G consecutive rows. It is the product of input
     columns that are constant over each group (a ray's direction over its samples), computed once
     per group by the caller; the native kernel runs it for fp32 inference (no gradients).
+    ``group_index`` (N,) int64: row i takes group_bias[group_index[i]] instead (rows of any
+    groups in any order, e.g. the visible samples of a march; G need not divide N).
 
     ``precomputed`` (N, out): this call's output as computed earlier (without gradients, from the
     same x and weights): the native path returns it instead of running the forward and
@@ -189,7 +205,7 @@ def fused_mlp(
     Dispatches to the native fused kernel where it is built and supports the call (see module doc),
     else to ``fused_mlp_torch``; both compute the same math.
     """
-    _check(x, weights, hidden_activation, output_activation, precision, group_bias)
+    _check(x, weights, hidden_activation, output_activation, precision, group_bias, group_index)
     if precomputed is not None and (group_bias is not None or precomputed.shape != (x.shape[0], weights[-1].shape[0])):
         raise NgpError(f"fused_mlp: precomputed must be ({x.shape[0]}, {weights[-1].shape[0]}) and comes without "
                        f"group_bias, got {tuple(precomputed.shape)}")
@@ -201,9 +217,10 @@ def fused_mlp(
                                            None if precomputed is None else precomputed.contiguous(), *ws)
         from ngpkit.ops.native import load
 
-        return load("mlp").forward_grouped(x.contiguous(), ws, group_bias.contiguous(),
-                                           x.shape[0] // group_bias.shape[0], hid, out)
-    return fused_mlp_torch(x, weights, hidden_activation, output_activation, precision, group_bias)
+        rows = 0 if group_index is not None else x.shape[0] // group_bias.shape[0]
+        return load("mlp").forward_grouped(x.contiguous(), ws, group_bias.contiguous(), rows,
+                                           None if group_index is None else group_index.contiguous(), hid, out)
+    return fused_mlp_torch(x, weights, hidden_activation, output_activation, precision, group_bias, group_index)
 
 
 def resolve_precision(precision: str, device: torch.device | None = None) -> str:

@@ -28,10 +28,13 @@ DensityFn = Callable[[torch.Tensor], torch.Tensor]  # points [S,3] -> sigma [S]
 @dataclass
 class SplitField:
     """A field in two halves: `geometry(points[S,3]) -> (sigma[S], features[S,F])` and
-    `color(features[K,F], dirs[K,3]) -> rgb[K,3]`."""
+    `color(features[K,F], dirs[K,3]) -> rgb[K,3]`; optionally the colour by ray,
+    `color_by_ray(features[K,F], ray_dirs[L,3], ray_of[K]) -> rgb[K,3]` (sample i seen along
+    ray_dirs[ray_of[i]]), for a field that encodes a direction once per ray instead of per sample."""
 
     geometry: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
     color: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    color_by_ray: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None
 
     @staticmethod
     def of(field_fn: FieldFn) -> SplitField:
@@ -97,7 +100,7 @@ def visible_mask(sigma: torch.Tensor, samples: PackedSamples, alpha_threshold: f
     deltas = samples.deltas
     trans = transmittance(sigma, deltas, samples.ray_indices, samples.packed_info)
     if transmittance_in is not None:
-        trans = trans * transmittance_in.to(trans.dtype)[samples.ray_indices]
+        trans = trans * transmittance_in.to(trans.dtype).index_select(0, samples.ray_indices)
     alpha = interval_alpha(sigma * deltas)
     return (alpha >= alpha_threshold) & (trans >= transmittance_threshold)
 

@@ -68,16 +68,19 @@ class RoundMarch:
             k = min(self.round_samples, self.max_samples_per_ray - used)
             if self.samples_per_round is not None:
                 k = max(1, min(k, self.samples_per_round // alive.numel()))
-            o, d = self.origins[alive], self.dirs[alive]
-            marched = self.march_fn(o, d, t_resume[alive], self.t_far[alive], k,
-                                    jitter[alive] if jitter is not None and not used else None)
-            step = Round(alive, o, d, marched.samples, trans[alive])
+            # index_select / index_copy_ rather than tensor[alive]: several times faster per round
+            o, d = self.origins.index_select(0, alive), self.dirs.index_select(0, alive)
+            marched = self.march_fn(o, d, t_resume.index_select(0, alive), self.t_far.index_select(0, alive), k,
+                                    jitter.index_select(0, alive) if jitter is not None and not used else None)
+            step = Round(alive, o, d, marched.samples, trans.index_select(0, alive))
             yield step
+            trans_after = step.transmittance
             if step.passed is not None:
-                trans[alive] = step.transmittance * step.passed
-            t_resume[alive] = marched.t_resume
+                trans_after = step.transmittance * step.passed
+                trans.index_copy_(0, alive, trans_after)
+            t_resume.index_copy_(0, alive, marched.t_resume)
             used += k
-            alive = alive[(marched.samples.packed_info[:, 1] == k) & (trans[alive] >= self.transmittance_threshold)]
+            alive = alive[(marched.samples.packed_info[:, 1] == k) & (trans_after >= self.transmittance_threshold)]
 
 
 class VisibleInRounds(NamedTuple):
@@ -115,10 +118,10 @@ def visible_samples_in_rounds(march_fn: MarchFn, density_fn: DensityFn, origins:
         points, _ = sample_points(step.origins, step.dirs, samples)
         sigma = density_fn(points).reshape(-1).to(torch.float32)
         before = transmittance(sigma, samples.deltas, samples.ray_indices, samples.packed_info) \
-            * step.transmittance[samples.ray_indices]
+            * step.transmittance.index_select(0, samples.ray_indices)
         optical_depth = torch.zeros(step.rays.numel()).index_add_(0, samples.ray_indices, sigma * samples.deltas)
         step.attenuate(torch.exp(-optical_depth))
-        rays.append(step.rays[samples.ray_indices])
+        rays.append(step.rays.index_select(0, samples.ray_indices))
         t0s.append(samples.t0)
         t1s.append(samples.t1)
         sigmas.append(sigma)
@@ -179,14 +182,14 @@ def render_rounds(
     for step in march:
         if not step.samples.n_samples:
             continue
-        vd = None if view_dirs is None else view_dirs[step.rays]
+        vd = None if view_dirs is None else view_dirs.index_select(0, step.rays)
         shaded, sigma, colors = _shade_visible(field, step, vd, alpha_threshold, transmittance_threshold)
         if shaded.n_samples:
             out = composite(sigma, colors, shaded.deltas, shaded.t_mids, shaded.ray_indices, shaded.n_rays,
                             packed_info=shaded.packed_info, transmittance_threshold=0.0)
             t_in = step.transmittance
-            rgb[step.rays] += t_in[:, None] * out.rgb
-            depth[step.rays] += t_in * out.depth
+            rgb.index_add_(0, step.rays, t_in[:, None] * out.rgb)  # each live ray once: the += of rgb[rays]
+            depth.index_add_(0, step.rays, t_in * out.depth)
             step.attenuate(1.0 - out.opacity)
             total += shaded.n_samples
     opacity = 1.0 - march.transmittance
@@ -201,5 +204,12 @@ def _shade_visible(field: SplitField, step: Round, view_dirs: torch.Tensor | Non
     sigma, features = field.geometry(points)
     keep = visible_mask(sigma, samples, alpha_threshold, transmittance_threshold, step.transmittance)
     keep = keep.nonzero().squeeze(1)  # the positions once, for every tensor picked from
-    colors = field.color(features.index_select(0, keep), ray_dirs.index_select(0, keep))
-    return samples.select(keep), sigma.reshape(-1).index_select(0, keep), colors
+    kept = samples.select(keep)
+    if field.color_by_ray is not None:  # the directions of the rays with visible samples, and each one's ray
+        seen = kept.packed_info[:, 1] > 0
+        ray_of = (torch.cumsum(seen, 0) - 1).index_select(0, kept.ray_indices)
+        dirs = (step.dirs if view_dirs is None else view_dirs).index_select(0, seen.nonzero().squeeze(1))
+        colors = field.color_by_ray(features.index_select(0, keep), dirs, ray_of)
+    else:
+        colors = field.color(features.index_select(0, keep), ray_dirs.index_select(0, keep))
+    return kept, sigma.reshape(-1).index_select(0, keep), colors

@@ -1,8 +1,9 @@
 """Inference over samples that come K per ray, ray after ray (a proposal sampler's, a uniform
 one's): dense (R, K) tensors, no packing (`render_intervals`), and their colour with the view
 direction's encoding, and in fp32 the colour MLP's first-layer product with it and the appearance
-vector, computed once per ray instead of once per sample (`color_per_ray`). A renderer's shortcut
-over `NgpField.color`; the field itself sees samples only."""
+vector, computed once per ray instead of once per sample (`color_per_ray`; `color_by_ray` for
+samples of any rays in any order, a march's). A renderer's shortcut over `NgpField.color`; the
+field itself sees samples only."""
 
 from __future__ import annotations
 
@@ -22,15 +23,10 @@ def color_per_ray(field: NgpField, h: torch.Tensor, ray_dirs: torch.Tensor, samp
     if h.shape[0] != n_rays * samples_per_ray or torch.is_grad_enabled():
         raise ValueError(f"color_per_ray: inference only, for {n_rays} x {samples_per_ray} samples, "
                          f"got {h.shape[0]} (gradients {'on' if torch.is_grad_enabled() else 'off'})")
-    if field.appearance_dim and (appearance is None or appearance.shape != (field.appearance_dim,)):
-        raise ValueError(f"color_per_ray: expected one appearance vector ({field.appearance_dim},), got "
-                         f"{None if appearance is None else tuple(appearance.shape)}")
+    _check_appearance("color_per_ray", field, appearance)
     mlp = field.color_mlp
     if mlp.precision == "fp32":  # the direction's and appearance's product once per ray
-        per_ray = sh_encode(ray_dirs.float())
-        if field.appearance_dim:
-            per_ray = torch.cat([per_ray, appearance.float().expand(n_rays, -1)], dim=1)
-        return mlp.forward_grouped(h.float().contiguous(), per_ray).float()
+        return mlp.forward_grouped(h.float().contiguous(), _per_ray_input(field, ray_dirs, appearance)).float()
     inp = torch.empty(n_rays, samples_per_ray, width + 16 + field.appearance_dim, dtype=torch.float32,
                       device=h.device)
     inp[:, :, :width] = h.view(n_rays, samples_per_ray, width)
@@ -38,6 +34,41 @@ def color_per_ray(field: NgpField, h: torch.Tensor, ray_dirs: torch.Tensor, samp
     if field.appearance_dim:
         inp[:, :, width + 16:] = appearance
     return mlp(inp.view(n_rays * samples_per_ray, -1)).float()
+
+
+def color_by_ray(field: NgpField, h: torch.Tensor, ray_dirs: torch.Tensor, ray_of: torch.Tensor,
+                 appearance: torch.Tensor | None = None) -> torch.Tensor:
+    """RGB (K, 3) of the features `h` (K, F) of samples from any rays in any order, sample i seen
+    along `ray_dirs[ray_of[i]]` (ray_dirs (L, 3), ray_of (K,) int64), with one appearance vector
+    for every sample: `field.color`'s numbers (up to rounding in fp32), with the direction's
+    encoding, and in fp32 its product with the colour MLP's first layer, once per ray (a march's
+    visible samples: an 800x800 lego frame colours 1.7 M samples of about 0.5 M ray-rounds)."""
+    if torch.is_grad_enabled() or ray_of.shape != (h.shape[0],):
+        raise ValueError(f"color_by_ray: inference only, with one ray per sample ({h.shape[0]}), got "
+                         f"{tuple(ray_of.shape)} (gradients {'on' if torch.is_grad_enabled() else 'off'})")
+    _check_appearance("color_by_ray", field, appearance)
+    mlp = field.color_mlp
+    if mlp.precision != "fp32":  # one buffer per sample, as field.color builds it
+        rows = None if appearance is None else appearance.expand(h.shape[0], -1)
+        return field.color(h, ray_dirs.index_select(0, ray_of), rows)
+    return mlp.forward_grouped(h.float().contiguous(), _per_ray_input(field, ray_dirs, appearance),
+                               group_index=ray_of).float()
+
+
+def _check_appearance(caller: str, field: NgpField, appearance: torch.Tensor | None) -> None:
+    if field.appearance_dim and (appearance is None or appearance.shape != (field.appearance_dim,)):
+        raise ValueError(f"{caller}: expected one appearance vector ({field.appearance_dim},), got "
+                         f"{None if appearance is None else tuple(appearance.shape)}")
+
+
+def _per_ray_input(field: NgpField, ray_dirs: torch.Tensor, appearance: torch.Tensor | None) -> torch.Tensor:
+    """(L, 16 + appearance_dim): each ray's direction encoding and the appearance vector, the
+    colour MLP's input columns that a ray's samples share."""
+    per_ray = torch.empty(ray_dirs.shape[0], 16 + field.appearance_dim, dtype=torch.float32, device=ray_dirs.device)
+    sh_encode(ray_dirs.float(), out=per_ray[:, :16])
+    if field.appearance_dim:
+        per_ray[:, 16:] = appearance.float()
+    return per_ray
 
 
 def render_intervals(field: NgpField, origins: torch.Tensor, dirs: torch.Tensor, view_dirs: torch.Tensor | None,

@@ -35,6 +35,7 @@ from ngpkit.ops.mlp import resolve_precision
 from ngpkit.render.gradient_scaling import near_camera_scale, scale_gradient
 from ngpkit.render.losses import distortion_loss
 from ngpkit.render.packed import render_packed
+from ngpkit.render.shading import color_by_ray
 from ngpkit.tasks.config import budget_decay
 from ngpkit.tasks.ngp_config import PRESETS, SAVED_RUN_DEFAULTS, NgpConfig, NgpModel, NgpOptim, NgpRays
 from ngpkit.tasks.ngp_rays import NdcRays, SceneFrameRays
@@ -219,10 +220,14 @@ class NgpTask(RadianceTask):
         appearance = self.appearance.held_out(features.shape[0]) if self.appearance is not None else None
         return self.field.color(features, dirs.to(self.device), appearance).cpu()
 
+    def _color_by_ray_fn(self, features: torch.Tensor, ray_dirs: torch.Tensor, ray_of: torch.Tensor) -> torch.Tensor:
+        appearance = self.appearance.held_out(1)[0] if self.appearance is not None else None
+        return color_by_ray(self.field, features, ray_dirs.to(self.device), ray_of.to(self.device), appearance).cpu()
+
     @property
     def shading(self) -> Shading:
         """The field as inference renders it (held-out appearance)."""
-        return Shading(self._field_fn, self._geometry_fn, self._color_fn,
+        return Shading(self._field_fn, self._geometry_fn, self._color_fn, self._color_by_ray_fn,
                        self.appearance.held_out(1)[0] if self.appearance is not None else None)
 
     @torch.no_grad()

@@ -210,8 +210,9 @@ class GridSampling(Sampling):
         def march_fn(o, d, tn, tf, k, j):
             return self.march(o, d, j, max_samples_per_ray=k, t_near=tn, t_far=tf, threshold=grid_threshold)
 
-        out = render_rounds(SplitField(shading.geometry, shading.color), march_fn, rays.origins, rays.dirs, t_near,
-                            t_far, background=background, max_samples_per_ray=self.context.config.max_samples_per_ray,
+        field = SplitField(shading.geometry, shading.color, shading.color_by_ray)
+        out = render_rounds(field, march_fn, rays.origins, rays.dirs, t_near, t_far, background=background,
+                            max_samples_per_ray=self.context.config.max_samples_per_ray,
                             alpha_threshold=self.render_alpha_threshold, view_dirs=rays.view_dirs)
         return RenderOutput(rgb=out.rgb, depth=out.depth, opacity=out.opacity)
 

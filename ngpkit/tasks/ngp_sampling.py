@@ -63,12 +63,14 @@ class Drawn:
 class Shading:
     """The field as inference renders it, with the held-out appearance: `field(points, dirs)`,
     its halves `geometry(points) -> (sigma, features)` and `color(features, dirs) -> rgb` (CPU
-    outputs, for the packed renderer), and the one appearance vector (or None) for renderers that
-    call the field themselves."""
+    outputs, for the packed renderer), the colour by ray `color_by_ray(features, ray_dirs,
+    ray_of) -> rgb` (`render.packed.SplitField`), and the one appearance vector (or None) for
+    renderers that call the field themselves."""
 
     field: Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
     geometry: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
     color: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    color_by_ray: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
     appearance: torch.Tensor | None
 
 

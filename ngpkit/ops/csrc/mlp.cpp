@@ -244,12 +244,16 @@ struct WorkF32 {
   }
 };
 
-// Rows sharing one first-layer offset: row i of the batch adds bias[i / group_rows] (w[1] floats) to
-// its first layer's pre-activation (inference of inputs whose columns are constant over groups of
-// rows, e.g. a ray's direction over its samples: that part of the product is computed once per group).
+// Rows sharing one first-layer offset: row i of the batch adds bias[i / group_rows] (w[1] floats), or
+// bias[index[i]] where an index is given, to its first layer's pre-activation (inference of inputs
+// whose columns are constant over groups of rows, e.g. a ray's direction over its samples: that part
+// of the product is computed once per group). The index serves rows of any groups in any order (a
+// march's visible samples) without a per-row copy of the offsets.
 struct GroupBias {
   const float* bias = nullptr;
   int64_t group_rows = 1;
+  const int64_t* index = nullptr;
+  const float* row(int64_t i, int w1) const { return bias + (index ? index[i] : i / group_rows) * w1; }
 };
 
 // Forward of one block of `rows` rows starting at x (row `row0` of the batch). Writes y (rows, w[L])
@@ -275,7 +279,7 @@ void f32_forward_block(const NetF32& n, WorkF32& wk, const float* x, int rows, f
     if (l == 0 && gb.bias != nullptr) {
       const int w1 = g.w[1];
       for (int r = 0; r < rows; ++r) {
-        const float* b = gb.bias + (row0 + r) / gb.group_rows * w1;
+        const float* b = gb.row(row0 + r, w1);
         float* cr = c + static_cast<long>(r) * N;
         for (int j = 0; j < w1; ++j) cr[j] += b[j];
       }
@@ -427,19 +431,34 @@ torch::Tensor forward(const torch::Tensor& x, const std::vector<torch::Tensor>& 
   return y;
 }
 
-// fp32 forward with a first-layer offset per group of rows (GroupBias): bias (N / group_rows, w[1]).
+// fp32 forward with a first-layer offset per group of rows (GroupBias): bias (N / group_rows, w[1]),
+// or bias (G, w[1]) and index (N,) int64 in [0, G) naming each row's group (group_rows then unused).
 torch::Tensor forward_grouped(const torch::Tensor& x, const std::vector<torch::Tensor>& ws, const torch::Tensor& bias,
-                              int64_t group_rows, int64_t hid, int64_t out) {
+                              int64_t group_rows, const std::optional<torch::Tensor>& index, int64_t hid,
+                              int64_t out) {
   const Geometry g = check(x, ws, hid, out);
   const int64_t N = x.size(0);
-  TORCH_CHECK(group_rows >= 1 && N % group_rows == 0, "fused_mlp: ", N, " rows are not groups of ", group_rows);
-  TORCH_CHECK(bias.dim() == 2 && bias.size(0) == N / group_rows && bias.size(1) == g.w[1] &&
+  const bool indexed = index.has_value();
+  const int64_t G = indexed ? bias.size(0) : (group_rows >= 1 ? N / group_rows : 0);
+  TORCH_CHECK(indexed || (group_rows >= 1 && N % group_rows == 0), "fused_mlp: ", N, " rows are not groups of ",
+              group_rows);
+  TORCH_CHECK(bias.dim() == 2 && bias.size(0) == G && bias.size(1) == g.w[1] &&
                   bias.scalar_type() == torch::kFloat32 && bias.is_contiguous() && bias.device().is_cpu(),
-              "fused_mlp: group bias must be a contiguous float32 CPU tensor (", N / group_rows, ", ", g.w[1], ")");
+              "fused_mlp: group bias must be a contiguous float32 CPU tensor (", G, ", ", g.w[1], ")");
+  const int64_t* ip = nullptr;
+  if (indexed) {
+    const torch::Tensor& i = *index;
+    TORCH_CHECK(i.dim() == 1 && i.size(0) == N && i.scalar_type() == torch::kInt64 && i.is_contiguous() &&
+                    i.device().is_cpu(),
+                "fused_mlp: group index must be a contiguous int64 CPU tensor (", N, ",)");
+    ip = i.data_ptr<int64_t>();
+    for (int64_t r = 0; r < N; ++r)
+      TORCH_CHECK(ip[r] >= 0 && ip[r] < G, "fused_mlp: group index ", ip[r], " of row ", r, " is outside [0, ", G, ")");
+  }
   auto y = torch::empty({N, g.w[g.L]}, x.options());
   if (N > 0)
     f32_forward(g, ws, hid, out, false, x.data_ptr<float>(), y.data_ptr<float>(), N,
-                GroupBias{bias.data_ptr<float>(), group_rows});
+                GroupBias{bias.data_ptr<float>(), group_rows, ip});
   return y;
 }
 
@@ -482,8 +501,8 @@ void bind_mlp(pybind11::module_& m) {
   m.doc() = "ngpkit fused tiny MLP (fp32 AVX-512 / AVX2 / portable, bf16 AMX)";
   m.def("forward", &ngp_mlp::forward, "y = MLP(x); (x, weights, hidden_act, output_act, bf16)", kNoGil);
   m.def("forward_grouped", &ngp_mlp::forward_grouped,
-        "y = MLP(x) with bias[i / group_rows] added to row i's first layer; fp32 inference "
-        "(x, weights, bias, group_rows, hidden_act, output_act)", kNoGil);
+        "y = MLP(x) with bias[i / group_rows] (or bias[index[i]]) added to row i's first layer; fp32 "
+        "inference (x, weights, bias, group_rows, index or None, hidden_act, output_act)", kNoGil);
   m.def("backward", &ngp_mlp::backward, "(dx, dWs) from (x, weights, y, dy, hidden_act, output_act, bf16, need_dx)", kNoGil);
   m.def("amx_available", &ngp_mlp::amx_ok, "whether bf16 runs on AMX tiles on this machine");
   m.def("set_amx_enabled", &ngp_mlp::set_amx_enabled, "allow (default) or forbid the AMX engine (for tests)");
