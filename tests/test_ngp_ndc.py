@@ -71,6 +71,7 @@ def test_a_wall_renders_at_its_world_distance():
     task._field_fn = field
     task._geometry_fn = lambda points: (density(points), torch.zeros(points.shape[0], 1))
     task._color_fn = lambda features, dirs: (dirs * 0.5 + 0.5).clamp(0, 1)
+    task._color_by_ray_fn = lambda features, ray_dirs, ray_of: (ray_dirs.index_select(0, ray_of) * 0.5 + 0.5).clamp(0, 1)
     origins = torch.tensor([[0.0, 0.0, 0.0], [0.05, -0.02, 0.0]])
     dirs = torch.nn.functional.normalize(torch.tensor([[0.1, 0.05, -1.0], [-0.2, 0.1, -1.0]]), dim=-1)
     out = task.render_rays(origins, dirs, torch.ones(2), torch.full((2,), 20.0))
