@@ -108,6 +108,11 @@ def test_gathering_rows_from_parts_is_indexing_their_concatenation():
     got = GeometryRows.gather(parts, index)
     assert torch.equal(got.encoded, torch.cat([p.encoded for p in parts])[index])
     assert torch.equal(got.features, torch.cat([p.features for p in parts])[index])
+    parts.append(GeometryRows(torch.randn(0, 5), torch.randn(0, 3)))  # an empty last part, rows asked twice
+    index = torch.randint(0, 23, (40,), generator=g)
+    got = GeometryRows.gather(parts, index)
+    assert torch.equal(got.encoded, torch.cat([p.encoded for p in parts])[index])
+    assert torch.equal(got.features, torch.cat([p.features for p in parts])[index])
 
 
 def _steps(scene, reuse: bool, steps: int = 6) -> tuple[list[float], dict[str, torch.Tensor]]:
