@@ -42,7 +42,7 @@ def color_by_ray(field: NgpField, h: torch.Tensor, ray_dirs: torch.Tensor, ray_o
     along `ray_dirs[ray_of[i]]` (ray_dirs (L, 3), ray_of (K,) int64), with one appearance vector
     for every sample: `field.color`'s numbers (up to rounding in fp32), with the direction's
     encoding, and in fp32 its product with the colour MLP's first layer, once per ray (a march's
-    visible samples: an 800x800 lego frame colours 1.7 M samples of about 0.5 M ray-rounds)."""
+    visible samples: an 800x800 lego frame colours 1.7 M samples in at most 0.53 M rays' rounds)."""
     if torch.is_grad_enabled() or ray_of.shape != (h.shape[0],):
         raise ValueError(f"color_by_ray: inference only, with one ray per sample ({h.shape[0]}), got "
                          f"{tuple(ray_of.shape)} (gradients {'on' if torch.is_grad_enabled() else 'off'})")
