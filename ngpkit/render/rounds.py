@@ -200,12 +200,13 @@ def _shade_visible(field: SplitField, step: Round, view_dirs: torch.Tensor | Non
                    transmittance_threshold: float) -> tuple[PackedSamples, torch.Tensor, torch.Tensor]:
     """(the visible samples of a round, their densities, their colours)."""
     samples = step.samples
-    points, ray_dirs = sample_points(step.origins, step.dirs, samples, view_dirs)
+    by_ray = field.color_by_ray is not None  # then no per-sample view directions are gathered
+    points, ray_dirs = sample_points(step.origins, step.dirs, samples, None if by_ray else view_dirs)
     sigma, features = field.geometry(points)
     keep = visible_mask(sigma, samples, alpha_threshold, transmittance_threshold, step.transmittance)
     keep = keep.nonzero().squeeze(1)  # the positions once, for every tensor picked from
     kept = samples.select(keep)
-    if field.color_by_ray is not None:  # the directions of the rays with visible samples, and each one's ray
+    if by_ray:  # the directions of the rays with visible samples, and each one's ray
         seen = kept.packed_info[:, 1] > 0
         ray_of = (torch.cumsum(seen, 0) - 1).index_select(0, kept.ray_indices)
         dirs = (step.dirs if view_dirs is None else view_dirs).index_select(0, seen.nonzero().squeeze(1))

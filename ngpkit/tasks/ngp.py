@@ -220,15 +220,19 @@ class NgpTask(RadianceTask):
         appearance = self.appearance.held_out(features.shape[0]) if self.appearance is not None else None
         return self.field.color(features, dirs.to(self.device), appearance).cpu()
 
+    def _held_out_vector(self) -> torch.Tensor | None:
+        """The one appearance vector inference renders with (None without embeddings)."""
+        return self.appearance.held_out(1)[0] if self.appearance is not None else None
+
     def _color_by_ray_fn(self, features: torch.Tensor, ray_dirs: torch.Tensor, ray_of: torch.Tensor) -> torch.Tensor:
-        appearance = self.appearance.held_out(1)[0] if self.appearance is not None else None
-        return color_by_ray(self.field, features, ray_dirs.to(self.device), ray_of.to(self.device), appearance).cpu()
+        return color_by_ray(self.field, features, ray_dirs.to(self.device), ray_of.to(self.device),
+                            self._held_out_vector()).cpu()
 
     @property
     def shading(self) -> Shading:
         """The field as inference renders it (held-out appearance)."""
         return Shading(self._field_fn, self._geometry_fn, self._color_fn, self._color_by_ray_fn,
-                       self.appearance.held_out(1)[0] if self.appearance is not None else None)
+                       self._held_out_vector())
 
     @torch.no_grad()
     def query(self, points: torch.Tensor, dirs: torch.Tensor):
