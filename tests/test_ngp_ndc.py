@@ -57,7 +57,9 @@ def test_marched_points_are_the_ndc_images_of_the_world_points():
 
 
 def test_a_wall_renders_at_its_world_distance():
-    task = NgpTask(forward_scene(), ndc_config(), torch.device("cpu"))
+    config = ndc_config()
+    config.sampler.render.fused = False  # the stand-in field below is the task's functions, which the fused rounds skip
+    task = NgpTask(forward_scene(), config, torch.device("cpu"))
     wall_z = -6.0  # a plane at world z = -6 (grid z = 1 + 1 / z, so world z = 1 / (grid z - 1))
 
     def density(points):

@@ -90,7 +90,8 @@ def test_a_run_saves_the_strategy_its_scene_chose(scene_dir, tmp_path):
     assert ngp(["train", str(scene_dir), *(f"--set={k}={json.dumps(v)}" for k, v in TINY.items()), "--steps", "2",
                 "--val-every", "0", "--no-progress", "--loop.no-tensorboard", "--out", str(tmp_path / "run")]) == 0
     saved = json.loads((tmp_path / "run" / "config.json").read_text())["config"]["sampler"]
-    assert saved["strategy"] == "grid" and saved["render"] == {"alpha_threshold": None, "grid_threshold": None}
+    assert saved["strategy"] == "grid" and saved["render"] == {"alpha_threshold": None, "grid_threshold": None,
+                                                                 "fused": True}
 
 
 def test_uniform_sampling_trains_through_the_same_task(scene_dir, tmp_path):

@@ -47,7 +47,7 @@ from ngpkit.errors import NgpError
 from ngpkit.progress import phase
 
 CSRC = Path(__file__).parent / "csrc"
-KERNELS = ("composite", "hashgrid", "memprobe", "mesh_sdf", "mlp", "pdf", "raymarch")
+KERNELS = ("composite", "grid_render", "hashgrid", "memprobe", "mesh_sdf", "mlp", "pdf", "raymarch")
 CFLAGS = ("-O3", "-march=native", "-fopenmp")
 ARCH_VARIABLE = "NGPKIT_NATIVE_ARCH"
 LDFLAGS = ("-fopenmp",)

@@ -83,6 +83,19 @@ class GridMeta:
         return math.sqrt(3.0) / 1024.0 * side, math.sqrt(3.0) * side * 2 ** (self.n_cascades - 1) / self.resolution
 
 
+@dataclass(frozen=True)
+class GridMarch:
+    """What a march through an occupancy grid needs (`ngpkit.ops.raymarch.march_rays`' arguments):
+    the bitfield and block radii to march, the grid, the step bounds and the cone angle."""
+
+    bits: torch.Tensor
+    blocks: torch.Tensor
+    meta: GridMeta
+    min_step: float
+    max_step: float
+    cone_angle: float
+
+
 def _f32(value: float) -> torch.Tensor:
     return torch.tensor(value, dtype=torch.float32)
 

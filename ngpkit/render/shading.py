@@ -23,10 +23,10 @@ def color_per_ray(field: NgpField, h: torch.Tensor, ray_dirs: torch.Tensor, samp
     if h.shape[0] != n_rays * samples_per_ray or torch.is_grad_enabled():
         raise ValueError(f"color_per_ray: inference only, for {n_rays} x {samples_per_ray} samples, "
                          f"got {h.shape[0]} (gradients {'on' if torch.is_grad_enabled() else 'off'})")
-    _check_appearance("color_per_ray", field, appearance)
+    check_appearance("color_per_ray", field, appearance)
     mlp = field.color_mlp
     if mlp.precision == "fp32":  # the direction's and appearance's product once per ray
-        return mlp.forward_grouped(h.float().contiguous(), _per_ray_input(field, ray_dirs, appearance)).float()
+        return mlp.forward_grouped(h.float().contiguous(), per_ray_input(field, ray_dirs, appearance)).float()
     inp = torch.empty(n_rays, samples_per_ray, width + 16 + field.appearance_dim, dtype=torch.float32,
                       device=h.device)
     inp[:, :, :width] = h.view(n_rays, samples_per_ray, width)
@@ -46,22 +46,23 @@ def color_by_ray(field: NgpField, h: torch.Tensor, ray_dirs: torch.Tensor, ray_o
     if torch.is_grad_enabled() or ray_of.shape != (h.shape[0],):
         raise ValueError(f"color_by_ray: inference only, with one ray per sample ({h.shape[0]}), got "
                          f"{tuple(ray_of.shape)} (gradients {'on' if torch.is_grad_enabled() else 'off'})")
-    _check_appearance("color_by_ray", field, appearance)
+    check_appearance("color_by_ray", field, appearance)
     mlp = field.color_mlp
     if mlp.precision != "fp32":  # one buffer per sample, as field.color builds it
         rows = None if appearance is None else appearance.expand(h.shape[0], -1)
         return field.color(h, ray_dirs.index_select(0, ray_of), rows)
-    return mlp.forward_grouped(h.float().contiguous(), _per_ray_input(field, ray_dirs, appearance),
+    return mlp.forward_grouped(h.float().contiguous(), per_ray_input(field, ray_dirs, appearance),
                                group_index=ray_of).float()
 
 
-def _check_appearance(caller: str, field: NgpField, appearance: torch.Tensor | None) -> None:
+def check_appearance(caller: str, field: NgpField, appearance: torch.Tensor | None) -> None:
+    """A clear error unless `appearance` is the one vector (appearance_dim,) a field with embeddings needs."""
     if field.appearance_dim and (appearance is None or appearance.shape != (field.appearance_dim,)):
         raise ValueError(f"{caller}: expected one appearance vector ({field.appearance_dim},), got "
                          f"{None if appearance is None else tuple(appearance.shape)}")
 
 
-def _per_ray_input(field: NgpField, ray_dirs: torch.Tensor, appearance: torch.Tensor | None) -> torch.Tensor:
+def per_ray_input(field: NgpField, ray_dirs: torch.Tensor, appearance: torch.Tensor | None) -> torch.Tensor:
     """(L, 16 + appearance_dim): each ray's direction encoding and the appearance vector, the
     colour MLP's input columns that a ray's samples share."""
     per_ray = torch.empty(ray_dirs.shape[0], 16 + field.appearance_dim, dtype=torch.float32, device=ray_dirs.device)

@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from ngpkit.errors import NgpError
-from ngpkit.ops.raymarch import GridMeta, Marched, block_radius, march_rays
+from ngpkit.ops.raymarch import GridMarch, GridMeta, Marched, block_radius, march_rays
 
 DensityFn = Callable[[torch.Tensor], torch.Tensor]
 
@@ -272,10 +272,16 @@ class OccupancyGrid(nn.Module):
         """March rays through this grid with its step sizes (ngpkit.ops.raymarch.march_rays); with
         `threshold`, through the cells that the occupancy rule keeps at that threshold instead (a
         stricter one skips cells of faint density: rendering)."""
-        stricter = threshold is not None and threshold != self.threshold
-        bits, blocks = self._stricter(float(threshold)) if stricter else (self.bitfield, self.block_radius())
+        march = self.march_tables(threshold, cone_angle)
         return march_rays(
-            origins, dirs, t_near, t_far, bits, self.meta, blocks=blocks,
+            origins, dirs, t_near, t_far, march.bits, self.meta, blocks=march.blocks,
             min_step=self.min_step, max_step=self.max_step, cone_angle=cone_angle,
             max_samples_per_ray=max_samples_per_ray, jitter=jitter,
         )  # fmt: skip
+
+    def march_tables(self, threshold: float | None = None, cone_angle: float = 0.0) -> GridMarch:
+        """What `march` marches with (the cells at `threshold`, default the grid's own), for a
+        renderer that marches natively itself (`ngpkit.ops.grid_render`)."""
+        stricter = threshold is not None and threshold != self.threshold
+        bits, blocks = self._stricter(float(threshold)) if stricter else (self.bitfield, self.block_radius())
+        return GridMarch(bits.reshape(-1).contiguous(), blocks, self.meta, self.min_step, self.max_step, cone_angle)

@@ -13,8 +13,9 @@ from torch.profiler import record_function
 
 from ngpkit.cameras import ray_aabb
 from ngpkit.distributed import RowShare
-from ngpkit.fields.ngp import GeometryRows
+from ngpkit.fields.ngp import GeometryRows, NgpField
 from ngpkit.ops.raymarch import Marched
+from ngpkit.render.fused_rounds import render_rounds_fused, renders_fused
 from ngpkit.render.packed import SplitField
 from ngpkit.render.rounds import render_rounds, visible_samples_in_rounds
 from ngpkit.samplers.occupancy import OccupancyGrid
@@ -38,6 +39,10 @@ class GridRenderConfig:
     """March only the cells whose density x step exceeds this (the occupancy rule at another
     threshold than `sampler.threshold`). None: 0.05 where training compacts (lego: -0.013 dB on 5
     val views for 0.8x the frame time; 0.1: -0.028 dB, 0.75x), else `sampler.threshold`."""
+    fused: bool = True
+    """Render the rounds in one native call (`ngpkit.render.fused_rounds`) where the field allows
+    it (a float32 hash grid and MLPs, no contraction, the native kernels built); False: the
+    rounds in Python (`render_rounds`, its reference: the same pixels up to rounding)."""
 
 
 @dataclass
@@ -210,9 +215,16 @@ class GridSampling(Sampling):
         def march_fn(o, d, tn, tf, k, j):
             return self.march(o, d, j, max_samples_per_ray=k, t_near=tn, t_far=tf, threshold=grid_threshold)
 
-        field = SplitField(shading.geometry, shading.color, shading.color_by_ray)
-        out = render_rounds(field, march_fn, rays.origins, rays.dirs, t_near, t_far, background=background,
-                            max_samples_per_ray=self.context.config.max_samples_per_ray,
+        config, field = self.context.config, self.context.field
+        if config.render.fused and isinstance(field, NgpField) and renders_fused(field):
+            march = self.grid.march_tables(grid_threshold, self.cone_angle)
+            out = render_rounds_fused(field, march, rays.origins, rays.dirs, t_near, t_far, background=background,
+                                      appearance=shading.appearance, max_samples_per_ray=config.max_samples_per_ray,
+                                      alpha_threshold=self.render_alpha_threshold, view_dirs=rays.view_dirs)
+            return RenderOutput(rgb=out.rgb, depth=out.depth, opacity=out.opacity)
+        split = SplitField(shading.geometry, shading.color, shading.color_by_ray)
+        out = render_rounds(split, march_fn, rays.origins, rays.dirs, t_near, t_far, background=background,
+                            max_samples_per_ray=config.max_samples_per_ray,
                             alpha_threshold=self.render_alpha_threshold, view_dirs=rays.view_dirs)
         return RenderOutput(rgb=out.rgb, depth=out.depth, opacity=out.opacity)
 

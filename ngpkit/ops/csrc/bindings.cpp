@@ -6,6 +6,7 @@
 #include <pybind11/pybind11.h>
 
 void bind_composite(pybind11::module_& m);
+void bind_grid_render(pybind11::module_& m);
 void bind_hashgrid(pybind11::module_& m);
 void bind_memprobe(pybind11::module_& m);
 void bind_mesh_sdf(pybind11::module_& m);
@@ -19,9 +20,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     const char* name;
     void (*bind)(pybind11::module_&);
   };
-  const Entry entries[] = {{"composite", bind_composite}, {"hashgrid", bind_hashgrid}, {"memprobe", bind_memprobe},
-                           {"mesh_sdf", bind_mesh_sdf},   {"mlp", bind_mlp},           {"pdf", bind_pdf},
-                           {"raymarch", bind_raymarch}};
+  const Entry entries[] = {{"composite", bind_composite}, {"grid_render", bind_grid_render},
+                           {"hashgrid", bind_hashgrid},     {"memprobe", bind_memprobe},
+                           {"mesh_sdf", bind_mesh_sdf},     {"mlp", bind_mlp},
+                           {"pdf", bind_pdf},               {"raymarch", bind_raymarch}};
   for (const Entry& e : entries) {
     pybind11::module_ sub = m.def_submodule(e.name);
     e.bind(sub);

@@ -602,6 +602,12 @@ torch::Tensor backward_x(const torch::Tensor& grad_out, const torch::Tensor& x, 
 
 }  // namespace
 
+torch::Tensor hashgrid_encode(const torch::Tensor& x, const torch::Tensor& table, const std::vector<int64_t>& res,
+                              const std::vector<int64_t>& offsets, const std::vector<int64_t>& dense, int64_t log2_T,
+                              int64_t threads) {
+  return forward(x, table, res, offsets, dense, log2_T, threads);
+}
+
 void bind_hashgrid(pybind11::module_& m) {
   m.doc() = "Multiresolution hash encoding: forward gather, table and point gradients (CPU, OpenMP)";
   m.def(

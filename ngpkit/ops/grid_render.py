@@ -1,0 +1,69 @@
+"""Inference through the occupancy grid in rounds for the Instant-NGP field, in one native call
+(`csrc/grid_render.cpp`): the march, the encoding, both MLPs, the visibility test and the
+compositing of every round, with no Python between them. Its reference is
+`ngpkit.render.rounds.render_rounds` over the same field, whose math it performs; callers choose
+between them (`ngpkit.render.fused_rounds`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ngpkit.errors import NgpError
+from ngpkit.ops.hashgrid import HashGridMeta
+from ngpkit.ops.raymarch import GridMarch, _f32, _prepare, block_side
+
+OUTPUT_CODES = {"none": 0, "relu": 1, "sigmoid": 2, "exp": 3}  # csrc/mlp_common.h's activations
+
+
+@dataclass(frozen=True)
+class HashField:
+    """The Instant-NGP field as the native renderer reads it: the encoding's table and grid, the
+    density MLP's weights and output activation, the colour MLP's weights with its first layer
+    cut to the feature columns, and each ray's remaining first-layer term `ray_bias` (R, hidden)."""
+
+    domain_scale: float
+    table: torch.Tensor
+    grid: HashGridMeta
+    density_weights: list[torch.Tensor]
+    density_output: str
+    color_weights: list[torch.Tensor]
+    color_output: str
+    ray_bias: torch.Tensor
+
+
+def render_grid_rounds(origins: torch.Tensor, dirs: torch.Tensor, t_near: torch.Tensor, t_far: torch.Tensor,
+                       march: GridMarch, field: HashField, *, samples_per_round: int, max_steps_per_round: int,
+                       max_samples_per_ray: int, transmittance_threshold: float,
+                       alpha_threshold: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """(rgb (R, 3), depth (R,), transmittance (R,), shaded samples) of rays o + t d from t_near to
+    t_far (R,), marched in rounds (`render_rounds`' rule and arguments); float32 CPU tensors."""
+    from ngpkit.ops.native import load
+
+    n_rays = origins.shape[0]
+    if origins.shape != (n_rays, 3) or dirs.shape != (n_rays, 3) or t_near.shape != (n_rays,) \
+            or t_far.shape != (n_rays,):
+        raise NgpError(f"render_grid_rounds: origins and dirs (R, 3), t_near and t_far (R,), got "
+                       f"{tuple(origins.shape)}, {tuple(dirs.shape)}, {tuple(t_near.shape)}, {tuple(t_far.shape)}")
+    ext = load("grid_render")
+    if ext is None:
+        raise NgpError("render_grid_rounds: the native kernels did not build (`ngp build-kernels` says why)")
+    origins, dirs, t_near, t_far = (x.detach().to(torch.float32).contiguous() for x in (origins, dirs, t_near, t_far))
+    meta = march.meta
+    min_step, max_step, cone = (float(_f32(v)) for v in (march.min_step, march.max_step, march.cone_angle))
+    qo, qd, igd, ts, te = _prepare(origins, dirs, t_near, t_far, meta, min_step, max_step, cone, None)
+    block_side(march.blocks, meta)
+    inv_hr, dt_scale = float(_f32(2.0 / meta.resolution)), float(_f32(meta.resolution / max(meta.half)))
+    grid = field.grid
+    rgb, depth, trans, shaded = ext.render(
+        origins, dirs, t_near, t_far, qo, qd, igd, ts, te, march.bits, march.blocks, meta.resolution,
+        meta.n_cascades, inv_hr, dt_scale, min_step, max_step, cone, float(field.domain_scale),
+        field.table.detach().contiguous(), list(grid.resolutions), list(grid.offsets), [int(d) for d in grid.dense],
+        grid.log2_T, [w.detach().contiguous() for w in field.density_weights],
+        [w.detach().contiguous() for w in field.color_weights], OUTPUT_CODES[field.density_output],
+        OUTPUT_CODES[field.color_output], field.ray_bias.detach().to(torch.float32).contiguous(),
+        int(samples_per_round), int(max_steps_per_round), int(max_samples_per_ray), float(transmittance_threshold),
+        float(alpha_threshold), torch.get_num_threads(),
+    )  # fmt: skip
+    return rgb, depth, trans, int(shaded)
