@@ -7,6 +7,7 @@ between them (`ngpkit.render.fused_rounds`)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -33,12 +34,23 @@ class HashField:
     ray_bias: torch.Tensor
 
 
+class GridRender(NamedTuple):
+    """What `render_grid_rounds` returns: per ray, the colour (R, 3) before any background, the
+    depth and the transmittance left (R,); and the samples shaded and marched."""
+
+    rgb: torch.Tensor
+    depth: torch.Tensor
+    transmittance: torch.Tensor
+    shaded: int
+    marched: int
+
+
 def render_grid_rounds(origins: torch.Tensor, dirs: torch.Tensor, t_near: torch.Tensor, t_far: torch.Tensor,
                        march: GridMarch, field: HashField, *, samples_per_round: int, max_steps_per_round: int,
                        max_samples_per_ray: int, transmittance_threshold: float,
-                       alpha_threshold: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
-    """(rgb (R, 3), depth (R,), transmittance (R,), shaded samples) of rays o + t d from t_near to
-    t_far (R,), marched in rounds (`render_rounds`' rule and arguments); float32 CPU tensors."""
+                       alpha_threshold: float) -> GridRender:
+    """The render (`GridRender`) of rays o + t d from t_near to t_far (R,), marched in rounds
+    (`render_rounds`' rule and arguments); float32 CPU tensors."""
     from ngpkit.ops.native import load
 
     n_rays = origins.shape[0]
@@ -56,7 +68,7 @@ def render_grid_rounds(origins: torch.Tensor, dirs: torch.Tensor, t_near: torch.
     block_side(march.blocks, meta)
     inv_hr, dt_scale = float(_f32(2.0 / meta.resolution)), float(_f32(meta.resolution / max(meta.half)))
     grid = field.grid
-    rgb, depth, trans, shaded = ext.render(
+    rgb, depth, trans, shaded, marched = ext.render(
         origins, dirs, t_near, t_far, qo, qd, igd, ts, te, march.bits, march.blocks, meta.resolution,
         meta.n_cascades, inv_hr, dt_scale, min_step, max_step, cone, float(field.domain_scale),
         field.table.detach().contiguous(), list(grid.resolutions), list(grid.offsets), [int(d) for d in grid.dense],
@@ -66,4 +78,4 @@ def render_grid_rounds(origins: torch.Tensor, dirs: torch.Tensor, t_near: torch.
         int(samples_per_round), int(max_steps_per_round), int(max_samples_per_ray), float(transmittance_threshold),
         float(alpha_threshold), torch.get_num_threads(),
     )  # fmt: skip
-    return rgb, depth, trans, int(shaded)
+    return GridRender(rgb, depth, trans, int(shaded), int(marched))

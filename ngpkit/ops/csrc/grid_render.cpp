@@ -56,18 +56,6 @@ struct Grid {
   double inv_hr, dt_scale, min_step, max_step, cone;
 };
 
-// rows `index` of a (N, C) float or int tensor's data into a new (K, C) one
-template <typename T>
-torch::Tensor gather_rows(const torch::Tensor& src, const std::vector<int64_t>& index, int64_t cols) {
-  auto out = torch::empty({static_cast<int64_t>(index.size()), cols}, src.options());
-  const T* s = src.data_ptr<T>();
-  T* o = out.data_ptr<T>();
-  const int64_t n = static_cast<int64_t>(index.size());
-#pragma omp parallel for schedule(static) if (n > 4096)
-  for (int64_t i = 0; i < n; ++i) std::copy(s + index[i] * cols, s + (index[i] + 1) * cols, o + i * cols);
-  return out;
-}
-
 std::vector<torch::Tensor> render(const torch::Tensor& origins, const torch::Tensor& dirs, const torch::Tensor& t_near,
                                   const torch::Tensor& t_far, const torch::Tensor& qo, const torch::Tensor& qd,
                                   const torch::Tensor& igd, const torch::Tensor& ts, const torch::Tensor& te,
@@ -88,10 +76,19 @@ std::vector<torch::Tensor> render(const torch::Tensor& origins, const torch::Ten
   const float thr_a = static_cast<float>(alpha_threshold);
   const float scale = static_cast<float>(field.domain_scale);
 
+  // buffers for a round's samples, at most max(samples_per_round, rays) of them (k <= max(1, spr / L))
+  const int64_t cap = std::max(samples_per_round, n_rays);
+  const int64_t enc_width = static_cast<int64_t>(field.level_res.size()) * field.table.size(1);
+  const int64_t F = field.density_ws.back().size(0);
+  auto points_buf = torch::empty({cap, 3}, origins.options());
+  auto enc_buf = torch::empty({cap, enc_width}, origins.options());
+  auto h_buf = torch::empty({cap, F}, origins.options());
+  auto feat_buf = torch::empty({cap, F}, origins.options());
+  std::vector<float> colors(3 * cap), sigma(cap);
   std::vector<int64_t> alive;
   for (int64_t r = 0; r < n_rays; ++r)
     if (t_near.data_ptr<float>()[r] < t_far.data_ptr<float>()[r]) alive.push_back(r);
-  int64_t used = 0, shaded = 0;
+  int64_t used = 0, shaded = 0, marched_total = 0;
   std::vector<float> live_ts;
   std::vector<uint8_t> visible;
   std::vector<int64_t> keep, keep_ray, vis_start, vis_count;
@@ -111,12 +108,12 @@ std::vector<torch::Tensor> render(const torch::Tensor& origins, const torch::Ten
     const int64_t* info = marched[3].data_ptr<int64_t>();
     const float* resumed = marched[4].data_ptr<float>();
     const int64_t S = marched[1].numel();
+    marched_total += S;
     std::vector<float> after(L);
     for (int64_t i = 0; i < L; ++i) after[i] = trans[alive[i]];
     if (S > 0) {
       // the samples' points in the encoding's domain, ray after ray
-      auto points_t = torch::empty({S, 3}, origins.options());
-      float* points = points_t.data_ptr<float>();
+      float* points = points_buf.data_ptr<float>();
 #pragma omp parallel for schedule(static)
       for (int64_t i = 0; i < L; ++i) {
         const int64_t r = alive[i];
@@ -129,13 +126,12 @@ std::vector<torch::Tensor> render(const torch::Tensor& origins, const torch::Ten
           }
         }
       }
-      auto encoded = hashgrid_encode(points_t, field.table, field.level_res, field.offsets, field.dense, field.log2_T,
-                                     threads);
-      auto h_t = ngp_mlp::forward(encoded, field.density_ws, 1, field.density_out_act, false);
-      const int64_t F = h_t.size(1);
-      const float* h = h_t.data_ptr<float>();
+      auto encoded = enc_buf.narrow(0, 0, S);
+      hashgrid_encode_into(points_buf.narrow(0, 0, S), field.table, field.level_res, field.offsets, field.dense,
+                           field.log2_T, threads, encoded);
+      float* h = h_buf.data_ptr<float>();
+      ngp_mlp::forward_into(encoded, field.density_ws, nullptr, nullptr, 1, field.density_out_act, h);
       // visibility, per ray: the transmittance over all of the round's samples
-      std::vector<float> sigma(S);
       visible.assign(S, 0);
       vis_count.assign(L, 0);
 #pragma omp parallel for schedule(static)
@@ -173,11 +169,11 @@ std::vector<torch::Tensor> render(const torch::Tensor& origins, const torch::Ten
               keep_ray[at++] = alive[i];
             }
         }
-        auto features = gather_rows<float>(h_t, keep, F);
-        auto ray_of = torch::from_blob(keep_ray.data(), {V}, torch::kInt64);
-        auto colors_t = ngp_mlp::forward_grouped(features, field.color_ws, field.ray_bias, 0, ray_of, 1,
-                                                 field.color_out_act);
-        const float* colors = colors_t.data_ptr<float>();
+        float* features = feat_buf.data_ptr<float>();
+#pragma omp parallel for schedule(static) if (V > 4096)
+        for (int64_t v = 0; v < V; ++v) std::copy(h + keep[v] * F, h + (keep[v] + 1) * F, features + v * F);
+        ngp_mlp::forward_into(feat_buf.narrow(0, 0, V), field.color_ws, &field.ray_bias, keep_ray.data(), 1,
+                              field.color_out_act, colors.data());
         // composite.cpp's forward over each ray's visible samples, folded into the ray
 #pragma omp parallel for schedule(static)
         for (int64_t i = 0; i < L; ++i) {
@@ -216,7 +212,7 @@ std::vector<torch::Tensor> render(const torch::Tensor& origins, const torch::Ten
     used += k;
     alive.swap(next);
   }
-  return {rgb_t, depth_t, trans_t, torch::tensor(shaded, torch::kInt64)};
+  return {rgb_t, depth_t, trans_t, torch::tensor(shaded, torch::kInt64), torch::tensor(marched_total, torch::kInt64)};
 }
 
 void check_float(const torch::Tensor& t, const char* name, int64_t rows, int64_t cols) {
@@ -256,6 +252,6 @@ std::vector<torch::Tensor> render_binding(
 void bind_grid_render(pybind11::module_& m) {
   m.def("render", &render_binding,
         "inference through the occupancy grid in rounds for the Instant-NGP field: rgb (R, 3), depth (R,), "
-        "transmittance (R,), shaded sample count",
+        "transmittance (R,), shaded and marched sample counts",
         kNoGil);
 }

@@ -602,10 +602,18 @@ torch::Tensor backward_x(const torch::Tensor& grad_out, const torch::Tensor& x, 
 
 }  // namespace
 
-torch::Tensor hashgrid_encode(const torch::Tensor& x, const torch::Tensor& table, const std::vector<int64_t>& res,
-                              const std::vector<int64_t>& offsets, const std::vector<int64_t>& dense, int64_t log2_T,
-                              int64_t threads) {
-  return forward(x, table, res, offsets, dense, log2_T, threads);
+void hashgrid_encode_into(const torch::Tensor& x, const torch::Tensor& table, const std::vector<int64_t>& res,
+                          const std::vector<int64_t>& offsets, const std::vector<int64_t>& dense, int64_t log2_T,
+                          int64_t threads, torch::Tensor& out) {
+  check_inputs(x, table, offsets);
+  TORCH_CHECK(table.scalar_type() == torch::kFloat32 && x.scalar_type() == torch::kFloat32, "hashgrid: float32 expected");
+  const auto levels = make_levels(res, offsets, dense, log2_T);
+  const int64_t n = x.size(0), F = table.size(1);
+  TORCH_CHECK(out.is_contiguous() && out.scalar_type() == torch::kFloat32 && out.numel() >= n * int64_t(levels.size()) * F,
+              "hashgrid: the output buffer is too small");
+  HG_DISPATCH(x.size(1), F,
+    forward_impl<float, float, D, FC>(x.data_ptr<float>(), table.data_ptr<float>(), out.data_ptr<float>(), n,
+                                      static_cast<int>(F), levels, thread_count(threads, n)));
 }
 
 void bind_hashgrid(pybind11::module_& m) {

@@ -462,6 +462,22 @@ torch::Tensor forward_grouped(const torch::Tensor& x, const std::vector<torch::T
   return y;
 }
 
+// fp32 forward of x into y (x.size(0) rows of w[L] floats), with bias[index[i]] added to row i's
+// first layer where `bias` is given: a caller's buffers, no allocation.
+void forward_into(const torch::Tensor& x, const std::vector<torch::Tensor>& ws, const torch::Tensor* bias,
+                  const int64_t* index, int64_t hid, int64_t out, float* y) {
+  const Geometry g = check(x, ws, hid, out);
+  const int64_t rows = x.size(0);
+  TORCH_CHECK(bias == nullptr || index != nullptr, "fused_mlp: a group bias needs its index");
+  if (bias != nullptr)
+    TORCH_CHECK(bias->dim() == 2 && bias->size(1) == g.w[1] && bias->scalar_type() == torch::kFloat32 &&
+                    bias->is_contiguous(),
+                "fused_mlp: group bias must be a contiguous float32 (G, ", g.w[1], ")");
+  if (rows > 0)
+    f32_forward(g, ws, hid, out, false, x.data_ptr<float>(), y, rows,
+                bias == nullptr ? GroupBias{} : GroupBias{bias->data_ptr<float>(), 0, index});
+}
+
 std::tuple<torch::Tensor, std::vector<torch::Tensor>> backward(const torch::Tensor& x,
                                                                const std::vector<torch::Tensor>& ws,
                                                                const torch::Tensor& y, const torch::Tensor& dy,
