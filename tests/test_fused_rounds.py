@@ -62,11 +62,13 @@ def reference(field: NgpField, march: GridMarch, origins, dirs, t_near, t_far, a
         return field.color(h, d, None if appearance is None else appearance.expand(h.shape[0], -1))
 
     split = SplitField(field.geometry, color, lambda h, d, ray_of: color_by_ray(field, h, d, ray_of, appearance))
+    options = {"samples_per_round": 1 << 19, "max_steps_per_round": 4, **options}  # the fused rounds' defaults
     return render_rounds(split, march_fn, origins, dirs, t_near, t_far, **options)
 
 
 CASES = [  # (appearance_dim, domain_scale, cascades, cone, density gain, options)
     (0, 1.0, 1, 0.0, 200.0, {}),
+    (0, 1.0, 1, 0.0, 200.0, {"samples_per_round": 1 << 18, "max_steps_per_round": 16}),
     (0, 1.0, 1, 0.0, 20.0, {"alpha_threshold": 1e-3}),
     (4, 2.0, 2, 1 / 256, 200.0, {"samples_per_round": 4096, "max_steps_per_round": 4}),
     (0, 2.0, 2, 0.0, 200.0, {"samples_per_round": 1000, "max_samples_per_ray": 40}),
