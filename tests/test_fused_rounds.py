@@ -9,6 +9,7 @@ from dataclasses import replace
 import pytest
 import torch
 
+from ngpkit.cameras import ray_aabb
 from ngpkit.errors import NgpError
 from ngpkit.fields.ngp import NgpField
 from ngpkit.ops.grid_render import HashField, render_grid_rounds
@@ -98,6 +99,28 @@ def test_fused_rounds_render_the_reference_pixels(case):
 
 
 @torch.no_grad()
+def test_fused_rounds_cut_the_rays_to_the_occupied_box():
+    """The box cut inside the native call is `ray_aabb`'s (GridSampling._clip_to_occupied): the
+    same samples as the reference marching the rays cut in Python; rays that miss it march nothing."""
+    field = random_field(5, 0, 1.0, 200.0)
+    march = random_grid(5, 1, 0.4, 0.0)
+    origins, dirs, t_near, t_far = random_rays(5, 2000)
+    dirs[:50, 0] = 0.0  # a zero component: that slab is all or nothing
+    dirs = torch.nn.functional.normalize(dirs, dim=1)
+    box = torch.tensor([[0.2, 0.1, 0.3], [0.7, 0.9, 0.8]])
+    b_near, b_far, hit = ray_aabb(origins, dirs, box[0], box[1])
+    cut_near = torch.maximum(t_near, b_near)
+    cut_far = torch.maximum(torch.where(hit, torch.minimum(t_far, b_far), cut_near), cut_near)
+    want = reference(field, march, origins, dirs, cut_near, cut_far, None)
+    got = render_rounds_fused(field, march, origins, dirs, t_near, t_far, box=box)
+    assert 0 < int(hit.sum()) < 2000 and want.n_samples > 1000
+    assert got.n_samples == want.n_samples
+    torch.testing.assert_close(got.rgb, want.rgb, rtol=0, atol=1e-5)
+    torch.testing.assert_close(got.depth, want.depth, rtol=0, atol=1e-5)
+    assert bool((got.opacity[~hit] == 0).all())
+
+
+@torch.no_grad()
 def test_fused_rounds_colour_along_the_view_directions():
     """Rays marched in a warped space (NDC) are coloured along their world directions."""
     field = random_field(7, 0, 1.0, 200.0)
@@ -148,13 +171,14 @@ def test_bad_arguments_get_clear_errors():
         render_rounds_fused(field, march, origins, dirs, t_near, t_far)
     w0 = field.color_mlp.weights[0]
     hashed = HashField(1.0, field.encoding.table, field.encoding.meta, list(field.density_mlp.weights), "none",
-                       [w0[:, :16], *field.color_mlp.weights[1:]], "sigmoid", torch.zeros(10, 64))
+                       [w0[:, :16], *field.color_mlp.weights[1:]], "sigmoid", w0[:, 16:], torch.zeros(2))
     options = {"samples_per_round": 100, "max_steps_per_round": 4, "max_samples_per_ray": 64,
                "transmittance_threshold": 1e-4, "alpha_threshold": 0.0}
-    with pytest.raises(NgpError, match="origins and dirs"):
+    with pytest.raises(NgpError, match="origins, dirs"):
         render_grid_rounds(origins, dirs[:5], t_near, t_far, march, hashed, **options)
-    with pytest.raises(RuntimeError, match="ray_bias"):
-        render_grid_rounds(origins, dirs, t_near, t_far, march, replace(hashed, ray_bias=torch.zeros(9, 64)),
-                           **options)
+    with pytest.raises(RuntimeError, match="direction_w"):
+        render_grid_rounds(origins, dirs, t_near, t_far, march, replace(hashed, appearance=torch.zeros(3)), **options)
+    with pytest.raises(NgpError, match="box"):
+        render_grid_rounds(origins, dirs, t_near, t_far, march, hashed, box=torch.zeros(3), **options)
     with pytest.raises(RuntimeError, match="round sizes"):
         render_grid_rounds(origins, dirs, t_near, t_far, march, hashed, **{**options, "max_steps_per_round": 0})

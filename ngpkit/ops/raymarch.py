@@ -100,18 +100,27 @@ def _f32(value: float) -> torch.Tensor:
     return torch.tensor(value, dtype=torch.float32)
 
 
+def marching_frame(meta: GridMeta) -> tuple[list[float], list[float], float]:
+    """(centre, scale, bound): points in cascade-0 grid units are (x - centre) * scale, and the
+    outermost cascade spans +-bound there; float32 values (shared by every marcher)."""
+    center = [float(v) for v in torch.tensor(meta.center, dtype=torch.float32)]
+    scale = [float(v) for v in torch.tensor([meta.resolution / (2.0 * h) for h in meta.half], dtype=torch.float32)]
+    return center, scale, float(_f32(meta.resolution / 2 * 2 ** (meta.n_cascades - 1)))
+
+
 def _prepare(origins, dirs, t_near, t_far, meta: GridMeta, min_step, max_step, cone, jitter):
     """Rays in cascade-0 grid units relative to the centre, clipped to the outermost cascade (shared by both paths)."""
     o = origins.detach().to(torch.float32)
     d = dirs.detach().to(torch.float32)
     tiny = _f32(_TINY_DIR)
     d = torch.where(d.abs() < tiny, torch.where(d < 0, -tiny, tiny), d)
-    center = torch.tensor(meta.center, dtype=torch.float32)
-    scale = torch.tensor([meta.resolution / (2.0 * h) for h in meta.half], dtype=torch.float32)
+    center_values, scale_values, bound_value = marching_frame(meta)
+    center = torch.tensor(center_values, dtype=torch.float32)
+    scale = torch.tensor(scale_values, dtype=torch.float32)
     qo = ((o - center) * scale).contiguous()
     qd = (d * scale).contiguous()
     igd = (1.0 / qd).contiguous()
-    bound = _f32(meta.resolution / 2 * 2 ** (meta.n_cascades - 1))
+    bound = _f32(bound_value)
     ta = (-bound - qo) * igd
     tb = (bound - qo) * igd
     t_in = torch.minimum(ta, tb).amax(dim=1)

@@ -14,7 +14,7 @@ from ngpkit.ops.backend import use_native
 from ngpkit.ops.grid_render import HashField, render_grid_rounds
 from ngpkit.ops.raymarch import GridMarch
 from ngpkit.render.packed import with_background
-from ngpkit.render.shading import check_appearance, per_ray_input
+from ngpkit.render.shading import check_appearance
 from ngpkit.volume import TRANSMITTANCE_CUTOFF, RenderOutput
 
 
@@ -38,10 +38,12 @@ def render_rounds_fused(field: NgpField, march: GridMarch, origins: torch.Tensor
                         background: torch.Tensor | None = None, appearance: torch.Tensor | None = None,
                         samples_per_round: int = 1 << 19, max_steps_per_round: int = 4,
                         max_samples_per_ray: int = 1024, transmittance_threshold: float = TRANSMITTANCE_CUTOFF,
-                        alpha_threshold: float = 0.0, view_dirs: torch.Tensor | None = None) -> RenderOutput:
+                        alpha_threshold: float = 0.0, view_dirs: torch.Tensor | None = None,
+                        box: torch.Tensor | None = None) -> RenderOutput:
     """`render_rounds(SplitField of field, the march of `march`, ...)` with the same arguments
     (`appearance`: the one vector every sample sees, with embeddings) in one native call, for a
-    field that `renders_fused`. Its rounds are smaller by default than `render_rounds`' (at most 4
+    field that `renders_fused`; with `box` ([[min x,y,z],[max x,y,z]]) the rays are first cut to
+    it (`ray_aabb`'s cut: the occupied cells' box, rays that miss it march nothing). Its rounds are smaller by default than `render_rounds`' (at most 4
     samples per ray, 2^19 a round, instead of 16 and 2^18): without Python between them a round
     costs little, and an 800x800 lego frame marches 3.51 M samples instead of 4.35 M."""
     if not renders_fused(field):
@@ -51,18 +53,13 @@ def render_rounds_fused(field: NgpField, march: GridMarch, origins: torch.Tensor
     t_near = torch.as_tensor(t_near, dtype=torch.float32).expand(n_rays)
     t_far = torch.as_tensor(t_far, dtype=torch.float32).expand(n_rays)
     color_mlp = field.color_mlp
-    width = color_mlp.weights[0].shape[1] - 16 - field.appearance_dim  # the geometry features' columns
     w0 = color_mlp.weights[0]
-    # each ray's direction (and appearance) through the colour MLP's first layer, for the rays that march
-    marching = (t_near < t_far).nonzero().squeeze(1)
-    seen_along = (dirs if view_dirs is None else view_dirs).index_select(0, marching)
-    ray_bias = w0.new_zeros(n_rays, w0.shape[0]).index_copy_(
-        0, marching, per_ray_input(field, seen_along, appearance) @ w0[:, width:].t())
+    width = w0.shape[1] - 16 - field.appearance_dim  # the geometry features' columns
     hashed = HashField(field.domain_scale, field.encoding.table, field.encoding.meta, list(field.density_mlp.weights),
                        field.density_mlp.output_activation, [w0[:, :width], *color_mlp.weights[1:]],
-                       color_mlp.output_activation, ray_bias)
+                       color_mlp.output_activation, w0[:, width:], appearance)
     out = render_grid_rounds(
-        origins, dirs, t_near, t_far, march, hashed, samples_per_round=samples_per_round,
+        origins, dirs, t_near, t_far, march, hashed, box=box, view_dirs=view_dirs, samples_per_round=samples_per_round,
         max_steps_per_round=max_steps_per_round, max_samples_per_ray=max_samples_per_ray,
         transmittance_threshold=transmittance_threshold, alpha_threshold=alpha_threshold)
     opacity = 1.0 - out.transmittance

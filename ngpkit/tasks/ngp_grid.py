@@ -208,23 +208,26 @@ class GridSampling(Sampling):
 
     @torch.no_grad()
     def render(self, rays: MarchedRays, background: torch.Tensor, shading: Shading, **options) -> RenderOutput:
-        """Inference through the occupancy grid, in rounds (`render_rounds`)."""
-        t_near, t_far = self._clip_to_occupied(rays)
+        """Inference through the occupancy grid, in rounds (`render_rounds`, or in one native call,
+        `render_rounds_fused`, which cuts the rays to the occupied cells itself)."""
         grid_threshold = self.render_grid_threshold
+        config, field = self.context.config, self.context.field
+        if config.render.fused and isinstance(field, NgpField) and renders_fused(field):
+            box = self.grid.occupied_box()
+            march = self.grid.march_tables(grid_threshold, self.cone_angle)
+            t_far = rays.t_near if box is None else rays.t_far  # no occupied cell: nothing to march
+            out = render_rounds_fused(field, march, rays.origins, rays.dirs, rays.t_near, t_far, background=background,
+                                      appearance=shading.appearance, max_samples_per_ray=config.max_samples_per_ray,
+                                      alpha_threshold=self.render_alpha_threshold, view_dirs=rays.view_dirs, box=box)
+            return RenderOutput(rgb=out.rgb, depth=out.depth, opacity=out.opacity)
+        t_near, t_far = self._clip_to_occupied(rays)
 
         def march_fn(o, d, tn, tf, k, j):
             return self.march(o, d, j, max_samples_per_ray=k, t_near=tn, t_far=tf, threshold=grid_threshold)
 
-        config, field = self.context.config, self.context.field
-        if config.render.fused and isinstance(field, NgpField) and renders_fused(field):
-            march = self.grid.march_tables(grid_threshold, self.cone_angle)
-            out = render_rounds_fused(field, march, rays.origins, rays.dirs, t_near, t_far, background=background,
-                                      appearance=shading.appearance, max_samples_per_ray=config.max_samples_per_ray,
-                                      alpha_threshold=self.render_alpha_threshold, view_dirs=rays.view_dirs)
-            return RenderOutput(rgb=out.rgb, depth=out.depth, opacity=out.opacity)
         split = SplitField(shading.geometry, shading.color, shading.color_by_ray)
         out = render_rounds(split, march_fn, rays.origins, rays.dirs, t_near, t_far, background=background,
-                            max_samples_per_ray=config.max_samples_per_ray,
+                            max_samples_per_ray=self.context.config.max_samples_per_ray,
                             alpha_threshold=self.render_alpha_threshold, view_dirs=rays.view_dirs)
         return RenderOutput(rgb=out.rgb, depth=out.depth, opacity=out.opacity)
 

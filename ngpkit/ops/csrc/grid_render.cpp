@@ -30,6 +30,8 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
+#include <optional>
 #include <vector>
 
 // the per-sample arithmetic in the reference's order, each product rounded (no FMA), as torch computes it
@@ -47,8 +49,70 @@ struct Field {
   int64_t log2_T;
   std::vector<torch::Tensor> density_ws, color_ws;
   int64_t density_out_act, color_out_act;
-  torch::Tensor ray_bias;  // (R, hidden): each ray's direction and appearance through the colour MLP's first layer
+  torch::Tensor direction_w;  // (hidden, 16 + A): the colour MLP's first-layer columns of the SH values and appearance
+  std::vector<float> appearance;  // (A,): the one appearance vector every sample sees
 };
+
+// The box rays are clipped to, and the grid's frame for marching (raymarch.py's `_prepare`).
+struct Frame {
+  bool clip;
+  float lo[3], hi[3];             // the occupied cells' box
+  float center[3], scale[3];      // cascade-0 grid units: q = (x - center) * scale
+  float bound;                    // the outermost cascade's half side in those units
+};
+
+// encodings/sh.py's `sh_encode` of degree 4, each term in its expression's order (float constants)
+void sh16(float x, float y, float z, float* out) {
+  const float xx = x * x, yy = y * y, zz = z * z;
+  const float C0 = 0.28209479177387814f, C1 = 0.4886025119029199f, C2_XY = 1.0925484305920792f,
+              C2_Z = 0.31539156525252005f, C2_XX = 0.5462742152960396f, C3_A = 0.5900435899266435f,
+              C3_B = 2.890611442640554f, C3_C = 0.4570457994644658f, C3_D = 0.3731763325901154f,
+              C3_E = 1.445305721320277f;
+  const float x2_y2 = xx - yy, five_zz_1 = zz * 5.0f - 1.0f;
+  out[0] = C0;
+  out[1] = -C1 * y;
+  out[2] = C1 * z;
+  out[3] = -C1 * x;
+  out[4] = C2_XY * x * y;
+  out[5] = -C2_XY * y * z;
+  out[6] = C2_Z * (zz * 3.0f - 1.0f);
+  out[7] = -C2_XY * x * z;
+  out[8] = C2_XX * x2_y2;
+  out[9] = -C3_A * y * (xx * 3.0f - yy);
+  out[10] = C3_B * x * y * z;
+  out[11] = -C3_C * y * five_zz_1;
+  out[12] = C3_D * z * (zz * 5.0f - 3.0f);
+  out[13] = -C3_C * x * five_zz_1;
+  out[14] = C3_E * z * x2_y2;
+  out[15] = -C3_A * x * (xx - yy * 3.0f);
+}
+
+// cameras/rays.py's `ray_aabb` of one ray: whether it hits [lo, hi], and where (0 and 0 when it misses)
+bool ray_box(const float* o, const float* d, const float* lo, const float* hi, float& t_near, float& t_far) {
+  const float inf = std::numeric_limits<float>::infinity();
+  float tl = -inf, th = inf;
+  bool all_zero = true;
+  for (int c = 0; c < 3; ++c) {
+    float a, b;
+    if (d[c] == 0.0f) {
+      const bool inside = o[c] >= lo[c] && o[c] <= hi[c];
+      a = inside ? -inf : inf;
+      b = inside ? inf : -inf;
+    } else {
+      all_zero = false;
+      const float t1 = (lo[c] - o[c]) / d[c], t2 = (hi[c] - o[c]) / d[c];
+      a = std::min(t1, t2);
+      b = std::max(t1, t2);
+    }
+    tl = std::max(tl, a);
+    th = std::min(th, b);
+  }
+  tl = std::max(tl, 0.0f);
+  const bool hit = th > tl && !all_zero;
+  t_near = hit ? tl : 0.0f;
+  t_far = hit ? th : 0.0f;
+  return hit;
+}
 
 struct Grid {
   torch::Tensor bits, blocks;
@@ -56,12 +120,12 @@ struct Grid {
   double inv_hr, dt_scale, min_step, max_step, cone;
 };
 
-std::vector<torch::Tensor> render(const torch::Tensor& origins, const torch::Tensor& dirs, const torch::Tensor& t_near,
-                                  const torch::Tensor& t_far, const torch::Tensor& qo, const torch::Tensor& qd,
-                                  const torch::Tensor& igd, const torch::Tensor& ts, const torch::Tensor& te,
-                                  const Grid& grid, const Field& field, int64_t samples_per_round,
-                                  int64_t max_steps_per_round, int64_t max_samples_per_ray,
-                                  double transmittance_threshold, double alpha_threshold, int64_t threads) {
+std::vector<torch::Tensor> render(const torch::Tensor& origins, const torch::Tensor& dirs,
+                                  const torch::Tensor& view_dirs, const torch::Tensor& t_near_in,
+                                  const torch::Tensor& t_far_in, const Frame& frame, const Grid& grid,
+                                  const Field& field, int64_t samples_per_round, int64_t max_steps_per_round,
+                                  int64_t max_samples_per_ray, double transmittance_threshold, double alpha_threshold,
+                                  int64_t threads) {
   const int64_t n_rays = origins.size(0);
   const float* o = origins.data_ptr<float>();
   const float* d = dirs.data_ptr<float>();
@@ -71,7 +135,51 @@ std::vector<torch::Tensor> render(const torch::Tensor& origins, const torch::Ten
   float* rgb = rgb_t.data_ptr<float>();
   float* depth = depth_t.data_ptr<float>();
   float* trans = trans_t.data_ptr<float>();
-  std::vector<float> t_resume(ts.data_ptr<float>(), ts.data_ptr<float>() + n_rays);
+  // each ray clipped to the occupied box (GridSampling._clip_to_occupied) and in the grid's frame (_prepare)
+  auto qo = torch::empty({n_rays, 3}, origins.options()), qd = torch::empty_like(qo), igd = torch::empty_like(qo);
+  auto te = torch::empty({n_rays}, origins.options());
+  std::vector<float> t_resume(n_rays);
+  std::vector<uint8_t> marching(n_rays);
+  {
+    const float *tn = t_near_in.data_ptr<float>(), *tf = t_far_in.data_ptr<float>();
+    float *pqo = qo.data_ptr<float>(), *pqd = qd.data_ptr<float>(), *pig = igd.data_ptr<float>();
+    float* pte = te.data_ptr<float>();
+#pragma omp parallel for schedule(static)
+    for (int64_t r = 0; r < n_rays; ++r) {
+      float t_near = tn[r], t_far = tf[r];
+      if (frame.clip) {
+        float b_near, b_far;
+        const bool hit = ray_box(o + 3 * r, d + 3 * r, frame.lo, frame.hi, b_near, b_far);
+        t_near = std::max(t_near, b_near);
+        t_far = hit ? std::min(t_far, b_far) : t_near;
+        t_far = std::max(t_far, t_near);
+      }
+      marching[r] = t_near < t_far;
+      float t_in = -std::numeric_limits<float>::infinity(), t_out = std::numeric_limits<float>::infinity();
+      for (int c = 0; c < 3; ++c) {
+        float dc = d[3 * r + c];
+        if (std::fabs(dc) < 1e-9f) dc = dc < 0.0f ? -1e-9f : 1e-9f;
+        const float q = (o[3 * r + c] - frame.center[c]) * frame.scale[c];
+        const float v = dc * frame.scale[c];
+        const float iv = 1.0f / v;
+        pqo[3 * r + c] = q;
+        pqd[3 * r + c] = v;
+        pig[3 * r + c] = iv;
+        const float ta = (-frame.bound - q) * iv, tb = (frame.bound - q) * iv;
+        t_in = std::max(t_in, std::min(ta, tb));
+        t_out = std::min(t_out, std::max(ta, tb));
+      }
+      t_resume[r] = std::max(t_near, t_in);
+      pte[r] = std::min(t_far, t_out);
+    }
+  }
+  // each coloured ray's direction and appearance through the colour MLP's first layer, computed once
+  const int64_t hidden = field.direction_w.size(0), width_in = field.direction_w.size(1);
+  const float* wdir = field.direction_w.data_ptr<float>();
+  const float* vd = view_dirs.defined() ? view_dirs.data_ptr<float>() : d;
+  auto bias_t = torch::empty({n_rays, hidden}, origins.options());
+  float* bias = bias_t.data_ptr<float>();
+  std::vector<uint8_t> biased(n_rays, 0);
   const float thr_t = static_cast<float>(transmittance_threshold);
   const float thr_a = static_cast<float>(alpha_threshold);
   const float scale = static_cast<float>(field.domain_scale);
@@ -87,7 +195,7 @@ std::vector<torch::Tensor> render(const torch::Tensor& origins, const torch::Ten
   std::vector<float> colors(3 * cap), sigma(cap);
   std::vector<int64_t> alive;
   for (int64_t r = 0; r < n_rays; ++r)
-    if (t_near.data_ptr<float>()[r] < t_far.data_ptr<float>()[r]) alive.push_back(r);
+    if (marching[r]) alive.push_back(r);
   int64_t used = 0, shaded = 0, marched_total = 0;
   std::vector<float> live_ts;
   std::vector<uint8_t> visible;
@@ -169,10 +277,25 @@ std::vector<torch::Tensor> render(const torch::Tensor& origins, const torch::Ten
               keep_ray[at++] = alive[i];
             }
         }
+#pragma omp parallel for schedule(static)
+        for (int64_t i = 0; i < L; ++i) {
+          const int64_t r = alive[i];
+          if (vis_count[i] == 0 || biased[r]) continue;
+          float in[16 + 64];  // the SH values, then the appearance vector (at most 64)
+          sh16(vd[3 * r], vd[3 * r + 1], vd[3 * r + 2], in);
+          std::copy(field.appearance.begin(), field.appearance.end(), in + 16);
+          float* b = bias + r * hidden;
+          for (int64_t j = 0; j < hidden; ++j) {
+            float acc = 0.0f;
+            for (int64_t c = 0; c < width_in; ++c) acc += in[c] * wdir[j * width_in + c];
+            b[j] = acc;
+          }
+          biased[r] = 1;
+        }
         float* features = feat_buf.data_ptr<float>();
 #pragma omp parallel for schedule(static) if (V > 4096)
         for (int64_t v = 0; v < V; ++v) std::copy(h + keep[v] * F, h + (keep[v] + 1) * F, features + v * F);
-        ngp_mlp::forward_into(feat_buf.narrow(0, 0, V), field.color_ws, &field.ray_bias, keep_ray.data(), 1,
+        ngp_mlp::forward_into(feat_buf.narrow(0, 0, V), field.color_ws, &bias_t, keep_ray.data(), 1,
                               field.color_out_act, colors.data());
         // composite.cpp's forward over each ray's visible samples, folded into the ray
 #pragma omp parallel for schedule(static)
@@ -223,28 +346,47 @@ void check_float(const torch::Tensor& t, const char* name, int64_t rows, int64_t
 }
 
 std::vector<torch::Tensor> render_binding(
-    torch::Tensor origins, torch::Tensor dirs, torch::Tensor t_near, torch::Tensor t_far, torch::Tensor qo,
-    torch::Tensor qd, torch::Tensor igd, torch::Tensor ts, torch::Tensor te, torch::Tensor bits, torch::Tensor blocks,
-    int64_t res, int64_t n_cascades, double inv_hr, double dt_scale, double min_step, double max_step, double cone,
-    double domain_scale, torch::Tensor table, std::vector<int64_t> level_res, std::vector<int64_t> offsets,
-    std::vector<int64_t> dense, int64_t log2_T, std::vector<torch::Tensor> density_ws,
-    std::vector<torch::Tensor> color_ws, int64_t density_out_act, int64_t color_out_act, torch::Tensor ray_bias,
-    int64_t samples_per_round, int64_t max_steps_per_round, int64_t max_samples_per_ray,
-    double transmittance_threshold, double alpha_threshold, int64_t threads) {
+    torch::Tensor origins, torch::Tensor dirs, std::optional<torch::Tensor> view_dirs, torch::Tensor t_near,
+    torch::Tensor t_far, std::vector<double> box, std::vector<double> center, std::vector<double> scale, double bound,
+    torch::Tensor bits, torch::Tensor blocks, int64_t res, int64_t n_cascades, double inv_hr, double dt_scale,
+    double min_step, double max_step, double cone, double domain_scale, torch::Tensor table,
+    std::vector<int64_t> level_res, std::vector<int64_t> offsets, std::vector<int64_t> dense, int64_t log2_T,
+    std::vector<torch::Tensor> density_ws, std::vector<torch::Tensor> color_ws, int64_t density_out_act,
+    int64_t color_out_act, torch::Tensor direction_w, std::vector<double> appearance, int64_t samples_per_round,
+    int64_t max_steps_per_round, int64_t max_samples_per_ray, double transmittance_threshold, double alpha_threshold,
+    int64_t threads) {
   const int64_t n = origins.size(0);
-  for (const auto* t : {&origins, &dirs, &qo, &qd, &igd}) check_float(*t, "a ray tensor", n, 3);
-  for (const auto* t : {&t_near, &t_far, &ts, &te}) check_float(*t, "a ray interval", n, 0);
+  check_float(origins, "origins", n, 3);
+  check_float(dirs, "dirs", n, 3);
+  if (view_dirs.has_value()) check_float(*view_dirs, "view_dirs", n, 3);
+  check_float(t_near, "t_near", n, 0);
+  check_float(t_far, "t_far", n, 0);
   TORCH_CHECK(!color_ws.empty(), "grid_render: the colour MLP has no layers");
-  check_float(ray_bias, "ray_bias", n, color_ws[0].size(0));
+  TORCH_CHECK(appearance.size() <= 64, "grid_render: at most 64 appearance values, got ", appearance.size());
+  check_float(direction_w, "direction_w", color_ws[0].size(0), 16 + static_cast<int64_t>(appearance.size()));
+  TORCH_CHECK(box.empty() || box.size() == 6, "grid_render: the box is 6 values (lo, hi) or none");
+  TORCH_CHECK(center.size() == 3 && scale.size() == 3, "grid_render: the grid's centre and scale are 3 values each");
   TORCH_CHECK(table.scalar_type() == torch::kFloat32, "grid_render: the hash table must be float32");
   TORCH_CHECK(samples_per_round >= 1 && max_steps_per_round >= 1 && max_samples_per_ray >= 1,
               "grid_render: round sizes must be >= 1");
   TORCH_CHECK(domain_scale > 0.0, "grid_render: domain_scale must be > 0");
+  Frame frame{};
+  frame.clip = !box.empty();
+  for (int c = 0; c < 3; ++c) {
+    if (frame.clip) {
+      frame.lo[c] = static_cast<float>(box[c]);
+      frame.hi[c] = static_cast<float>(box[3 + c]);
+    }
+    frame.center[c] = static_cast<float>(center[c]);
+    frame.scale[c] = static_cast<float>(scale[c]);
+  }
+  frame.bound = static_cast<float>(bound);
   const Grid grid{bits, blocks, res, n_cascades, inv_hr, dt_scale, min_step, max_step, cone};
   const Field field{domain_scale, table, level_res, offsets, dense, log2_T, density_ws, color_ws, density_out_act,
-                    color_out_act, ray_bias};
-  return render(origins, dirs, t_near, t_far, qo, qd, igd, ts, te, grid, field, samples_per_round,
-                max_steps_per_round, max_samples_per_ray, transmittance_threshold, alpha_threshold, threads);
+                    color_out_act, direction_w, std::vector<float>(appearance.begin(), appearance.end())};
+  return render(origins, dirs, view_dirs.has_value() ? *view_dirs : torch::Tensor(), t_near, t_far, frame, grid,
+                field, samples_per_round, max_steps_per_round, max_samples_per_ray, transmittance_threshold,
+                alpha_threshold, threads);
 }
 
 }  // namespace
