@@ -40,9 +40,10 @@ class GridRenderConfig:
     threshold than `sampler.threshold`). None: 0.05 where training compacts (lego: -0.013 dB on 5
     val views for 0.8x the frame time; 0.1: -0.028 dB, 0.75x), else `sampler.threshold`."""
     fused: bool = True
-    """Render the rounds in one native call (`ngpkit.render.fused_rounds`) where the field allows
-    it (a float32 hash grid and MLPs, no contraction, the native kernels built); False: the
-    rounds in Python (`render_rounds`, its reference: the same pixels up to rounding)."""
+    """Render the rounds in one native call (`ngpkit.render.fused_rounds`, rounds of at most 4
+    samples a ray) where the field allows it (a float32 hash grid and MLPs, no contraction, the
+    native kernels built); False: the rounds in Python (`render_rounds`, its reference, rounds of
+    at most 16). Lego: pixels within 4.1e-3, the same PSNR to 1e-4 dB, about 0.8x the frame time."""
 
 
 @dataclass
