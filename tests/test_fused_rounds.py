@@ -154,6 +154,7 @@ def test_fields_the_native_renderer_does_not_cover_go_to_the_reference():
     assert not renders_fused(NgpField(n_levels=4, log2_T=10, n_max=32, contracted=True))
     assert not renders_fused(NgpField(n_levels=4, log2_T=10, n_max=32, table_precision="fp16"))
     assert not renders_fused(NgpField(encoding="frequency"))
+    assert not renders_fused(NgpField(n_levels=4, log2_T=10, n_max=32, appearance_dim=65))
     field = NgpField(n_levels=4, log2_T=10, n_max=32)
     field.set_precision("bf16")
     assert not renders_fused(field)

@@ -17,12 +17,17 @@ from ngpkit.render.packed import with_background
 from ngpkit.render.shading import check_appearance
 from ngpkit.volume import TRANSMITTANCE_CUTOFF, RenderOutput
 
+MAX_APPEARANCE_DIM = 64  # csrc/grid_render.cpp's per-ray input: 16 SH values and at most this many
+
 
 def renders_fused(field: NgpField) -> bool:
     """Whether `render_rounds_fused` renders this field: a float32 hash or dense grid read as
-    stored, float32 MLPs, no contraction, on the CPU where the native kernels built."""
+    stored, float32 MLPs, no contraction, at most 64 appearance values, on the CPU where the
+    native kernels built."""
     encoding = field.encoding
     if not isinstance(encoding, HashGridEncoding) or field.contracted or encoding.table_precision != "fp32":
+        return False
+    if field.appearance_dim > MAX_APPEARANCE_DIM:
         return False
     weights = [*field.density_mlp.weights, *field.color_mlp.weights]
     if encoding.table.dtype != torch.float32 or any(w.dtype != torch.float32 for w in weights):

@@ -1,11 +1,12 @@
 // Inference through the occupancy grid in rounds, for the Instant-NGP field, in one native call:
 // the march, the hash encoding, the density MLP, the visibility test, the colour MLP (each ray's
 // direction and appearance folded into its first layer once) and the compositing of every round,
-// with the rounds' bookkeeping between them. It performs the math of render/rounds.py's
+// with the rounds' bookkeeping between them; before the rounds, each ray is cut to the occupied
+// cells' box and prepared for the march. It performs the math of render/rounds.py's
 // `render_rounds` over `NgpField` (its reference, compared in tests/test_fused_rounds.py); written
 // by hand because, with kernels this fast, the Python between them (indexing, masks, small tensors
-// per round) took a fifth of an 800x800 lego frame and made small rounds, which waste fewer samples
-// behind opaque points, cost more than they saved.
+// per round, the per-chunk ray preparation) took about a fifth of an 800x800 lego frame and made
+// small rounds, which waste fewer samples behind opaque points, cost more than they saved.
 //
 // Per round, with L live rays and k samples each (k = clamp(samples_per_round / L, 1,
 // max_steps_per_round), never past max_samples_per_ray in all):
@@ -19,6 +20,7 @@
 //   added to the ray's colour and depth times the incoming transmittance, which the round's
 //   opacity then attenuates;
 // - a ray stays live while it marched all k samples and its transmittance is >= the threshold.
+// A round's samples live in buffers kept across rounds; results do not depend on the thread count.
 
 #include <torch/extension.h>
 
