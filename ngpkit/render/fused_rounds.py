@@ -1,6 +1,7 @@
 """`render_rounds` for the Instant-NGP field through an occupancy grid, in one native call
-(`ngpkit.ops.grid_render`): the same rounds, samples and pixels as `render_rounds` over the
-field's halves (tests/test_fused_rounds.py), without the Python between the kernels. Fields or
+(`ngpkit.ops.grid_render`): given the same arguments, the same rounds, samples and pixels as
+`render_rounds` over the field's halves (tests/test_fused_rounds.py), without the Python between
+the kernels (its default rounds are smaller: `render_rounds_fused`). Fields or
 settings the native renderer does not cover (other encodings, contraction, half-precision tables
 or MLPs, CUDA) go through `render_rounds`: `renders_fused` says which."""
 
