@@ -13,7 +13,7 @@ import torch
 
 from ngpkit.errors import NgpError
 from ngpkit.ops.hashgrid import HashGridMeta
-from ngpkit.ops.raymarch import GridMarch, _f32, block_side, marching_frame
+from ngpkit.ops.raymarch import GridMarch, _f32, block_side, kernel_scales, marching_frame
 
 OUTPUT_CODES = {"none": 0, "relu": 1, "sigmoid": 2, "exp": 3}  # csrc/mlp_common.h's activations
 
@@ -75,7 +75,7 @@ def render_grid_rounds(origins: torch.Tensor, dirs: torch.Tensor, t_near: torch.
     meta = march.meta
     min_step, max_step, cone = (float(_f32(v)) for v in (march.min_step, march.max_step, march.cone_angle))
     block_side(march.blocks, meta)
-    inv_hr, dt_scale = float(_f32(2.0 / meta.resolution)), float(_f32(meta.resolution / max(meta.half)))
+    inv_hr, dt_scale = kernel_scales(meta)
     frame = marching_frame(meta)
     grid = field.grid
     appearance = [] if field.appearance is None else [float(v) for v in field.appearance.detach().float()]

@@ -108,6 +108,12 @@ def marching_frame(meta: GridMeta) -> tuple[list[float], list[float], float]:
     return center, scale, float(_f32(meta.resolution / 2 * 2 ** (meta.n_cascades - 1)))
 
 
+def kernel_scales(meta: GridMeta) -> tuple[float, float]:
+    """(inv_hr, dt_scale) as the native marcher takes them: 2 / res, and res / the largest half
+    side (a step's length in half cascade-0 cells per unit), rounded to float32."""
+    return float(_f32(2.0 / meta.resolution)), float(_f32(meta.resolution / max(meta.half)))
+
+
 def _prepare(origins, dirs, t_near, t_far, meta: GridMeta, min_step, max_step, cone, jitter):
     """Rays in cascade-0 grid units relative to the centre, clipped to the outermost cascade (shared by both paths)."""
     o = origins.detach().to(torch.float32)
@@ -355,7 +361,7 @@ def march_rays(
     if use_native("raymarch", qo, bits):
         from ngpkit.ops.native import load
 
-        inv_hr, dt_scale = float(_f32(2.0 / meta.resolution)), float(_f32(meta.resolution / max(meta.half)))
+        inv_hr, dt_scale = kernel_scales(meta)
         out = load("raymarch").march(
             qo, qd, igd, ts, te, bits, blocks, meta.resolution, meta.n_cascades, inv_hr, dt_scale,
             min_step, max_step, cone_angle, int(max_samples_per_ray),

@@ -547,18 +547,29 @@ void check_inputs(const torch::Tensor& x, const torch::Tensor& table, const std:
   TORCH_CHECK(!offsets.empty() && table.size(0) == offsets.back(), "hashgrid: table rows != level offsets total");
 }
 
-torch::Tensor forward(const torch::Tensor& x, const torch::Tensor& table, const std::vector<int64_t>& res,
-                      const std::vector<int64_t>& offsets, const std::vector<int64_t>& dense, int64_t log2_T,
-                      int64_t threads) {
+// The encoding of x into the first N rows of `out` (a contiguous buffer of x's dtype, L*F columns).
+void forward_into(const torch::Tensor& x, const torch::Tensor& table, const std::vector<int64_t>& res,
+                  const std::vector<int64_t>& offsets, const std::vector<int64_t>& dense, int64_t log2_T,
+                  int64_t threads, torch::Tensor& out) {
   check_inputs(x, table, offsets);
   const auto levels = make_levels(res, offsets, dense, log2_T);
   const int64_t n = x.size(0), F = table.size(1);
-  auto out = torch::empty({n, int64_t(levels.size()) * F}, x.options());
-  advise_hugepages(out.data_ptr(), out.nbytes());  // fewer page faults on a fresh output
+  TORCH_CHECK(out.is_contiguous() && out.scalar_type() == x.scalar_type() &&
+                  out.numel() >= n * int64_t(levels.size()) * F,
+              "hashgrid: the output buffer must be contiguous, of the points' dtype and hold (N, L*F)");
   HG_DISPATCH_TABLE(table, "hashgrid_forward",
     HG_DISPATCH(x.size(1), F,
       forward_impl<TT, T, D, FC>(x.data_ptr<T>(), table.data_ptr<TT>(), out.data_ptr<T>(), n, static_cast<int>(F),
                                  levels, thread_count(threads, n))));
+}
+
+torch::Tensor forward(const torch::Tensor& x, const torch::Tensor& table, const std::vector<int64_t>& res,
+                      const std::vector<int64_t>& offsets, const std::vector<int64_t>& dense, int64_t log2_T,
+                      int64_t threads) {
+  check_inputs(x, table, offsets);
+  auto out = torch::empty({x.size(0), int64_t(res.size()) * table.size(1)}, x.options());
+  advise_hugepages(out.data_ptr(), out.nbytes());  // fewer page faults on a fresh output
+  forward_into(x, table, res, offsets, dense, log2_T, threads, out);
   return out;
 }
 
@@ -605,15 +616,8 @@ torch::Tensor backward_x(const torch::Tensor& grad_out, const torch::Tensor& x, 
 void hashgrid_encode_into(const torch::Tensor& x, const torch::Tensor& table, const std::vector<int64_t>& res,
                           const std::vector<int64_t>& offsets, const std::vector<int64_t>& dense, int64_t log2_T,
                           int64_t threads, torch::Tensor& out) {
-  check_inputs(x, table, offsets);
   TORCH_CHECK(table.scalar_type() == torch::kFloat32 && x.scalar_type() == torch::kFloat32, "hashgrid: float32 expected");
-  const auto levels = make_levels(res, offsets, dense, log2_T);
-  const int64_t n = x.size(0), F = table.size(1);
-  TORCH_CHECK(out.is_contiguous() && out.scalar_type() == torch::kFloat32 && out.numel() >= n * int64_t(levels.size()) * F,
-              "hashgrid: the output buffer is too small");
-  HG_DISPATCH(x.size(1), F,
-    forward_impl<float, float, D, FC>(x.data_ptr<float>(), table.data_ptr<float>(), out.data_ptr<float>(), n,
-                                      static_cast<int>(F), levels, thread_count(threads, n)));
+  forward_into(x, table, res, offsets, dense, log2_T, threads, out);
 }
 
 void bind_hashgrid(pybind11::module_& m) {
